@@ -1,0 +1,318 @@
+"""The messages of corridor (DESIGN §2): frozen dataclasses that validate themselves.
+
+Every message carries `agent_id`, `seq` and `stamp_ns`; on the wire (see `codec.py`) they are
+msgpack maps with `schema` (the version) and `type` added. Construction validates every field, so a
+message that exists is a valid one, whether it was built in code or decoded from the wire:
+
+- numbers are of the declared kind (`bool` is not a number), finite unless the field says
+  otherwise (a parked reservation ends at +inf) and within the field's range;
+- strings are bounded, ids follow `protocol.keys.ID_PATTERN`, enumerations are checked;
+- sequences have bounded length; cross-field rules (a scan has exactly `n_sensors` ranges, each in
+  [0, max_range_m]; a plan's arrays have one length) are checked in `_check`.
+
+A violation raises `FieldError` (a `ProtocolError`) naming the message type and the field.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any, ClassVar
+
+from protocol.errors import FieldError
+from protocol.keys import ID_PATTERN
+
+SCHEMA_VERSION = 1
+MAX_SENSORS = 64
+MAX_STRING = 256
+MAX_PLAN_POINTS = 20_000
+MAX_FLEET = 4096
+
+AGENT_MODES = frozenset({"idle", "exploring", "executing", "parked", "fault", "done"})
+HOST_PHASES = frozenset({"starting", "exploring", "planning", "executing", "done", "failed"})
+
+
+def _spec(kind: str, **limits: Any) -> Any:
+    return field(metadata={"kind": kind, **limits})
+
+
+def real(*, lo: float = -math.inf, hi: float = math.inf, allow_inf: bool = False) -> Any:
+    return _spec("float", lo=lo, hi=hi, allow_inf=allow_inf)
+
+
+def integer(*, lo: int = 0, hi: int = 2**63 - 1) -> Any:
+    return _spec("int", lo=lo, hi=hi)
+
+
+def text(*, max_len: int = MAX_STRING, choices: frozenset[str] | None = None, identifier: bool = False) -> Any:
+    return _spec("str", max_len=max_len, choices=choices, identifier=identifier)
+
+
+def flag() -> Any:
+    return _spec("bool")
+
+
+def reals(*, max_len: int, lo: float = -math.inf, hi: float = math.inf, allow_inf: bool = False) -> Any:
+    return _spec("floats", max_len=max_len, lo=lo, hi=hi, allow_inf=allow_inf)
+
+
+def texts(*, max_len: int, identifier: bool = False) -> Any:
+    return _spec("strs", max_len=max_len, identifier=identifier)
+
+
+def _check_real(name: str, field_name: str, value: Any, meta: dict[str, Any]) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise FieldError(name, field_name, f"expected a number, got {type(value).__name__}")
+    if math.isnan(value) or (math.isinf(value) and not meta["allow_inf"]):
+        raise FieldError(name, field_name, f"expected a finite number, got {value}")
+    if not meta["lo"] <= value <= meta["hi"]:
+        raise FieldError(name, field_name, f"{value} is outside [{meta['lo']}, {meta['hi']}]")
+
+
+def _check_text(name: str, field_name: str, value: Any, meta: dict[str, Any]) -> None:
+    if not isinstance(value, str):
+        raise FieldError(name, field_name, f"expected a string, got {type(value).__name__}")
+    if len(value) > meta["max_len"]:
+        raise FieldError(name, field_name, f"string longer than {meta['max_len']} characters")
+    if meta.get("identifier") and not ID_PATTERN.fullmatch(value):
+        raise FieldError(name, field_name, f"{value!r} is not a valid id (1-64 of A-Z a-z 0-9 _ . -)")
+    choices = meta.get("choices")
+    if choices is not None and value not in choices:
+        raise FieldError(name, field_name, f"{value!r} is not one of {sorted(choices)}")
+
+
+def _validate(message: Message) -> None:
+    name = message.TYPE
+    for spec in fields(message):
+        meta = dict(spec.metadata)
+        value = getattr(message, spec.name)
+        kind = meta.get("kind")
+        if kind == "float":
+            _check_real(name, spec.name, value, meta)
+        elif kind == "int":
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise FieldError(name, spec.name, f"expected an integer, got {type(value).__name__}")
+            if not meta["lo"] <= value <= meta["hi"]:
+                raise FieldError(name, spec.name, f"{value} is outside [{meta['lo']}, {meta['hi']}]")
+        elif kind == "str":
+            _check_text(name, spec.name, value, meta)
+        elif kind == "bool":
+            if not isinstance(value, bool):
+                raise FieldError(name, spec.name, f"expected a boolean, got {type(value).__name__}")
+        elif kind in ("floats", "strs"):
+            if not isinstance(value, tuple):
+                raise FieldError(name, spec.name, f"expected an array, got {type(value).__name__}")
+            if len(value) > meta["max_len"]:
+                raise FieldError(name, spec.name, f"{len(value)} values, more than {meta['max_len']}")
+            check = _check_real if kind == "floats" else _check_text
+            item_meta = {**meta, "max_len": MAX_STRING} if kind == "strs" else meta
+            for index, item in enumerate(value):
+                check(name, f"{spec.name}[{index}]", item, item_meta)
+    message._check()
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Message:
+    """Header common to every message."""
+
+    TYPE: ClassVar[str] = ""
+
+    agent_id: str = text(identifier=True)
+    seq: int = integer()
+    stamp_ns: int = integer()
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+    def _check(self) -> None:
+        """Cross-field rules; subclasses override."""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Scan(Message):
+    """agent → host: 16 (n_sensors) sonar ranges taken at a pose after a move (or at the start)."""
+
+    TYPE: ClassVar[str] = "scan"
+
+    step: int = integer(hi=1_000_000)
+    x_m: float = real()
+    y_m: float = real()
+    heading_rad: float = real(lo=-100.0, hi=100.0)
+    n_sensors: int = integer(lo=1, hi=MAX_SENSORS)
+    max_range_m: float = real(lo=1e-3, hi=1000.0)
+    ranges_m: tuple[float, ...] = reals(max_len=MAX_SENSORS, lo=0.0)
+    contact: bool = flag()
+    travelled_m: float = real(lo=0.0, hi=1e6)
+
+    def _check(self) -> None:
+        if len(self.ranges_m) != self.n_sensors:
+            raise FieldError(self.TYPE, "ranges_m", f"expected {self.n_sensors} values, got {len(self.ranges_m)}")
+        for index, value in enumerate(self.ranges_m):
+            if value > self.max_range_m:
+                raise FieldError(
+                    self.TYPE, f"ranges_m[{index}]", f"{value} is beyond max_range_m {self.max_range_m}"
+                )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class MoveCommand(Message):
+    """host → agent: exploration move of eq (2): travel `distance_m` along `direction_rad`."""
+
+    TYPE: ClassVar[str] = "move_command"
+
+    step: int = integer(hi=1_000_000)
+    direction_rad: float = real(lo=-100.0, hi=100.0)
+    distance_m: float = real(lo=0.0, hi=1000.0)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PlanCommand(Message):
+    """host → agent: a reserved trajectory: timed samples of the spline plus the segment windows.
+
+    `times_s` are absolute mission times (seconds since the mission clock's epoch), strictly
+    increasing; `segment_ids[i]` is held over [t_in_s[i], t_out_s[i]] (t_out_s may be +inf for the
+    final parking segment).
+    """
+
+    TYPE: ClassVar[str] = "plan_command"
+
+    plan_id: str = text(identifier=True)
+    mission_index: int = integer(hi=1_000_000)
+    times_s: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS, lo=0.0)
+    xs_m: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS)
+    ys_m: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS)
+    segment_ids: tuple[str, ...] = texts(max_len=MAX_PLAN_POINTS)
+    t_in_s: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS, lo=0.0)
+    t_out_s: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS, lo=0.0, allow_inf=True)
+
+    def _check(self) -> None:
+        if not self.times_s:
+            raise FieldError(self.TYPE, "times_s", "a plan needs at least one sample")
+        if not len(self.times_s) == len(self.xs_m) == len(self.ys_m):
+            raise FieldError(self.TYPE, "xs_m", "times_s, xs_m and ys_m must have one length")
+        if any(b <= a for a, b in zip(self.times_s, self.times_s[1:], strict=False)):
+            raise FieldError(self.TYPE, "times_s", "times must be strictly increasing")
+        if not len(self.segment_ids) == len(self.t_in_s) == len(self.t_out_s):
+            raise FieldError(self.TYPE, "segment_ids", "segment_ids, t_in_s and t_out_s must have one length")
+        for index, (t_in, t_out) in enumerate(zip(self.t_in_s, self.t_out_s, strict=True)):
+            if t_out < t_in:
+                raise FieldError(self.TYPE, f"t_out_s[{index}]", "a window may not end before it starts")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class StopCommand(Message):
+    """host → agent: the run is over (or the agent is dismissed); the agent exits cleanly."""
+
+    TYPE: ClassVar[str] = "stop_command"
+
+    reason: str = text()
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class AgentState(Message):
+    """agent → host, at a steady rate while executing: pose, speed and progress on its plan."""
+
+    TYPE: ClassVar[str] = "agent_state"
+
+    mode: str = text(choices=AGENT_MODES)
+    x_m: float = real()
+    y_m: float = real()
+    heading_rad: float = real(lo=-100.0, hi=100.0)
+    speed_mps: float = real(lo=0.0, hi=100.0)
+    sim_time_s: float = real(lo=0.0)
+    plan_id: str = text()
+    progress: float = real(lo=0.0, hi=1.0)
+    note: str = text()
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class HostStatus(Message):
+    """host → all: what the host is doing (agent_id is the host's id, `host`)."""
+
+    TYPE: ClassVar[str] = "host_status"
+
+    phase: str = text(choices=HOST_PHASES)
+    step: int = integer(hi=1_000_000)
+    agents_alive: tuple[str, ...] = texts(max_len=MAX_FLEET, identifier=True)
+    scans: int = integer()
+    coverage: float = real(lo=0.0, hi=1.0)
+    pf_rms_error: float = real(lo=0.0)
+    message: str = text(max_len=1024)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PlanRequest(Message):
+    """query payload for `host/plan`: a single-agent path on the host's map."""
+
+    TYPE: ClassVar[str] = "plan_request"
+
+    start_x_m: float = real()
+    start_y_m: float = real()
+    goal_x_m: float = real()
+    goal_y_m: float = real()
+    mode: str = text(choices=frozenset({"safe", "fast"}))
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PlanReply(Message):
+    """reply of `host/plan`; `error` is empty on success, else says why (outside the AN, ...)."""
+
+    TYPE: ClassVar[str] = "plan_reply"
+
+    error: str = text(max_len=1024)
+    nodes: int = integer()
+    length_m: float = real(lo=0.0)
+    execution_time_s: float = real(lo=0.0)
+    complexity: float = real(lo=0.0)
+    xs_m: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS)
+    ys_m: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS)
+
+    def _check(self) -> None:
+        if len(self.xs_m) != len(self.ys_m):
+            raise FieldError(self.TYPE, "ys_m", "xs_m and ys_m must have one length")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ReservationsRequest(Message):
+    """query payload for `host/reservations`: filter by agent (empty: all) and time window."""
+
+    TYPE: ClassVar[str] = "reservations_request"
+
+    filter_agent_id: str = text()
+    t_from_s: float = real(lo=0.0)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ReservationsReply(Message):
+    """reply of `host/reservations`: one row per reservation, in parallel arrays."""
+
+    TYPE: ClassVar[str] = "reservations_reply"
+
+    version: int = integer()
+    segment_ids: tuple[str, ...] = texts(max_len=MAX_PLAN_POINTS * 4)
+    agent_ids: tuple[str, ...] = texts(max_len=MAX_PLAN_POINTS * 4, identifier=True)
+    plan_ids: tuple[str, ...] = texts(max_len=MAX_PLAN_POINTS * 4)
+    t_in_s: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS * 4, lo=0.0)
+    t_out_s: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS * 4, lo=0.0, allow_inf=True)
+
+    def _check(self) -> None:
+        n = len(self.segment_ids)
+        if not n == len(self.agent_ids) == len(self.plan_ids) == len(self.t_in_s) == len(self.t_out_s):
+            raise FieldError(self.TYPE, "segment_ids", "all reservation arrays must have one length")
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = {
+    cls.TYPE: cls
+    for cls in (
+        Scan,
+        MoveCommand,
+        PlanCommand,
+        StopCommand,
+        AgentState,
+        HostStatus,
+        PlanRequest,
+        PlanReply,
+        ReservationsRequest,
+        ReservationsReply,
+    )
+}

@@ -1,0 +1,265 @@
+"""The only place that opens Zenoh sessions, and the bridge from Zenoh's threads to asyncio.
+
+Configs: a JSON5 file (`load_config`, see deploy/) or the loopback defaults of the embedded
+deployment (DESIGN §2): the host is a peer listening on `tcp/127.0.0.1:7447`, agents are peers that
+connect to it; multicast scouting and gossip are off; the link lease is 2 s so a frozen process's
+liveliness token goes within ~2 s (a killed one's within milliseconds).
+
+Bridge: Zenoh calls our callbacks on its own threads. Each callback hands the sample to the event
+loop with `loop.call_soon_threadsafe` into an `Inbox`, a bounded queue. Overflow policy: **drop the
+oldest** item and count it in `Inbox.dropped` (a consumer that falls behind sees fresh data; the
+counter makes the loss visible in status and benchmarks).
+
+Lifetime: `async with open_bus(config) as bus:` closes every subscriber, queryable, token and the
+session on every exit path (a callback subscriber left open keeps the process from exiting).
+
+Error handling: opening failures and unusable config files raise TransportError; a handler that
+raises inside a queryable is logged and answered with an error reply, never silently dropped.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable
+from contextlib import asynccontextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Generic, TypeVar
+
+import zenoh
+
+from protocol.errors import TransportError
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PORT = 7447
+DEFAULT_LEASE_MS = 2000
+T = TypeVar("T")
+
+
+def _base_config(*, lease_ms: int) -> dict[str, Any]:
+    return {
+        "mode": "peer",
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {"link": {"tx": {"lease": lease_ms}}},
+    }
+
+
+def loopback_host_config(port: int = DEFAULT_PORT, *, lease_ms: int = DEFAULT_LEASE_MS) -> zenoh.Config:
+    """The embedded host: a peer listening on loopback only."""
+    body = _base_config(lease_ms=lease_ms)
+    body["listen"] = {"endpoints": [f"tcp/127.0.0.1:{port}"]}
+    return zenoh.Config.from_json5(json.dumps(body))
+
+
+def loopback_agent_config(port: int = DEFAULT_PORT, *, lease_ms: int = DEFAULT_LEASE_MS) -> zenoh.Config:
+    """An embedded agent: a peer that connects to the host and listens on nothing public.
+
+    A peer with no `listen` binds all interfaces on a random port (STACK.md), so it listens on a
+    random loopback port instead.
+    """
+    body = _base_config(lease_ms=lease_ms)
+    body["connect"] = {"endpoints": [f"tcp/127.0.0.1:{port}"]}
+    body["listen"] = {"endpoints": ["tcp/127.0.0.1:0"]}
+    return zenoh.Config.from_json5(json.dumps(body))
+
+
+def load_config(path: str | Path) -> zenoh.Config:
+    """A Zenoh JSON5 config file (deploy/*.json5).
+
+    Error handling: raises TransportError naming the file if it is missing or not a valid config.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise TransportError(f"zenoh config {str(path)!r} does not exist")
+    try:
+        return zenoh.Config.from_file(str(path))
+    except Exception as error:  # zenoh raises ZError / ValueError with the parser's message
+        raise TransportError(f"zenoh config {str(path)!r} is not valid: {error}") from None
+
+
+@dataclass(frozen=True, slots=True)
+class Received:
+    """One sample handed to asyncio: its key, its bytes and when the callback saw it."""
+
+    key: str
+    payload: bytes
+    received_ns: int
+
+
+@dataclass(frozen=True, slots=True)
+class LivelinessEvent:
+    key: str
+    alive: bool
+
+
+class Inbox(Generic[T]):
+    """A bounded asyncio queue fed from Zenoh threads. Overflow: drop the oldest, count it."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, *, maxsize: int) -> None:
+        self._loop = loop
+        self._queue: asyncio.Queue[T] = asyncio.Queue(maxsize=maxsize)
+        self.dropped = 0
+        self.received = 0
+
+    def _put(self, item: T) -> None:  # runs on the event loop
+        if self._queue.full():
+            self._queue.get_nowait()
+            self.dropped += 1
+        self._queue.put_nowait(item)
+        self.received += 1
+
+    def push_threadsafe(self, item: T) -> None:
+        try:
+            self._loop.call_soon_threadsafe(self._put, item)
+        except RuntimeError:  # the loop is closed: the process is shutting down
+            pass
+
+    def qsize(self) -> int:
+        return self._queue.qsize()
+
+    async def get(self) -> T:
+        return await self._queue.get()
+
+    def get_nowait(self) -> T | None:
+        try:
+            return self._queue.get_nowait()
+        except asyncio.QueueEmpty:
+            return None
+
+    def __aiter__(self) -> AsyncIterator[T]:
+        return self._iterate()
+
+    async def _iterate(self) -> AsyncIterator[T]:
+        while True:
+            yield await self._queue.get()
+
+
+QueryHandler = Callable[[bytes | None], Awaitable[bytes]]
+
+
+class Bus:
+    """An open Zenoh session with asyncio-friendly verbs. Create with `open_bus`."""
+
+    def __init__(self, session: zenoh.Session, loop: asyncio.AbstractEventLoop) -> None:
+        self.session = session
+        self._loop = loop
+        self._declared: list[Any] = []
+        self._publishers: dict[tuple[str, bool], zenoh.Publisher] = {}
+        self._tasks: set[asyncio.Task[None]] = set()
+
+    # -- publish -----------------------------------------------------------------------------
+    def put(self, key: str, payload: bytes, *, reliable: bool = True) -> None:
+        """Publish one sample. reliable=True blocks under congestion (commands, plans, scans);
+        False drops (high-rate state), see STACK.md."""
+        publisher = self._publishers.get((key, reliable))
+        if publisher is None:
+            congestion = zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP
+            publisher = self.session.declare_publisher(key, congestion_control=congestion)
+            self._publishers[(key, reliable)] = publisher
+        publisher.put(payload)
+
+    # -- subscribe ---------------------------------------------------------------------------
+    def subscribe(self, key_expr: str, *, maxsize: int = 4096) -> Inbox[Received]:
+        inbox: Inbox[Received] = Inbox(self._loop, maxsize=maxsize)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            inbox.push_threadsafe(Received(str(sample.key_expr), sample.payload.to_bytes(), time.monotonic_ns()))
+
+        self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
+        return inbox
+
+    # -- liveliness --------------------------------------------------------------------------
+    def declare_token(self, key: str) -> None:
+        self._declared.append(self.session.liveliness().declare_token(key))
+
+    def watch_liveliness(self, key_expr: str, *, history: bool = True) -> Inbox[LivelinessEvent]:
+        inbox: Inbox[LivelinessEvent] = Inbox(self._loop, maxsize=4096)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            alive = sample.kind == zenoh.SampleKind.PUT
+            inbox.push_threadsafe(LivelinessEvent(str(sample.key_expr), alive))
+
+        self._declared.append(self.session.liveliness().declare_subscriber(key_expr, on_sample, history=history))
+        return inbox
+
+    # -- queries -----------------------------------------------------------------------------
+    async def query(self, selector: str, payload: bytes | None = None, *, timeout_s: float = 5.0) -> list[bytes]:
+        """Payloads of the ok replies to a get (run on a worker thread: `get` blocks)."""
+
+        def blocking_get() -> list[bytes]:
+            replies = self.session.get(selector, payload=payload, timeout=timeout_s)
+            out: list[bytes] = []
+            for reply in replies:
+                if reply.ok is not None:
+                    out.append(reply.ok.payload.to_bytes())
+                else:
+                    log.warning("query %s: error reply: %s", selector, reply.err.payload.to_bytes()[:200])
+            return out
+
+        return await asyncio.to_thread(blocking_get)
+
+    def serve(self, key_expr: str, handler: QueryHandler) -> None:
+        """Answer queries on `key_expr` with `await handler(payload)` on the event loop."""
+
+        def on_query(query: zenoh.Query) -> None:
+            payload = query.payload.to_bytes() if query.payload is not None else None
+            try:
+                self._loop.call_soon_threadsafe(self._spawn_reply, query, payload, handler)
+            except RuntimeError:
+                query.drop()
+
+        self._declared.append(self.session.declare_queryable(key_expr, on_query))
+
+    def _spawn_reply(self, query: zenoh.Query, payload: bytes | None, handler: QueryHandler) -> None:
+        task = self._loop.create_task(self._reply(query, payload, handler))
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    async def _reply(self, query: zenoh.Query, payload: bytes | None, handler: QueryHandler) -> None:
+        try:
+            answer = await handler(payload)
+            query.reply(query.key_expr, answer)
+        except Exception as error:
+            log.warning("queryable %s: %s", query.key_expr, error)
+            query.reply_err(str(error).encode())
+        finally:
+            query.drop()
+
+    def close(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except Exception as error:  # already gone with a closing session
+                log.debug("undeclare: %s", error)
+        self._declared.clear()
+        for publisher in self._publishers.values():
+            try:
+                publisher.undeclare()
+            except Exception as error:
+                log.debug("undeclare publisher: %s", error)
+        self._publishers.clear()
+        self.session.close()
+
+
+@asynccontextmanager
+async def open_bus(config: zenoh.Config) -> AsyncIterator[Bus]:
+    """Open a session (on a worker thread: opening may block) and close it on every exit path.
+
+    Error handling: raises TransportError if the session cannot be opened.
+    """
+    loop = asyncio.get_running_loop()
+    try:
+        session = await asyncio.to_thread(zenoh.open, config)
+    except Exception as error:
+        raise TransportError(f"cannot open a zenoh session: {error}") from None
+    bus = Bus(session, loop)
+    try:
+        yield bus
+    finally:
+        bus.close()
