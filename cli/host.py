@@ -1,15 +1,112 @@
-"""Placeholder until implemented: `corridor host`."""
+"""`corridor host`: the traffic-control service alone (for multi-machine runs; `up` embeds it).
+
+    corridor host --agents 6 [--zenoh deploy/host.json5] [--record runs/host.rrd] [--json]
+
+Without `--zenoh` it is the embedded default: a peer listening on tcp/127.0.0.1:PORT (7447).
+"""
 
 from __future__ import annotations
 
 import argparse
+import asyncio
+import logging
+import signal
 import sys
+from dataclasses import asdict
+from typing import Any
+
+from cli.common import add_exploration_arguments, exploration_config, load_map, print_summary
+from cli.main import UsageError
+
+log = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    pass
+    add_exploration_arguments(parser)
+    add_host_arguments(parser)
+
+
+def add_host_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--zenoh", metavar="CONFIG", default=None, help="Zenoh JSON5 config (default: loopback)")
+    parser.add_argument("--port", type=int, default=7447, help="loopback listen port when no --zenoh (7447)")
+    parser.add_argument("--fleet", default="default", help="fleet name in the key space")
+    parser.add_argument("--record", metavar="FILE.rrd", default=None, help="write the Rerun recording here")
+    parser.add_argument("--round-timeout", type=float, default=5.0, help="seconds a round waits for scans (5)")
+    parser.add_argument("--startup-timeout", type=float, default=30.0, help="seconds to wait for the fleet (30)")
+
+
+def host_config(args: argparse.Namespace) -> Any:
+    from host.config import HostConfig
+    from protocol.keys import KeyError_, check_id
+
+    try:
+        check_id("fleet", args.fleet)
+    except KeyError_ as error:
+        raise UsageError(str(error)) from None
+    return HostConfig(
+        fleet=args.fleet,
+        expected_agents=args.agents,
+        exploration=exploration_config(args),
+        round_timeout_s=args.round_timeout,
+        startup_timeout_s=args.startup_timeout,
+    )
+
+
+def progress_line(report: Any, steps: int) -> None:
+    m = report.metrics
+    missing = f"  missing {','.join(report.missing)}" if report.missing else ""
+    print(
+        f"step {report.step:>3}/{steps}  scans {report.scans}  coverage {m.coverage:.3f}  "
+        f"eq18 {m.pf_rms_error:.4f}  iou {m.free_space_iou:.3f}  {report.waited_s * 1000:.0f} ms{missing}",
+        file=sys.stderr,
+        flush=True,
+    )
+
+
+async def serve_host(args: argparse.Namespace, zenoh_config: Any, *, install_signals: bool = True) -> Any:
+    """Run the host service to completion; returns its HostSummary."""
+    from host.recorder import Recorder
+    from host.service import HostService
+    from protocol.errors import TransportError
+    from protocol.transport import open_bus
+
+    workspace = load_map(args)
+    config = host_config(args)
+    stop = asyncio.Event()
+    if install_signals:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+    recorder = Recorder(args.record, sonar=config.exploration.sonar) if args.record else None
+    try:
+        async with open_bus(zenoh_config) as bus:
+            service = HostService(
+                bus=bus,
+                workspace=workspace,
+                config=config,
+                recorder=recorder,
+                on_round=lambda report: progress_line(report, config.exploration.steps),
+            )
+            return await service.run(stop)
+    except TransportError as error:
+        raise UsageError(str(error)) from None
+    finally:
+        if recorder is not None:
+            recorder.close()
+
+
+def summary_dict(summary: Any) -> dict[str, Any]:
+    return asdict(summary)
 
 
 def run(args: argparse.Namespace) -> int:
-    print("not implemented yet", file=sys.stderr)
-    return 1
+    from protocol.errors import TransportError
+    from protocol.transport import load_config, loopback_host_config
+
+    try:
+        zenoh_config = load_config(args.zenoh) if args.zenoh else loopback_host_config(args.port)
+    except TransportError as error:
+        raise UsageError(str(error)) from None
+    summary = asyncio.run(serve_host(args, zenoh_config))
+    print_summary(summary_dict(summary), as_json=args.json, title="corridor host: summary")
+    return 0 if summary.failure is None else 1

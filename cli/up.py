@@ -1,15 +1,122 @@
-"""Placeholder until implemented: `corridor up`."""
+"""`corridor up`: the whole mission in one command — the host plus N agent processes over Zenoh.
+
+    corridor up [--agents 6] [--steps 40] [--strategy directional-1] [--map hall] [--seed 0]
+                [--record runs/demo.rrd] [--json]
+
+The host runs in this process (its own Zenoh session, listening on tcp/127.0.0.1:PORT, a free port
+unless `--port` is given); each agent is a separate `corridor agent` process that talks to it only
+over Zenoh. With no flags: Table 1 on the default map, recorded under runs/.
+
+Shutdown: at the end of the mission the host dismisses the fleet (StopCommand); Ctrl-C (SIGINT) or
+SIGTERM ends the mission early the same way. Agents that have not exited 5 s later get SIGTERM,
+then SIGKILL; agents also stop by themselves if this process dies (`--exit-with-parent`). No
+orphan, no hang.
+"""
 
 from __future__ import annotations
 
 import argparse
+import asyncio
+import logging
+import signal
+import socket
 import sys
+import time
+from pathlib import Path
+
+from cli.common import add_exploration_arguments, print_summary
+from cli.host import add_host_arguments, serve_host, summary_dict
+
+log = logging.getLogger(__name__)
+
+AGENT_EXIT_GRACE_S = 5.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    pass
+    add_exploration_arguments(parser)
+    add_host_arguments(parser)
+    parser.set_defaults(port=0)
+    parser.add_argument("--no-record", action="store_true", help="do not write a Rerun recording")
+    parser.add_argument("--agent-fault", action="append", default=[], metavar="ID=delay:AT:DUR",
+                        help="inject a fault into one agent (repeatable)")
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def agent_command(args: argparse.Namespace, agent_id: str, port: int) -> list[str]:
+    command = [
+        sys.executable, "-m", "cli.main", "agent", "--id", agent_id, "--port", str(port),
+        "--fleet", args.fleet, "--map", args.map, "--seed", str(args.seed),
+        "--fleet-size", str(args.agents), "--exit-with-parent",
+    ]
+    if args.resolution is not None:
+        command += ["--resolution", str(args.resolution)]
+    for fault in args.agent_fault:
+        target, _, spec = fault.partition("=")
+        if target == agent_id:
+            command += ["--fault", spec]
+    return command
+
+
+async def stop_processes(processes: dict[str, asyncio.subprocess.Process], grace_s: float) -> dict[str, int]:
+    """Wait for the agents to exit, then SIGTERM, then SIGKILL; returns their exit codes."""
+
+    async def settle(agent_id: str, process: asyncio.subprocess.Process) -> tuple[str, int]:
+        try:
+            async with asyncio.timeout(grace_s):
+                return agent_id, await process.wait()
+        except TimeoutError:
+            pass
+        log.warning("agent %s did not exit: SIGTERM", agent_id)
+        process.terminate()
+        try:
+            async with asyncio.timeout(grace_s):
+                return agent_id, await process.wait()
+        except TimeoutError:
+            log.warning("agent %s ignored SIGTERM: SIGKILL", agent_id)
+            process.kill()
+            return agent_id, await process.wait()
+
+    results = await asyncio.gather(*(settle(a, p) for a, p in processes.items()))
+    return dict(results)
+
+
+async def launch(args: argparse.Namespace) -> tuple[dict[str, object], bool]:
+    from protocol.transport import loopback_host_config
+
+    port = args.port or free_port()
+    ids = [f"r{i + 1}" for i in range(args.agents)]
+    processes: dict[str, asyncio.subprocess.Process] = {}
+    started = time.monotonic()
+    print(f"corridor up: host on tcp/127.0.0.1:{port}, starting {len(ids)} agents", file=sys.stderr, flush=True)
+    try:
+        for agent_id in ids:
+            processes[agent_id] = await asyncio.create_subprocess_exec(
+                *agent_command(args, agent_id, port), stdin=asyncio.subprocess.DEVNULL
+            )
+        summary = await serve_host(args, loopback_host_config(port))
+    finally:
+        codes = await stop_processes(processes, AGENT_EXIT_GRACE_S)
+    result = summary_dict(summary)
+    result["agent_exit_codes"] = codes
+    result["wall_s"] = time.monotonic() - started
+    return result, summary.failure is None
 
 
 def run(args: argparse.Namespace) -> int:
-    print("not implemented yet", file=sys.stderr)
-    return 1
+    if not args.record and not args.no_record:
+        args.record = str(Path("runs") / f"up-{time.strftime('%Y%m%d-%H%M%S')}.rrd")
+    if args.no_record:
+        args.record = None
+    from cli.common import load_map
+
+    load_map(args)  # a missing map is a usage error before any process starts
+    # The agents handle SIGINT themselves; the host's handler is installed in serve_host.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    result, ok = asyncio.run(launch(args))
+    print_summary(result, as_json=args.json, title="corridor up: summary")
+    return 0 if ok else 1

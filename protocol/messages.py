@@ -169,8 +169,8 @@ class MoveCommand(Message):
 class PlanCommand(Message):
     """host → agent: a reserved trajectory: timed samples of the spline plus the segment windows.
 
-    `times_s` are absolute mission times (seconds since the mission clock's epoch), strictly
-    increasing; `segment_ids[i]` is held over [t_in_s[i], t_out_s[i]] (t_out_s may be +inf for the
+    `times_s` are mission times, strictly increasing: mission time is
+    (wall-clock ns − `epoch_ns`) · 1e-9 · `time_scale` (simulated seconds; the host owns the epoch); `segment_ids[i]` is held over [t_in_s[i], t_out_s[i]] (t_out_s may be +inf for the
     final parking segment).
     """
 
@@ -178,6 +178,8 @@ class PlanCommand(Message):
 
     plan_id: str = text(identifier=True)
     mission_index: int = integer(hi=1_000_000)
+    epoch_ns: int = integer()
+    time_scale: float = real(lo=1e-3, hi=1e4)
     times_s: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS, lo=0.0)
     xs_m: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS)
     ys_m: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS)

@@ -1,0 +1,254 @@
+"""The agent process: a simulated robot (traffic.robot.SimRobot) behind Zenoh (DESIGN §2, §3.8).
+
+One `AgentRuntime` per robot; `corridor agent --count K` runs K of them in one process, each with
+its own id, key space and liveliness token.
+
+Exploration (the paper's loop, driven by the host): the host sends a `MoveCommand` for round k;
+the agent moves (eq 2; stopping at contact if the move would hit a true obstacle), takes its 16
+sonar measurements and publishes a `Scan` for round k. Commands are idempotent: a repeat of the
+last round's command re-sends the last scan; an older one is ignored. Round 0 is a move of length 0
+(the scan at the start pose).
+
+Missions: a `PlanCommand` gives timed samples of the reserved trajectory on the host's mission
+clock; the agent follows them (linear interpolation between samples) and publishes `AgentState`
+at `state_rate_hz`. A configured fault (`Fault`) makes it freeze for a while (a delay the host must
+notice) or stop publishing entirely (a hang).
+
+Error handling: a malformed command is logged, counted and dropped; the agent keeps serving. A
+`StopCommand` or the stop event ends the runtime; the liveliness token goes with the session.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from protocol.codec import decode, encode
+from protocol.errors import ProtocolError
+from protocol.keys import Keys
+from protocol.messages import AgentState, Message, MoveCommand, PlanCommand, Scan, StopCommand
+from protocol.transport import Bus, Received
+from traffic.robot import MoveOrder, Pose, SimRobot
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Fault:
+    """An injected fault for tests and demos: at mission time `at_s`, freeze for `duration_s`
+    (kind "delay": the robot stands still but keeps publishing state)."""
+
+    kind: str
+    at_s: float
+    duration_s: float
+
+
+@dataclass(slots=True)
+class AgentCounters:
+    commands: int = 0
+    bad_commands: int = 0
+    scans_sent: int = 0
+    states_sent: int = 0
+    plans_completed: int = 0
+    plans: list[str] = field(default_factory=list)
+
+
+class AgentRuntime:
+    def __init__(
+        self,
+        *,
+        bus: Bus,
+        keys: Keys,
+        agent_id: str,
+        robot: SimRobot,
+        max_range_m: float,
+        state_rate_hz: float = 10.0,
+        fault: Fault | None = None,
+    ) -> None:
+        self.bus = bus
+        self.keys = keys
+        self.agent_id = agent_id
+        self.robot = robot
+        self.max_range_m = max_range_m
+        self.state_period_s = 1.0 / state_rate_hz
+        self.fault = fault
+        self.counters = AgentCounters()
+        self._seq = 0
+        self._last_step = -1
+        self._last_scan: bytes | None = None
+        self._plan: PlanCommand | None = None
+        self._plan_done_sent = False
+        self._pose_override: Pose | None = None
+        self._frozen_until_s: float | None = None
+        self._fault_used = False
+        self._time_offset_s = 0.0  # accumulated delay (the robot runs late by this much)
+
+    @property
+    def pose(self) -> Pose:
+        """Where the robot is: on its mission trajectory once it has one, else the simulated pose."""
+        return self._pose_override if self._pose_override is not None else self.robot.pose
+
+    def _next_seq(self) -> int:
+        self._seq += 1
+        return self._seq
+
+    # -- exploration -------------------------------------------------------------------------
+    def _on_move(self, command: MoveCommand) -> None:
+        if command.step < self._last_step:
+            log.debug("%s: ignoring old move for round %d", self.agent_id, command.step)
+            return
+        if command.step == self._last_step and self._last_scan is not None:
+            self.bus.put(self.keys.agent_scan(self.agent_id), self._last_scan)
+            return
+        travelled_m, contact = 0.0, False
+        if command.distance_m > 0.0:
+            outcome = self.robot.move(MoveOrder(direction_rad=command.direction_rad, distance_m=command.distance_m))
+            travelled_m, contact = outcome.travelled_m, outcome.contact
+        ranges = self.robot.scan()
+        pose = self.robot.pose
+        scan = Scan(
+            agent_id=self.agent_id,
+            seq=self._next_seq(),
+            stamp_ns=time.time_ns(),
+            step=command.step,
+            x_m=pose.x_m,
+            y_m=pose.y_m,
+            heading_rad=math.remainder(pose.heading_rad, math.tau),
+            n_sensors=len(ranges),
+            max_range_m=self.max_range_m,
+            ranges_m=tuple(float(r) for r in ranges),
+            contact=contact,
+            travelled_m=travelled_m,
+        )
+        self._last_step = command.step
+        self._last_scan = encode(scan)
+        self.bus.put(self.keys.agent_scan(self.agent_id), self._last_scan)
+        self.counters.scans_sent += 1
+
+    # -- missions ----------------------------------------------------------------------------
+    def _mission_time_s(self, plan: PlanCommand) -> float:
+        return (time.time_ns() - plan.epoch_ns) * 1e-9 * plan.time_scale
+
+    def _position_on_plan(self, plan: PlanCommand, t_s: float) -> tuple[float, float, float, float]:
+        """(x, y, heading, speed) on the plan at mission time t (clamped to its ends)."""
+        times = plan.times_s
+        if t_s <= times[0]:
+            return plan.xs_m[0], plan.ys_m[0], self.pose.heading_rad, 0.0
+        if t_s >= times[-1]:
+            return plan.xs_m[-1], plan.ys_m[-1], self.pose.heading_rad, 0.0
+        index = int(np.searchsorted(times, t_s, side="right")) - 1
+        t0, t1 = times[index], times[index + 1]
+        a = (t_s - t0) / (t1 - t0)
+        x0, y0 = plan.xs_m[index], plan.ys_m[index]
+        x1, y1 = plan.xs_m[index + 1], plan.ys_m[index + 1]
+        dx, dy = x1 - x0, y1 - y0
+        step = math.hypot(dx, dy)
+        heading = math.atan2(dy, dx) if step > 1e-9 else self.pose.heading_rad
+        return x0 + a * dx, y0 + a * dy, heading, step / (t1 - t0)
+
+    def _state_tick(self) -> None:
+        plan = self._plan
+        mode, plan_id, progress, speed = "idle", "", 0.0, 0.0
+        x, y, heading = self.pose.x_m, self.pose.y_m, self.pose.heading_rad
+        sim_time_s = 0.0
+        if plan is not None:
+            now_s = self._mission_time_s(plan)
+            sim_time_s = max(now_s, 0.0)
+            fault = self.fault
+            if fault is not None and not self._fault_used and now_s >= fault.at_s and now_s < plan.times_s[-1]:
+                self._fault_used = True
+                self._frozen_until_s = now_s + fault.duration_s
+                log.warning("%s: injected %s fault for %.1f s", self.agent_id, fault.kind, fault.duration_s)
+            if self._frozen_until_s is not None:
+                if now_s < self._frozen_until_s:
+                    self._time_offset_s += self.state_period_s * plan.time_scale
+                else:
+                    self._frozen_until_s = None
+            follow_s = now_s - self._time_offset_s
+            x, y, heading, speed = self._position_on_plan(plan, follow_s)
+            if self._frozen_until_s is not None:
+                speed = 0.0
+            self._pose_override = Pose(x_m=x, y_m=y, heading_rad=heading)
+            span = plan.times_s[-1] - plan.times_s[0]
+            progress = 1.0 if span <= 0 else min(max((follow_s - plan.times_s[0]) / span, 0.0), 1.0)
+            plan_id = plan.plan_id
+            mode = "parked" if progress >= 1.0 else "executing"
+            if progress >= 1.0 and not self._plan_done_sent:
+                self._plan_done_sent = True
+                self.counters.plans_completed += 1
+        state = AgentState(
+            agent_id=self.agent_id,
+            seq=self._next_seq(),
+            stamp_ns=time.time_ns(),
+            mode=mode,
+            x_m=x,
+            y_m=y,
+            heading_rad=math.remainder(heading, math.tau),
+            speed_mps=min(speed, 100.0),
+            sim_time_s=sim_time_s,
+            plan_id=plan_id,
+            progress=progress,
+            note="",
+        )
+        self.bus.put(self.keys.agent_state(self.agent_id), encode(state), reliable=False)
+        self.counters.states_sent += 1
+
+    def _on_plan(self, command: PlanCommand) -> None:
+        if self._plan is not None and command.plan_id == self._plan.plan_id:
+            return  # a repeat of the plan we follow
+        log.info("%s: plan %s (%d samples)", self.agent_id, command.plan_id, len(command.times_s))
+        self._plan = command
+        self._plan_done_sent = False
+        self._time_offset_s = 0.0
+        self.counters.plans.append(command.plan_id)
+
+    # -- main loop ---------------------------------------------------------------------------
+    def _handle(self, received: Received) -> bool:
+        """Apply one command; False when the agent must stop."""
+        try:
+            message: Message = decode(received.payload)
+        except ProtocolError as error:
+            self.counters.bad_commands += 1
+            log.warning("%s: dropped a bad command: %s", self.agent_id, error)
+            return True
+        if message.agent_id != self.agent_id:
+            self.counters.bad_commands += 1
+            log.warning("%s: dropped a command addressed to %s", self.agent_id, message.agent_id)
+            return True
+        self.counters.commands += 1
+        if isinstance(message, MoveCommand):
+            self._on_move(message)
+        elif isinstance(message, PlanCommand):
+            self._on_plan(message)
+        elif isinstance(message, StopCommand):
+            log.info("%s: stop (%s)", self.agent_id, message.reason)
+            return False
+        else:
+            self.counters.bad_commands += 1
+            log.warning("%s: dropped an unexpected %s on the command key", self.agent_id, message.TYPE)
+        return True
+
+    async def run(self, stop: asyncio.Event) -> AgentCounters:
+        commands = self.bus.subscribe(self.keys.agent_cmd(self.agent_id), maxsize=256)
+        # The token comes after the subscriber: a host that sees it can already reach us.
+        self.bus.declare_token(self.keys.alive_agent(self.agent_id))
+        log.info("%s: ready at %s", self.agent_id, self.robot.pose)
+        next_state = time.monotonic()
+        while not stop.is_set():
+            timeout = max(next_state - time.monotonic(), 0.0) if self._plan is not None else 0.5
+            try:
+                async with asyncio.timeout(timeout):
+                    received = await commands.get()
+            except TimeoutError:
+                received = None
+            if received is not None and not self._handle(received):
+                break
+            if self._plan is not None and time.monotonic() >= next_state:
+                self._state_tick()
+                next_state = max(next_state + self.state_period_s, time.monotonic() - self.state_period_s)
+        return self.counters

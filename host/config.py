@@ -1,0 +1,17 @@
+"""Host configuration: one frozen value, built by the CLI from its flags."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from traffic.exploration import ExplorationConfig
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class HostConfig:
+    fleet: str = "default"
+    expected_agents: int = 6
+    exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
+    round_timeout_s: float = 5.0  # a round waits this long for the live agents' scans, no longer
+    startup_timeout_s: float = 30.0  # wait for `expected_agents` tokens, then start with those present
+    status_period_s: float = 1.0

@@ -1,0 +1,142 @@
+"""The Rerun recording of a run (DESIGN §4): the only module of the host that imports rerun.
+
+One recording per run, saved to a `.rrd` file. Everything lives in the world frame in metres:
+grids are `rr.GridMap`s (row 0 at the origin, like a ROS OccupancyGrid, which is our layout), the
+rest are 3D primitives at z = 0, so one 3D view shows the map, agents, rays and paths together.
+
+Timelines: `step` (exploration round) and `sim_time` (mission seconds).
+
+Entities:
+    world/truth                 ground-truth occupancy (static)
+    world/pf                    the PF map u_j (eqs 9-10), per round
+    world/free                  the 2D projection: free / unknown / obstacle, per round
+    world/agents/<id>           pose (point), world/agents/<id>/rays (16 sonar rays), .../path
+    metrics/coverage, metrics/pf_rms_error, metrics/free_space_iou, metrics/scans   per round
+    events                      text log of faults, losses, re-plans
+"""
+
+from __future__ import annotations
+
+import math
+import uuid
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+from numpy.typing import NDArray
+
+from traffic.exploration import ScanRecord
+from traffic.pfmap import MapMetrics, PFSnapshot, project_free
+from traffic.robot import Pose
+from traffic.sonar import SonarConfig, sensor_directions_rad
+from traffic.world import Workspace
+
+PALETTE = [
+    (230, 25, 75),
+    (60, 180, 75),
+    (0, 130, 200),
+    (245, 130, 48),
+    (145, 30, 180),
+    (70, 240, 240),
+    (240, 50, 230),
+    (210, 245, 60),
+    (250, 190, 190),
+    (0, 128, 128),
+]
+
+
+def agent_colour(agent_id: str) -> tuple[int, int, int]:
+    return PALETTE[sum(agent_id.encode()) % len(PALETTE)]
+
+
+def grid_map(values_u8: NDArray[np.uint8], resolution_m: float, *, colormap: str = "RvizMap") -> rr.GridMap:
+    height, width = values_u8.shape
+    return rr.GridMap(
+        data=np.ascontiguousarray(values_u8).tobytes(),
+        format=rr.components.ImageFormat(width=width, height=height, color_model="L", channel_datatype="U8"),
+        cell_size=resolution_m,
+        translation=[0.0, 0.0, 0.0],
+        colormap=getattr(rr.components.Colormap, colormap),
+    )
+
+
+class Recorder:
+    """Writes one `.rrd` file. Use as a context manager or call `close()`."""
+
+    def __init__(self, path: str | Path, *, sonar: SonarConfig, application_id: str = "corridor") -> None:
+        self.path = str(path)
+        Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+        self.sonar = sonar
+        self.rec = rr.RecordingStream(application_id, recording_id=str(uuid.uuid4()))
+        self.rec.save(self.path)
+        self._resolution_m = 1.0
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self.rec.flush()
+        self.rec.disconnect()
+
+    # -- exploration -------------------------------------------------------------------------
+    def log_truth(self, workspace: Workspace) -> None:
+        self._resolution_m = workspace.resolution_m
+        occupied = np.where(workspace.occupied, 100, 0).astype(np.uint8)
+        self.rec.log("world/truth", grid_map(occupied, workspace.resolution_m), static=True)
+
+    def log_round(
+        self,
+        *,
+        step: int,
+        snapshot: PFSnapshot,
+        scans: Sequence[ScanRecord],
+        metrics: MapMetrics,
+        trajectories: Mapping[str, Sequence[Pose]],
+        pf_threshold: float | None = None,
+    ) -> None:
+        rec = self.rec
+        rec.set_time("step", sequence=step)
+        u = np.nan_to_num(np.asarray(snapshot.u, dtype=np.float64), nan=0.0)
+        top = float(np.nanmax(u)) if u.size and np.nanmax(u) > 0 else 1.0
+        rec.log("world/pf", grid_map((np.clip(u / top, 0.0, 1.0) * 254).astype(np.uint8), self._resolution_m, colormap="Viridis"))
+        tri = project_free(snapshot) if pf_threshold is None else project_free(snapshot, threshold=pf_threshold)
+        # RvizMap: 0 free (white), 100 occupied (black), 255 unknown
+        free_u8 = np.full(tri.shape, 255, dtype=np.uint8)
+        free_u8[tri > 0] = 0
+        free_u8[tri < 0] = 100
+        rec.log("world/free", grid_map(free_u8, self._resolution_m))
+        for scan in scans:
+            self._log_scan(scan)
+        for agent_id, poses in trajectories.items():
+            if len(poses) >= 2:
+                strip = [[p.x_m, p.y_m, 0.0] for p in poses]
+                rec.log(f"world/agents/{agent_id}/path", rr.LineStrips3D([strip], colors=[agent_colour(agent_id)]))
+        for name in ("coverage", "pf_rms_error", "free_space_iou"):
+            value = float(getattr(metrics, name))
+            if math.isfinite(value):
+                rec.log(f"metrics/{name}", rr.Scalars(value))
+        rec.log("metrics/scans", rr.Scalars(float(snapshot.n_scans)))
+
+    def _log_scan(self, scan: ScanRecord) -> None:
+        pose = scan.pose
+        colour = agent_colour(scan.agent_id)
+        entity = f"world/agents/{scan.agent_id}"
+        self.rec.log(entity, rr.Points3D([[pose.x_m, pose.y_m, 0.0]], colors=[colour], radii=[0.3], labels=[scan.agent_id]))
+        directions = sensor_directions_rad(pose.heading_rad, len(scan.ranges_m))
+        ranges = np.asarray(scan.ranges_m, dtype=np.float64)
+        ends_x = pose.x_m + ranges * np.cos(directions)
+        ends_y = pose.y_m + ranges * np.sin(directions)
+        strips = [[[pose.x_m, pose.y_m, 0.0], [float(x), float(y), 0.0]] for x, y in zip(ends_x, ends_y, strict=True)]
+        self.rec.log(f"{entity}/rays", rr.LineStrips3D(strips, colors=[colour], radii=[0.02]))
+
+    # -- events --------------------------------------------------------------------------------
+    def log_event(self, text: str, *, level: str = "INFO", sim_time_s: float | None = None, step: int | None = None) -> None:
+        if sim_time_s is not None:
+            self.rec.set_time("sim_time", duration=sim_time_s)
+        if step is not None:
+            self.rec.set_time("step", sequence=step)
+        self.rec.log("events", rr.TextLog(text, level=level))

@@ -1,0 +1,387 @@
+"""The host: corridor's traffic-control service (DESIGN §2, §3.3).
+
+One asyncio task group owns the service's tasks: scan ingest, liveliness watch, status publisher
+and the mission itself. The mission runs the paper's exploration loop in rounds against
+`traffic.exploration.ExplorationSession` (pure, the same code `corridor explore` runs in-process):
+
+    round 0: every live agent is told "move 0" and answers with the scan at its start pose
+    round k: next_moves(poses of the live agents) → MoveCommand per agent → wait for their scans
+             (up to `round_timeout_s`) → fold_round(scans) → record → status
+
+A round waits only for the agents alive at its start, and no longer than its timeout: an agent
+whose liveliness token goes (killed, crashed, frozen past the lease) is dropped from the round at
+once and reported as lost; a slow one's late scan is folded into the next round.
+
+Ingest (error handling): every payload is decoded and validated (`protocol.codec.decode`); a bad
+one is logged, counted by reason and dropped; a scan whose sender key differs from its `agent_id`
+is dropped as spoofed; a `seq` not newer than the last seen from that agent is dropped as stale.
+The service keeps running through all of them.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from host.config import HostConfig
+from host.recorder import Recorder
+from protocol.codec import decode, encode
+from protocol.errors import ProtocolError
+from protocol.keys import KeyError_, Keys
+from protocol.messages import HostStatus, MoveCommand, Scan, StopCommand
+from protocol.transport import Bus, LivelinessEvent, Received
+from traffic.exploration import ExplorationSession, ScanRecord
+from traffic.pfmap import MapMetrics, evaluate_map
+from traffic.robot import Pose
+from traffic.world import Workspace
+
+log = logging.getLogger(__name__)
+
+HOST_ID = "host"
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RoundReport:
+    step: int
+    scans: int
+    waited_s: float
+    missing: tuple[str, ...]
+    metrics: MapMetrics
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class HostSummary:
+    agents: int
+    agents_lost: tuple[str, ...]
+    steps: int
+    scans: int
+    coverage: float
+    pf_rms_error: float
+    free_space_iou: float
+    bad_messages: dict[str, int]
+    late_scans: int
+    wall_s: float
+    recording: str | None
+    failure: str | None
+
+
+@dataclass(slots=True)
+class _AgentView:
+    agent_id: str
+    last_seq: int = -1
+    pose: Pose | None = None
+    alive: bool = True
+
+
+@dataclass(slots=True)
+class HostState:
+    """What the host knows; mutated only on the event loop."""
+
+    agents: dict[str, _AgentView] = field(default_factory=dict)
+    ever_seen: set[str] = field(default_factory=set)
+    lost: list[str] = field(default_factory=list)
+    bad: Counter[str] = field(default_factory=Counter)
+    pending: dict[str, Scan] = field(default_factory=dict)  # newest scan per agent not yet folded
+    scans_total: int = 0
+    late_scans: int = 0
+    phase: str = "starting"
+    last_metrics: MapMetrics | None = None
+
+    def live_ids(self) -> list[str]:
+        return sorted(a.agent_id for a in self.agents.values() if a.alive)
+
+
+class HostService:
+    def __init__(
+        self,
+        *,
+        bus: Bus,
+        workspace: Workspace,
+        config: HostConfig,
+        recorder: Recorder | None = None,
+        on_round: Callable[[RoundReport], None] | None = None,
+    ) -> None:
+        self.bus = bus
+        self.keys = Keys(config.fleet)
+        self.workspace = workspace
+        self.config = config
+        self.recorder = recorder
+        self.on_round = on_round
+        self.state = HostState()
+        self.session = ExplorationSession(
+            width_cells=workspace.width_cells,
+            height_cells=workspace.height_cells,
+            resolution_m=workspace.resolution_m,
+            config=config.exploration,
+        )
+        self._seq = 0
+        self._changed = asyncio.Event()
+        self.failure: str | None = None
+
+    def _next_seq(self) -> int:
+        self._seq += 1
+        return self._seq
+
+    # -- ingest ------------------------------------------------------------------------------
+    def ingest_scan(self, received: Received) -> None:
+        state = self.state
+        try:
+            sender = self.keys.agent_id_of(received.key)
+            scan = decode(received.payload, expect=Scan)
+        except (ProtocolError, KeyError_) as error:
+            state.bad["malformed"] += 1
+            log.warning("dropped a bad scan on %s: %s", received.key, error)
+            return
+        if scan.agent_id != sender:
+            state.bad["spoofed"] += 1
+            log.warning("dropped a scan from key %s claiming agent %s", received.key, scan.agent_id)
+            return
+        if scan.n_sensors != self.config.exploration.sonar.n_sensors:
+            state.bad["sensor_count"] += 1
+            log.warning("dropped a scan from %s with %d sensors", sender, scan.n_sensors)
+            return
+        view = state.agents.get(sender)
+        if view is None:
+            state.bad["unknown_agent"] += 1
+            log.warning("dropped a scan from %s, which holds no liveliness token", sender)
+            return
+        if scan.seq <= view.last_seq:
+            state.bad["stale_seq"] += 1
+            log.debug("dropped stale seq %d from %s (last %d)", scan.seq, sender, view.last_seq)
+            return
+        view.last_seq = scan.seq
+        view.pose = Pose(x_m=scan.x_m, y_m=scan.y_m, heading_rad=scan.heading_rad)
+        state.pending[sender] = scan
+        self._changed.set()
+
+    def on_liveliness(self, event: LivelinessEvent) -> None:
+        try:
+            agent_id = self.keys.agent_id_of(event.key)
+        except KeyError_:
+            self.state.bad["liveliness_key"] += 1
+            return
+        view = self.state.agents.get(agent_id)
+        if event.alive:
+            if view is None:
+                self.state.agents[agent_id] = _AgentView(agent_id)
+            else:
+                view.alive = True
+            self.state.ever_seen.add(agent_id)
+            log.info("agent %s is alive", agent_id)
+        elif view is not None and view.alive:
+            view.alive = False
+            self.state.lost.append(agent_id)
+            log.warning("agent %s lost (liveliness token gone)", agent_id)
+        self._changed.set()
+
+    async def _pump_scans(self, inbox: object) -> None:
+        from protocol.transport import Inbox
+
+        assert isinstance(inbox, Inbox)
+        async for received in inbox:
+            self.ingest_scan(received)
+
+    async def _pump_liveliness(self, inbox: object) -> None:
+        from protocol.transport import Inbox
+
+        assert isinstance(inbox, Inbox)
+        async for event in inbox:
+            self.on_liveliness(event)
+
+    # -- status ------------------------------------------------------------------------------
+    def status(self, message: str = "") -> HostStatus:
+        metrics = self.state.last_metrics
+        return HostStatus(
+            agent_id=HOST_ID,
+            seq=self._next_seq(),
+            stamp_ns=time.time_ns(),
+            phase=self.state.phase,
+            step=self.session.step,
+            agents_alive=tuple(self.state.live_ids()),
+            scans=self.state.scans_total,
+            coverage=metrics.coverage if metrics else 0.0,
+            pf_rms_error=metrics.pf_rms_error if metrics and math.isfinite(metrics.pf_rms_error) else 0.0,
+            message=message,
+        )
+
+    def publish_status(self, message: str = "") -> None:
+        self.bus.put(self.keys.host_status, encode(self.status(message)))
+
+    async def _status_loop(self, stop: asyncio.Event) -> None:
+        while not stop.is_set():
+            self.publish_status()
+            try:
+                async with asyncio.timeout(self.config.status_period_s):
+                    await stop.wait()
+            except TimeoutError:
+                pass
+
+    # -- the mission -------------------------------------------------------------------------
+    async def _wait_until(self, predicate: Callable[[], bool], timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not predicate():
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return False
+            self._changed.clear()
+            try:
+                async with asyncio.timeout(remaining):
+                    await self._changed.wait()
+            except TimeoutError:
+                return predicate()
+        return True
+
+    async def wait_for_fleet(self) -> list[str]:
+        expected = self.config.expected_agents
+        enough = await self._wait_until(lambda: len(self.state.live_ids()) >= expected, self.config.startup_timeout_s)
+        live = self.state.live_ids()
+        if not live:
+            raise RuntimeError(f"no agent came alive within {self.config.startup_timeout_s:.0f} s")
+        if not enough:
+            log.warning("starting with %d of %d agents after %.0f s", len(live), expected, self.config.startup_timeout_s)
+        return live
+
+    def _send(self, agent_id: str, payload: bytes) -> None:
+        self.bus.put(self.keys.agent_cmd(agent_id), payload)
+
+    async def run_round(self, moves: dict[str, tuple[float, float]]) -> RoundReport:
+        """Send this round's moves (direction, distance) and fold the scans that come back."""
+        step = self.session.step
+        started = time.monotonic()
+        for agent_id, (direction_rad, distance_m) in sorted(moves.items()):
+            command = MoveCommand(
+                agent_id=agent_id,
+                seq=self._next_seq(),
+                stamp_ns=time.time_ns(),
+                step=step,
+                direction_rad=direction_rad,
+                distance_m=distance_m,
+            )
+            self._send(agent_id, encode(command))
+        waiting = set(moves)
+
+        def complete() -> bool:
+            live = set(self.state.live_ids())
+            return all(
+                agent_id in self.state.pending and self.state.pending[agent_id].step == step
+                for agent_id in waiting & live
+            )
+
+        await self._wait_until(complete, self.config.round_timeout_s)
+        scans: list[ScanRecord] = []
+        for agent_id in sorted(self.state.pending):
+            scan = self.state.pending.pop(agent_id)
+            if scan.step != step:
+                self.state.late_scans += 1
+            scans.append(
+                ScanRecord(
+                    agent_id=agent_id,
+                    pose=Pose(x_m=scan.x_m, y_m=scan.y_m, heading_rad=scan.heading_rad),
+                    ranges_m=np.asarray(scan.ranges_m, dtype=np.float64),
+                    contact=scan.contact,
+                )
+            )
+        missing = tuple(sorted(waiting - {s.agent_id for s in scans}))
+        if missing:
+            log.warning("round %d: no scan from %s", step, ", ".join(missing))
+        self.session.fold_round(scans)
+        self.state.scans_total += len(scans)
+        snapshot = self.session.snapshot()
+        metrics = evaluate_map(snapshot, self.workspace, self.config.exploration.sonar, self.config.exploration.pf)
+        self.state.last_metrics = metrics
+        if self.recorder is not None:
+            self.recorder.log_round(
+                step=step, snapshot=snapshot, scans=scans, metrics=metrics, trajectories=self.session.trajectories()
+            )
+        report = RoundReport(
+            step=step, scans=len(scans), waited_s=time.monotonic() - started, missing=missing, metrics=metrics
+        )
+        if self.on_round is not None:
+            self.on_round(report)
+        self.publish_status()
+        return report
+
+    async def explore(self) -> None:
+        self.state.phase = "exploring"
+        live = self.state.live_ids()
+        await self.run_round({agent_id: (0.0, 0.0) for agent_id in live})
+        while not self.session.done:
+            poses = {
+                agent_id: view.pose
+                for agent_id, view in sorted(self.state.agents.items())
+                if view.alive and view.pose is not None
+            }
+            if not poses:
+                raise RuntimeError("every agent is lost: exploration cannot go on")
+            orders = self.session.next_moves(poses)
+            await self.run_round({a: (o.direction_rad, o.distance_m) for a, o in orders.items()})
+
+    def dismiss_fleet(self, reason: str) -> None:
+        for agent_id in self.state.live_ids():
+            command = StopCommand(agent_id=agent_id, seq=self._next_seq(), stamp_ns=time.time_ns(), reason=reason)
+            self._send(agent_id, encode(command))
+
+    async def run(self, stop: asyncio.Event) -> HostSummary:
+        started = time.monotonic()
+        scans = self.bus.subscribe(self.keys.all_scans, maxsize=8192)
+        alive = self.bus.watch_liveliness(self.keys.alive_agents)
+        self.bus.declare_token(self.keys.alive_host)
+        if self.recorder is not None:
+            self.recorder.log_truth(self.workspace)
+        service_stop = asyncio.Event()
+        async with asyncio.TaskGroup() as group:
+            pumps = [
+                group.create_task(self._pump_scans(scans)),
+                group.create_task(self._pump_liveliness(alive)),
+                group.create_task(self._status_loop(service_stop)),
+            ]
+            mission = group.create_task(self._mission())
+            stopper = group.create_task(stop.wait())
+            await asyncio.wait([mission, stopper], return_when=asyncio.FIRST_COMPLETED)
+            if not mission.done():
+                log.warning("stop requested: ending the mission")
+                mission.cancel()
+                self.state.phase = "failed"
+                self.failure = "interrupted"
+            stopper.cancel()
+            service_stop.set()
+            for pump in pumps:
+                pump.cancel()
+        if mission.cancelled():
+            self.dismiss_fleet("host stopped")
+        metrics = self.state.last_metrics
+        self.publish_status("finished")
+        return HostSummary(
+            agents=len(self.state.ever_seen),
+            agents_lost=tuple(self.state.lost),
+            steps=self.session.step,
+            scans=self.state.scans_total,
+            coverage=metrics.coverage if metrics else 0.0,
+            pf_rms_error=metrics.pf_rms_error if metrics else math.nan,
+            free_space_iou=metrics.free_space_iou if metrics else 0.0,
+            bad_messages=dict(self.state.bad),
+            late_scans=self.state.late_scans,
+            wall_s=time.monotonic() - started,
+            recording=self.recorder.path if self.recorder is not None else None,
+            failure=self.failure,
+        )
+
+    async def _mission(self) -> None:
+        try:
+            await self.wait_for_fleet()
+            await self.explore()
+            self.state.phase = "done"
+            self.dismiss_fleet("mission complete")
+        except RuntimeError as error:
+            self.state.phase = "failed"
+            self.failure = str(error)
+            log.error("mission failed: %s", error)
+            self.publish_status(str(error))
+            self.dismiss_fleet(f"mission failed: {error}")
