@@ -34,7 +34,7 @@ SAMPLES = [
     make_scan(),
     MoveCommand(agent_id="r2", seq=1, stamp_ns=2, step=4, direction_rad=-1.0, distance_m=3.5),
     PlanCommand(
-        agent_id="r3", seq=1, stamp_ns=2, plan_id="p1", mission_index=0, times_s=(0.0, 1.0, 2.0),
+        agent_id="r3", seq=1, stamp_ns=2, plan_id="p1", mission_index=0, epoch_ns=5, time_scale=2.0, times_s=(0.0, 1.0, 2.0),
         xs_m=(0.0, 1.0, 2.0), ys_m=(0.0, 0.0, 1.0), segment_ids=("a", "b"), t_in_s=(0.0, 1.0),
         t_out_s=(1.5, math.inf),
     ),

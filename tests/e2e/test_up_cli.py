@@ -1,0 +1,53 @@
+"""`corridor up` as a user runs it: host + 3 agent processes over Zenoh, recording read back."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from tests.rrd import entity_paths, scalar_series, timelines
+
+
+def run_cli(*args: str, timeout_s: float = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "cli.main", *args], capture_output=True, text=True, timeout=timeout_s, check=False
+    )
+
+
+def test_up_three_agents_records_everything(tmp_path: Path) -> None:
+    record = tmp_path / "up.rrd"
+    done = run_cli("up", "--agents", "3", "--steps", "4", "--record", str(record), "--json")
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads(done.stdout.strip().splitlines()[-1])
+    assert summary["agents"] == 3
+    assert summary["steps"] == 5  # round 0 (start scans) + 4 moves
+    assert summary["scans"] == 3 * 5
+    assert summary["agents_lost"] == []
+    assert 0.0 < summary["coverage"] <= 1.0
+    assert 0.0 < summary["free_space_iou"] <= 1.0
+    assert summary["pf_rms_error"] >= 0.0
+    assert summary["recording"] == str(record)
+    assert set(summary["agent_exit_codes"].values()) == {0}
+    assert "step   4/4" in done.stderr or "step 4/4" in done.stderr.replace("  ", " ")
+
+    entities = entity_paths(record)
+    for entity in ("world/truth", "world/pf", "world/free", "metrics/coverage", "metrics/pf_rms_error"):
+        assert entity in entities, sorted(entities)
+    for agent_id in ("r1", "r2", "r3"):
+        assert f"world/agents/{agent_id}" in entities
+        assert f"world/agents/{agent_id}/rays" in entities
+        assert f"world/agents/{agent_id}/path" in entities
+    assert "step" in timelines(record)
+    coverage = scalar_series(record, "metrics/coverage")
+    assert len(coverage) == 5
+    assert coverage == sorted(coverage), "coverage never shrinks"
+    assert abs(coverage[-1] - summary["coverage"]) < 1e-9
+
+
+def test_up_missing_map_is_a_usage_error(tmp_path: Path) -> None:
+    done = run_cli("up", "--map", str(tmp_path / "nope.map"), "--no-record")
+    assert done.returncode == 2
+    assert "does not exist" in done.stderr
+    assert "Traceback" not in done.stderr
