@@ -1,0 +1,47 @@
+"""host.store: atomic documents + arrays in SQLite WAL, surviving a reopen."""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from host.store import Store, StoreError
+
+
+def test_round_trip_and_versions(tmp_path: Path) -> None:
+    grid = np.arange(12, dtype=np.float32).reshape(3, 4)
+    with Store(tmp_path / "s") as store:
+        assert store.load("missions") is None
+        assert store.save("missions", {"done": 1}, arrays={"pf/u": grid}) == 1
+        assert store.save("missions", {"done": 2}) == 2
+    with Store(tmp_path / "s") as store:
+        assert store.load("missions") == {"done": 2}
+        assert store.version("missions") == 2
+        loaded = store.load_array("pf/u")
+        assert loaded is not None and loaded.dtype == np.float32
+        np.testing.assert_array_equal(loaded, grid)
+        assert store.load_array("nope") is None
+        mode = store._db.execute("PRAGMA journal_mode").fetchone()[0]
+        assert mode == "wal"
+
+
+def test_failed_write_leaves_nothing(tmp_path: Path) -> None:
+    with Store(tmp_path) as store:
+        store.save("a", {"x": 1})
+        with pytest.raises(TypeError):
+            store.save("a", {"x": object()})
+        assert store.load("a") == {"x": 1}
+        assert store.version("a") == 1
+
+
+def test_foreign_schema_is_refused(tmp_path: Path) -> None:
+    Store(tmp_path).close()
+    db = sqlite3.connect(tmp_path / "state.db")
+    db.execute("UPDATE meta SET value='99' WHERE key='schema'")
+    db.commit()
+    db.close()
+    with pytest.raises(StoreError, match="schema 99"):
+        Store(tmp_path)
