@@ -83,7 +83,8 @@ def load_config(path: str | Path) -> zenoh.Config:
 
 @dataclass(frozen=True, slots=True)
 class Received:
-    """One sample handed to asyncio: its key, its bytes and when the callback saw it."""
+    """One sample handed to asyncio: its key, its bytes and when the callback saw it (wall-clock
+    ns, comparable with message `stamp_ns` on one machine or NTP-synchronised ones)."""
 
     key: str
     payload: bytes
@@ -167,7 +168,7 @@ class Bus:
         inbox: Inbox[Received] = Inbox(self._loop, maxsize=maxsize)
 
         def on_sample(sample: zenoh.Sample) -> None:
-            inbox.push_threadsafe(Received(str(sample.key_expr), sample.payload.to_bytes(), time.monotonic_ns()))
+            inbox.push_threadsafe(Received(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
 
         self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
         return inbox
