@@ -253,3 +253,14 @@ async def exchange_and_forge(
         alive=tuple(alive_keys),
         plan_replies=tuple(replies),
     )
+
+
+def assert_forgeries_refused(traffic: Traffic, keys: Keys) -> None:
+    """Legitimate traffic arrived, none of r2's forgeries did."""
+    assert traffic.r1_cmds and set(traffic.r1_cmds) == {b"legit 1", b"legit 2"}
+    assert traffic.plan_replies == (b"plan for r1",)
+    assert {payload for _, payload in traffic.host_scans} == {b"r1 scan", b"r2 scan"}
+    assert all(key == keys.agent_scan(payload.decode()[:2]) for key, payload in traffic.host_scans)
+    assert traffic.host_cmds == ()
+    assert traffic.r2_spied == ()
+    assert set(traffic.alive) == {keys.alive_agent("r1"), keys.alive_agent("r2")}

@@ -26,7 +26,7 @@ from tests.integration.router_util import (
     DEPLOY,
     REPO,
     RouterProcess,
-    Traffic,
+    assert_forgeries_refused,
     client_config,
     exchange_and_forge,
     load_make_acl,
@@ -44,16 +44,6 @@ def shipped_router() -> Iterator[str]:
     endpoint = f"tcp/127.0.0.1:{pick_free_port()}"
     with RouterProcess(["--config", "deploy/router.json5", "--listen", endpoint, "--watch", "default"]):
         yield endpoint
-
-
-def assert_forgeries_refused(traffic: Traffic, keys: Keys) -> None:
-    assert traffic.r1_cmds and set(traffic.r1_cmds) == {b"legit 1", b"legit 2"}
-    assert traffic.plan_replies == (b"plan for r1",)
-    assert {payload for _, payload in traffic.host_scans} == {b"r1 scan", b"r2 scan"}
-    assert all(key == keys.agent_scan(payload.decode()[:2]) for key, payload in traffic.host_scans)
-    assert traffic.host_cmds == ()
-    assert traffic.r2_spied == ()
-    assert set(traffic.alive) == {keys.alive_agent("r1"), keys.alive_agent("r2")}
 
 
 async def test_acl_passes_legitimate_traffic_and_refuses_forgeries(shipped_router: str) -> None:
