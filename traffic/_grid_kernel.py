@@ -1,0 +1,293 @@
+"""Compiled inner loops of grid-mode prioritised SIPP (see `traffic.grid` for the algorithm).
+
+Everything here works on compact integer arrays so that numba can compile it (`cache=True`: the
+machine code is kept next to this file after the first run):
+
+- cells are indices 0..n-1 of the free cells; `nbr[c, 0..3]` their 4-neighbours (-1: none);
+- the occupancy table of the grid is kept per cell as reservations sorted by entry step:
+  `res_in[c, k] <= res_out[c, k]`, half-open step windows [in, out), `res_agent[c, k]`, `res_n[c]`;
+  a parked agent's window ends at `INF`;
+- safe interval `i` of cell c is the gap [res_out[c, i-1], res_in[c, i]) (0 and INF at the ends).
+
+The search state is (cell, safe interval); g is the earliest arrival step; the heuristic is the
+exact BFS distance to the goal. Swap conflicts (two agents exchanging cells in one step) are
+detected on the reservations alone: moving c → v arriving at step a swaps with agent X iff X's
+window on c starts at a (so a is the end of our interval on c) and X's window on v ends at a (so a
+is the start of our interval on v).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, TypeVar, cast
+
+import numba
+import numpy as np
+
+F = TypeVar("F", bound=Callable[..., Any])
+INF = np.int32(1 << 30)
+
+_njit = cast(Callable[[F], F], numba.njit(cache=True, nogil=True))
+
+# Status codes of `plan_agents`.
+OK = 0
+FAILED = 1  # an agent found no path: the order must change
+GROW_TABLE = 2  # a cell's reservation array is full
+GROW_NODES = 3  # the search's node pool is full
+GROW_PATHS = 4  # the output path buffer is full
+
+
+@_njit
+def bfs_distances(goal: int, nbr: Any, dist: Any, queue: Any) -> None:
+    """Exact 4-connected distances to `goal` (INF where unreachable), in place."""
+    dist[:] = INF
+    dist[goal] = 0
+    head = 0
+    tail = 1
+    queue[0] = goal
+    while head < tail:
+        c = queue[head]
+        head += 1
+        d = dist[c] + 1
+        for k in range(4):
+            v = nbr[c, k]
+            if v >= 0 and dist[v] == INF:
+                dist[v] = d
+                queue[tail] = v
+                tail += 1
+
+
+@_njit
+def _heap_push(heap_key: Any, heap_node: Any, size: int, key: np.int64, node: int) -> int:
+    i = size
+    heap_key[i] = key
+    heap_node[i] = node
+    while i > 0:
+        parent = (i - 1) >> 1
+        if heap_key[parent] <= heap_key[i]:
+            break
+        heap_key[parent], heap_key[i] = heap_key[i], heap_key[parent]
+        heap_node[parent], heap_node[i] = heap_node[i], heap_node[parent]
+        i = parent
+    return size + 1
+
+
+@_njit
+def _heap_pop(heap_key: Any, heap_node: Any, size: int) -> int:
+    """Removes the root (read it before calling); returns the new size."""
+    size -= 1
+    heap_key[0] = heap_key[size]
+    heap_node[0] = heap_node[size]
+    i = 0
+    while True:
+        left = 2 * i + 1
+        if left >= size:
+            break
+        child = left
+        if left + 1 < size and heap_key[left + 1] < heap_key[left]:
+            child = left + 1
+        if heap_key[i] <= heap_key[child]:
+            break
+        heap_key[i], heap_key[child] = heap_key[child], heap_key[i]
+        heap_node[i], heap_node[child] = heap_node[child], heap_node[i]
+        i = child
+    return size
+
+
+@_njit
+def sipp_search(
+    start: int,
+    goal: int,
+    h: Any,
+    nbr: Any,
+    res_in: Any,
+    res_out: Any,
+    res_agent: Any,
+    res_n: Any,
+    stamp: Any,
+    best_g: Any,
+    search_id: int,
+    node_cell: Any,
+    node_iv: Any,
+    node_g: Any,
+    node_parent: Any,
+    heap_key: Any,
+    heap_node: Any,
+) -> int:
+    """SIPP from `start` at step 0 to `goal` held forever. Returns the goal node index, -1 when no
+    path exists, -2 when the node pool is full."""
+    pool = node_cell.shape[0]
+    if res_n[start] > 0 and res_in[start, 0] == 0:
+        return -1
+    if h[start] >= INF:
+        return -1
+    n_nodes = 1
+    node_cell[0] = start
+    node_iv[0] = 0
+    node_g[0] = 0
+    node_parent[0] = -1
+    stamp[start, 0] = search_id
+    best_g[start, 0] = 0
+    size = _heap_push(heap_key, heap_node, 0, (np.int64(h[start]) << 32) | np.int64(0x7FFFFFFF), 0)
+    while size > 0:
+        node = heap_node[0]
+        size = _heap_pop(heap_key, heap_node, size)
+        c = node_cell[node]
+        i = node_iv[node]
+        t = node_g[node]
+        if best_g[c, i] < t:
+            continue  # a better copy of this state was expanded already
+        hi_c = res_in[c, i] if i < res_n[c] else INF
+        if c == goal and hi_c == INF:
+            return int(node)
+        for k in range(4):
+            v = nbr[c, k]
+            if v < 0:
+                continue
+            nv = res_n[v]
+            for j in range(nv + 1):
+                lo_v = res_out[v, j - 1] if j > 0 else 0
+                hi_v = res_in[v, j] if j < nv else INF
+                if hi_v <= t + 1:
+                    continue
+                if lo_v > hi_c:
+                    break
+                a = t + 1 if t + 1 > lo_v else lo_v
+                if a > hi_c or a >= hi_v:
+                    continue
+                if a == hi_c and a == lo_v and j > 0 and res_agent[c, i] == res_agent[v, j - 1]:
+                    continue  # swap with the agent that enters c as we leave it
+                if stamp[v, j] == search_id and best_g[v, j] <= a:
+                    continue
+                if h[v] >= INF:
+                    continue
+                if n_nodes >= pool:
+                    return -2
+                stamp[v, j] = search_id
+                best_g[v, j] = a
+                node_cell[n_nodes] = v
+                node_iv[n_nodes] = j
+                node_g[n_nodes] = a
+                node_parent[n_nodes] = node
+                key = (np.int64(a + h[v]) << 32) | np.int64(0x7FFFFFFF - a)
+                size = _heap_push(heap_key, heap_node, size, key, n_nodes)
+                n_nodes += 1
+    return -1
+
+
+@_njit
+def _insert(
+    c: int, t_in: int, t_out: int, agent: int, res_in: Any, res_out: Any, res_agent: Any, res_n: Any
+) -> None:
+    n = res_n[c]
+    k = n
+    while k > 0 and res_in[c, k - 1] > t_in:
+        res_in[c, k] = res_in[c, k - 1]
+        res_out[c, k] = res_out[c, k - 1]
+        res_agent[c, k] = res_agent[c, k - 1]
+        k -= 1
+    res_in[c, k] = t_in
+    res_out[c, k] = t_out
+    res_agent[c, k] = agent
+    res_n[c] = n + 1
+
+
+@_njit
+def plan_agents(
+    order: Any,
+    first: int,
+    last: int,
+    starts: Any,
+    goals: Any,
+    nbr: Any,
+    res_in: Any,
+    res_out: Any,
+    res_agent: Any,
+    res_n: Any,
+    stamp: Any,
+    best_g: Any,
+    search_base: int,
+    h: Any,
+    queue: Any,
+    node_cell: Any,
+    node_iv: Any,
+    node_g: Any,
+    node_parent: Any,
+    heap_key: Any,
+    heap_node: Any,
+    path_cell: Any,
+    path_time: Any,
+    path_start: Any,
+    path_len: Any,
+    path_fill: Any,
+    lower: Any,
+    scratch: Any,
+) -> Any:
+    """Plans agents order[first:last] one after the other against the reservations, reserving
+    each path (goal held to INF) before the next. Returns (status, index reached, path_fill):
+    on status != OK the agent at `index reached` is not planned and nothing of it is reserved."""
+    fill = path_fill
+    for pos in range(first, last):
+        agent = order[pos]
+        start = starts[agent]
+        goal = goals[agent]
+        bfs_distances(goal, nbr, h, queue)
+        lower[agent] = h[start]
+        found = sipp_search(
+            start,
+            goal,
+            h,
+            nbr,
+            res_in,
+            res_out,
+            res_agent,
+            res_n,
+            stamp,
+            best_g,
+            search_base + pos,
+            node_cell,
+            node_iv,
+            node_g,
+            node_parent,
+            heap_key,
+            heap_node,
+        )
+        if found == -1:
+            return FAILED, pos, fill
+        if found == -2:
+            return GROW_NODES, pos, fill
+        # Walk back to count the states, then check room before touching anything.
+        count = 0
+        node = found
+        while node >= 0:
+            count += 1
+            node = node_parent[node]
+        if fill + count > path_cell.shape[0]:
+            return GROW_PATHS, pos, fill
+        node = found
+        k = count - 1
+        while node >= 0:
+            path_cell[fill + k] = node_cell[node]
+            path_time[fill + k] = node_g[node]
+            node = node_parent[node]
+            k -= 1
+        capacity = res_in.shape[1]
+        full = False
+        for k in range(count):
+            c = path_cell[fill + k]
+            scratch[c] += 1
+            if res_n[c] + scratch[c] > capacity:
+                full = True
+        for k in range(count):
+            scratch[path_cell[fill + k]] = 0
+        if full:
+            return GROW_TABLE, pos, fill
+        for k in range(count):
+            c = path_cell[fill + k]
+            t_in = path_time[fill + k]
+            t_out = int(path_time[fill + k + 1]) if k + 1 < count else int(INF)
+            _insert(c, t_in, t_out, agent, res_in, res_out, res_agent, res_n)
+        path_start[agent] = fill
+        path_len[agent] = count
+        fill += count
+    return OK, last, fill
