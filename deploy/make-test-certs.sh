@@ -9,6 +9,9 @@
 #   <id>.pem / <id>-key.pem       client cert of each agent, CN=<id> (default ids r1..r6)
 #   ca.pem                        the CA certificate every node trusts (root_ca_certificate)
 #
+# Re-running with the same OUTDIR keeps the CA and every certificate already there and makes only
+# the missing ones: that is how an agent is added (`make-test-certs.sh OUTDIR r7`).
+#
 # The CA key (ca-key.pem) stays in OUTDIR unencrypted: anyone holding it can mint an agent
 # identity. That is fine for tests and a lab; for a real fleet use your organisation's PKI, keep
 # the CA key offline, and give each machine only its own key. Validity: $DAYS days (default 30).
@@ -46,15 +49,20 @@ trap 'rm -rf "$tmp"' EXIT
 
 newkey() { openssl genpkey -algorithm EC -pkeyopt ec_paramgen_curve:P-256 -out "$1" 2>/dev/null; }
 
-# The certificate authority.
-newkey ca-key.pem
-openssl req -x509 -new -key ca-key.pem -sha256 -days "$days" -subj "/CN=corridor test CA" \
-    -addext "basicConstraints=critical,CA:TRUE" -addext "keyUsage=critical,keyCertSign,cRLSign" \
-    -out ca.pem
+# The certificate authority (kept if it is already there).
+if [[ ! -f ca.pem || ! -f ca-key.pem ]]; then
+    newkey ca-key.pem
+    openssl req -x509 -new -key ca-key.pem -sha256 -days "$days" -subj "/CN=corridor test CA" \
+        -addext "basicConstraints=critical,CA:TRUE" -addext "keyUsage=critical,keyCertSign,cRLSign" \
+        -out ca.pem
+fi
 
 # sign NAME CN EXTENDED_KEY_USAGE SUBJECT_ALT_NAMES
 sign() {
     local name="$1" cn="$2" eku="$3" san="$4"
+    if [[ -f "$name.pem" && -f "$name-key.pem" ]]; then
+        return 0
+    fi
     newkey "$name-key.pem"
     openssl req -new -key "$name-key.pem" -subj "/CN=$cn" -out "$tmp/$name.csr"
     {
@@ -79,4 +87,4 @@ done
 rm -f ca.srl
 chmod 644 ./*.pem
 chmod 600 ./*-key.pem
-echo "test certificates for router, host, ${agents[*]} written to $out (TEST ONLY)" >&2
+echo "test certificates for router, host, ${agents[*]} in $out (TEST ONLY)" >&2

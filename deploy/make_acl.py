@@ -3,11 +3,13 @@
 
     python deploy/make_acl.py --fleet default --agents r1,r2,r3 --out deploy
     python deploy/make_acl.py --agents r1,r2 --auth tls --cert-dir deploy/certs --out deploy/tls
+    python deploy/make_acl.py --group sim=r1,r2,r3 --out /tmp/fleet   # one identity, 3 agents
 
 Output in OUT:
     router.json5          the router: listen endpoints, authentication, access control
     host.json5            the host's client config (user `host` and/or certificate CN=host)
-    agents/<id>.json5     one client config per agent (user <id> and/or certificate CN=<id>)
+    agents/<id>.json5     one client config per agent (user <id> and/or certificate CN=<id>),
+                          and agents/<group>.json5 per --group (user/CN <group>)
     credentials.txt       (usrpwd) the router's user:password dictionary, kept and extended on
                           re-runs so adding an agent does not change the others' passwords
 
@@ -80,7 +82,10 @@ class Deployment:
     against the working directory of the process that loads the config."""
 
     fleet: str
-    agent_ids: tuple[str, ...]
+    agent_ids: tuple[str, ...]  # agents with an identity (user, certificate) each
+    # Shared identities: (name, agent ids) for K simulated agents in one process
+    # (`corridor agent --count K` opens one session): subject `name` may act as any of its ids.
+    groups: tuple[tuple[str, tuple[str, ...]], ...] = ()
     auth: Auth = "usrpwd"
     router_listen: tuple[str, ...] = ("tcp/0.0.0.0:7447",)
     connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
@@ -90,20 +95,31 @@ class Deployment:
 
     def __post_init__(self) -> None:
         check_id("fleet", self.fleet)
-        if not self.agent_ids:
-            raise DeployError("no agents: give --agents r1,r2,...")
-        for agent_id in self.agent_ids:
-            check_id("agent id", agent_id)
-            if agent_id in RESERVED_IDS:
-                raise DeployError(f"agent id {agent_id!r} is reserved ({', '.join(sorted(RESERVED_IDS))})")
-        if len(set(self.agent_ids)) != len(self.agent_ids):
-            raise DeployError("duplicate agent ids")
+        everyone = [agent_id for _, ids in self.principals for agent_id in ids]
+        if not everyone:
+            raise DeployError("no agents: give --agents r1,r2,... or --group NAME=r1,r2,...")
+        for kind, name in [("agent id", a) for a in everyone] + [("group name", g) for g, _ in self.groups]:
+            check_id(kind, name)
+            if name in RESERVED_IDS:
+                raise DeployError(f"{kind} {name!r} is reserved ({', '.join(sorted(RESERVED_IDS))})")
+        if len(set(everyone)) != len(everyone):
+            raise DeployError("duplicate agent ids (an id may appear once, in --agents or in one group)")
+        names = [name for name, _ in self.principals]
+        if len(set(names)) != len(names):
+            raise DeployError("a group name equals an agent id or another group's name")
+        if any(not ids for _, ids in self.groups):
+            raise DeployError("a group without agents")
         if self.auth not in AUTH_CHOICES:
             raise DeployError(f"auth {self.auth!r}: use one of {', '.join(AUTH_CHOICES)}")
         if not self.router_listen or not self.connect:
             raise DeployError("router listen and client connect endpoints must not be empty")
         if self.lease_ms < 500:
             raise DeployError(f"lease {self.lease_ms} ms is too short (at least 500 ms)")
+
+    @property
+    def principals(self) -> tuple[tuple[str, tuple[str, ...]], ...]:
+        """(identity, agent ids it may act as): each single agent, then each group."""
+        return tuple((agent_id, (agent_id,)) for agent_id in self.agent_ids) + self.groups
 
     @property
     def uses_password(self) -> bool:
@@ -177,12 +193,12 @@ def access_control(d: Deployment) -> dict[str, Any]:
     policies: list[dict[str, Any]] = [
         {"id": "host", "subjects": [HOST_USER], "rules": [r["id"] for r in host_rules]},
     ]
-    for agent_id in d.agent_ids:
-        own_rules = agent_rules(d, agent_id)
+    for name, agent_ids in d.principals:
+        own_rules = [rule for agent_id in agent_ids for rule in agent_rules(d, agent_id)]
         rules.extend(own_rules)
-        subjects.append(_subject(d, agent_id))
+        subjects.append(_subject(d, name))
         policies.append(
-            {"id": agent_id, "subjects": [agent_id], "rules": [r["id"] for r in own_rules] + [deny_cmd["id"]]}
+            {"id": name, "subjects": [name], "rules": [r["id"] for r in own_rules] + [deny_cmd["id"]]}
         )
     return {
         "enabled": True,
@@ -308,11 +324,13 @@ def write_deployment(d: Deployment, out_dir: Path, *, demo_passwords: bool = Fal
     if d.uses_password:
         credentials = out_dir / "credentials.txt"
         passwords = complete_credentials(
-            read_credentials(credentials), [HOST_USER, *d.agent_ids], demo=demo_passwords
+            read_credentials(credentials),
+            [HOST_USER, *(name for name, _ in d.principals)],
+            demo=demo_passwords,
         )
         _write_secret(credentials, "".join(f"{user}:{pw}\n" for user, pw in passwords.items()))
         written.append(credentials)
-    agents = ",".join(d.agent_ids)
+    agents = " ".join(name if ids == (name,) else f"{name}={','.join(ids)}" for name, ids in d.principals)
     router = out_dir / "router.json5"
     router.write_text(
         render(
@@ -322,8 +340,11 @@ def write_deployment(d: Deployment, out_dir: Path, *, demo_passwords: bool = Fal
         )
     )
     written.append(router)
-    for name in (HOST_USER, *d.agent_ids):
-        role = "host" if name == HOST_USER else f"agent {name}"
+    roles = {HOST_USER: "host"} | {
+        name: f"agent {name}" if ids == (name,) else f"agents {','.join(ids)} (one process, --count)"
+        for name, ids in d.principals
+    }
+    for name, role in roles.items():
         path = out_dir / "host.json5" if name == HOST_USER else out_dir / "agents" / f"{name}.json5"
         text = render(
             client_config(d, name, passwords.get(name)),
@@ -345,7 +366,16 @@ def _write_secret(path: Path, text: str) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="make_acl.py", description=__doc__.splitlines()[0])
     parser.add_argument("--fleet", default="default", help="fleet name (key space corridor/<fleet>/...)")
-    parser.add_argument("--agents", required=True, help="comma-separated agent ids, e.g. r1,r2,r3")
+    parser.add_argument(
+        "--agents", default="", help="comma-separated agent ids, each its own identity: r1,r2,r3"
+    )
+    parser.add_argument(
+        "--group",
+        action="append",
+        default=[],
+        metavar="NAME=IDS",
+        help="a shared identity for agents run in one process, e.g. sim=r1,r2,r3 (repeatable)",
+    )
     parser.add_argument("--out", type=Path, default=Path("deploy"), help="output directory (default: deploy)")
     parser.add_argument(
         "--auth", choices=AUTH_CHOICES, default="usrpwd", help="authentication (default: usrpwd)"
@@ -377,9 +407,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     scheme = "tcp" if args.auth == "usrpwd" else "tls"
     try:
+        groups = []
+        for spec in args.group:
+            name, sep, ids = spec.partition("=")
+            if not sep:
+                raise DeployError(f"--group {spec!r}: expected NAME=ID,ID,...")
+            groups.append((name.strip(), _split(ids)))
         deployment = Deployment(
             fleet=args.fleet,
-            agent_ids=tuple(a.strip() for a in args.agents.split(",") if a.strip()),
+            agent_ids=_split(args.agents),
+            groups=tuple(groups),
             auth=args.auth,
             router_listen=tuple(args.listen or [f"{scheme}/0.0.0.0:7447"]),
             connect=tuple(args.connect or [f"{scheme}/127.0.0.1:7447"]),
@@ -394,6 +431,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     for path in written:
         print(path)
     return 0
+
+
+def _split(ids: str) -> tuple[str, ...]:
+    return tuple(a.strip() for a in ids.split(",") if a.strip())
 
 
 if __name__ == "__main__":

@@ -181,3 +181,39 @@ async def test_plain_configs_exchange_through_the_router() -> None:
                     await asyncio.sleep(0.05)
                 sample = await scans.get()
     assert sample.key == keys.agent_scan("r1") and sample.payload == b"hello"
+
+
+async def test_a_group_identity_acts_for_its_agents_only(tmp_path: Path) -> None:
+    """`--group sim=r1,r3`: one session (corridor agent --count) speaks for r1 and r3, not for r2."""
+    make_acl = load_make_acl()
+    keys = Keys("grp")
+    endpoint = f"tcp/127.0.0.1:{pick_free_port()}"
+    deployment = make_acl.Deployment(
+        fleet="grp",
+        agent_ids=("r2",),
+        groups=(("sim", ("r1", "r3")),),
+        router_listen=(endpoint,),
+        connect=(endpoint,),
+        credentials_path=str(tmp_path / "credentials.txt"),
+    )
+    make_acl.write_deployment(deployment, tmp_path)
+    assert sorted(p.name for p in (tmp_path / "agents").iterdir()) == ["r2.json5", "sim.json5"]
+    with RouterProcess(["--config", str(tmp_path / "router.json5")]):
+        traffic = await exchange_and_forge(
+            keys,
+            host=load_config(tmp_path / "host.json5"),
+            r1=load_config(tmp_path / "agents" / "sim.json5"),
+            r2=load_config(tmp_path / "agents" / "r2.json5"),
+        )
+        assert_forgeries_refused(traffic, keys)
+        async with (
+            open_bus(load_config(tmp_path / "host.json5")) as host,
+            open_bus(load_config(tmp_path / "agents" / "sim.json5")) as sim,
+        ):
+            scans = host.subscribe(keys.all_scans)
+            async with asyncio.timeout(10):
+                while scans.qsize() == 0:
+                    sim.put(keys.agent_scan("r3"), b"r3 scan")
+                    await asyncio.sleep(0.05)
+                sample = await scans.get()
+    assert sample.key == keys.agent_scan("r3") and sample.payload == b"r3 scan"

@@ -66,6 +66,36 @@ def test_make_test_certs_rejects_bad_ids(tmp_path: Path) -> None:
     assert not list(tmp_path.iterdir())
 
 
+def test_make_test_certs_adds_an_agent_under_the_same_ca(tmp_path: Path) -> None:
+    make_certs(tmp_path, "r1")
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    make_certs(tmp_path, "r1", "r7")
+    after = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    assert set(after) - set(before) == {"r7.pem", "r7-key.pem"}
+    assert all(after[name] == content for name, content in before.items())  # nothing re-made
+    done = subprocess.run(
+        [
+            "openssl",
+            "verify",
+            "-CAfile",
+            str(tmp_path / "ca.pem"),
+            str(tmp_path / "r7.pem"),
+            str(tmp_path / "r1.pem"),
+        ],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    subject = subprocess.run(
+        ["openssl", "x509", "-noout", "-subject", "-in", str(tmp_path / "r7.pem")],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert subject.stdout.strip().endswith("CN=r7") or subject.stdout.strip().endswith("CN = r7")
+
+
 async def test_one_way_tls_with_the_test_ca(workdir: Path, tmp_path: Path) -> None:
     certs = workdir / "deploy" / "certs"
     endpoint = f"tls/127.0.0.1:{pick_free_port()}"
