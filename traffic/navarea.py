@@ -1,0 +1,440 @@
+"""Area of navigation (AN): where an agent of a given type can move safely (paper §3.1, DESIGN §3.4).
+
+Input is a 2-D map in corridor's grid layout (`[row, col]`, row 0 at the bottom, y up, square
+cells of `resolution_m`): either a boolean free mask, or the host's tri-state projection of the
+PF map (`1` free, `0` unknown, `-1` obstacle). **Unknown is never free**: the AN keeps away from
+unknown cells exactly as from obstacles, and the outside of the map counts as an obstacle.
+
+Navigation-error model (one `AgentType` per kind of robot; a fleet of one type has one AN):
+
+    c(x)   clearance: distance from x to the nearest non-free cell (metres)
+    e(x) = absolute_error_m + relative_error · c(x)
+           the positioning error of a range-based localiser (sonar) that measures its distance to the
+           nearest wall: an absolute part plus a part proportional to the measured range, i.e.
+           `relative_error` is metres of error per metre of distance to the nearest wall/landmark
+    x ∈ AN  ⇔  c(x) ≥ r + e(x)                                   (robot disc plus error disc free)
+           and d_corner(x) ≥ r + e(x) + corner_error_m           (error zones at corners)
+
+where `d_corner` is the distance to the nearest corner of the free space. Corners are where sonar
+is worst (false echoes, non-perpendicular incidence, §3.1), so each corner gets an extra error zone:
+"the original WS reduced by the error zones at the corners". With `relative_error` < 1 the first
+condition is `c(x) ≥ (r + absolute_error_m) / (1 − relative_error)`.
+
+Algorithm (all per cell, vectorised): Euclidean distance transform of the free mask (padded with a
+blocked border) gives c at every cell centre (minus half a cell, so it measures to the blocked
+cell's edge); corners are the vertices of the simplified free-space boundary whose turning angle
+exceeds `corner_angle_deg`, and a second distance transform from those points gives d_corner. The
+AN mask is the set of cells meeting both conditions. Its polygon (`geometry`, world metres) is the
+marching-squares contour of the mask at 0.5 (cell centres of the mask lie ≥ 0.35 cells inside),
+simplified by 0.3 cells so every mask cell centre stays inside it. `contains` uses the polygon.
+
+Accessibility (§3.2 definition): the AN's connected components; free-space regions whose AN falls
+apart into several components are joined only through gaps narrower than 2(r + e) — the places
+where d(NA_i, NA_i+1) > 2r fails — and are reported as `NarrowGap`s.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+from numpy.typing import NDArray
+from scipy import ndimage
+from shapely.geometry import MultiPolygon, Point, Polygon
+from shapely.geometry.base import BaseGeometry
+
+from traffic.world import Workspace
+
+BoolGrid = NDArray[np.bool_]
+FloatGrid = NDArray[np.float64]
+
+FREE = 1
+UNKNOWN = 0
+OBSTACLE = -1
+
+#: Simplification tolerance of the AN polygon, in cells (< 0.35 keeps mask cell centres inside).
+POLYGON_TOLERANCE_CELLS = 0.3
+#: Tolerance (cells) of the free-space boundary simplification used to find corners.
+CORNER_TOLERANCE_CELLS = 1.0
+
+
+class NavigationAreaError(ValueError):
+    """The map or the agent type cannot give an area of navigation (the message says why)."""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class AgentType:
+    """An agent type: its size and the error model of its navigation (see the module docstring).
+
+    `relative_error` is metres of positioning error per metre of distance to the nearest wall or
+    landmark (the range the localiser measures); `corner_error_m` is the extra error zone radius at
+    the corners of the free space; `corner_angle_deg` the turning angle that makes a corner.
+    """
+
+    name: str = "default"
+    radius_m: float = 0.4
+    absolute_error_m: float = 0.1
+    relative_error: float = 0.02
+    corner_error_m: float = 0.2
+    corner_angle_deg: float = 40.0
+
+    def __post_init__(self) -> None:
+        for label, value in (
+            ("radius_m", self.radius_m),
+            ("absolute_error_m", self.absolute_error_m),
+            ("relative_error", self.relative_error),
+            ("corner_error_m", self.corner_error_m),
+        ):
+            if not (math.isfinite(value) and value >= 0):
+                raise NavigationAreaError(
+                    f"agent type {self.name!r}: {label} must be finite and >= 0, got {value}"
+                )
+        if self.radius_m <= 0:
+            raise NavigationAreaError(
+                f"agent type {self.name!r}: radius_m must be positive, got {self.radius_m}"
+            )
+        if self.relative_error >= 1:
+            raise NavigationAreaError(
+                f"agent type {self.name!r}: relative_error must be < 1, got {self.relative_error}"
+            )
+        if not (0 < self.corner_angle_deg < 180):
+            raise NavigationAreaError(f"agent type {self.name!r}: corner_angle_deg must be in (0, 180)")
+
+    @property
+    def wall_margin_m(self) -> float:
+        """The clearance the AN keeps from walls: (r + absolute) / (1 − relative)."""
+        return (self.radius_m + self.absolute_error_m) / (1.0 - self.relative_error)
+
+    def navigation_error_m(self, clearance_m: float) -> float:
+        """e(x) at a point whose distance to the nearest wall is `clearance_m` (away from corners)."""
+        return self.absolute_error_m + self.relative_error * clearance_m
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class AreaOfNavigation:
+    """The AN of one agent type on one map.
+
+    `mask[row, col]` is True on cells whose centre is in the AN (row 0 at the bottom);
+    `geometry` the same region as a shapely (Multi)Polygon in world metres; `components` its parts,
+    largest first; `clearance_grid_m` the distance of each cell centre to the nearest non-free
+    cell; `inner_distance_grid_m` the distance of each AN cell to the nearest non-AN cell.
+    """
+
+    agent_type: AgentType
+    resolution_m: float
+    free: BoolGrid
+    mask: BoolGrid
+    geometry: Polygon | MultiPolygon
+    components: tuple[Polygon, ...]
+    clearance_grid_m: FloatGrid
+    inner_distance_grid_m: FloatGrid
+    corners_m: NDArray[np.float64]
+
+    @property
+    def height_cells(self) -> int:
+        return int(self.mask.shape[0])
+
+    @property
+    def width_cells(self) -> int:
+        return int(self.mask.shape[1])
+
+    @property
+    def width_m(self) -> float:
+        return self.width_cells * self.resolution_m
+
+    @property
+    def height_m(self) -> float:
+        return self.height_cells * self.resolution_m
+
+    @property
+    def area_m2(self) -> float:
+        return float(self.geometry.area)
+
+    def contains(self, x_m: float, y_m: float) -> bool:
+        """True when the world point lies inside the AN polygon."""
+        return bool(shapely.contains_xy(self.geometry, x_m, y_m))
+
+    def contains_points(self, points_m: NDArray[np.float64]) -> NDArray[np.bool_]:
+        """Vectorised `contains` for an (N, 2) array of world points."""
+        pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 2)
+        result: NDArray[np.bool_] = shapely.contains_xy(self.geometry, pts[:, 0], pts[:, 1])
+        return result
+
+    def covers_line(self, points_m: NDArray[np.float64]) -> bool:
+        """True when the polyline through `points_m` lies inside the AN (boundary included)."""
+        return bool(
+            shapely.covers(self.geometry, shapely.linestrings(np.asarray(points_m, dtype=np.float64)))
+        )
+
+    def clearance_m(self, x_m: float, y_m: float) -> float:
+        """Distance (metres) from the point to the nearest obstacle or unknown cell; 0 outside the map."""
+        return float(self.clearance_points(np.array([[x_m, y_m]]))[0])
+
+    def clearance_points(self, points_m: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Vectorised `clearance_m`: bilinear interpolation of the clearance grid."""
+        pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 2)
+        cols = pts[:, 0] / self.resolution_m - 0.5
+        rows = pts[:, 1] / self.resolution_m - 0.5
+        values: NDArray[np.float64] = ndimage.map_coordinates(
+            self.clearance_grid_m, [rows, cols], order=1, mode="constant", cval=0.0
+        )
+        outside = (
+            (pts[:, 0] < 0) | (pts[:, 1] < 0) | (pts[:, 0] >= self.width_m) | (pts[:, 1] >= self.height_m)
+        )
+        values[outside] = 0.0
+        return np.maximum(values, 0.0)
+
+    def component_of(self, x_m: float, y_m: float) -> int | None:
+        """Index into `components` of the part holding the point, or None outside the AN."""
+        point = Point(x_m, y_m)
+        for index, part in enumerate(self.components):
+            if part.contains(point):
+                return index
+        return None
+
+    def cell_centre(self, col: int, row: int) -> tuple[float, float]:
+        return (col + 0.5) * self.resolution_m, (row + 0.5) * self.resolution_m
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class NarrowGap:
+    """A place where free space continues but the AN does not: two AN components closer than the
+    agent's diameter plus its navigation error. `width_m` is the free width there (≈ 2·clearance)."""
+
+    between: tuple[int, int]
+    location_m: tuple[float, float]
+    width_m: float
+    required_m: float
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Accessibility:
+    """Connected components of the AN (largest first) and the narrow gaps between them."""
+
+    components: tuple[Polygon, ...]
+    areas_m2: tuple[float, ...]
+    narrow_gaps: tuple[NarrowGap, ...]
+
+    @property
+    def largest(self) -> Polygon:
+        return self.components[0]
+
+    @property
+    def is_accessible(self) -> bool:
+        """True when the AN is one connected region (the paper's accessibility definition)."""
+        return len(self.components) == 1
+
+
+# ---------------------------------------------------------------------------------------------
+# Building the AN
+
+
+def area_of_navigation(
+    grid: NDArray[np.bool_] | NDArray[np.int8], *, resolution_m: float, agent_type: AgentType
+) -> AreaOfNavigation:
+    """The AN of `agent_type` on a free mask (bool) or a tri-state grid (int: 1 free, 0 unknown, -1 obstacle).
+
+    Error handling: raises NavigationAreaError on a grid that is not 2-D, a bad resolution, or a
+    map where no cell is free enough for this agent type.
+    """
+    free = _free_mask(grid)
+    if not (math.isfinite(resolution_m) and resolution_m > 0):
+        raise NavigationAreaError(f"resolution must be positive, got {resolution_m}")
+    res = float(resolution_m)
+    padded = np.pad(free, 1, constant_values=False)
+    centre_distance = ndimage.distance_transform_edt(padded)[1:-1, 1:-1] * res
+    clearance = np.where(free, np.maximum(centre_distance - 0.5 * res, 0.0), 0.0)
+    error = agent_type.absolute_error_m + agent_type.relative_error * clearance
+    mask = clearance >= agent_type.radius_m + error
+    corners = free_space_corners(free, resolution_m=res, corner_angle_deg=agent_type.corner_angle_deg)
+    if agent_type.corner_error_m > 0 and len(corners):
+        corner_cells = np.ones(free.shape, dtype=np.bool_)
+        cols = np.clip((corners[:, 0] / res).astype(np.int64), 0, free.shape[1] - 1)
+        rows = np.clip((corners[:, 1] / res).astype(np.int64), 0, free.shape[0] - 1)
+        corner_cells[rows, cols] = False
+        corner_distance = ndimage.distance_transform_edt(corner_cells) * res
+        mask &= corner_distance >= agent_type.radius_m + error + agent_type.corner_error_m
+    if not mask.any():
+        raise NavigationAreaError(
+            f"no cell is free enough for agent type {agent_type.name!r} "
+            f"(needs {agent_type.wall_margin_m:.2f} m from every wall)"
+        )
+    geometry = mask_to_geometry(mask, resolution_m=res, tolerance_cells=POLYGON_TOLERANCE_CELLS)
+    parts = _parts(geometry)
+    parts.sort(key=lambda part: -part.area)
+    inner = ndimage.distance_transform_edt(np.pad(mask, 1, constant_values=False))[1:-1, 1:-1] * res
+    shapely.prepare(geometry)
+    for array in (free, mask, clearance, inner, corners):
+        array.flags.writeable = False
+    return AreaOfNavigation(
+        agent_type=agent_type,
+        resolution_m=res,
+        free=free,
+        mask=mask,
+        geometry=geometry,
+        components=tuple(parts),
+        clearance_grid_m=clearance,
+        inner_distance_grid_m=inner,
+        corners_m=corners,
+    )
+
+
+def area_from_workspace(workspace: Workspace, agent_type: AgentType | None = None) -> AreaOfNavigation:
+    """The AN on a ground-truth map (planning on a known map): free = not occupied."""
+    return area_of_navigation(
+        np.ascontiguousarray(~workspace.occupied),
+        resolution_m=workspace.resolution_m,
+        agent_type=AgentType() if agent_type is None else agent_type,
+    )
+
+
+def areas_per_type(
+    grid: NDArray[np.bool_] | NDArray[np.int8], *, resolution_m: float, agent_types: tuple[AgentType, ...]
+) -> dict[str, AreaOfNavigation]:
+    """One AN per agent type (§3.1: inhomogeneous fleets need one each), keyed by type name."""
+    return {
+        kind.name: area_of_navigation(grid, resolution_m=resolution_m, agent_type=kind)
+        for kind in agent_types
+    }
+
+
+def accessibility(an: AreaOfNavigation) -> Accessibility:
+    """Components of the AN and the narrow gaps (free space continues, the AN does not)."""
+    components = an.components
+    gaps: list[NarrowGap] = []
+    if len(components) > 1:
+        free_labels, _ = ndimage.label(an.free, structure=np.ones((3, 3), dtype=np.int8))
+        res = an.resolution_m
+        region_of: list[int] = []
+        for part in components:
+            point = part.representative_point()
+            col, row = int(point.x / res), int(point.y / res)
+            col = min(max(col, 0), an.width_cells - 1)
+            row = min(max(row, 0), an.height_cells - 1)
+            region_of.append(int(free_labels[row, col]))
+        tree = shapely.STRtree(list(components))
+        reach = 2.0 * (an.agent_type.wall_margin_m + an.agent_type.corner_error_m) + 2.0 * res
+        left, right = tree.query(list(components), predicate="dwithin", distance=reach)
+        for i, j in zip(left.tolist(), right.tolist(), strict=True):
+            if i >= j or region_of[i] != region_of[j] or region_of[i] == 0:
+                continue
+            (ax, ay), (bx, by) = shapely.get_coordinates(shapely.shortest_line(components[i], components[j]))
+            mid = ((float(ax) + float(bx)) / 2.0, (float(ay) + float(by)) / 2.0)
+            width = 2.0 * an.clearance_m(*mid)
+            required = 2.0 * (an.agent_type.radius_m + an.agent_type.navigation_error_m(width / 2.0))
+            gaps.append(NarrowGap(between=(i, j), location_m=mid, width_m=width, required_m=required))
+    return Accessibility(
+        components=components,
+        areas_m2=tuple(float(part.area) for part in components),
+        narrow_gaps=tuple(gaps),
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Helpers
+
+
+def _free_mask(grid: NDArray[np.bool_] | NDArray[np.int8]) -> BoolGrid:
+    array = np.asarray(grid)
+    if array.ndim != 2 or array.size == 0:
+        raise NavigationAreaError(f"the map must be a non-empty 2-D grid, got shape {array.shape}")
+    if array.dtype == np.bool_:
+        return np.array(array, dtype=np.bool_, copy=True)
+    if not np.issubdtype(array.dtype, np.integer):
+        raise NavigationAreaError(
+            f"the map must be bool (free) or int (1 free / 0 unknown / -1 obstacle), got {array.dtype}"
+        )
+    if array.min() < OBSTACLE or array.max() > FREE:
+        raise NavigationAreaError("a tri-state map holds only 1 (free), 0 (unknown) and -1 (obstacle)")
+    return np.asarray(array == FREE, dtype=np.bool_)
+
+
+def _parts(geometry: BaseGeometry) -> list[Polygon]:
+    if isinstance(geometry, Polygon):
+        return [geometry] if not geometry.is_empty else []
+    return [
+        part for part in getattr(geometry, "geoms", []) if isinstance(part, Polygon) and not part.is_empty
+    ]
+
+
+def mask_to_geometry(
+    mask: BoolGrid, *, resolution_m: float, tolerance_cells: float
+) -> Polygon | MultiPolygon:
+    """The region of a cell mask as polygons in world metres (marching squares at 0.5, simplified).
+
+    Contours are closed by a blocked pad; in (x = col, y = row) coordinates outer rings run
+    counter-clockwise and holes clockwise, so each hole goes to the smallest larger shell around it.
+    """
+    from skimage.measure import find_contours
+
+    padded = np.pad(mask, 1, constant_values=False).astype(np.float32)
+    shells: list[NDArray[np.float64]] = []
+    holes: list[NDArray[np.float64]] = []
+    for contour in find_contours(padded, 0.5):  # type: ignore[no-untyped-call]
+        if len(contour) < 4:
+            continue
+        ring = np.empty_like(contour)
+        ring[:, 0] = (contour[:, 1] - 0.5) * resolution_m
+        ring[:, 1] = (contour[:, 0] - 0.5) * resolution_m
+        x, y = ring[:, 0], ring[:, 1]
+        signed_area = 0.5 * float(np.sum(x[:-1] * y[1:] - x[1:] * y[:-1]))
+        if signed_area > 0:
+            shells.append(ring)
+        elif signed_area < 0:
+            holes.append(ring)
+    shell_polys = [Polygon(ring) for ring in shells]
+    shell_areas = np.array([poly.area for poly in shell_polys])
+    hole_lists: list[list[NDArray[np.float64]]] = [[] for _ in shells]
+    if holes and shell_polys:
+        tree = shapely.STRtree(shell_polys)
+        for ring in holes:
+            hole_area = float(Polygon(ring).area)
+            candidates = tree.query(Point(ring[0]), predicate="intersects")
+            best = -1
+            for index in candidates.tolist():
+                if shell_areas[index] > hole_area and (best < 0 or shell_areas[index] < shell_areas[best]):
+                    best = index
+            if best >= 0:
+                hole_lists[best].append(ring)
+    tolerance = tolerance_cells * resolution_m
+    polygons: list[Polygon] = []
+    for ring, hole_rings in zip(shells, hole_lists, strict=True):
+        polygon = Polygon(ring, hole_rings).simplify(tolerance, preserve_topology=True)
+        if not polygon.is_valid:
+            polygon = shapely.make_valid(polygon)
+        polygons.extend(_parts(polygon))
+    if not polygons:
+        return Polygon()
+    if len(polygons) == 1:
+        return polygons[0]
+    return MultiPolygon(polygons)
+
+
+def free_space_corners(
+    free: BoolGrid, *, resolution_m: float, corner_angle_deg: float
+) -> NDArray[np.float64]:
+    """Corners of the free space (world metres, (N, 2)): vertices of its simplified boundary whose
+    turning angle exceeds `corner_angle_deg` (both the convex corners of obstacles and the inner
+    corners of rooms)."""
+    geometry = mask_to_geometry(free, resolution_m=resolution_m, tolerance_cells=CORNER_TOLERANCE_CELLS)
+    threshold = math.radians(corner_angle_deg)
+    corners: list[NDArray[np.float64]] = []
+    for part in _parts(geometry):
+        for ring in [part.exterior, *part.interiors]:
+            coords = np.asarray(ring.coords)[:-1]
+            if len(coords) < 3:
+                continue
+            incoming = coords - np.roll(coords, 1, axis=0)
+            outgoing = np.roll(coords, -1, axis=0) - coords
+            turn = np.abs(
+                np.arctan2(
+                    incoming[:, 0] * outgoing[:, 1] - incoming[:, 1] * outgoing[:, 0],
+                    np.sum(incoming * outgoing, axis=1),
+                )
+            )
+            corners.append(coords[turn > threshold])
+    if not corners:
+        return np.zeros((0, 2))
+    return np.concatenate(corners)
