@@ -188,9 +188,8 @@ class AreaOfNavigation:
 
     def component_of(self, x_m: float, y_m: float) -> int | None:
         """Index into `components` of the part holding the point, or None outside the AN."""
-        point = Point(x_m, y_m)
         for index, part in enumerate(self.components):
-            if part.contains(point):
+            if shapely.contains_xy(part, x_m, y_m):
                 return index
         return None
 
@@ -266,6 +265,8 @@ def area_of_navigation(
     parts.sort(key=lambda part: -part.area)
     inner = ndimage.distance_transform_edt(np.pad(mask, 1, constant_values=False))[1:-1, 1:-1] * res
     shapely.prepare(geometry)
+    for part in parts:
+        shapely.prepare(part)
     for array in (free, mask, clearance, inner, corners):
         array.flags.writeable = False
     return AreaOfNavigation(
@@ -372,7 +373,7 @@ def mask_to_geometry(
     padded = np.pad(mask, 1, constant_values=False).astype(np.float32)
     shells: list[NDArray[np.float64]] = []
     holes: list[NDArray[np.float64]] = []
-    for contour in find_contours(padded, 0.5):  # type: ignore[no-untyped-call]
+    for contour in find_contours(padded, 0.5, fully_connected="high"):  # type: ignore[no-untyped-call]
         if len(contour) < 4:
             continue
         ring = np.empty_like(contour)

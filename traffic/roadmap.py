@@ -157,12 +157,14 @@ class Route:
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
 class FastRoadmap:
     """The visibility graph: `graph` (nx.Graph, node attr "xy", edge attr "length_m") over the
-    reflex vertices `vertices_m` of the eroded AN polygon `polygon`."""
+    reflex vertices `vertices_m` of the eroded AN polygon `polygon`; `component[i]` is the index of
+    the AN component holding vertex i; `reach` the AN mask dilated by a cell (padded by one)."""
 
     graph: nx.Graph
     vertices_m: Points
     polygon: Polygon | MultiPolygon
     component: NDArray[np.int64]
+    reach: NDArray[np.bool_]
     ring_prev_m: Points
     ring_next_m: Points
     _legs: _Legs = field(repr=False)
@@ -325,9 +327,12 @@ def _to_simple_graph(multigraph: nx.MultiGraph, an: AreaOfNavigation) -> nx.Grap
     next_id = len(mapping)
 
     def add(u: int, v: int, points: Points, least: float) -> None:
-        simplified = np.asarray(shapely.simplify(LineString(points), SAFE_SIMPLIFY_CELLS * res).coords)
-        if len(simplified) < 2:
-            simplified = points[[0, -1]]
+        simplified = points
+        for tolerance in (SAFE_SIMPLIFY_CELLS * res, 0.5 * SAFE_SIMPLIFY_CELLS * res):
+            candidate = np.asarray(shapely.simplify(LineString(points), tolerance).coords)
+            if len(candidate) >= 2 and an.covers_line(candidate):
+                simplified = candidate
+                break
         clear = least if math.isfinite(least) else float(an.clearance_points(points).min())
         graph.add_edge(
             u,
@@ -400,6 +405,7 @@ def build_fast_roadmap(an: AreaOfNavigation) -> FastRoadmap:
     component = np.concatenate(components) if components else np.zeros(0, dtype=np.int64)
     polygon: Polygon | MultiPolygon = MultiPolygon(parts) if len(parts) != 1 else parts[0]
     shapely.prepare(polygon)
+    reach = ndimage.binary_dilation(np.pad(an.mask, 1), structure=np.ones((3, 3), dtype=np.bool_))
     graph = nx.Graph()
     for index, point in enumerate(vertex_array):
         graph.add_node(index, xy=(float(point[0]), float(point[1])))
@@ -414,6 +420,11 @@ def build_fast_roadmap(an: AreaOfNavigation) -> FastRoadmap:
         i_all, j_all = i_all[tangent], j_all[tangent]
         if len(i_all) == 0:
             continue
+        for samples in (16, 0):
+            clear = _mask_clear(an, reach, vertex_array[i_all], vertex_array[j_all], samples=samples)
+            i_all, j_all = i_all[clear], j_all[clear]
+        if len(i_all) == 0:
+            continue
         lines = shapely.linestrings(np.stack([vertex_array[i_all], vertex_array[j_all]], axis=1))
         visible = (
             shapely.covers(parts[part_index], lines) if len(parts) > 1 else shapely.covers(polygon, lines)
@@ -425,11 +436,34 @@ def build_fast_roadmap(an: AreaOfNavigation) -> FastRoadmap:
         graph=graph,
         vertices_m=vertex_array,
         polygon=polygon,
-        component=component,
+        component=np.array([an.component_of(float(x), float(y)) or 0 for x, y in vertex_array], dtype=np.int64),
+        reach=reach,
         ring_prev_m=prev_array,
         ring_next_m=next_array,
         _legs=legs,
     )
+
+
+def _mask_clear(an: AreaOfNavigation, reach: NDArray[np.bool_], a: Points, b: Points, *, samples: int) -> NDArray[np.bool_]:
+    """Cheap necessary test for segments a→b inside the AN polygon: every sample lies in a cell that
+    is in the AN mask or next to it (`reach`, padded by one cell). `samples` = 0: one per cell."""
+    if len(a) == 0:
+        return np.zeros(0, dtype=np.bool_)
+    res = an.resolution_m
+    if samples <= 0:
+        samples = max(2, int(np.ceil(float(np.hypot(*(b - a).T).max()) / res)) + 1)
+    clear = np.ones(len(a), dtype=np.bool_)
+    chunk = max(1, 4_000_000 // samples)
+    fractions = (np.arange(samples) + 0.5) / samples
+    for begin in range(0, len(a), chunk):
+        end = min(begin + chunk, len(a))
+        pa, pb = a[begin:end], b[begin:end]
+        x = pa[:, 0:1] + fractions[None, :] * (pb[:, 0:1] - pa[:, 0:1])
+        y = pa[:, 1:2] + fractions[None, :] * (pb[:, 1:2] - pa[:, 1:2])
+        cols = np.clip((x / res).astype(np.int64) + 1, 0, reach.shape[1] - 1)
+        rows = np.clip((y / res).astype(np.int64) + 1, 0, reach.shape[0] - 1)
+        clear[begin:end] = reach[rows, cols].all(axis=1)
+    return clear
 
 
 def _polyline_length(points: Points) -> float:
@@ -1137,9 +1171,13 @@ def _visible_vertices(
         vertices, np.broadcast_to(origin, vertices.shape), fast_roadmap.ring_prev_m, fast_roadmap.ring_next_m
     )
     if part is not None:
-        inside = shapely.contains_xy(an.components[part], vertices[:, 0], vertices[:, 1])
-        tangent &= inside
+        tangent &= fast_roadmap.component == part
     candidates = candidates[tangent]
+    for samples in (16, 0):
+        if len(candidates) == 0:
+            return candidates
+        starts = np.broadcast_to(origin, (len(candidates), 2))
+        candidates = candidates[_mask_clear(an, fast_roadmap.reach, starts, vertices[candidates], samples=samples)]
     if len(candidates) == 0:
         return candidates
     lines = shapely.linestrings(
