@@ -110,6 +110,8 @@ def listen_endpoints(config: Any) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
+    init_log: Any = zenoh.try_init_log_from_env  # Any: untyped in the stub
+    init_log()  # RUST_LOG=... prints Zenoh's own log on stdout
     config = load_router_config(args.config, args.listen)
     endpoints = listen_endpoints(config)
     if not endpoints:

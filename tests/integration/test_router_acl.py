@@ -21,7 +21,7 @@ import zenoh
 
 from protocol.errors import TransportError
 from protocol.keys import Keys
-from protocol.transport import load_config, open_bus
+from protocol.transport import LivelinessEvent, load_config, open_bus
 from tests.integration.router_util import (
     DEPLOY,
     REPO,
@@ -217,3 +217,36 @@ async def test_a_group_identity_acts_for_its_agents_only(tmp_path: Path) -> None
                     await asyncio.sleep(0.05)
                 sample = await scans.get()
     assert sample.key == keys.agent_scan("r3") and sample.payload == b"r3 scan"
+
+
+async def test_clients_reconnect_after_a_router_restart() -> None:
+    """Changing the ACL means restarting the router: clients come back and re-declare their token."""
+    endpoint = f"tcp/127.0.0.1:{pick_free_port()}"
+    router_args = ["--config", "deploy/router.json5", "--listen", endpoint]
+    first = RouterProcess(router_args).__enter__()
+    first_running = True
+    try:
+        async with (
+            open_bus(client_config(DEPLOY / "host.json5", endpoint)) as host,
+            open_bus(client_config(DEPLOY / "agents" / "r1.json5", endpoint)) as agent,
+        ):
+            alive = host.watch_liveliness(SHIPPED.alive_agents)
+            scans = host.subscribe(SHIPPED.all_scans)
+            agent.declare_token(SHIPPED.alive_agent("r1"))
+            async with asyncio.timeout(10):
+                assert await alive.get() == LivelinessEvent(SHIPPED.alive_agent("r1"), True)
+            first_running = False
+            first.__exit__(None, None, None)  # the router goes away under the open sessions
+            async with asyncio.timeout(10):
+                assert await alive.get() == LivelinessEvent(SHIPPED.alive_agent("r1"), False)
+            with RouterProcess(router_args):
+                async with asyncio.timeout(15):
+                    assert await alive.get() == LivelinessEvent(SHIPPED.alive_agent("r1"), True)
+                    while scans.qsize() == 0:
+                        agent.put(SHIPPED.agent_scan("r1"), b"back")
+                        await asyncio.sleep(0.05)
+                    sample = await scans.get()
+                assert sample.payload == b"back"
+    finally:
+        if first_running:
+            first.__exit__(None, None, None)
