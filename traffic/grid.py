@@ -128,8 +128,8 @@ def warehouse_grid(
     """A warehouse in the style of MovingAI `warehouse-10-20-10-2-1` (blocked = True, row 0 on top):
     `shelf_columns` × `shelf_rows` shelves of `shelf_length` × `shelf_width` cells separated by
     aisles `aisle_width` wide, with open docking strips `margin` wide left and right.
-    The defaults give 161 × 63 cells like the benchmark map."""
-    width = 2 * margin + shelf_columns * shelf_length + (shelf_columns - 1) * aisle_width
+    The defaults give 161 × 63 cells like the benchmark map (the right strip is one cell wider)."""
+    width = 2 * margin + shelf_columns * shelf_length + (shelf_columns - 1) * aisle_width + 1
     height = shelf_rows * shelf_width + (shelf_rows + 1) * aisle_width + 1
     blocked = np.zeros((height, width), dtype=np.bool_)
     for row in range(shelf_rows):

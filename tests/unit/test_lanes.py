@@ -1,0 +1,212 @@
+"""Lanes on hand-made roadmaps (the traffic.roadmap format) and planning on them."""
+
+from __future__ import annotations
+
+import math
+
+import networkx as nx
+import numpy as np
+import pytest
+
+from traffic.lanes import LaneError, build_lanes, corridor_densities, lane_width
+from traffic.occupancy import OccupancyTable, Reservation
+from traffic.planner import Request, plan_prioritized, plan_sipp
+from traffic.validate import Trajectory, validate
+
+DIAMETER_M, ERROR_M = 0.5, 0.25  # lane width 1.0 m
+
+
+def _edge(graph: nx.Graph, a: str, b: str, clearance_m: float) -> None:
+    pa, pb = np.array(graph.nodes[a]["xy"]), np.array(graph.nodes[b]["xy"])
+    polyline = np.linspace(pa, pb, 5)
+    graph.add_edge(
+        a, b, polyline=polyline, length_m=float(np.hypot(*(pb - pa))), min_clearance_m=clearance_m, u=a
+    )
+
+
+def _straight(clearance_m: float) -> nx.Graph:
+    graph = nx.Graph()
+    graph.add_node("A", xy=(0.0, 0.0), kind="end")
+    graph.add_node("B", xy=(20.0, 0.0), kind="end")
+    _edge(graph, "A", "B", clearance_m)
+    return graph
+
+
+def _one_lane_with_pockets() -> nx.Graph:
+    graph = nx.Graph()
+    for name, xy, kind in [
+        ("a1", (0.0, 3.0), "end"), ("a2", (0.0, -3.0), "end"), ("J1", (3.0, 0.0), "junction"),
+        ("J2", (23.0, 0.0), "junction"), ("b1", (26.0, 3.0), "end"), ("b2", (26.0, -3.0), "end"),
+    ]:  # fmt: skip
+        graph.add_node(name, xy=xy, kind=kind)
+    for a, b in [("a1", "J1"), ("a2", "J1"), ("J1", "J2"), ("J2", "b1"), ("J2", "b2")]:
+        _edge(graph, a, b, 0.6)  # 1.2 m wide: one lane
+    return graph
+
+
+def test_lane_count_width_direction_and_segment_lengths() -> None:
+    assert lane_width(DIAMETER_M, ERROR_M) == 1.0
+    lanes = build_lanes(
+        _straight(2.0), agent_diameter_m=DIAMETER_M, navigation_error_m=ERROR_M, segment_length_m=2.0
+    )
+    assert [lanes.lanes[k].direction for k in lanes.edge_lanes[("A", "B")]] == [
+        "forward",
+        "forward",
+        "backward",
+        "backward",
+    ]
+    offsets = [lanes.lanes[k].offset_m for k in lanes.edge_lanes[("A", "B")]]
+    assert offsets == pytest.approx([-1.5, -0.5, 0.5, 1.5])
+    # Junction radius = max(w, 4 lanes * 1 m / 2) = 2 m at both ends: 16 m left, 8 segments of 2 m.
+    lane = lanes.lanes[lanes.edge_lanes[("A", "B")][0]]
+    assert len(lane.segment_ids) == 8
+    assert all(lanes.segments[s].length_m == pytest.approx(2.0) for s in lane.segment_ids)
+    first = lanes.segments[lane.segment_ids[0]].polyline_m
+    assert first[0] == pytest.approx([2.0, -1.5]) and first[-1] == pytest.approx([4.0, -1.5])
+    three = build_lanes(
+        _straight(1.6), agent_diameter_m=DIAMETER_M, navigation_error_m=ERROR_M, segment_length_m=2.0
+    )
+    assert [three.lanes[k].direction for k in three.edge_lanes[("A", "B")]] == ["forward", "both", "backward"]
+    one = build_lanes(
+        _straight(0.6), agent_diameter_m=DIAMETER_M, navigation_error_m=ERROR_M, segment_length_m=2.0
+    )
+    assert [one.lanes[k].direction for k in one.edge_lanes[("A", "B")]] == ["both"]
+
+
+def test_transitions_follow_lane_directions_and_strategy() -> None:
+    fixed = build_lanes(
+        _straight(2.0),
+        agent_diameter_m=DIAMETER_M,
+        navigation_error_m=ERROR_M,
+        segment_length_m=2.0,
+        strategy=1,
+    )
+    changes = build_lanes(
+        _straight(2.0),
+        agent_diameter_m=DIAMETER_M,
+        navigation_error_m=ERROR_M,
+        segment_length_m=2.0,
+        strategy=2,
+    )
+    forward = fixed.lanes["A-B/0"].segment_ids
+    backward = fixed.lanes["A-B/3"].segment_ids
+    assert fixed.successors(forward[0]) == [forward[1]]
+    assert fixed.successors(forward[-1]) == ["j:B"]
+    assert fixed.successors(backward[0]) == ["j:A"] and fixed.successors(backward[1]) == [backward[0]]
+    assert set(fixed.successors("j:A")) == {forward[0], fixed.lanes["A-B/1"].segment_ids[0]}
+    assert set(changes.successors(forward[0])) == {forward[1], changes.lanes["A-B/1"].segment_ids[1]}
+    # No lane change into the opposite direction.
+    assert all(not str(s).startswith("A-B/2") for s in changes.successors("A-B/1/3"))
+    with pytest.raises(LaneError):
+        build_lanes(
+            _straight(2.0),
+            agent_diameter_m=DIAMETER_M,
+            navigation_error_m=ERROR_M,
+            segment_length_m=2.0,
+            strategy=3,
+        )
+    broken = _straight(2.0)
+    del broken.edges["A", "B"]["min_clearance_m"]
+    with pytest.raises(LaneError, match="min_clearance_m"):
+        build_lanes(broken, agent_diameter_m=DIAMETER_M, navigation_error_m=ERROR_M, segment_length_m=2.0)
+
+
+def test_two_lane_corridor_lets_opposite_traffic_pass_without_waiting() -> None:
+    lanes = build_lanes(
+        _straight(1.0), agent_diameter_m=DIAMETER_M, navigation_error_m=ERROR_M, segment_length_m=2.0
+    )
+    table = OccupancyTable()
+    requests = [
+        Request(agent_id="east", start="j:A", goal="j:B", speed=1.0),
+        Request(agent_id="west", start="j:B", goal="j:A", speed=1.5),
+    ]
+    result = plan_prioritized(lanes, table, requests, time_limit_s=5.0)
+    assert result.solved
+    for request in requests:
+        plan = result.plans[request.agent_id]
+        free_flow = lanes.heuristic_s(request.goal, request.speed)[request.start]
+        assert plan.arrival_s == pytest.approx(free_flow)  # nobody waited
+    assert validate(table.reservations()) == []
+    radii = {"east": DIAMETER_M / 2, "west": DIAMETER_M / 2}
+    trajectories = {}
+    for request in requests:
+        t, xy = lanes.trajectory(result.plans[request.agent_id].windows, request.speed)
+        trajectories[request.agent_id] = Trajectory(t_s=t, xy_m=xy)
+    assert validate(table.reservations(), trajectories=trajectories, radii_m=radii) == []
+
+
+def test_head_on_in_a_one_lane_corridor_is_resolved_by_waiting() -> None:
+    lanes = build_lanes(
+        _one_lane_with_pockets(),
+        agent_diameter_m=DIAMETER_M,
+        navigation_error_m=ERROR_M,
+        segment_length_m=2.0,
+    )
+    assert [lanes.lanes[k].direction for k in lanes.edge_lanes[("J1", "J2")]] == ["both"]
+    table = OccupancyTable(headway_s=0.5)
+    requests = [
+        Request(agent_id="east", start="j:a1", goal="j:b1"),
+        Request(agent_id="west", start="j:b2", goal="j:a2"),
+    ]
+    result = plan_prioritized(lanes, table, requests, time_limit_s=5.0)
+    assert result.solved
+    delays = {
+        r.agent_id: result.plans[r.agent_id].arrival_s - lanes.heuristic_s(r.goal, r.speed)[r.start]
+        for r in requests
+    }
+    assert min(delays.values()) == pytest.approx(0.0)
+    assert max(delays.values()) > 10.0  # the second waited for the first to clear the 18 m corridor
+    assert validate(table.reservations(), headway_s=0.5) == []
+    # Without waiting both would be in the corridor at once: the validator sees that.
+    free = [
+        plan_sipp(
+            lanes, OccupancyTable(), agent_id=r.agent_id, start=r.start, goal=r.goal, t_start_s=0.0, speed=1.0
+        )
+        for r in requests
+    ]
+    rows = [
+        Reservation(segment_id=s, agent_id=p.agent_id, plan_id=p.plan_id, t_in_s=a, t_out_s=b)
+        for p in free
+        if p is not None
+        for s, a, b in p.windows
+    ]
+    assert any(c.kind in ("overlap", "swap") for c in validate(rows))
+
+
+def test_lane_change_passes_a_parked_agent_only_with_strategy_2() -> None:
+    for strategy, expect_plan in ((1, False), (2, True)):
+        lanes = build_lanes(
+            _straight(1.0),
+            agent_diameter_m=DIAMETER_M,
+            navigation_error_m=ERROR_M,
+            segment_length_m=2.0,
+            strategy=strategy,
+        )
+        assert len(lanes.edge_lanes[("A", "B")]) == 2  # 2 m wide: one lane each way, no same-direction pair
+        four = build_lanes(
+            _straight(2.0),
+            agent_diameter_m=DIAMETER_M,
+            navigation_error_m=ERROR_M,
+            segment_length_m=2.0,
+            strategy=strategy,
+        )
+        table = OccupancyTable()
+        table.reserve_plan("broken", "broken", [("A-B/0/4", 0.0, math.inf)])
+        plan = plan_sipp(four, table, agent_id="a", start="A-B/0/0", goal="A-B/0/7", t_start_s=0.0, speed=1.0)
+        assert (plan is not None) == expect_plan
+        if plan is not None:
+            assert "A-B/0/4" not in plan.segments and any(str(s).startswith("A-B/1/") for s in plan.segments)
+
+
+def test_corridor_density_from_the_table_goes_onto_the_roadmap() -> None:
+    roadmap = _straight(0.6)
+    lanes = build_lanes(
+        roadmap, agent_diameter_m=DIAMETER_M, navigation_error_m=ERROR_M, segment_length_m=2.0
+    )
+    segments = lanes.lanes[lanes.edge_lanes[("A", "B")][0]].segment_ids
+    table = OccupancyTable()
+    table.reserve_plan("a", "a", [(segments[0], 0.0, 5.0), (segments[1], 5.0, 10.0)])
+    density = corridor_densities(roadmap, lanes, table, 0.0, 10.0)
+    # 10 s of 9 segments x 10 s
+    assert density[("A", "B")] == pytest.approx(10.0 / (len(segments) * 10.0))
+    assert roadmap.edges["A", "B"]["traffic_density"] == pytest.approx(density[("A", "B")])
