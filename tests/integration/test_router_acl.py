@@ -22,6 +22,7 @@ import zenoh
 from protocol.errors import TransportError
 from protocol.keys import Keys
 from protocol.transport import LivelinessEvent, load_config, open_bus
+from tests.integration.procs import corridor, json_summary, reaped
 from tests.integration.router_util import (
     DEPLOY,
     REPO,
@@ -250,3 +251,40 @@ async def test_clients_reconnect_after_a_router_restart() -> None:
     finally:
         if first_running:
             first.__exit__(None, None, None)
+
+
+def test_corridor_host_and_agents_run_through_the_secured_router(tmp_path: Path) -> None:
+    """The real `corridor host` and `corridor agent` processes with the shipped secured configs."""
+    endpoint = f"tcp/127.0.0.1:{pick_free_port()}"
+    for name in ("host.json5", "agents/r1.json5", "agents/r2.json5"):
+        text = (DEPLOY / name).read_text()
+        assert "tcp/127.0.0.1:7447" in text
+        (tmp_path / Path(name).name).write_text(text.replace("tcp/127.0.0.1:7447", endpoint))
+    with RouterProcess(["--config", "deploy/router.json5", "--listen", endpoint]):
+        agents = [
+            corridor(
+                "agent", "--id", agent_id, "--fleet-size", "2", "--zenoh", str(tmp_path / f"{agent_id}.json5")
+            )
+            for agent_id in ("r1", "r2")
+        ]
+        host_args = [
+            "--agents",
+            "2",
+            "--steps",
+            "4",
+            "--json",
+            "--round-timeout",
+            "5",
+            "--startup-timeout",
+            "15",
+        ]
+        host = corridor("host", *host_args, "--zenoh", str(tmp_path / "host.json5"))
+        with reaped(host, *agents):
+            out, err = host.communicate(timeout=60)
+            assert host.returncode == 0, err
+            for agent in agents:
+                agent.wait(timeout=15)  # dismissed by the host: the commands got through
+    summary = json_summary(out)
+    assert summary["agents"] == 2 and summary["failure"] is None
+    assert summary["late_scans"] == 0 and summary["bad_messages"] == {}
+    assert summary["scans"] >= 2 * 4  # every round heard both agents through the router
