@@ -167,10 +167,13 @@ def test_router_cli_bad_config_exits_2(tmp_path: Path) -> None:
         assert len(lines) == 1 and problem in lines[0], done.stderr
 
 
-async def test_plain_configs_exchange_through_the_router() -> None:
+@pytest.mark.parametrize(
+    "config", [["--config", "deploy/router-plain.json5"], []], ids=["plain-config", "no-config"]
+)
+async def test_plain_configs_exchange_through_the_router(config: list[str]) -> None:
     endpoint = f"tcp/127.0.0.1:{pick_free_port()}"
     keys = Keys("plain")
-    with RouterProcess(["--config", "deploy/router-plain.json5", "--listen", endpoint]):
+    with RouterProcess([*config, "--listen", endpoint]):
         async with (
             open_bus(client_config(DEPLOY / "host-plain.json5", endpoint)) as host,
             open_bus(client_config(DEPLOY / "agent-plain.json5", endpoint)) as agent,

@@ -19,13 +19,14 @@ import pytest
 
 from protocol.errors import TransportError
 from protocol.keys import Keys
-from protocol.transport import open_bus
+from protocol.transport import load_config, open_bus
 from tests.integration.router_util import (
     DEPLOY,
     RouterProcess,
     assert_forgeries_refused,
     client_config,
     exchange_and_forge,
+    load_make_acl,
     pick_free_port,
 )
 
@@ -157,3 +158,38 @@ async def test_shipped_mtls_configs_with_access_control(
             with pytest.raises(TransportError, match="cannot open"):
                 async with open_bus(config):
                     pass
+
+
+async def test_mtls_and_password_together(workdir: Path, tmp_path: Path) -> None:
+    """`--auth both`: the certificate and the password must both be right."""
+    make_acl = load_make_acl()
+    endpoint = f"tls/127.0.0.1:{pick_free_port()}"
+    keys = Keys("both")
+    deployment = make_acl.Deployment(
+        fleet="both",
+        agent_ids=("r1", "r2"),
+        auth="both",
+        router_listen=(endpoint,),
+        connect=(endpoint,),
+        credentials_path=str(tmp_path / "credentials.txt"),
+        cert_dir=str(workdir / "deploy" / "certs"),
+    )
+    make_acl.write_deployment(deployment, tmp_path)
+    with RouterProcess(["--config", str(tmp_path / "router.json5")]):
+        traffic = await exchange_and_forge(
+            keys,
+            host=load_config(tmp_path / "host.json5"),
+            r1=load_config(tmp_path / "agents" / "r1.json5"),
+            r2=load_config(tmp_path / "agents" / "r2.json5"),
+        )
+        assert_forgeries_refused(traffic, keys)
+        # r1's own certificate but not r1's password (another agent's): refused at connection
+        r2_password = make_acl.read_credentials(tmp_path / "credentials.txt")["r2"]
+        mixed = client_config(
+            tmp_path / "agents" / "r1.json5",
+            endpoint,
+            overrides={"transport/auth/usrpwd": {"user": "r1", "password": r2_password}},
+        )
+        with pytest.raises(TransportError, match="cannot open"):
+            async with open_bus(mixed):
+                pass
