@@ -112,6 +112,7 @@ def run(args: argparse.Namespace) -> int:
 
     init_log: Any = zenoh.try_init_log_from_env  # Any: untyped in the stub
     init_log()  # RUST_LOG=... prints Zenoh's own log on stdout
+    watched = _fleet_keys(args.watch) if args.watch else None
     config = load_router_config(args.config, args.listen)
     endpoints = listen_endpoints(config)
     if not endpoints:
@@ -130,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"corridor router: error: cannot start: {_one_line(error)}", file=sys.stderr)
             return 1
         try:
-            watcher = _watch(session, args.watch) if args.watch else None
+            watcher = _watch(session, watched) if watched is not None else None
             print(
                 f"router listening on {', '.join(endpoints)} (zid {session.zid()})",
                 file=sys.stderr,
@@ -149,15 +150,18 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _watch(session: Any, fleet: str) -> Any:
-    import zenoh
-
+def _fleet_keys(fleet: str) -> Any:
     from protocol.keys import KeyError_, Keys
 
     try:
-        keys = Keys(fleet)
+        return Keys(fleet)
     except KeyError_ as error:
-        raise UsageError(str(error)) from None
+        raise UsageError(f"--watch: {error}") from None
+
+
+def _watch(session: Any, keys: Any) -> Any:
+    """Print every liveliness token of the fleet as it appears and goes (history included)."""
+    import zenoh
 
     def on_token(sample: zenoh.Sample) -> None:
         state = "alive" if sample.kind == zenoh.SampleKind.PUT else "gone"
