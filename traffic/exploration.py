@@ -257,7 +257,7 @@ class ExplorationSession:
         admissible = max_step >= res - 1e-9
         if not admissible.any():
             return stay
-        stats = self._sector_stats(pose)
+        stats = self._sector_stats(pose, scan)
         if cfg.strategy is Strategy.RANDOM:
             choices = np.flatnonzero(admissible)
             c = int(choices[self._rng.integers(choices.size)])
@@ -289,6 +289,10 @@ class ExplorationSession:
     def _direction(self, sector: int) -> float:
         return wrap_angle(sector * self._sector_rad)
 
+    def _sector_of(self, direction_rad: float) -> int:
+        n = self._config.sonar.n_sensors
+        return int(round(wrap_angle(direction_rad) / self._sector_rad)) % n
+
     def _sensor_for(self, heading_rad: float, sector: int) -> int:
         n = self._config.sonar.n_sensors
         return int(round(wrap_angle(sector * self._sector_rad - heading_rad) / self._sector_rad)) % n
@@ -318,6 +322,16 @@ class ExplorationSession:
             for c in range(n):
                 if abs(wrap_angle(bearing - self._direction(c))) <= self._sector_rad / 2 + half:
                     excluded[c] = True
+        if scan.contact:  # the last move in this direction hit something the sonar missed
+            excluded[self._sector_of(scan.pose.heading_rad)] = True
+        # Every echo is a sensed obstacle point: the disc may not sweep over one (the centre ray
+        # alone would let a disc graze a corner the neighbouring sensors saw).
+        echo = ranges < cfg.sonar.max_range_m * (1.0 - 1e-9)
+        angles = scan.pose.heading_rad + self._sector_rad * np.arange(n)
+        hit_x = scan.pose.x_m + ranges * np.cos(angles) - pose.x_m
+        hit_y = scan.pose.y_m + ranges * np.sin(angles) - pose.y_m
+        hit_x, hit_y = hit_x[echo], hit_y[echo]
+        sweep_r = r + res / 10
         keep_off = 2 * r + res / 2
         obstacles = np.array(others + planned, dtype=np.float64).reshape(-1, 2)
         for c in range(n):
@@ -325,10 +339,17 @@ class ExplorationSession:
                 continue
             free = float(ranges[self._sensor_for(scan.pose.heading_rad, c)]) - r
             length = min(d_m, free)
+            ux, uy = math.cos(self._direction(c)), math.sin(self._direction(c))
+            if hit_x.size:
+                forward = hit_x * ux + hit_y * uy
+                lateral = np.abs(hit_x * uy - hit_y * ux)
+                touching = (forward > 0) & (lateral < sweep_r)
+                if touching.any():
+                    reach = forward[touching] - np.sqrt(sweep_r**2 - lateral[touching] ** 2)
+                    length = min(length, float(reach.min()))
             if length < res:
                 continue
             if obstacles.size:
-                ux, uy = math.cos(self._direction(c)), math.sin(self._direction(c))
                 ts = np.arange(0.0, length + 1e-9, res / 4)
                 px, py = pose.x_m + ts * ux, pose.y_m + ts * uy
                 gap = np.hypot(px[:, None] - obstacles[None, :, 0], py[:, None] - obstacles[None, :, 1]).min(
@@ -345,9 +366,9 @@ class ExplorationSession:
     @dataclass(frozen=True, slots=True)
     class _SectorStats:
         delta: FloatArray  # eq (12) per sector
-        gain: NDArray[np.int64]  # non-visited cells per sector within d_m + association radius
+        gain: NDArray[np.int64]  # non-visited cells per sector in front of the sensed echo
 
-    def _sector_stats(self, pose: Pose) -> _SectorStats:
+    def _sector_stats(self, pose: Pose, scan: ScanRecord) -> _SectorStats:
         cfg = self._config
         n, res = cfg.sonar.n_sensors, self._res
         gx, gy = pose.x_m / res, pose.y_m / res
@@ -359,8 +380,13 @@ class ExplorationSession:
         px, py = cols + 0.5 - gx, rows + 0.5 - gy
         dist = np.hypot(px, py)
         sector = np.round(np.arctan2(py, px) / self._sector_rad).astype(np.int64) % n
-        look = cfg.d_m_cells + cfg.pf.association_radius_cells
-        ahead = (dist <= look) & (dist > 0.5)
+        # A sector gains what its sensor saw as open but the map has not associated yet: cells
+        # within d_m + the association radius and in front of that sector's echo.
+        echo_cells = np.array(
+            [float(scan.ranges_m[self._sensor_for(scan.pose.heading_rad, c)]) / res for c in range(n)]
+        )
+        look = np.minimum(cfg.d_m_cells + cfg.pf.association_radius_cells, echo_cells)
+        ahead = (dist <= look[sector]) & (dist > 0.5)
         non_visited = ~self._snapshot.associated[rows, cols]
         gain = np.bincount(sector[ahead & non_visited], minlength=n)
         near = (dist <= cfg.d_m_cells) & (dist > 0.5)

@@ -203,20 +203,38 @@ class PFMap:
                 u_hat, behind = self._associate_lattice(fx, fy, lattice_shift, d_cells)
             else:
                 u_hat, behind = self._associate_general(px, py, headings, d_cells)
+        in_shadow = behind & self._in_cone_beyond_echo(px, py, headings, d_cells)
         n_cells = self._sum_w.size
         flat = np.where(valid, rows * self.width_cells + cols, n_cells).ravel()
         w = np.exp(-eta * t2)
-        accepted = (~behind).astype(np.float64)
-        w_acc = (w * accepted).ravel()
+        w_acc = np.where(behind, 0.0, w).ravel()
         self._sum_w += np.bincount(flat, weights=w_acc, minlength=n_cells + 1)[:n_cells]
         self._sum_wu += np.bincount(flat, weights=w_acc * u_hat.ravel(), minlength=n_cells + 1)[:n_cells]
-        self._obstacle_w += np.bincount(flat, weights=(w * (1.0 - accepted)).ravel(), minlength=n_cells + 1)[
-            :n_cells
-        ]
+        w_shadow = np.where(in_shadow, w, 0.0).ravel()
+        self._obstacle_w += np.bincount(flat, weights=w_shadow, minlength=n_cells + 1)[:n_cells]
         own = flat.reshape(valid.shape)[:, st.centre]
         own_ok = (own < n_cells) & ~behind[:, st.centre]
         self._self_u += np.bincount(own[own_ok], weights=u_hat[own_ok, st.centre], minlength=n_cells)
         self._self_n += np.bincount(own[own_ok], minlength=n_cells)
+
+    def _in_cone_beyond_echo(
+        self, px: FloatArray, py: FloatArray, headings: FloatArray, d_cells: FloatArray
+    ) -> NDArray[np.bool_]:
+        """Cells inside the cone of the sensor they lie in front of, beyond its echo.
+
+        This is what makes a discarded estimate obstacle evidence: the echo came from that cone at
+        distance D, so the cell sits on or behind the sensed obstacle. A location that fails (5)
+        only through another sensor's half-plane (first-order artefacts around corners) gives no
+        evidence either way and stays non-visited."""
+        n = self.sonar.n_sensors
+        step = 2.0 * math.pi / n
+        bearing = np.arctan2(py, px) - headings[:, None]
+        sensor = np.round(bearing / step).astype(np.int64) % n
+        off_axis = np.abs(np.mod(bearing - sensor * step + math.pi, 2.0 * math.pi) - math.pi)
+        echo = np.take_along_axis(d_cells, sensor, axis=1)
+        along = np.hypot(px, py) * np.cos(off_axis)
+        inside_cone = off_axis <= self.sonar.beam_half_angle_rad + 1e-9
+        return np.asarray(inside_cone & (echo < _NO_ECHO_CELLS) & (along > echo - 1e-9))
 
     def _lattice_shift(self, headings: FloatArray) -> NDArray[np.int64] | None:
         """k with heading = 2πk/n for every scan, or None if some heading is off the lattice."""
