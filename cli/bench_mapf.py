@@ -1,15 +1,299 @@
-"""Placeholder until implemented: `corridor bench mapf`."""
+"""`corridor bench mapf`: multi-agent planning scaling series, side by side with a peer.
+
+Series (one run, same instances for both solvers):
+- the MovingAI maps under ../shared/maps (relative to the repository): random-32-32-10 with its
+  `.scen` file (first N lines), and the game maps den520d, ost003d, brc202d with seeded random
+  scenarios (distinct starts and goals in the largest connected region);
+- a generated warehouse in the style of warehouse-10-20-10-2-1 (161 × 63) with random scenarios;
+- for each: agents vs planning runtime, sum of costs / lower bound (sum of BFS shortest paths),
+  success, and conflicts found by the independent validator.
+
+Peer: the PyPI `pymapf` prioritised planner (`pymapf.solve(problem, "prioritized")`), run in a
+subprocess of `--peer-python` (a Python that has pymapf installed; never vendored) with a time limit
+per instance, on the smaller instances (it is a pure-Python space-time A*); its paths are checked by
+the same validator.
+
+Lane graph: one plan request (SIPP) on a lane graph of about 1,000 segments with 200 agents already
+reserved: latency percentiles.
+
+`--json` prints one JSON object as the last line.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
+import os
+import subprocess
 import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+DEFAULT_MAPS = Path(__file__).resolve().parents[2] / "shared" / "maps"
+
+PEER_SCRIPT = r"""
+import json, sys, time
+import pymapf
+spec = json.load(open(sys.argv[1]))
+grid = pymapf.GridMap(spec["blocked"])
+agents = [pymapf.Agent(f"a{i}", (sy, sx), (gy, gx)) for i, (sx, sy, gx, gy) in enumerate(spec["tasks"])]
+problem = pymapf.MAPFProblem(grid, agents)
+started = time.perf_counter()
+solution = pymapf.solve(problem, "prioritized")
+runtime = time.perf_counter() - started
+if solution is None:
+    print(json.dumps({"solved": False, "runtime_s": runtime}))
+else:
+    paths = [[[c, r] for (r, c) in solution.paths[f"a{i}"]] for i in range(len(agents))]
+    cost = solution.sum_of_costs
+    print(json.dumps({"solved": True, "runtime_s": runtime, "sum_of_costs": cost, "paths": paths}))
+"""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    pass
+    parser.add_argument(
+        "--maps", type=Path, default=DEFAULT_MAPS, help="folder of MovingAI maps (../shared/maps)"
+    )
+    parser.add_argument(
+        "--agents", default="100,200,500", help="agent counts for the big maps, comma-separated (100,200,500)"
+    )
+    parser.add_argument(
+        "--time-limit", type=float, default=30.0, metavar="S", help="our time limit per instance"
+    )
+    parser.add_argument(
+        "--peer-python", type=Path, help="a Python with pymapf installed (or $CORRIDOR_PEER_PYTHON)"
+    )
+    parser.add_argument(
+        "--peer-time-limit", type=float, default=45.0, metavar="S", help="peer limit per instance"
+    )
+    parser.add_argument("--peer-agents", default="25,50", help="agent counts the peer runs on (25,50)")
+    parser.add_argument("--seed", type=int, default=1, help="seed of the random scenarios (1)")
+    parser.add_argument("--skip-lanes", action="store_true", help="leave out the lane-graph latency part")
+    parser.add_argument("--json", action="store_true", help="print one JSON object as the last line")
 
 
 def run(args: argparse.Namespace) -> int:
-    print("not implemented yet", file=sys.stderr)
-    return 1
+    from cli.main import UsageError
+    from traffic.grid import read_scen, warehouse_grid
+    from traffic.world import WorkspaceError, read_movingai_grid
+
+    try:
+        counts = [int(n) for n in args.agents.split(",") if n]
+        peer_counts = [int(n) for n in args.peer_agents.split(",") if n]
+    except ValueError:
+        raise UsageError("--agents and --peer-agents take comma-separated integers") from None
+    peer_python = args.peer_python or (
+        Path(os.environ["CORRIDOR_PEER_PYTHON"]) if os.environ.get("CORRIDOR_PEER_PYTHON") else None
+    )
+    if peer_python is not None and not _peer_available(peer_python):
+        raise UsageError(f"--peer-python {str(peer_python)!r} cannot import pymapf")
+    maps: list[tuple[str, Any, list[Any] | None]] = [
+        ("warehouse-10-20-10-2-1 (generated)", warehouse_grid(), None)
+    ]
+    if args.maps.is_dir():
+        for name in ("den520d", "ost003d", "brc202d"):
+            path = args.maps / f"{name}.map"
+            if path.exists():
+                try:
+                    maps.append((name, read_movingai_grid(path), None))
+                except WorkspaceError as error:
+                    raise UsageError(str(error)) from None
+        random_map = args.maps / "random-32-32-10.map"
+        random_scen = args.maps / "random-32-32-10-random-1.scen"
+        if random_map.exists() and random_scen.exists():
+            maps.insert(0, ("random-32-32-10", read_movingai_grid(random_map), read_scen(random_scen)))
+    else:
+        print(f"note: no maps folder {str(args.maps)!r}; generated warehouse only", file=sys.stderr)
+
+    rows: list[dict[str, Any]] = []
+    for name, blocked, scen_tasks in maps:
+        series = [50, 100] if scen_tasks is not None else counts
+        for n in series:
+            rows.append(_instance(name, blocked, scen_tasks, n, args, peer_python, peer_counts))
+            if not args.json:
+                _print_row(rows[-1])
+    lanes = None if args.skip_lanes else _lane_latency(seed=args.seed)
+    if not args.json:
+        if lanes is not None:
+            print(
+                f"\nlane graph: {lanes['segments']} segments, {lanes['reserved_agents']} agents reserved; "
+                f"one plan request: p50 {lanes['p50_ms']:.2f} ms, p90 {lanes['p90_ms']:.2f} ms, "
+                f"max {lanes['max_ms']:.2f} ms over {lanes['requests']} requests "
+                f"({lanes['found']} found a plan)"
+            )
+    else:
+        print(json.dumps({"instances": rows, "lane_graph": lanes}))
+    return 0
+
+
+def _instance(
+    name: str,
+    blocked: Any,
+    scen_tasks: list[Any] | None,
+    n: int,
+    args: argparse.Namespace,
+    peer_python: Path | None,
+    peer_counts: list[int],
+) -> dict[str, Any]:
+    from cli.mapf import solve_and_check
+    from traffic.grid import random_tasks
+
+    tasks = scen_tasks[:n] if scen_tasks is not None else random_tasks(blocked, n, seed=args.seed)
+    ours = solve_and_check(blocked, tasks, time_limit_s=args.time_limit, seed=args.seed)
+    row: dict[str, Any] = {"map": name, "agents": n, "ours": ours}
+    if peer_python is not None and n in peer_counts:
+        row["peer"] = _run_peer(peer_python, blocked, tasks, ours["lower_bound"], args.peer_time_limit)
+    return row
+
+
+def _peer_available(python: Path) -> bool:
+    try:
+        done = subprocess.run([str(python), "-c", "import pymapf"], capture_output=True, timeout=60)
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return done.returncode == 0
+
+
+def _run_peer(
+    python: Path, blocked: Any, tasks: list[Any], lower_bound: int, limit_s: float
+) -> dict[str, Any]:
+    import numpy as np
+
+    from traffic.validate import validate_grid_paths
+
+    spec = {
+        "blocked": blocked.astype(int).tolist(),
+        "tasks": [[t.start_x, t.start_y, t.goal_x, t.goal_y] for t in tasks],
+    }
+    with tempfile.TemporaryDirectory() as folder:
+        spec_path = Path(folder) / "instance.json"
+        spec_path.write_text(json.dumps(spec))
+        started = time.perf_counter()
+        try:
+            done = subprocess.run(
+                [str(python), "-c", PEER_SCRIPT, str(spec_path)],
+                capture_output=True,
+                text=True,
+                timeout=limit_s,
+            )
+        except subprocess.TimeoutExpired:
+            return {"solved": False, "runtime_s": None, "note": f"timeout after {limit_s:g} s"}
+        wall_s = time.perf_counter() - started
+    if done.returncode != 0:
+        return {"solved": False, "runtime_s": None, "note": done.stderr.strip().splitlines()[-1:]}
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    if not result["solved"]:
+        return {"solved": False, "runtime_s": result["runtime_s"], "note": "no solution"}
+    paths = [np.array(p, dtype=np.int64) for p in result["paths"]]
+    conflicts = validate_grid_paths(paths, blocked=blocked)
+    return {
+        "solved": True,
+        "runtime_s": round(result["runtime_s"], 4),
+        "wall_s": round(wall_s, 4),
+        "sum_of_costs": result["sum_of_costs"],
+        "soc_over_lb": round(result["sum_of_costs"] / lower_bound, 4) if lower_bound else math.nan,
+        "conflicts": len(conflicts),
+    }
+
+
+def _print_row(row: dict[str, Any]) -> None:
+    ours = row["ours"]
+    ratio = ours["sum_of_costs"] / ours["lower_bound"] if ours["lower_bound"] else math.nan
+    text = (
+        f"{row['map']:<36} {row['agents']:>4} agents | corridor: "
+        f"{'ok  ' if ours['solved'] else 'FAIL'} {ours['runtime_s']:7.3f} s  SoC/LB {ratio:5.3f}  "
+        f"conflicts {ours['conflicts']}  restarts {ours['restarts']}"
+    )
+    peer = row.get("peer")
+    if peer is not None:
+        if peer["solved"]:
+            text += (
+                f" | pymapf: ok   {peer['runtime_s']:7.3f} s  SoC/LB {peer['soc_over_lb']:5.3f}  "
+                f"conflicts {peer['conflicts']}"
+            )
+        else:
+            text += f" | pymapf: FAIL ({peer.get('note')})"
+    print(text, flush=True)
+
+
+def _lane_latency(*, seed: int) -> dict[str, Any]:
+    """p50/p90 of one SIPP request on a ~1,000-segment lane graph holding 200 agents' plans."""
+    import networkx as nx
+    import numpy as np
+
+    from traffic.lanes import build_lanes
+    from traffic.occupancy import OccupancyTable
+    from traffic.planner import HeuristicCache, Request, plan_prioritized, plan_sipp
+
+    roadmap = nx.Graph()
+    side, spacing = 8, 12.0
+    for i in range(side):
+        for j in range(side):
+            roadmap.add_node((i, j), xy=(i * spacing, j * spacing), kind="junction")
+    for i in range(side):
+        for j in range(side):
+            for di, dj in ((1, 0), (0, 1)):
+                if i + di < side and j + dj < side:
+                    a, b = (i, j), (i + di, j + dj)
+                    pa = np.array(roadmap.nodes[a]["xy"])
+                    pb = np.array(roadmap.nodes[b]["xy"])
+                    two_lane = (i + j) % 3 != 0
+                    roadmap.add_edge(
+                        a, b, u=a, polyline=np.linspace(pa, pb, 4), length_m=spacing,
+                        min_clearance_m=1.0 if two_lane else 0.6, traffic_density=0.0,
+                    )  # fmt: skip
+    lanes = build_lanes(
+        roadmap, agent_diameter_m=0.5, navigation_error_m=0.25, segment_length_m=2.5, strategy=2
+    )
+    rng = np.random.default_rng(seed)
+    lane_segments = [s for s, seg in lanes.segments.items() if seg.kind == "lane"]
+    table = OccupancyTable(headway_s=0.5)
+    cache = HeuristicCache(lanes)
+    picks = rng.choice(len(lane_segments), size=400, replace=False)
+    requests = [
+        Request(
+            agent_id=f"bg{k}",
+            start=lane_segments[picks[2 * k]],
+            goal=lane_segments[picks[2 * k + 1]],
+            t_start_s=float(rng.uniform(0.0, 60.0)),
+            speed=float(rng.uniform(0.8, 1.5)),
+            park_at_goal=False,
+        )  # fmt: skip
+        for k in range(200)
+    ]
+    background = plan_prioritized(lanes, table, requests, time_limit_s=60.0, seed=seed, heuristics=cache)
+    samples_ms: list[float] = []
+    found = 0
+    for k in range(200):
+        start, goal = rng.choice(len(lane_segments), size=2, replace=False)
+        started = time.perf_counter()
+        plan = plan_sipp(
+            lanes, table, agent_id=f"q{k}", start=lane_segments[start], goal=lane_segments[goal],
+            t_start_s=float(rng.uniform(0.0, 60.0)), speed=1.0, park_at_goal=False, heuristics=cache,
+        )  # fmt: skip
+        samples_ms.append((time.perf_counter() - started) * 1e3)
+        found += plan is not None
+    cold_ms: list[float] = []
+    for k in range(20):  # heuristic not cached: a new goal per request
+        start, goal = rng.choice(len(lane_segments), size=2, replace=False)
+        started = time.perf_counter()
+        plan_sipp(
+            lanes, table, agent_id=f"c{k}", start=lane_segments[start], goal=lane_segments[goal],
+            t_start_s=float(rng.uniform(0.0, 60.0)), speed=1.0, park_at_goal=False,
+        )  # fmt: skip
+        cold_ms.append((time.perf_counter() - started) * 1e3)
+    values = np.array(samples_ms)
+    return {
+        "segments": len(lanes.segments),
+        "reserved_agents": len(background.plans),
+        "reservations": len(table.reservations()),
+        "requests": len(samples_ms),
+        "found": found,
+        "p50_ms": round(float(np.percentile(values, 50)), 3),
+        "p90_ms": round(float(np.percentile(values, 90)), 3),
+        "max_ms": round(float(values.max()), 3),
+        "p50_cold_heuristic_ms": round(float(np.percentile(cold_ms, 50)), 3),
+    }

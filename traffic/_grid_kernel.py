@@ -10,10 +10,14 @@ machine code is kept next to this file after the first run):
 - safe interval `i` of cell c is the gap [res_out[c, i-1], res_in[c, i]) (0 and INF at the ends).
 
 The search state is (cell, safe interval); g is the earliest arrival step; the heuristic is the
-exact BFS distance to the goal. Swap conflicts (two agents exchanging cells in one step) are
-detected on the reservations alone: moving c → v arriving at step a swaps with agent X iff X's
-window on c starts at a (so a is the end of our interval on c) and X's window on v ends at a (so a
-is the start of our interval on v).
+exact BFS distance to the goal, and f = max(g + h, settle) where `settle` is the start of the
+goal's last (endless) safe interval, before which the agent cannot stop there. f never decreases
+along a path and no state on an optimal path has f above the optimum, so the first goal pop is
+still optimal; without `settle` every state with g + h < settle would be expanded first (most of
+the map when a later agent's path crosses the goal late). Swap conflicts (two agents exchanging
+cells in one step) are detected on the reservations alone: moving c → v arriving at step a swaps
+with agent X iff X's window on c starts at a (so a is the end of our interval on c) and X's window
+on v ends at a (so a is the start of our interval on v).
 """
 
 from __future__ import annotations
@@ -55,6 +59,13 @@ def bfs_distances(goal: int, nbr: Any, dist: Any, queue: Any) -> None:
                 dist[v] = d
                 queue[tail] = v
                 tail += 1
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def bfs_many(goals: Any, nbr: Any, dist: Any, queues: Any) -> None:
+    """`bfs_distances` for several goals at once (rows of `dist`), spread over the cores."""
+    for k in numba.prange(goals.shape[0]):
+        bfs_distances(goals[k], nbr, dist[k], queues[k])
 
 
 @_njit
@@ -113,6 +124,7 @@ def sipp_search(
     node_parent: Any,
     heap_key: Any,
     heap_node: Any,
+    counters: Any,
 ) -> int:
     """SIPP from `start` at step 0 to `goal` held forever. Returns the goal node index, -1 when no
     path exists, -2 when the node pool is full."""
@@ -121,6 +133,10 @@ def sipp_search(
         return -1
     if h[start] >= INF:
         return -1
+    # The agent can only stop in the goal's last safe interval: no arrival before it starts.
+    settle = res_out[goal, res_n[goal] - 1] if res_n[goal] > 0 else 0
+    if settle >= INF:
+        return -1  # someone is parked on the goal
     n_nodes = 1
     node_cell[0] = start
     node_iv[0] = 0
@@ -128,7 +144,8 @@ def sipp_search(
     node_parent[0] = -1
     stamp[start, 0] = search_id
     best_g[start, 0] = 0
-    size = _heap_push(heap_key, heap_node, 0, (np.int64(h[start]) << 32) | np.int64(0x7FFFFFFF), 0)
+    f0 = h[start] if h[start] > settle else settle
+    size = _heap_push(heap_key, heap_node, 0, (np.int64(f0) << 32) | np.int64(0x7FFFFFFF), 0)
     while size > 0:
         node = heap_node[0]
         size = _heap_pop(heap_key, heap_node, size)
@@ -137,15 +154,25 @@ def sipp_search(
         t = node_g[node]
         if best_g[c, i] < t:
             continue  # a better copy of this state was expanded already
+        counters[0] += 1
         hi_c = res_in[c, i] if i < res_n[c] else INF
         if c == goal and hi_c == INF:
             return int(node)
         for k in range(4):
             v = nbr[c, k]
-            if v < 0:
+            if v < 0 or h[v] >= INF:
                 continue
             nv = res_n[v]
-            for j in range(nv + 1):
+            # First interval of v that ends after t + 1: binary search on the sorted entries.
+            lo_j = 0
+            hi_j = nv
+            while lo_j < hi_j:
+                mid = (lo_j + hi_j) >> 1
+                if res_in[v, mid] > t + 1:
+                    hi_j = mid
+                else:
+                    lo_j = mid + 1
+            for j in range(lo_j, nv + 1):
                 lo_v = res_out[v, j - 1] if j > 0 else 0
                 hi_v = res_in[v, j] if j < nv else INF
                 if hi_v <= t + 1:
@@ -159,8 +186,6 @@ def sipp_search(
                     continue  # swap with the agent that enters c as we leave it
                 if stamp[v, j] == search_id and best_g[v, j] <= a:
                     continue
-                if h[v] >= INF:
-                    continue
                 if n_nodes >= pool:
                     return -2
                 stamp[v, j] = search_id
@@ -169,7 +194,10 @@ def sipp_search(
                 node_iv[n_nodes] = j
                 node_g[n_nodes] = a
                 node_parent[n_nodes] = node
-                key = (np.int64(a + h[v]) << 32) | np.int64(0x7FFFFFFF - a)
+                f = a + h[v]
+                if f < settle:
+                    f = settle
+                key = (np.int64(f) << 32) | np.int64(0x7FFFFFFF - a)
                 size = _heap_push(heap_key, heap_node, size, key, n_nodes)
                 n_nodes += 1
     return -1
@@ -207,8 +235,7 @@ def plan_agents(
     stamp: Any,
     best_g: Any,
     search_base: int,
-    h: Any,
-    queue: Any,
+    h_rows: Any,
     node_cell: Any,
     node_iv: Any,
     node_g: Any,
@@ -222,16 +249,18 @@ def plan_agents(
     path_fill: Any,
     lower: Any,
     scratch: Any,
+    counters: Any,
 ) -> Any:
     """Plans agents order[first:last] one after the other against the reservations, reserving
-    each path (goal held to INF) before the next. Returns (status, index reached, path_fill):
-    on status != OK the agent at `index reached` is not planned and nothing of it is reserved."""
+    each path (goal held to INF) before the next; counters[0] accumulates SIPP expansions.
+    Returns (status, index reached, path_fill): on status != OK the agent at `index reached` is
+    not planned and nothing of it is reserved."""
     fill = path_fill
     for pos in range(first, last):
         agent = order[pos]
         start = starts[agent]
         goal = goals[agent]
-        bfs_distances(goal, nbr, h, queue)
+        h = h_rows[pos - first]  # exact distances to this agent's goal (bfs_many)
         lower[agent] = h[start]
         found = sipp_search(
             start,
@@ -251,6 +280,7 @@ def plan_agents(
             node_parent,
             heap_key,
             heap_node,
+            counters,
         )
         if found == -1:
             return FAILED, pos, fill

@@ -253,6 +253,7 @@ class GridMapfResult:
     lower_bound: int
     runtime_s: float
     restarts: int
+    expansions: int = 0
     failure: str = ""
 
     @property
@@ -305,8 +306,8 @@ class _Buffers:
         self.res_n = np.zeros(n_cells, dtype=np.int32)
         self.stamp = np.full((n_cells, self.capacity + 1), -1, dtype=np.int64)
         self.best_g = np.zeros((n_cells, self.capacity + 1), dtype=np.int32)
-        self.h = np.empty(n_cells, dtype=np.int32)
-        self.queue = np.empty(n_cells, dtype=np.int32)
+        self.h_rows = np.empty((0, n_cells), dtype=np.int32)
+        self.queues = np.empty((0, n_cells), dtype=np.int32)
         self.scratch = np.zeros(n_cells, dtype=np.int32)
         self.pool = max(1 << 16, 4 * n_cells)
         self._alloc_nodes()
@@ -315,6 +316,7 @@ class _Buffers:
         self.path_start = np.zeros(n_agents, dtype=np.int64)
         self.path_len = np.zeros(n_agents, dtype=np.int64)
         self.lower = np.zeros(n_agents, dtype=np.int32)
+        self.counters = np.zeros(2, dtype=np.int64)
 
     def _alloc_nodes(self) -> None:
         self.node_cell = np.empty(self.pool, dtype=np.int32)
@@ -393,14 +395,18 @@ def solve_grid_mapf(
             failure = f"time limit of {time_limit_s:g} s reached with {position} of {n_agents} agents planned"
             break
         last = min(n_agents, position + chunk)
+        if buffers.h_rows.shape[0] < last - position:
+            buffers.h_rows = np.empty((last - position, graph.n_cells), dtype=np.int32)
+            buffers.queues = np.empty_like(buffers.h_rows)
+        kernel.bfs_many(goals[current[position:last]], graph.nbr, buffers.h_rows, buffers.queues)
         status, reached, fill = kernel.plan_agents(
             current, position, last, starts, goals, graph.nbr,
             buffers.res_in, buffers.res_out, buffers.res_agent, buffers.res_n, buffers.stamp, buffers.best_g,
-            search_base, buffers.h, buffers.queue,
+            search_base, buffers.h_rows,
             buffers.node_cell, buffers.node_iv, buffers.node_g, buffers.node_parent,
             buffers.heap_key, buffers.heap_node,
             buffers.path_cell, buffers.path_time, buffers.path_start, buffers.path_len, fill,
-            buffers.lower, buffers.scratch,
+            buffers.lower, buffers.scratch, buffers.counters,
         )  # fmt: skip
         search_base += n_agents
         position = int(reached)
@@ -455,6 +461,7 @@ def solve_grid_mapf(
         lower_bound=lower_bound,
         runtime_s=clock() - started,
         restarts=restarts,
+        expansions=int(buffers.counters[0]),
         failure=failure,
     )
 
