@@ -57,4 +57,6 @@ def random_workspace(
                 ax, ay, bx, by = vx[k], vy[k], vx[(k + 1) % 3], vy[(k + 1) % 3]
                 shape &= (bx - ax) * (y - ay) - (by - ay) * (x - ax) >= 0
         occupied[r0:r1, c0:c1] |= shape
-    return Workspace(name=f"random-{width_cells}x{height_cells}-seed{seed}", occupied=occupied, resolution_m=resolution_m)
+    return Workspace(
+        name=f"random-{width_cells}x{height_cells}-seed{seed}", occupied=occupied, resolution_m=resolution_m
+    )

@@ -22,8 +22,10 @@ pruned repeatedly, and nodes left with degree 2 are merged away.
                  "traffic_density": float, default 0.0, fed by the occupancy table (eq 19 TrD)
 
 Fast roadmap — the visibility graph over the AN polygon's vertices, plus S and G per query. The
-polygon is simplified by one cell and eroded by 1.2 cells (mitred), so every vertex lies strictly
-inside the AN and the edges can be checked against that slightly smaller polygon. Only the
+AN polygon is eroded by 0.9 cells and simplified by 0.8 cells: a smooth polygon that stays
+inside the AN (its staircase edges gone), whose vertices are the graph's nodes and against which
+edges are checked (after a cheap per-cell test on the AN mask). S and G are joined to the
+vertices they see inside either that polygon or the AN itself. Only the
 reflex vertices (the corners the free space wraps around) can be on a shortest path, and an edge
 is kept only if it is tangent at both ends (both ring neighbours of each end on one side of it):
 the reduced visibility graph.
@@ -42,6 +44,10 @@ Weights and cost:
   count like node turns).
 - eq (25), fast path:   the least-cost route over the visibility graph with S and G joined to
   every vertex they see.
+Safety first: by default the safe search keeps only the centreline stretches whose clearance
+reaches b* (the best bottleneck clearance between S and G, from a widest-path search over the
+same legs), capped at wall margin + robot radius, so the safe path goes through the roomiest
+passages and is then the least-Cf route among those (`keep_clearance=False`: least Cf alone).
 Search: A* over legs with the admissible heuristic w_length·|x − G|. Start and goal carry no turn
 cost (their orientation is free).
 """
@@ -69,9 +75,9 @@ EdgeKey = tuple[int, int]
 START = -1
 GOAL = -2
 
-#: Fast roadmap: simplification and erosion of the AN polygon, in cells.
-FAST_SIMPLIFY_CELLS = 1.0
-FAST_ERODE_CELLS = 1.2
+#: Fast roadmap: erosion, then simplification of the AN polygon, in cells.
+FAST_ERODE_CELLS = 0.9
+FAST_SIMPLIFY_CELLS = 0.8
 #: Safe roadmap: simplification of the centreline polylines, in cells.
 SAFE_SIMPLIFY_CELLS = 0.5
 #: Entry/exit candidates tried per endpoint (nearest edges first).
@@ -157,8 +163,9 @@ class Route:
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
 class FastRoadmap:
     """The visibility graph: `graph` (nx.Graph, node attr "xy", edge attr "length_m") over the
-    reflex vertices `vertices_m` of the eroded AN polygon `polygon`; `component[i]` is the index of
-    the AN component holding vertex i; `reach` the AN mask dilated by a cell (padded by one)."""
+    reflex vertices `vertices_m` of `polygon` (the AN eroded by 0.9 cells and simplified by 0.8
+    cells: smooth, and inside the AN); `component[i]` is the index of the AN component holding
+    vertex i; `reach` the AN mask dilated by a cell (padded by one)."""
 
     graph: nx.Graph
     vertices_m: Points
@@ -376,16 +383,18 @@ def _to_simple_graph(multigraph: nx.MultiGraph, an: AreaOfNavigation) -> nx.Grap
 
 
 def build_fast_roadmap(an: AreaOfNavigation) -> FastRoadmap:
-    """The reduced visibility graph over the reflex vertices of the (slightly eroded) AN polygon."""
+    """The reduced visibility graph over the reflex vertices of the simplified AN polygon, each
+    nudged into the AN; edges are checked against the AN polygon itself."""
     res = an.resolution_m
-    simplified = an.geometry.simplify(FAST_SIMPLIFY_CELLS * res, preserve_topology=True)
-    eroded = simplified.buffer(-FAST_ERODE_CELLS * res, join_style="mitre", mitre_limit=3.0)
-    parts = [p for p in _polygon_parts(eroded) if p.area > 0]
+    eroded = an.geometry.buffer(-FAST_ERODE_CELLS * res, join_style="mitre", mitre_limit=2.0)
+    smooth = eroded.simplify(FAST_SIMPLIFY_CELLS * res, preserve_topology=True)
+    parts = [p for p in _polygon_parts(smooth) if p.area > 0]
+    polygon: Polygon | MultiPolygon = parts[0] if len(parts) == 1 else MultiPolygon(parts)
+    shapely.prepare(polygon)
     vertices: list[Points] = []
     prevs: list[Points] = []
     nexts: list[Points] = []
-    components: list[NDArray[np.int64]] = []
-    for part_index, part in enumerate(parts):
+    for part in parts:
         oriented = shapely.geometry.polygon.orient(part, sign=1.0)
         for ring in [oriented.exterior, *oriented.interiors]:
             coords = np.asarray(ring.coords)[:-1]
@@ -398,18 +407,20 @@ def build_fast_roadmap(an: AreaOfNavigation) -> FastRoadmap:
             vertices.append(coords[reflex])
             prevs.append(before[reflex])
             nexts.append(after[reflex])
-            components.append(np.full(int(reflex.sum()), part_index, dtype=np.int64))
     vertex_array = np.concatenate(vertices) if vertices else np.zeros((0, 2))
     prev_array = np.concatenate(prevs) if prevs else np.zeros((0, 2))
     next_array = np.concatenate(nexts) if nexts else np.zeros((0, 2))
-    component = np.concatenate(components) if components else np.zeros(0, dtype=np.int64)
-    polygon: Polygon | MultiPolygon = MultiPolygon(parts) if len(parts) != 1 else parts[0]
-    shapely.prepare(polygon)
+    usable = an.contains_points(vertex_array) if len(vertex_array) else np.zeros(0, dtype=np.bool_)
+    vertex_array, prev_array, next_array = vertex_array[usable], prev_array[usable], next_array[usable]
+    component = np.full(len(vertex_array), -1, dtype=np.int64)
+    for index, piece in enumerate(an.components):
+        inside = shapely.contains_xy(piece, vertex_array[:, 0], vertex_array[:, 1]) & (component < 0)
+        component[inside] = index
     reach = ndimage.binary_dilation(np.pad(an.mask, 1), structure=np.ones((3, 3), dtype=np.bool_))
     graph = nx.Graph()
     for index, point in enumerate(vertex_array):
         graph.add_node(index, xy=(float(point[0]), float(point[1])))
-    for part_index in range(len(parts)):
+    for part_index in range(len(an.components)):
         members = np.nonzero(component == part_index)[0]
         if len(members) < 2:
             continue
@@ -418,17 +429,15 @@ def build_fast_roadmap(an: AreaOfNavigation) -> FastRoadmap:
         tangent = _tangent(vertex_array[i_all], vertex_array[j_all], prev_array[i_all], next_array[i_all])
         tangent &= _tangent(vertex_array[j_all], vertex_array[i_all], prev_array[j_all], next_array[j_all])
         i_all, j_all = i_all[tangent], j_all[tangent]
-        if len(i_all) == 0:
-            continue
         for samples in (16, 0):
+            if len(i_all) == 0:
+                break
             clear = _mask_clear(an, reach, vertex_array[i_all], vertex_array[j_all], samples=samples)
             i_all, j_all = i_all[clear], j_all[clear]
         if len(i_all) == 0:
             continue
         lines = shapely.linestrings(np.stack([vertex_array[i_all], vertex_array[j_all]], axis=1))
-        visible = (
-            shapely.covers(parts[part_index], lines) if len(parts) > 1 else shapely.covers(polygon, lines)
-        )
+        visible = shapely.covers(polygon, lines)
         for i, j in zip(i_all[visible].tolist(), j_all[visible].tolist(), strict=True):
             graph.add_edge(i, j, length_m=float(np.hypot(*(vertex_array[i] - vertex_array[j]))))
     legs = _fast_legs(graph, vertex_array)
@@ -436,7 +445,7 @@ def build_fast_roadmap(an: AreaOfNavigation) -> FastRoadmap:
         graph=graph,
         vertices_m=vertex_array,
         polygon=polygon,
-        component=np.array([an.component_of(float(x), float(y)) or 0 for x, y in vertex_array], dtype=np.int64),
+        component=component,
         reach=reach,
         ring_prev_m=prev_array,
         ring_next_m=next_array,
@@ -444,7 +453,9 @@ def build_fast_roadmap(an: AreaOfNavigation) -> FastRoadmap:
     )
 
 
-def _mask_clear(an: AreaOfNavigation, reach: NDArray[np.bool_], a: Points, b: Points, *, samples: int) -> NDArray[np.bool_]:
+def _mask_clear(
+    an: AreaOfNavigation, reach: NDArray[np.bool_], a: Points, b: Points, *, samples: int
+) -> NDArray[np.bool_]:
     """Cheap necessary test for segments a→b inside the AN polygon: every sample lies in a cell that
     is in the AN mask or next to it (`reach`, padded by one cell). `samples` = 0: one per cell."""
     if len(a) == 0:
@@ -512,6 +523,7 @@ class _Legs:
     out: dict[int, list[int]]
     polylines: list[Points | None]
     by_edge: dict[EdgeKey, int]
+    clearance: list[float]
 
     def add(
         self,
@@ -525,6 +537,7 @@ class _Legs:
         edge: EdgeKey,
         polyline: Points | None,
         reverse: int = -1,
+        clearance: float = math.inf,
     ) -> int:
         leg = len(self.source)
         self.source.append(source)
@@ -538,6 +551,7 @@ class _Legs:
         self.polylines.append(polyline)
         self.out.setdefault(source, []).append(leg)
         self.by_edge.setdefault(edge, leg)
+        self.clearance.append(clearance)
         return leg
 
     def copy(self) -> _Legs:
@@ -553,11 +567,12 @@ class _Legs:
             out={node: list(legs) for node, legs in self.out.items()},
             polylines=list(self.polylines),
             by_edge=dict(self.by_edge),
+            clearance=list(self.clearance),
         )
 
 
 def _empty_legs() -> _Legs:
-    return _Legs([], [], [], [], [], [], [], [], {}, [], {})
+    return _Legs([], [], [], [], [], [], [], [], {}, [], {}, [])
 
 
 def _fast_legs(graph: nx.Graph, vertices: Points) -> _Legs:
@@ -626,6 +641,7 @@ def _safe_legs(graph: nx.Graph, an: AreaOfNavigation) -> _Legs:
             heading_in=_wrap(out_v + math.pi),
             edge=(u, v),
             polyline=points,
+            clearance=float(data["min_clearance_m"]),
         )
         b = legs.add(
             source=v,
@@ -637,6 +653,7 @@ def _safe_legs(graph: nx.Graph, an: AreaOfNavigation) -> _Legs:
             edge=(v, u),
             polyline=points[::-1],
             reverse=a,
+            clearance=float(data["min_clearance_m"]),
         )
         legs.reverse[a] = b
     graph.graph["_corridor_legs"] = legs
@@ -752,11 +769,12 @@ def _check_endpoints(
     for label, (x, y), error in (("start", start_xy, StartOutsideArea), ("goal", goal_xy, GoalOutsideArea)):
         if not (math.isfinite(x) and math.isfinite(y)) or not an.contains(x, y):
             margin = an.agent_type.wall_margin_m
-            where = (
-                "outside the map"
-                if not (0 <= x < an.width_m and 0 <= y < an.height_m)
-                else f"clearance {an.clearance_m(x, y):.2f} m, needs about {margin:.2f} m"
-            )
+            if not (0 <= x < an.width_m and 0 <= y < an.height_m):
+                where = f"outside the map, which spans [0, {an.width_m:g}] x [0, {an.height_m:g}] m"
+            elif not an.free[int(y / an.resolution_m), int(x / an.resolution_m)]:
+                where = "on an obstacle or unknown cell"
+            else:
+                where = f"clearance {an.clearance_m(x, y):.2f} m, needs about {margin:.2f} m"
             raise error(
                 f"{label} ({x:g}, {y:g}) is outside the area of navigation of agent type "
                 f"{an.agent_type.name!r} ({where})"
@@ -856,10 +874,14 @@ def plan_safe(
     *,
     weights: Weights | None = None,
     density: Mapping[EdgeKey, float] | None = None,
+    keep_clearance: bool = True,
 ) -> Route:
     """The safe path (eq 24): S → centreline → along it → G, least Cf (eq 21).
 
     `density` overrides the edges' "traffic_density" (keys (u, v) in either order).
+    `keep_clearance`: use only centreline stretches at least as roomy as the best bottleneck
+    clearance b* between S and G allows, capped at a comfortable clearance (wall margin + robot
+    radius): safety first, then least Cf among the routes left. False: least Cf alone.
     Error handling: StartOutsideArea / GoalOutsideArea / Unreachable, each naming the point.
     """
     weights = Weights() if weights is None else weights
@@ -928,6 +950,7 @@ def plan_safe(
                 heading_in=arrive,
                 edge=(START, toward),
                 polyline=polyline,
+                clearance=_part_clearance(an, part),
             )
     for entry in goal_entries:
         u, v = entry.edge
@@ -952,6 +975,7 @@ def plan_safe(
                 heading_in=leave if leave is not None else _wrap(arrive),
                 edge=(origin, GOAL),
                 polyline=polyline,
+                clearance=_part_clearance(an, part),
             )
         for entry_s in start_entries:
             if entry_s.edge != entry.edge:
@@ -982,18 +1006,56 @@ def plan_safe(
                 heading_in=0.0,
                 edge=(START, GOAL),
                 polyline=polyline,
+                clearance=_part_clearance(an, part),
             )
+    if keep_clearance:
+        comfortable = an.agent_type.wall_margin_m + an.agent_type.radius_m
+        threshold = min(_bottleneck(legs), comfortable) - 1e-9
+        legs.cost = [
+            c if width >= threshold else math.inf for c, width in zip(legs.cost, legs.clearance, strict=True)
+        ]
     found = _search(legs, goal_xy=goal_xy, node_xy=node_xy, weights=weights)
     if found is None:
         raise Unreachable(
-            f"goal {_fmt(goal_xy)} is not reachable from start {_fmt(start_xy)} "
-            "on the safe roadmap"
+            f"goal {_fmt(goal_xy)} is not reachable from start {_fmt(start_xy)} on the safe roadmap"
         )
     pieces = [legs.polylines[leg] for leg in found.legs]
     polyline = _join([p for p in pieces if p is not None])
     edges = tuple(legs.edge[leg] for leg in found.legs)
     waypoints = _linearise(an, polyline)
     return _route("safe", an, start_xy, goal_xy, polyline, waypoints, found, edges)
+
+
+def _part_clearance(an: AreaOfNavigation, part: Points) -> float:
+    return (
+        polyline_clearance(an, part)
+        if len(part) >= 2
+        else an.clearance_m(float(part[0, 0]), float(part[0, 1]))
+    )
+
+
+def _bottleneck(legs: _Legs) -> float:
+    """b*: the largest, over routes START → GOAL, of the least leg clearance (widest path)."""
+    width: dict[int, float] = {}
+    heap: list[tuple[float, int]] = []
+    for leg in legs.out.get(START, []):
+        width[leg] = legs.clearance[leg]
+        heapq.heappush(heap, (-legs.clearance[leg], leg))
+    done: set[int] = set()
+    while heap:
+        negative, leg = heapq.heappop(heap)
+        if leg in done:
+            continue
+        done.add(leg)
+        node = legs.target[leg]
+        if node == GOAL:
+            return -negative
+        for following in legs.out.get(node, ()):
+            candidate = min(-negative, legs.clearance[following])
+            if candidate > width.get(following, -math.inf):
+                width[following] = candidate
+                heapq.heappush(heap, (-candidate, following))
+    return 0.0
 
 
 def _join(pieces: Sequence[Points]) -> Points:
@@ -1130,8 +1192,7 @@ def plan_fast(
     found = _search(legs, goal_xy=goal_xy, node_xy=_VertexLookup(vertices, node_xy), weights=weights)
     if found is None:
         raise Unreachable(
-            f"goal {_fmt(goal_xy)} is not reachable from start {_fmt(start_xy)} "
-            "on the fast roadmap"
+            f"goal {_fmt(goal_xy)} is not reachable from start {_fmt(start_xy)} on the fast roadmap"
         )
     nodes = [START] + [legs.target[leg] for leg in found.legs]
     polyline = np.array(
@@ -1177,13 +1238,15 @@ def _visible_vertices(
         if len(candidates) == 0:
             return candidates
         starts = np.broadcast_to(origin, (len(candidates), 2))
-        candidates = candidates[_mask_clear(an, fast_roadmap.reach, starts, vertices[candidates], samples=samples)]
+        candidates = candidates[
+            _mask_clear(an, fast_roadmap.reach, starts, vertices[candidates], samples=samples)
+        ]
     if len(candidates) == 0:
         return candidates
     lines = shapely.linestrings(
         np.stack([np.broadcast_to(origin, (len(candidates), 2)), vertices[candidates]], axis=1)
     )
-    visible = shapely.covers(an.geometry, lines)
+    visible = shapely.covers(fast_roadmap.polygon, lines) | shapely.covers(an.geometry, lines)
     result: NDArray[np.int64] = candidates[visible]
     return result
 

@@ -346,8 +346,14 @@ def fit_spline(
     v_start_mps: tuple[float, float] = (0.0, 0.0),
     v_end_mps: tuple[float, float] = (0.0, 0.0),
     max_refinements: int = 12,
+    clearance_floor_m: float | None = None,
 ) -> TimedPath:
     """The timed C² spline of a route, every sample inside the AN (see the module docstring).
+
+    `clearance_floor_m`: samples with less clearance are refined the same way, as a goal: when the
+    rounds run out, the last spline inside the AN is returned even if it misses the floor.
+    Default: for a safe route, its own least clearance less a twentieth of a cell, so it keeps
+    the centreline's safety; for other routes none.
 
     Error handling: raises SplineError when no spline inside the AN is found after
     `max_refinements` rounds of adding configuration points.
@@ -359,6 +365,9 @@ def fit_spline(
     v_start = np.asarray(v_start_mps, dtype=np.float64)
     v_end = np.asarray(v_end_mps, dtype=np.float64)
     step = 0.5 * an.resolution_m
+    if clearance_floor_m is None and route.mode == "safe":
+        clearance_floor_m = route.min_clearance_m - 0.05 * an.resolution_m
+    fitted: TimedPath | None = None
     for refinement in range(max_refinements + 1):
         knots = _at_arc(polyline, cumulative, knots_s)
         keep = np.ones(len(knots), dtype=np.bool_)
@@ -378,10 +387,12 @@ def fit_spline(
         times, velocities = _retime(knots, times, limits, step, v_start, v_end)
         counts = _samples_per_segment(knots, step)
         t, owner, position, velocity, acceleration = _dense(knots, times, velocities, counts)
-        inside = an.contains_points(position)
-        if inside.all():
+        in_area = an.contains_points(position)
+        clearance = an.clearance_points(position)
+        ok = in_area if clearance_floor_m is None else in_area & (clearance >= clearance_floor_m)
+        if in_area.all():
             lengths = np.hypot(*np.diff(position, axis=0).T)
-            return TimedPath(
+            fitted = TimedPath(
                 mode=route.mode,
                 knots_m=knots,
                 times_s=times,
@@ -390,14 +401,18 @@ def fit_spline(
                 sample_times_s=t,
                 length_m=float(lengths.sum()),
                 complexity=route.complexity,
-                min_clearance_m=float(an.clearance_points(position).min()),
+                min_clearance_m=float(clearance.min()),
                 refinements=refinement,
                 max_speed_mps=float(np.hypot(*velocity.T).max()),
                 max_accel_mps2=float(np.hypot(*acceleration.T).max()),
             )
-        bad_segments = np.unique(owner[~inside])
+            if ok.all():
+                return fitted
+        bad_segments = np.unique(owner[~ok])
         middles = 0.5 * (knots_s[bad_segments] + knots_s[bad_segments + 1])
         knots_s = np.sort(np.concatenate([knots_s, middles]))
+    if fitted is not None:
+        return fitted  # inside the AN; the clearance floor is a goal, not a guarantee
     raise SplineError(
         f"the {route.mode} spline from ({route.start_m[0]:g}, {route.start_m[1]:g}) to "
         f"({route.goal_m[0]:g}, {route.goal_m[1]:g}) leaves the area of navigation "
