@@ -106,6 +106,7 @@ def run(args: argparse.Namespace) -> int:
             start = _farthest(pair, goal)
         else:
             goal = _farthest(pair, start)
+    assert start is not None and goal is not None
     modes = ("safe", "fast") if args.mode == "both" else (args.mode,)
     limits = MotionLimits(
         v_max_mps=args.v_max, accel_mps2=args.accel, decel_mps2=args.decel, turn_time_s=args.turn_time
