@@ -203,7 +203,7 @@ class PFMap:
                 u_hat, behind = self._associate_lattice(fx, fy, lattice_shift, d_cells)
             else:
                 u_hat, behind = self._associate_general(px, py, headings, d_cells)
-        in_shadow = behind & self._in_cone_beyond_echo(px, py, headings, d_cells)
+        in_shadow = self._in_cone_beyond_echo(px, py, headings, d_cells, behind)
         n_cells = self._sum_w.size
         flat = np.where(valid, rows * self.width_cells + cols, n_cells).ravel()
         w = np.exp(-eta * t2)
@@ -218,7 +218,12 @@ class PFMap:
         self._self_n += np.bincount(own[own_ok], minlength=n_cells)
 
     def _in_cone_beyond_echo(
-        self, px: FloatArray, py: FloatArray, headings: FloatArray, d_cells: FloatArray
+        self,
+        px: FloatArray,
+        py: FloatArray,
+        headings: FloatArray,
+        d_cells: FloatArray,
+        behind: NDArray[np.bool_],
     ) -> NDArray[np.bool_]:
         """Cells inside the cone of the sensor they lie in front of, beyond its echo.
 
@@ -228,13 +233,17 @@ class PFMap:
         evidence either way and stays non-visited."""
         n = self.sonar.n_sensors
         step = 2.0 * math.pi / n
-        bearing = np.arctan2(py, px) - headings[:, None]
+        out = np.zeros(px.shape, dtype=np.bool_)
+        scan, cell = np.nonzero(behind)  # only discarded cells can be evidence
+        x, y = px[scan, cell], py[scan, cell]
+        bearing = np.arctan2(y, x) - headings[scan]
         sensor = np.round(bearing / step).astype(np.int64) % n
         off_axis = np.abs(np.mod(bearing - sensor * step + math.pi, 2.0 * math.pi) - math.pi)
-        echo = np.take_along_axis(d_cells, sensor, axis=1)
-        along = np.hypot(px, py) * np.cos(off_axis)
+        echo = d_cells[scan, sensor]
+        along = np.hypot(x, y) * np.cos(off_axis)
         inside_cone = off_axis <= self.sonar.beam_half_angle_rad + 1e-9
-        return np.asarray(inside_cone & (echo < _NO_ECHO_CELLS) & (along > echo - 1e-9))
+        out[scan, cell] = inside_cone & (echo < _NO_ECHO_CELLS) & (along > echo - 1e-9)
+        return out
 
     def _lattice_shift(self, headings: FloatArray) -> NDArray[np.int64] | None:
         """k with heading = 2πk/n for every scan, or None if some heading is off the lattice."""
@@ -254,7 +263,10 @@ class PFMap:
         sensor_of = (np.arange(n)[None, :] - shift[:, None]) % n  # sensor i pointing along lattice c
         d_lattice = np.take_along_axis(d_cells, sensor_of, axis=1)
         a = d_lattice + fx[:, None] * self._lattice_cos[None, :] + fy[:, None] * self._lattice_sin[None, :]
-        u_hat = np.exp(-lam * a) @ self._exp_s_t  # (N, M)
+        # û = exp(−λA) · exp(λS), an (N, n) × (n, M) product. numpy's own einsum loop, not BLAS:
+        # with an inner dimension of 16 a threaded BLAS call costs far more than it saves on a
+        # busy machine (measured 8 ms against 0.5 ms for 512 scans).
+        u_hat = np.einsum("nc,cm->nm", np.exp(-lam * a), self._exp_s_t, optimize=False)
         a32 = a.astype(np.float32)
         behind = self._s32[0][None, :] > a32[:, 0:1]
         for c in range(1, n):
