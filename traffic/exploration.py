@@ -16,19 +16,25 @@ agent at P, sector c holds the cells whose bearing from P is within half a secto
 - Random (eq 17): φ uniform over the admissible sectors, d_s uniform in [1, d_m] cells.
 
 Admissible sectors (eq 14's ∀j, P_j ∉ τ_i and the safety rule): no other agent (live, or the
-last known pose of a lost one) within 2·d_m in the sector, counting the other agent's disc; at
-least one cell of free travel; and every move satisfies d_s ≤ D_i − r, the sensed free range of
-the sensor pointing that way (from the agent's last scan) minus the robot radius. Planned moves
-also keep 2r + ½ cell from the other agents' positions and from targets planned earlier in the
-round (agents are planned in sorted id order, so the result is deterministic).
+last known pose of a lost one) within 2·d_m in the sector, counting the other agent's disc; not
+the direction whose last move ended in contact; at least one cell of free travel. Every move
+satisfies d_s ≤ D_i − r, the sensed free range of the sensor pointing that way (from the agent's
+last scan) minus the robot radius, and is cut further where the robot's disc would sweep over any
+echo of that scan (a centre ray alone lets the disc graze a corner its neighbours saw). Planned
+moves also keep 2r + ½ cell from the other agents' positions and from the targets planned earlier
+in the round (agents are planned in sorted id order, so the result is deterministic).
 
 "Until non-visited location ≠ 0" (the paper's loop): a location is visited once some scan has been
-associated with it (an estimate or obstacle evidence). The directional strategies consider only
-sectors that still hold non-visited locations within d_m + the association radius; when no
-sector does, the agent heads for the nearest frontier (a navigable cell next to a non-visited
-one) along the geodesic over the global map (beyond the paper, which has no such fallback; it is
-what keeps 40 steps productive). The loop ends when no frontier is reachable from any agent, or
-the step budget is spent.
+associated with it (an estimate, or shadow evidence: it lay in a sensor's cone beyond its echo).
+Beyond the paper, two rules keep the strategies productive: the directional strategies only
+consider sectors that still hold non-visited locations their own sensor saw as open (within
+d_m + the association radius and in front of that sector's echo); when no sector does, the agent
+heads for the nearest frontier (a navigable cell next to a non-visited one) along the geodesic
+over the global map (scikit-image's MCP). The loop ends when no frontier is reachable from any
+agent, or when the step budget is spent.
+
+Rounds: round 0 is the initial scan at the start poses; each later round is next_moves → move →
+scan → fold_round. `step` counts folded rounds, so a budget of K steps ends after K + 1 rounds.
 """
 
 from __future__ import annotations

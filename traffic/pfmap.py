@@ -9,10 +9,20 @@ T0 = |P_j − P0| and the distance sensor i would read at P_j is estimated as
         star polygon through the hit points P0 + D_i^0 e_i (the hit points re-cast from P_j).
 
 (The first-order estimate is exactly the distance to a wall through the hit point perpendicular to
-the beam.) The weight is w_j = exp(−η T0²) (eq 4). If any D̂_i^j < 0 (condition 5 fails; for the
-exact variant: P_j lies outside the sensed polygon) the location lies behind a sensed obstacle:
-the estimate is discarded and the weight counts as obstacle evidence (eq 8's "otherwise").
-Otherwise û_j = Σ_i exp(−λ D̂_i^j) (eq 6).
+the beam.) A reading at max range is "no echo": that sensor adds no potential and no constraint.
+The weight is w_j = exp(−η T0²) (eq 4). If any D̂_i^j < 0 (condition 5 fails; for the exact
+variant: P_j lies outside the sensed polygon) the estimate is discarded (eq 8's "otherwise").
+A discarded location counts as obstacle evidence only when it lies in the cone of the sensor it
+is in front of and beyond that sensor's echo (the shadow of the sensed obstacle); one cut off only
+by another sensor's half-plane — the first-order artefact around corners — gives no evidence and
+stays non-visited. Otherwise û_j = Σ_i exp(−λ D̂_i^j) (eq 6).
+
+Which association (measured, `corridor explore` Table 1 scans on the hall re-folded both ways):
+with the default cone sonar (nearest echo of 3 rays over ±11.25°) eq (3) has the lower eq-18
+error (0.53 against 0.73 on the cells both estimate) and folds ~100× faster; the exact re-cast
+wins only for an ideal single-ray sensor (0.25 against 0.58), because a cone's nearest echo does
+not come from the centre ray the re-cast puts it on, while eq (3)'s perpendicular wall is what a
+nearest-echo reading of an oblique wall means. So eq (3) is the default; "exact" stays selectable.
 
 Fusion (eqs 7-10). Ω_j collects every accepted û_j with its weight; u_j is the weight-normalised
 mean Σ û w / Σ w (eqs 9-10), except that a measurement taken at the location itself (the scan's
@@ -21,7 +31,7 @@ per cell (Σw, Σwû, Σw_obstacle, and the self-measurement sum and count), so 
 O(cells touched), and `fold` is vectorised over a whole batch of scans: stencil offsets are
 precomputed once; for headings on the sensor ring's own lattice (multiples of 2π/n, which the
 exploration keeps) eq (6) factorises, Σ_i exp(−λ(A_i − S_ji)) = Σ_i exp(−λA_i)·exp(λS_ji), into one
-matrix product over the batch; other headings take the general (N, M, n) path.
+(N, n) × (n, M) product over the batch; other headings take the general (N, M, n) path.
 
 Distances inside the PF are in CELLS, as the gains of Table 1 are (η = 1/600, λ = 1, d_m = 8).
 
@@ -29,7 +39,7 @@ Error (eq 18): ε = sqrt(mean_j (u_j − ū_j)²) over estimated locations that 
 ū_j = Σ_i exp(−λ D_i^j) uses the true distances from the cell centre along the ring's lattice
 directions (no cone, no noise). Coverage: share of truly free cells with an estimate. The 2D
 projection (DESIGN §3.4): free where estimated, u_j ≤ `free_threshold` and the share of association
-weight that put the cell behind an obstacle is below `obstacle_share_max`; obstacle where
+weight that put the cell in a shadow is below `obstacle_share_max`; obstacle where
 associated but not free; unknown elsewhere (unknown is never free). Free-space IoU compares
 projected free with true free.
 """
@@ -394,10 +404,10 @@ def project_free(
     """The 2D map: 1 free, 0 unknown, −1 obstacle (unknown is never free).
 
     Free: estimated, u ≤ threshold, and less than `obstacle_share_max` of the association weight
-    put the cell behind a sensed obstacle. (A scan accepting a cell is strong evidence: it passed
-    all n constraints of (5); one rejecting it is weak, since the first-order half-planes cut
-    free space around corners. Measured on the built-in maps: a majority vote (½) lost a fifth of
-    the free space; 0.9 kept it with no false free cell.)"""
+    put the cell in a shadow. A scan accepting a cell is strong evidence (it passed all n
+    constraints of (5)); a shadow can be a cone's edge grazing a corner. Measured on the hall after
+    Table 1: a majority vote (½) gave IoU 0.90, 0.9 gave 0.975, both with no false free cell; PF
+    thresholds from 5 up change nothing there (99 % of free cells have u < 3.1), 3 costs 0.01."""
     with np.errstate(invalid="ignore"):
         free = (
             snapshot.estimated & (snapshot.u <= threshold) & (snapshot.obstacle_evidence < obstacle_share_max)
