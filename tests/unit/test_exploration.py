@@ -108,9 +108,6 @@ def test_moves_respect_range_and_other_agents(hall: Workspace, strategy: Strateg
 
 
 def test_a_sector_holding_another_agent_is_excluded() -> None:
-    occupied = np.zeros((40, 40), dtype=np.bool_)
-    occupied[0, :] = occupied[-1, :] = occupied[:, 0] = occupied[:, -1] = True
-    ws = Workspace(name="open", occupied=occupied, resolution_m=0.5)
     config = ExplorationConfig(n_agents=2, steps=5)
     session = ExplorationSession(width_cells=40, height_cells=40, resolution_m=0.5, config=config)
     a = Pose(x_m=10.0, y_m=10.0, heading_rad=0.0)
@@ -126,7 +123,6 @@ def test_a_sector_holding_another_agent_is_excluded() -> None:
     for _ in range(3):
         order = session.next_moves({"a": a})["a"]
         assert order.distance_m == 0 or abs(wrap_angle(order.direction_rad)) > math.pi / 16
-    del ws
 
 
 def test_a_blocked_agent_stays_put() -> None:

@@ -62,6 +62,20 @@ def test_condition_5_discards_and_counts_obstacle_evidence() -> None:
     assert snap.n_scans == 1
 
 
+def test_only_a_shadow_is_obstacle_evidence() -> None:
+    narrow = SonarConfig(n_sensors=4, max_range_m=30.0, beam_half_angle_rad=math.pi / 8)
+    pf = PFMap(width_cells=24, height_cells=24, resolution_m=1.0, sonar=narrow, params=PFParams())
+    fold_one(pf, 10.5, 10.5, [3.0, 2.0, 5.0, 4.0])
+    snap = pf.snapshot()
+    # Offset (1, 3): D̂_N = 2 − 3 < 0, bearing 71.6° lies in the north cone (±22.5°) beyond its
+    # echo at 2: the shadow of the sensed obstacle.
+    assert not snap.estimated[13, 11] and snap.obstacle_evidence[13, 11] == pytest.approx(1.0)
+    # Offset (2, 3): also D̂_N < 0, but bearing 56.3° lies outside every cone: discarded, no
+    # evidence, still non-visited.
+    assert not snap.estimated[13, 12] and not snap.associated[13, 12]
+    assert snap.obstacle_evidence[13, 12] == 0.0
+
+
 def test_eq4_eq9_eq10_weighted_fusion_and_self_measurement() -> None:
     eta = 0.1
     pf = pf_map(eta=eta)
