@@ -10,8 +10,9 @@ Series (one run, same instances for both solvers):
 
 Peer: the PyPI `pymapf` prioritised planner (`pymapf.solve(problem, "prioritized")`), run in a
 subprocess of `--peer-python` (a Python that has pymapf installed; never vendored) with a time limit
-per instance, on the smaller instances (it is a pure-Python space-time A*); its paths are checked by
-the same validator.
+per instance, on the smaller instances of random-32-32-10 and the warehouse (it is a pure-Python
+space-time A*: about a minute for 100 agents on the warehouse); its paths are checked by the same
+validator.
 
 Lane graph: one plan request (SIPP) on a lane graph of about 1,000 segments with 200 agents already
 reserved: latency percentiles.
@@ -67,9 +68,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--peer-python", type=Path, help="a Python with pymapf installed (or $CORRIDOR_PEER_PYTHON)"
     )
     parser.add_argument(
-        "--peer-time-limit", type=float, default=45.0, metavar="S", help="peer limit per instance"
+        "--peer-time-limit", type=float, default=90.0, metavar="S", help="peer limit per instance (90)"
     )
-    parser.add_argument("--peer-agents", default="25,50", help="agent counts the peer runs on (25,50)")
+    parser.add_argument("--peer-agents", default="50,100", help="agent counts the peer runs on (50,100)")
+    parser.add_argument(
+        "--peer-maps", default="random-32-32-10,warehouse", help="maps (name prefixes) the peer runs on"
+    )
     parser.add_argument("--seed", type=int, default=1, help="seed of the random scenarios (1)")
     parser.add_argument("--skip-lanes", action="store_true", help="leave out the lane-graph latency part")
     parser.add_argument("--json", action="store_true", help="print one JSON object as the last line")
@@ -144,7 +148,8 @@ def _instance(
     tasks = scen_tasks[:n] if scen_tasks is not None else random_tasks(blocked, n, seed=args.seed)
     ours = solve_and_check(blocked, tasks, time_limit_s=args.time_limit, seed=args.seed)
     row: dict[str, Any] = {"map": name, "agents": n, "ours": ours}
-    if peer_python is not None and n in peer_counts:
+    peer_maps = [prefix for prefix in args.peer_maps.split(",") if prefix]
+    if peer_python is not None and n in peer_counts and any(name.startswith(p) for p in peer_maps):
         row["peer"] = _run_peer(peer_python, blocked, tasks, ours["lower_bound"], args.peer_time_limit)
     return row
 
@@ -229,7 +234,7 @@ def _lane_latency(*, seed: int) -> dict[str, Any]:
     from traffic.planner import HeuristicCache, Request, plan_prioritized, plan_sipp
 
     roadmap = nx.Graph()
-    side, spacing = 8, 12.0
+    side, spacing = 9, 12.0
     for i in range(side):
         for j in range(side):
             roadmap.add_node((i, j), xy=(i * spacing, j * spacing), kind="junction")

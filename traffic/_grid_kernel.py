@@ -33,6 +33,9 @@ INF = np.int32(1 << 30)
 
 _njit = cast(Callable[[F], F], numba.njit(cache=True, nogil=True))
 
+# Heuristic weight w = weight / WEIGHT_ONE (f = g + w·h in fixed point); WEIGHT_ONE: exact A*.
+WEIGHT_ONE = 64
+
 # Status codes of `plan_agents`.
 OK = 0
 FAILED = 1  # an agent found no path: the order must change
@@ -66,6 +69,50 @@ def bfs_many(goals: Any, nbr: Any, dist: Any, queues: Any) -> None:
     """`bfs_distances` for several goals at once (rows of `dist`), spread over the cores."""
     for k in numba.prange(goals.shape[0]):
         bfs_distances(goals[k], nbr, dist[k], queues[k])
+
+
+@_njit
+def reachable(start: int, nbr: Any, blocked: Any, seen: Any, queue: Any) -> None:
+    """Marks in `seen` the cells reachable from `start` without entering a `blocked` cell."""
+    seen[:] = False
+    seen[start] = True
+    head = 0
+    tail = 1
+    queue[0] = start
+    while head < tail:
+        c = queue[head]
+        head += 1
+        for k in range(4):
+            v = nbr[c, k]
+            if v >= 0 and not seen[v] and not blocked[v]:
+                seen[v] = True
+                queue[tail] = v
+                tail += 1
+
+
+@_njit
+def reinsert(
+    order: Any, count: int, path_cell: Any, path_time: Any, path_start: Any, path_len: Any,
+    res_in: Any, res_out: Any, res_agent: Any, res_n: Any,
+) -> None:  # fmt: skip
+    """Rebuilds the reservations from the stored paths of agents order[:count] (prefix reuse)."""
+    res_n[:] = 0
+    for pos in range(count):
+        agent = order[pos]
+        begin = path_start[agent]
+        m = path_len[agent]
+        for k in range(m):
+            t_out = int(path_time[begin + k + 1]) if k + 1 < m else int(INF)
+            _insert(
+                path_cell[begin + k],
+                int(path_time[begin + k]),
+                t_out,
+                agent,
+                res_in,
+                res_out,
+                res_agent,
+                res_n,
+            )
 
 
 @_njit
@@ -125,6 +172,7 @@ def sipp_search(
     heap_key: Any,
     heap_node: Any,
     counters: Any,
+    weight: int,
 ) -> int:
     """SIPP from `start` at step 0 to `goal` held forever. Returns the goal node index, -1 when no
     path exists, -2 when the node pool is full."""
@@ -144,8 +192,11 @@ def sipp_search(
     node_parent[0] = -1
     stamp[start, 0] = search_id
     best_g[start, 0] = 0
-    f0 = h[start] if h[start] > settle else settle
-    size = _heap_push(heap_key, heap_node, 0, (np.int64(f0) << 32) | np.int64(0x7FFFFFFF), 0)
+    settle_key = np.int64(settle) * WEIGHT_ONE
+    f0 = np.int64(h[start]) * weight
+    if f0 < settle_key:
+        f0 = settle_key
+    size = _heap_push(heap_key, heap_node, 0, (f0 << 32) | np.int64(0x7FFFFFFF), 0)
     while size > 0:
         node = heap_node[0]
         size = _heap_pop(heap_key, heap_node, size)
@@ -194,10 +245,10 @@ def sipp_search(
                 node_iv[n_nodes] = j
                 node_g[n_nodes] = a
                 node_parent[n_nodes] = node
-                f = a + h[v]
-                if f < settle:
-                    f = settle
-                key = (np.int64(f) << 32) | np.int64(0x7FFFFFFF - a)
+                f = np.int64(a) * WEIGHT_ONE + np.int64(h[v]) * weight
+                if f < settle_key:
+                    f = settle_key
+                key = (f << 32) | np.int64(0x7FFFFFFF - a)
                 size = _heap_push(heap_key, heap_node, size, key, n_nodes)
                 n_nodes += 1
     return -1
@@ -250,9 +301,11 @@ def plan_agents(
     lower: Any,
     scratch: Any,
     counters: Any,
+    weight: int,
 ) -> Any:
     """Plans agents order[first:last] one after the other against the reservations, reserving
-    each path (goal held to INF) before the next; counters[0] accumulates SIPP expansions.
+    each path (goal held to INF) before the next; counters[0] accumulates SIPP expansions,
+    counters[1 + agent] holds those of the agent's last search.
     Returns (status, index reached, path_fill): on status != OK the agent at `index reached` is
     not planned and nothing of it is reserved."""
     fill = path_fill
@@ -262,6 +315,7 @@ def plan_agents(
         goal = goals[agent]
         h = h_rows[pos - first]  # exact distances to this agent's goal (bfs_many)
         lower[agent] = h[start]
+        before = counters[0]
         found = sipp_search(
             start,
             goal,
@@ -281,7 +335,9 @@ def plan_agents(
             heap_key,
             heap_node,
             counters,
+            weight,
         )
+        counters[1 + agent] = counters[0] - before
         if found == -1:
             return FAILED, pos, fill
         if found == -2:

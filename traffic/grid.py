@@ -13,8 +13,10 @@ Algorithm (prioritised planning with safe intervals, Silver 2005; Phillips & Lik
    distance to its goal as heuristic (consistent, so the first goal pop is optimal for that
    agent), and reserves its whole path atomically with the goal held to t = ∞ (the paper's
    parked agent, §3.3).
-2. When an agent finds no path (typically: its route is sealed by a parked agent, or it cannot
-   leave its start in time), the table is cleared and planning restarts with that agent moved to
+2. When an agent finds no path because agents parked on their goals wall its goal off (a 1-wide
+   corridor), it is moved just before the earliest of those agents and planning resumes there,
+   the plans of the agents before that point kept (repair). Any other failure (e.g. it cannot
+   leave its start in time): the table is cleared and planning restarts with that agent moved to
    the front of the order; this repeats until all are planned or the time limit passes.
 
 The per-cell reservation lists are the grid's occupancy table in compact form (`_grid_kernel`);
@@ -253,7 +255,10 @@ class GridMapfResult:
     lower_bound: int
     runtime_s: float
     restarts: int
+    repairs: int = 0
     expansions: int = 0
+    agent_expansions: list[int] = field(default_factory=list, repr=False)
+    failed_agents: list[int] = field(default_factory=list)  # the agent that failed, per restart
     failure: str = ""
 
     @property
@@ -316,7 +321,7 @@ class _Buffers:
         self.path_start = np.zeros(n_agents, dtype=np.int64)
         self.path_len = np.zeros(n_agents, dtype=np.int64)
         self.lower = np.zeros(n_agents, dtype=np.int32)
-        self.counters = np.zeros(2, dtype=np.int64)
+        self.counters = np.zeros(1 + n_agents, dtype=np.int64)
 
     def _alloc_nodes(self) -> None:
         self.node_cell = np.empty(self.pool, dtype=np.int32)
@@ -350,6 +355,34 @@ class _Buffers:
         self.path_time = np.resize(self.path_time, size)
 
 
+def _sealing_agent(
+    graph: GridGraph,
+    buffers: _Buffers,
+    order: IntArray,
+    position: int,
+    start: int,
+    goal: int,
+    goals: IntArray,
+) -> int:
+    """When the parked agents order[:position] wall `goal` off from `start`, the earliest position
+    among those parked next to the goal's walled-in region; else -1."""
+    from traffic import _grid_kernel as kernel
+
+    parked = goals[order[:position]]
+    blocked = np.zeros(graph.n_cells, dtype=np.bool_)
+    blocked[parked] = True
+    blocked[start] = False
+    seen = np.zeros(graph.n_cells, dtype=np.bool_)
+    kernel.reachable(int(start), graph.nbr, blocked, seen, buffers.queues[0])
+    if seen[goal]:
+        return -1
+    kernel.reachable(int(goal), graph.nbr, blocked, seen, buffers.queues[0])
+    neighbours = graph.nbr[parked]
+    touching = ((neighbours >= 0) & seen[np.maximum(neighbours, 0)]).any(axis=1)
+    positions = np.flatnonzero(touching)
+    return int(positions[0]) if len(positions) else -1
+
+
 def manhattan_order(tasks: Sequence[ScenarioTask]) -> list[int]:
     """Agents with the shortest Manhattan distance first (ties: scenario order)."""
     distance = [abs(t.start_x - t.goal_x) + abs(t.start_y - t.goal_y) for t in tasks]
@@ -364,6 +397,7 @@ def solve_grid_mapf(
     seed: int = 0,
     order: Sequence[int] | None = None,
     chunk: int = 32,
+    heuristic_weight: float = 1.0,
     clock: Callable[[], float] = time.perf_counter,
 ) -> GridMapfResult:
     """Prioritised SIPP on the grid for `tasks` (see the module docstring).
@@ -382,6 +416,9 @@ def solve_grid_mapf(
     if (starts < 0).any() or (goals < 0).any():
         bad = int(np.flatnonzero((starts < 0) | (goals < 0))[0])
         raise ScenarioError(f"task {bad}: start or goal is blocked or outside the map")
+    if not 1.0 <= heuristic_weight <= 4.0:
+        raise ValueError(f"heuristic weight must be in [1, 4], got {heuristic_weight}")
+    weight_fixed = round(heuristic_weight * kernel.WEIGHT_ONE)
     rng = np.random.default_rng(seed)
     current = np.array(manhattan_order(tasks) if order is None else list(order), dtype=np.int32)
     buffers = _Buffers(graph.n_cells, n_agents)
@@ -390,6 +427,8 @@ def solve_grid_mapf(
     position = 0
     fill = 0
     failure = ""
+    failed_agents: list[int] = []
+    repairs = 0
     while position < n_agents:
         if clock() - started > time_limit_s:
             failure = f"time limit of {time_limit_s:g} s reached with {position} of {n_agents} agents planned"
@@ -406,7 +445,7 @@ def solve_grid_mapf(
             buffers.node_cell, buffers.node_iv, buffers.node_g, buffers.node_parent,
             buffers.heap_key, buffers.heap_node,
             buffers.path_cell, buffers.path_time, buffers.path_start, buffers.path_len, fill,
-            buffers.lower, buffers.scratch, buffers.counters,
+            buffers.lower, buffers.scratch, buffers.counters, weight_fixed,
         )  # fmt: skip
         search_base += n_agents
         position = int(reached)
@@ -420,9 +459,24 @@ def solve_grid_mapf(
             buffers.grow_paths()
         else:
             failed = int(current[position])
+            failed_agents.append(failed)
             if buffers.lower[failed] >= kernel.INF:
                 failure = f"agent {failed}: its goal cannot be reached from its start"
                 break
+            blocker = _sealing_agent(graph, buffers, current, position, starts[failed], goals[failed], goals)
+            if blocker > 0:
+                # Repair: the goal region is sealed by parked agents; the failed agent goes just
+                # before the earliest of them and planning resumes there, reusing the plans of
+                # the agents before it.
+                rest = [int(a) for a in current if a != failed]
+                current = np.array([*rest[:blocker], failed, *rest[blocker:]], dtype=np.int32)
+                kernel.reinsert(
+                    current, blocker, buffers.path_cell, buffers.path_time, buffers.path_start,
+                    buffers.path_len, buffers.res_in, buffers.res_out, buffers.res_agent, buffers.res_n,
+                )  # fmt: skip
+                repairs += 1
+                position = blocker
+                continue
             # Restart with the failed agent first; the others keep their relative order, except a
             # small random shuffle among the not-yet-planned ones after repeated failures.
             rest = [int(a) for a in current if a != failed]
@@ -461,7 +515,10 @@ def solve_grid_mapf(
         lower_bound=lower_bound,
         runtime_s=clock() - started,
         restarts=restarts,
+        repairs=repairs,
         expansions=int(buffers.counters[0]),
+        agent_expansions=[int(n) for n in buffers.counters[1:]],
+        failed_agents=failed_agents,
         failure=failure,
     )
 

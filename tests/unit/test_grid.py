@@ -110,3 +110,19 @@ def test_corridor_with_a_pocket_costs_are_hand_computed() -> None:
     blocked[1, 3], blocked[1, 2] = True, False
     result = solve_grid_mapf(GridGraph(blocked), tasks, time_limit_s=0.2)
     assert not result.solved and "time limit" in result.failure
+
+
+def test_goal_walled_in_by_a_parked_agent_is_repaired_without_restart() -> None:
+    # A 3 x 3 room with a dead-end corridor leaving it at (3, 1) and ending at (7, 1).
+    blocked = np.ones((3, 8), dtype=np.bool_)
+    blocked[:, :3] = False
+    blocked[1, 3:] = False
+    graph = GridGraph(blocked)
+    tasks = [
+        ScenarioTask(start_x=0, start_y=0, goal_x=3, goal_y=1),  # short: planned first, parks at the mouth
+        ScenarioTask(start_x=0, start_y=2, goal_x=7, goal_y=1),  # its goal is then walled in
+    ]
+    result = solve_grid_mapf(graph, tasks, time_limit_s=5.0)
+    assert result.solved and result.repairs == 1 and result.restarts == 0 and result.failed_agents == [1]
+    # Agent 1 goes first (8 steps); agent 0 enters the mouth right after it passed at t = 4.
+    assert result.costs == [5, 8] and result.lower_bound == 12
