@@ -121,8 +121,10 @@ def test_goal_walled_in_by_a_parked_agent_is_repaired_without_restart() -> None:
     tasks = [
         ScenarioTask(start_x=0, start_y=0, goal_x=3, goal_y=1),  # short: planned first, parks at the mouth
         ScenarioTask(start_x=0, start_y=2, goal_x=7, goal_y=1),  # its goal is then walled in
+        ScenarioTask(start_x=1, start_y=1, goal_x=0, goal_y=1),  # shortest: planned before both
     ]
     result = solve_grid_mapf(graph, tasks, time_limit_s=5.0)
     assert result.solved and result.repairs == 1 and result.restarts == 0 and result.failed_agents == [1]
-    # Agent 1 goes first (8 steps); agent 0 enters the mouth right after it passed at t = 4.
-    assert result.costs == [5, 8] and result.lower_bound == 12
+    # Agent 2's plan is kept; agent 1 now goes before agent 0, which enters the mouth right after
+    # agent 1 passed it at t = 4.
+    assert result.costs == [5, 8, 1] and result.lower_bound == 13
