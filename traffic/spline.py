@@ -307,6 +307,24 @@ def _dense(
     return t, owner, position, velocity, acceleration
 
 
+def _dense_within(
+    points: Points, times: NDArray[np.float64], velocities: Points, step_m: float
+) -> tuple[NDArray[np.float64], NDArray[np.int64], Points, Points, Points]:
+    """Samples no further apart than `step_m` along the curve (more where a segment needs them)."""
+    counts = _samples_per_segment(points, step_m)
+    for _ in range(6):
+        t, owner, position, velocity, acceleration = _dense(points, times, velocities, counts)
+        steps = np.hypot(*np.diff(position, axis=0).T)
+        longest = np.zeros(len(counts))
+        np.maximum.at(longest, owner[:-1], steps)
+        if np.all(longest <= step_m):
+            break
+        counts = np.where(
+            longest > step_m, np.ceil(counts * longest / step_m * 1.2).astype(np.int64) + 1, counts
+        )
+    return t, owner, position, velocity, acceleration
+
+
 def _retime(
     points: Points,
     times: NDArray[np.float64],
@@ -385,8 +403,7 @@ def fit_spline(
             knots, limits, v_start_mps=float(np.hypot(*v_start)), v_end_mps=float(np.hypot(*v_end))
         )
         times, velocities = _retime(knots, times, limits, step, v_start, v_end)
-        counts = _samples_per_segment(knots, step)
-        t, owner, position, velocity, acceleration = _dense(knots, times, velocities, counts)
+        t, owner, position, velocity, acceleration = _dense_within(knots, times, velocities, step)
         in_area = an.contains_points(position)
         clearance = an.clearance_points(position)
         ok = in_area if clearance_floor_m is None else in_area & (clearance >= clearance_floor_m)
