@@ -299,11 +299,13 @@ def plan_prioritized(
     time_limit_s: float = 10.0,
     seed: int = 0,
     heuristics: HeuristicCache | None = None,
+    max_restarts: int | None = None,
     clock: Callable[[], float] = time.perf_counter,
 ) -> MultiPlanResult:
     """Plans and reserves every request (see the module docstring). On success every plan is in the
-    table; on failure (time limit, or an agent with no path even when planned first) none of this
-    call's plans are left in it. Requesting agents' earlier reservations are released first."""
+    table; on failure (time limit, `max_restarts` restarts (default 2 per request + 3), or an agent
+    with no path even when planned first) none of this call's plans are left in it. Requesting
+    agents' earlier reservations are released first."""
     import numpy as np
 
     started = clock()
@@ -320,6 +322,7 @@ def plan_prioritized(
 
     order = sorted(range(len(requests)), key=lambda i: free_flow_s(requests[i]))
     restarts = 0
+    restart_cap = 2 * len(requests) + 3 if max_restarts is None else max_restarts
     while True:
         plans: dict[str, Plan] = {}
         failed: int | None = None
@@ -363,6 +366,12 @@ def plan_prioritized(
             return MultiPlanResult(
                 solved=False, restarts=restarts, runtime_s=clock() - started, version=table.version,
                 failure=f"agent {ids[failed]!r} has no plan even when planned first",
+                order=tuple(ids[i] for i in order),
+            )  # fmt: skip
+        if restarts >= restart_cap:
+            return MultiPlanResult(
+                solved=False, restarts=restarts, runtime_s=clock() - started, version=table.version,
+                failure=f"no priority order found in {restarts} restarts (last to fail: {ids[failed]!r})",
                 order=tuple(ids[i] for i in order),
             )  # fmt: skip
         order = [failed, *[i for i in order if i != failed]]

@@ -46,10 +46,17 @@ class Conflict:
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
 class Trajectory:
-    """Timed positions: `t_s` (K,) increasing, `xy_m` (K, 2); linear in between."""
+    """Timed positions: `t_s` (K,) increasing, `xy_m` (K, 2); linear in between. The agent is at
+    its first point before t_s[0] and stays at its last point after t_s[-1] (parked) unless
+    `parked` is False, in which case it is gone after t_s[-1]."""
 
     t_s: NDArray[np.float64]
     xy_m: NDArray[np.float64]
+    parked: bool = True
+
+    @property
+    def until_s(self) -> float:
+        return math.inf if self.parked else float(self.t_s[-1])
 
     def __post_init__(self) -> None:
         if self.t_s.ndim != 1 or self.xy_m.shape != (len(self.t_s), 2) or len(self.t_s) == 0:
@@ -186,6 +193,10 @@ def _separations(trajectories: Mapping[str, Trajectory], radii_m: Mapping[str, f
 def _closest_approach(a: str, ta: Trajectory, b: str, tb: Trajectory, limit_m: float) -> Conflict | None:
     """The time of least distance between two piecewise-linear motions, if it is below `limit_m`."""
     times = np.union1d(ta.t_s, tb.t_s)
+    until = min(ta.until_s, tb.until_s)
+    times = times[times <= until]
+    if len(times) == 0:
+        return None
     d = ta.at(times) - tb.at(times)  # relative position at every knot, linear in between
     if len(times) == 1:
         gap_m = float(np.hypot(d[0, 0], d[0, 1]))

@@ -210,3 +210,44 @@ def test_corridor_density_from_the_table_goes_onto_the_roadmap() -> None:
     # 10 s of 9 segments x 10 s
     assert density[("A", "B")] == pytest.approx(10.0 / (len(segments) * 10.0))
     assert roadmap.edges["A", "B"]["traffic_density"] == pytest.approx(density[("A", "B")])
+
+
+def test_lanes_on_a_real_safe_roadmap_plan_without_conflicts() -> None:
+    from traffic.navarea import AgentType, area_from_workspace
+    from traffic.roadmap import build_safe_roadmap
+    from traffic.world import load_workspace
+
+    agent = AgentType()
+    roadmap = build_safe_roadmap(area_from_workspace(load_workspace("warehouse"), agent))
+    lanes = build_lanes(
+        roadmap,
+        agent_diameter_m=2 * agent.radius_m,
+        navigation_error_m=agent.absolute_error_m,
+        segment_length_m=2.0,
+    )
+    assert all(len(ids) >= 1 for ids in lanes.edge_lanes.values() if ids)
+    for key, lane_ids in lanes.edge_lanes.items():  # lanes fit in the corridor's clearance
+        clearance = roadmap.edges[key]["min_clearance_m"]
+        if len(lane_ids) > 1:
+            assert len(lane_ids) * lanes.lane_width_m <= 2 * clearance + 1e-9
+    rng = np.random.default_rng(0)
+    lane_segments = [s for s, seg in lanes.segments.items() if seg.kind == "lane"]
+    picks = rng.choice(len(lane_segments), 24, replace=False)
+    requests = [
+        Request(
+            agent_id=f"r{k}",
+            start=lane_segments[picks[2 * k]],
+            goal=lane_segments[picks[2 * k + 1]],
+            speed=float(rng.uniform(0.8, 1.5)),
+        )  # fmt: skip
+        for k in range(12)
+    ]
+    table = OccupancyTable(headway_s=0.5)
+    result = plan_prioritized(lanes, table, requests, time_limit_s=10.0)
+    assert result.solved
+    trajectories = {}
+    for request in requests:
+        t, xy = lanes.trajectory(result.plans[request.agent_id].windows, request.speed)
+        trajectories[request.agent_id] = Trajectory(t_s=t, xy_m=xy)
+    radii = {r.agent_id: agent.radius_m for r in requests}
+    assert validate(table.reservations(), headway_s=0.5, trajectories=trajectories, radii_m=radii) == []

@@ -76,3 +76,11 @@ def test_grid_paths_vertex_swap_and_bad_moves() -> None:
     blocked = np.zeros((2, 3), dtype=np.bool_)
     blocked[0, 1] = True
     assert [c.detail for c in validate_grid_paths(clean, blocked=blocked)] == ["blocked"]
+
+
+def test_an_agent_that_is_not_parked_is_gone_after_its_last_point() -> None:
+    a = Trajectory(t_s=np.array([0.0, 10.0]), xy_m=np.array([[0.0, 0.0], [10.0, 0.0]]))
+    gone = Trajectory(t_s=np.array([0.0, 1.0]), xy_m=np.array([[9.0, 1.0], [9.0, 0.0]]), parked=False)
+    assert validate([], trajectories={"a": a, "g": gone}, radii_m={"a": 0.3, "g": 0.3}) == []
+    stays = Trajectory(t_s=np.array([0.0, 1.0]), xy_m=np.array([[9.0, 1.0], [9.0, 0.0]]))
+    assert len(validate([], trajectories={"a": a, "s": stays}, radii_m={"a": 0.3, "s": 0.3})) == 1
