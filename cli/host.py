@@ -33,6 +33,7 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--record", metavar="FILE.rrd", default=None, help="write the Rerun recording here")
     parser.add_argument("--round-timeout", type=float, default=5.0, help="seconds a round waits for scans (5)")
     parser.add_argument("--startup-timeout", type=float, default=30.0, help="seconds to wait for the fleet (30)")
+    parser.add_argument("--min-round", type=float, default=0.0, help="pace: seconds a round lasts at least (0)")
 
 
 def host_config(args: argparse.Namespace) -> Any:
@@ -49,6 +50,7 @@ def host_config(args: argparse.Namespace) -> Any:
         exploration=exploration_config(args),
         round_timeout_s=args.round_timeout,
         startup_timeout_s=args.startup_timeout,
+        min_round_s=args.min_round,
     )
 
 
@@ -77,7 +79,7 @@ async def serve_host(args: argparse.Namespace, zenoh_config: Any, *, install_sig
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-    recorder = Recorder(args.record, sonar=config.exploration.sonar) if args.record else None
+    recorder = Recorder(args.record, pf=config.exploration.pf) if args.record else None
     try:
         async with open_bus(zenoh_config) as bus:
             service = HostService(

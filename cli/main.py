@@ -65,4 +65,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Run the module's registered copy: under `python -m cli.main` this file is also `__main__`,
+    # and subcommands raise `cli.main.UsageError`, not `__main__.UsageError`.
+    from cli.main import main as registered_main
+
+    sys.exit(registered_main())

@@ -15,3 +15,4 @@ class HostConfig:
     round_timeout_s: float = 5.0  # a round waits this long for the live agents' scans, no longer
     startup_timeout_s: float = 30.0  # wait for `expected_agents` tokens, then start with those present
     status_period_s: float = 1.0
+    min_round_s: float = 0.0  # pace: a round lasts at least this long (watching a run live, tests)

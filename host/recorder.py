@@ -26,10 +26,10 @@ import numpy as np
 import rerun as rr
 from numpy.typing import NDArray
 
-from traffic.exploration import ScanRecord
-from traffic.pfmap import MapMetrics, PFSnapshot, project_free
+from traffic.exploration import ExplorationResult, ScanRecord
+from traffic.pfmap import MapMetrics, PFParams, PFSnapshot, project_free
 from traffic.robot import Pose
-from traffic.sonar import SonarConfig, sensor_directions_rad
+from traffic.sonar import sensor_directions_rad
 from traffic.world import Workspace
 
 PALETTE = [
@@ -64,10 +64,10 @@ def grid_map(values_u8: NDArray[np.uint8], resolution_m: float, *, colormap: str
 class Recorder:
     """Writes one `.rrd` file. Use as a context manager or call `close()`."""
 
-    def __init__(self, path: str | Path, *, sonar: SonarConfig, application_id: str = "corridor") -> None:
+    def __init__(self, path: str | Path, *, pf: PFParams, application_id: str = "corridor") -> None:
         self.path = str(path)
         Path(self.path).parent.mkdir(parents=True, exist_ok=True)
-        self.sonar = sonar
+        self.pf = pf
         self.rec = rr.RecordingStream(application_id, recording_id=str(uuid.uuid4()))
         self.rec.save(self.path)
         self._resolution_m = 1.0
@@ -96,30 +96,47 @@ class Recorder:
         scans: Sequence[ScanRecord],
         metrics: MapMetrics,
         trajectories: Mapping[str, Sequence[Pose]],
-        pf_threshold: float | None = None,
     ) -> None:
-        rec = self.rec
-        rec.set_time("step", sequence=step)
-        u = np.nan_to_num(np.asarray(snapshot.u, dtype=np.float64), nan=0.0)
-        top = float(np.nanmax(u)) if u.size and np.nanmax(u) > 0 else 1.0
-        rec.log("world/pf", grid_map((np.clip(u / top, 0.0, 1.0) * 254).astype(np.uint8), self._resolution_m, colormap="Viridis"))
-        tri = project_free(snapshot) if pf_threshold is None else project_free(snapshot, threshold=pf_threshold)
+        """One exploration round: PF map, its 2D projection, scans, paths and metrics."""
+        self.rec.set_time("step", sequence=step)
+        self.log_pf(snapshot.u)
+        self.log_free(snapshot)
+        for scan in scans:
+            self._log_scan(scan)
+        self.log_paths(trajectories)
+        self.log_metrics(
+            {
+                "coverage": metrics.coverage,
+                "pf_rms_error": metrics.pf_rms_error,
+                "free_space_iou": metrics.free_space_iou,
+                "scans": float(snapshot.n_scans),
+            }
+        )
+
+    def log_pf(self, u: NDArray[np.float32]) -> None:
+        values = np.nan_to_num(np.asarray(u, dtype=np.float64), nan=0.0)
+        top = float(values.max()) if values.size and values.max() > 0 else 1.0
+        scaled = (np.clip(values / top, 0.0, 1.0) * 254).astype(np.uint8)
+        self.rec.log("world/pf", grid_map(scaled, self._resolution_m, colormap="Viridis"))
+
+    def log_free(self, snapshot: PFSnapshot) -> None:
+        tri = project_free(snapshot, threshold=self.pf.free_threshold, obstacle_share_max=self.pf.obstacle_share_max)
         # RvizMap: 0 free (white), 100 occupied (black), 255 unknown
         free_u8 = np.full(tri.shape, 255, dtype=np.uint8)
         free_u8[tri > 0] = 0
         free_u8[tri < 0] = 100
-        rec.log("world/free", grid_map(free_u8, self._resolution_m))
-        for scan in scans:
-            self._log_scan(scan)
+        self.rec.log("world/free", grid_map(free_u8, self._resolution_m))
+
+    def log_paths(self, trajectories: Mapping[str, Sequence[Pose]]) -> None:
         for agent_id, poses in trajectories.items():
             if len(poses) >= 2:
                 strip = [[p.x_m, p.y_m, 0.0] for p in poses]
-                rec.log(f"world/agents/{agent_id}/path", rr.LineStrips3D([strip], colors=[agent_colour(agent_id)]))
-        for name in ("coverage", "pf_rms_error", "free_space_iou"):
-            value = float(getattr(metrics, name))
+                self.rec.log(f"world/agents/{agent_id}/path", rr.LineStrips3D([strip], colors=[agent_colour(agent_id)]))
+
+    def log_metrics(self, values: Mapping[str, float]) -> None:
+        for name, value in values.items():
             if math.isfinite(value):
-                rec.log(f"metrics/{name}", rr.Scalars(value))
-        rec.log("metrics/scans", rr.Scalars(float(snapshot.n_scans)))
+                self.rec.log(f"metrics/{name}", rr.Scalars(float(value)))
 
     def _log_scan(self, scan: ScanRecord) -> None:
         pose = scan.pose
@@ -140,3 +157,28 @@ class Recorder:
         if step is not None:
             self.rec.set_time("step", sequence=step)
         self.rec.log("events", rr.TextLog(text, level=level))
+
+
+def record_exploration(path: str | Path, workspace: Workspace, result: ExplorationResult) -> str:
+    """Re-log an in-process exploration (`corridor explore --record`) with the entities and
+    timelines of a `corridor up` recording."""
+    with Recorder(path, pf=result.config.pf) as recorder:
+        recorder.log_truth(workspace)
+        paths: dict[str, list[Pose]] = {}
+        for round_record, report in zip(result.rounds, result.reports, strict=True):
+            recorder.rec.set_time("step", sequence=round_record.step)
+            recorder.log_pf(round_record.u)
+            for scan in round_record.scans:
+                recorder._log_scan(scan)
+                paths.setdefault(scan.agent_id, []).append(scan.pose)
+            recorder.log_paths(paths)
+            recorder.log_metrics(
+                {
+                    "coverage": report.coverage,
+                    "pf_rms_error": report.pf_rms_error,
+                    "free_space_iou": report.free_space_iou,
+                    "scans": float(report.n_scans),
+                }
+            )
+        recorder.log_free(result.snapshot)
+        return recorder.path

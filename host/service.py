@@ -87,6 +87,7 @@ class HostState:
     agents: dict[str, _AgentView] = field(default_factory=dict)
     ever_seen: set[str] = field(default_factory=set)
     lost: list[str] = field(default_factory=list)
+    dismissed: set[str] = field(default_factory=set)  # told to stop: their leaving is no loss
     bad: Counter[str] = field(default_factory=Counter)
     pending: dict[str, Scan] = field(default_factory=dict)  # newest scan per agent not yet folded
     scans_total: int = 0
@@ -177,8 +178,11 @@ class HostService:
             log.info("agent %s is alive", agent_id)
         elif view is not None and view.alive:
             view.alive = False
-            self.state.lost.append(agent_id)
-            log.warning("agent %s lost (liveliness token gone)", agent_id)
+            if agent_id in self.state.dismissed:
+                log.info("agent %s left after dismissal", agent_id)
+            else:
+                self.state.lost.append(agent_id)
+                log.warning("agent %s lost (liveliness token gone)", agent_id)
         self._changed.set()
 
     async def _pump_scans(self, inbox: object) -> None:
@@ -212,6 +216,8 @@ class HostService:
         )
 
     def publish_status(self, message: str = "") -> None:
+        if not message and self.state.bad:
+            message = "dropped: " + ", ".join(f"{n} {reason}" for reason, n in sorted(self.state.bad.items()))
         self.bus.put(self.keys.host_status, encode(self.status(message)))
 
     async def _status_loop(self, stop: asyncio.Event) -> None:
@@ -275,6 +281,9 @@ class HostService:
             )
 
         await self._wait_until(complete, self.config.round_timeout_s)
+        pause_s = self.config.min_round_s - (time.monotonic() - started)
+        if pause_s > 0:
+            await asyncio.sleep(pause_s)
         scans: list[ScanRecord] = []
         for agent_id in sorted(self.state.pending):
             scan = self.state.pending.pop(agent_id)
@@ -325,6 +334,7 @@ class HostService:
 
     def dismiss_fleet(self, reason: str) -> None:
         for agent_id in self.state.live_ids():
+            self.state.dismissed.add(agent_id)
             command = StopCommand(agent_id=agent_id, seq=self._next_seq(), stamp_ns=time.time_ns(), reason=reason)
             self._send(agent_id, encode(command))
 
@@ -361,7 +371,7 @@ class HostService:
         return HostSummary(
             agents=len(self.state.ever_seen),
             agents_lost=tuple(self.state.lost),
-            steps=self.session.step,
+            steps=self.session.move_rounds,
             scans=self.state.scans_total,
             coverage=metrics.coverage if metrics else 0.0,
             pf_rms_error=metrics.pf_rms_error if metrics else math.nan,

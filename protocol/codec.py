@@ -59,7 +59,8 @@ def decode(payload: bytes | bytearray | memoryview, *, expect: type[M] | None = 
             max_ext_len=0,
         )
     except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as error:
-        raise ProtocolError(f"not a msgpack message: {error!r}") from None
+        # msgpack's messages can embed the payload itself: keep ours short.
+        raise ProtocolError(f"not a msgpack message ({type(error).__name__}: {str(error)[:80]})") from None
     if not isinstance(body, dict):
         raise ProtocolError(f"expected a msgpack map, got {type(body).__name__}")
     schema = body.pop("schema", None)

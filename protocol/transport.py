@@ -62,7 +62,11 @@ def loopback_agent_config(port: int = DEFAULT_PORT, *, lease_ms: int = DEFAULT_L
     random loopback port instead.
     """
     body = _base_config(lease_ms=lease_ms)
-    body["connect"] = {"endpoints": [f"tcp/127.0.0.1:{port}"]}
+    # Retry often: the host may not listen yet, or may be restarting (state restored from disk).
+    body["connect"] = {
+        "endpoints": [f"tcp/127.0.0.1:{port}"],
+        "retry": {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5},
+    }
     body["listen"] = {"endpoints": ["tcp/127.0.0.1:0"]}
     return zenoh.Config.from_json5(json.dumps(body))
 

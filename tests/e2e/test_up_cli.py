@@ -22,7 +22,7 @@ def test_up_three_agents_records_everything(tmp_path: Path) -> None:
     assert done.returncode == 0, done.stderr[-3000:]
     summary = json.loads(done.stdout.strip().splitlines()[-1])
     assert summary["agents"] == 3
-    assert summary["steps"] == 5  # round 0 (start scans) + 4 moves
+    assert summary["steps"] == 4  # move rounds; round 0 is the scan at the start poses
     assert summary["scans"] == 3 * 5
     assert summary["agents_lost"] == []
     assert 0.0 < summary["coverage"] <= 1.0

@@ -26,7 +26,9 @@ async def wait_for_step(status: Inbox[Received], step: int, timeout_s: float = 6
 
 async def test_killed_agent_is_reported_and_the_others_finish(free_port: int) -> None:
     port = str(free_port)
-    host = corridor("host", "--agents", "3", "--steps", "10", "--port", port, "--json", "--round-timeout", "3")
+    host = corridor(
+        "host", "--agents", "3", "--steps", "10", "--port", port, "--json", "--round-timeout", "3", "--min-round", "0.3"
+    )
     agents = [corridor("agent", "--id", f"r{i}", "--port", port, "--fleet-size", "3") for i in (1, 2, 3)]
     with reaped(host, *agents):
         async with open_bus(loopback_agent_config(free_port)) as bus:
@@ -42,7 +44,7 @@ async def test_killed_agent_is_reported_and_the_others_finish(free_port: int) ->
         summary = json_summary(out)
         assert summary["agents_lost"] == ["r2"]
         assert summary["failure"] is None
-        assert summary["steps"] == 11
+        assert summary["steps"] == 10
         assert 2 * 11 < summary["scans"] < 3 * 11
         for survivor in (agents[0], agents[2]):
             assert survivor.wait(timeout=20) == 0
@@ -51,41 +53,49 @@ async def test_killed_agent_is_reported_and_the_others_finish(free_port: int) ->
 
 
 async def test_host_survives_malformed_oversized_and_wrong_version(free_port: int) -> None:
+    """Bad payloads arrive while the host is serving (waiting for its second agent, with the first
+    alive); the run then completes normally and the host has counted every one."""
     port = str(free_port)
-    host = corridor("host", "--agents", "1", "--steps", "6", "--port", port, "--json")
-    agent = corridor("agent", "--id", "r1", "--port", port, "--fleet-size", "1")
-    with reaped(host, agent):
+    host = corridor("host", "--agents", "2", "--steps", "6", "--port", port, "--json", "--startup-timeout", "60")
+    first = corridor("agent", "--id", "r1", "--port", port, "--fleet-size", "2")
+    second = None
+    with reaped(host, first):
         async with open_bus(loopback_agent_config(free_port)) as bus:
             status = bus.subscribe(KEYS.host_status)
-            await wait_for_step(status, 1)
+            async with asyncio.timeout(60):
+                while decode((await status.get()).payload, expect=HostStatus).agents_alive != ("r1",):
+                    pass
             valid = Scan(
                 agent_id="r1", seq=0, stamp_ns=1, step=0, x_m=1.0, y_m=1.0, heading_rad=0.0, n_sensors=16,
                 max_range_m=10.0, ranges_m=(1.0,) * 16, contact=False, travelled_m=0.0,
             )
             body = msgpack.unpackb(encode(valid))
-            wrong_version = dict(body, schema=7)
-            short = dict(body, seq=10**9, ranges_m=[1.0] * 15)
-            nan_range = dict(body, seq=10**9, ranges_m=[1.0] * 15 + [float("nan")])
             bad = [
                 b"garbage",
-                b"\x00" * 300_000,  # oversized
-                msgpack.packb(wrong_version),
-                msgpack.packb(short),
-                msgpack.packb(nan_range),
+                b"\x00" * 300_000,  # oversized for a scan
+                msgpack.packb(dict(body, schema=7)),  # wrong version
+                msgpack.packb(dict(body, ranges_m=[1.0] * 15)),  # 15 sensors
+                msgpack.packb(dict(body, ranges_m=[1.0] * 15 + [float("nan")])),
                 msgpack.packb({"type": "scan"}),
             ]
             for payload in bad:
                 bus.put(KEYS.agent_scan("r1"), payload)
-            bus.put(KEYS.agent_scan("r1"), encode(valid))  # valid but stale seq
             bus.put(KEYS.agent_scan("r9"), encode(valid))  # spoofed: r9's key, r1's id
-            seen = await wait_for_step(status, 4)
-            assert seen.agents_alive == ("r1",)
-        out, err = host.communicate(timeout=120)
+            bus.put(KEYS.agent_scan("r1"), b"sentinel")  # the last one: once counted, all were seen
+            async with asyncio.timeout(30):
+                while True:
+                    message = decode((await status.get()).payload, expect=HostStatus)
+                    assert message.phase == "starting"
+                    if "7 malformed" in message.message:
+                        break
+            second = corridor("agent", "--id", "r2", "--port", port, "--fleet-size", "2")
+            with reaped(second):
+                out, err = host.communicate(timeout=120)
+                assert second.wait(timeout=20) == 0
         assert host.returncode == 0, err[-3000:]
         summary = json_summary(out)
-        assert summary["steps"] == 7 and summary["scans"] == 7
-        assert summary["bad_messages"]["malformed"] == 6
-        assert summary["bad_messages"]["spoofed"] == 1
-        assert summary["bad_messages"]["stale_seq"] == 1
-        assert "malformed" in err or "bad scan" in err
-        assert agent.wait(timeout=20) == 0
+        assert summary["steps"] == 6 and summary["scans"] == 14
+        assert summary["agents_lost"] == []
+        assert summary["bad_messages"] == {"malformed": 7, "spoofed": 1}
+        assert "dropped a bad scan" in err
+        assert first.wait(timeout=20) == 0

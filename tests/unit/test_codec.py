@@ -129,8 +129,15 @@ def test_schema_version_and_type() -> None:
 
 @pytest.mark.parametrize("payload", [b"", b"\xc1", b"\x93\x01\x02\x03", msgpack.packb("scan"), b"\x81\x01\x02"])
 def test_garbage_is_a_protocol_error(payload: bytes) -> None:
-    with pytest.raises(ProtocolError):
+    with pytest.raises(ProtocolError) as info:
         decode(payload)
+    assert len(str(info.value)) < 200
+
+
+def test_error_message_stays_short_for_big_garbage() -> None:
+    with pytest.raises(ProtocolError) as info:
+        decode(b"\x00" * 50_000)
+    assert len(str(info.value)) < 200
 
 
 def test_oversized_payload_rejected_before_parsing() -> None:
