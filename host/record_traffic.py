@@ -107,7 +107,9 @@ def log_occupancy(
     if strips:
         rec.log(entity, rr.LineStrips3D(strips, colors=strip_colours, radii=0.08))
     if junctions:
-        radii = [lanes.segments[s].length_m / 2 for s, seg in lanes.segments.items() if seg.kind == "junction"]
+        radii = [
+            lanes.segments[s].length_m / 2 for s, seg in lanes.segments.items() if seg.kind == "junction"
+        ]
         rec.log(f"{entity}/junctions", rr.Points3D(junctions, colors=junction_colours, radii=radii))
     rec.log("metrics/reservations", rr.Scalars(float(len(table.reservations()))))
     rec.log("metrics/occupied_segments", rr.Scalars(float(sum(1 for v in states.values() if v == 2))))
