@@ -37,8 +37,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_host_arguments(parser)
     parser.set_defaults(port=0)
     parser.add_argument("--no-record", action="store_true", help="do not write a Rerun recording")
-    parser.add_argument("--agent-fault", action="append", default=[], metavar="ID=delay:AT:DUR",
-                        help="inject a fault into one agent (repeatable)")
+    parser.add_argument(
+        "--agent-fault",
+        action="append",
+        default=[],
+        metavar="ID=delay:AT:DUR",
+        help="inject a fault into one agent (repeatable)",
+    )
 
 
 def free_port() -> int:
@@ -49,9 +54,23 @@ def free_port() -> int:
 
 def agent_command(args: argparse.Namespace, agent_id: str, port: int) -> list[str]:
     command = [
-        sys.executable, "-m", "cli.main", "agent", "--id", agent_id, "--port", str(port),
-        "--fleet", args.fleet, "--map", args.map, "--seed", str(args.seed),
-        "--fleet-size", str(args.agents), "--exit-with-parent",
+        sys.executable,
+        "-m",
+        "cli.main",
+        "agent",
+        "--id",
+        agent_id,
+        "--port",
+        str(port),
+        "--fleet",
+        args.fleet,
+        "--map",
+        args.map,
+        "--seed",
+        str(args.seed),
+        "--fleet-size",
+        str(args.agents),
+        "--exit-with-parent",
     ]
     if args.resolution is not None:
         command += ["--resolution", str(args.resolution)]

@@ -142,7 +142,9 @@ class Recorder:
         pose = scan.pose
         colour = agent_colour(scan.agent_id)
         entity = f"world/agents/{scan.agent_id}"
-        self.rec.log(entity, rr.Points3D([[pose.x_m, pose.y_m, 0.0]], colors=[colour], radii=[0.3], labels=[scan.agent_id]))
+        self.rec.log(
+            entity, rr.Points3D([[pose.x_m, pose.y_m, 0.0]], colors=[colour], radii=[0.3], labels=[scan.agent_id])
+        )
         directions = sensor_directions_rad(pose.heading_rad, len(scan.ranges_m))
         ranges = np.asarray(scan.ranges_m, dtype=np.float64)
         ends_x = pose.x_m + ranges * np.cos(directions)
@@ -151,7 +153,9 @@ class Recorder:
         self.rec.log(f"{entity}/rays", rr.LineStrips3D(strips, colors=[colour], radii=[0.02]))
 
     # -- events --------------------------------------------------------------------------------
-    def log_event(self, text: str, *, level: str = "INFO", sim_time_s: float | None = None, step: int | None = None) -> None:
+    def log_event(
+        self, text: str, *, level: str = "INFO", sim_time_s: float | None = None, step: int | None = None
+    ) -> None:
         if sim_time_s is not None:
             self.rec.set_time("sim_time", duration=sim_time_s)
         if step is not None:

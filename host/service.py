@@ -251,7 +251,9 @@ class HostService:
         if not live:
             raise RuntimeError(f"no agent came alive within {self.config.startup_timeout_s:.0f} s")
         if not enough:
-            log.warning("starting with %d of %d agents after %.0f s", len(live), expected, self.config.startup_timeout_s)
+            log.warning(
+                "starting with %d of %d agents after %.0f s", len(live), expected, self.config.startup_timeout_s
+            )
         return live
 
     def _send(self, agent_id: str, payload: bytes) -> None:

@@ -43,7 +43,8 @@ class Store:
             self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute("PRAGMA synchronous=NORMAL")
             self._db.execute(
-                "CREATE TABLE IF NOT EXISTS documents (name TEXT PRIMARY KEY, version INTEGER, saved_ns INTEGER, body TEXT)"
+                "CREATE TABLE IF NOT EXISTS documents"
+                " (name TEXT PRIMARY KEY, version INTEGER, saved_ns INTEGER, body TEXT)"
             )
             self._db.execute("CREATE TABLE IF NOT EXISTS arrays (name TEXT PRIMARY KEY, body BLOB)")
             self._db.execute("CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT)")

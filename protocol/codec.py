@@ -84,7 +84,7 @@ def decode(payload: bytes | bytearray | memoryview, *, expect: type[M] | None = 
     missing = sorted(names - set(body))
     if missing:
         raise FieldError(type_name, missing[0], "missing")
-    kwargs = {key: tuple(value) if isinstance(value, list) else value for key, value in body.items()}
+    kwargs: dict[str, Any] = {key: tuple(value) if isinstance(value, list) else value for key, value in body.items()}
     try:
         message = cls(**kwargs)
     except ProtocolError:

@@ -1,14 +1,14 @@
 """Every Zenoh key expression corridor uses (DESIGN §2). Nothing else in the tree spells a key.
 
-    corridor/<fleet>/agent/<agent_id>/scan     agent → host   Scan
-    corridor/<fleet>/agent/<agent_id>/state    agent → host   AgentState
-    corridor/<fleet>/agent/<agent_id>/cmd      host → agent   MoveCommand, MissionPlan, ...
-    corridor/<fleet>/host/map                  host → all     map summary
-    corridor/<fleet>/host/status               host → all     HostStatus
-    corridor/<fleet>/host/plan                 queryable      single-agent planning
-    corridor/<fleet>/host/reservations         queryable      occupancy-table queries
-    corridor/<fleet>/alive/agent/<agent_id>    liveliness token of an agent
-    corridor/<fleet>/alive/host                liveliness token of the host
+corridor/<fleet>/agent/<agent_id>/scan     agent → host   Scan
+corridor/<fleet>/agent/<agent_id>/state    agent → host   AgentState
+corridor/<fleet>/agent/<agent_id>/cmd      host → agent   MoveCommand, MissionPlan, ...
+corridor/<fleet>/host/map                  host → all     map summary
+corridor/<fleet>/host/status               host → all     HostStatus
+corridor/<fleet>/host/plan                 queryable      single-agent planning
+corridor/<fleet>/host/reservations         queryable      occupancy-table queries
+corridor/<fleet>/alive/agent/<agent_id>    liveliness token of an agent
+corridor/<fleet>/alive/host                liveliness token of the host
 """
 
 from __future__ import annotations

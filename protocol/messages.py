@@ -149,9 +149,7 @@ class Scan(Message):
             raise FieldError(self.TYPE, "ranges_m", f"expected {self.n_sensors} values, got {len(self.ranges_m)}")
         for index, value in enumerate(self.ranges_m):
             if value > self.max_range_m:
-                raise FieldError(
-                    self.TYPE, f"ranges_m[{index}]", f"{value} is beyond max_range_m {self.max_range_m}"
-                )
+                raise FieldError(self.TYPE, f"ranges_m[{index}]", f"{value} is beyond max_range_m {self.max_range_m}")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -170,7 +168,8 @@ class PlanCommand(Message):
     """host → agent: a reserved trajectory: timed samples of the spline plus the segment windows.
 
     `times_s` are mission times, strictly increasing: mission time is
-    (wall-clock ns − `epoch_ns`) · 1e-9 · `time_scale` (simulated seconds; the host owns the epoch); `segment_ids[i]` is held over [t_in_s[i], t_out_s[i]] (t_out_s may be +inf for the
+    (wall-clock ns − `epoch_ns`) · 1e-9 · `time_scale` (simulated seconds; the host owns the epoch);
+    `segment_ids[i]` is held over [t_in_s[i], t_out_s[i]] (t_out_s may be +inf for the
     final parking segment).
     """
 

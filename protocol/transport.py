@@ -201,7 +201,7 @@ class Bus:
             for reply in replies:
                 if reply.ok is not None:
                     out.append(reply.ok.payload.to_bytes())
-                else:
+                elif reply.err is not None:
                     log.warning("query %s: error reply: %s", selector, reply.err.payload.to_bytes()[:200])
             return out
 

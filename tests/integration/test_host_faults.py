@@ -66,8 +66,18 @@ async def test_host_survives_malformed_oversized_and_wrong_version(free_port: in
                 while decode((await status.get()).payload, expect=HostStatus).agents_alive != ("r1",):
                     pass
             valid = Scan(
-                agent_id="r1", seq=0, stamp_ns=1, step=0, x_m=1.0, y_m=1.0, heading_rad=0.0, n_sensors=16,
-                max_range_m=10.0, ranges_m=(1.0,) * 16, contact=False, travelled_m=0.0,
+                agent_id="r1",
+                seq=0,
+                stamp_ns=1,
+                step=0,
+                x_m=1.0,
+                y_m=1.0,
+                heading_rad=0.0,
+                n_sensors=16,
+                max_range_m=10.0,
+                ranges_m=(1.0,) * 16,
+                contact=False,
+                travelled_m=0.0,
             )
             body = msgpack.unpackb(encode(valid))
             bad = [

@@ -23,8 +23,18 @@ from protocol.messages import (
 
 def make_scan(**overrides: Any) -> Scan:
     values: dict[str, Any] = dict(
-        agent_id="r1", seq=3, stamp_ns=10, step=2, x_m=1.5, y_m=2.5, heading_rad=0.3, n_sensors=16,
-        max_range_m=10.0, ranges_m=tuple(float(i) / 2 for i in range(16)), contact=False, travelled_m=1.0,
+        agent_id="r1",
+        seq=3,
+        stamp_ns=10,
+        step=2,
+        x_m=1.5,
+        y_m=2.5,
+        heading_rad=0.3,
+        n_sensors=16,
+        max_range_m=10.0,
+        ranges_m=tuple(float(i) / 2 for i in range(16)),
+        contact=False,
+        travelled_m=1.0,
     )
     values.update(overrides)
     return Scan(**values)
@@ -34,18 +44,46 @@ SAMPLES = [
     make_scan(),
     MoveCommand(agent_id="r2", seq=1, stamp_ns=2, step=4, direction_rad=-1.0, distance_m=3.5),
     PlanCommand(
-        agent_id="r3", seq=1, stamp_ns=2, plan_id="p1", mission_index=0, epoch_ns=5, time_scale=2.0, times_s=(0.0, 1.0, 2.0),
-        xs_m=(0.0, 1.0, 2.0), ys_m=(0.0, 0.0, 1.0), segment_ids=("a", "b"), t_in_s=(0.0, 1.0),
+        agent_id="r3",
+        seq=1,
+        stamp_ns=2,
+        plan_id="p1",
+        mission_index=0,
+        epoch_ns=5,
+        time_scale=2.0,
+        times_s=(0.0, 1.0, 2.0),
+        xs_m=(0.0, 1.0, 2.0),
+        ys_m=(0.0, 0.0, 1.0),
+        segment_ids=("a", "b"),
+        t_in_s=(0.0, 1.0),
         t_out_s=(1.5, math.inf),
     ),
     StopCommand(agent_id="r1", seq=9, stamp_ns=1, reason="done"),
     AgentState(
-        agent_id="r1", seq=5, stamp_ns=7, mode="executing", x_m=1.0, y_m=2.0, heading_rad=0.0,
-        speed_mps=1.2, sim_time_s=3.0, plan_id="p1", progress=0.5, note="",
+        agent_id="r1",
+        seq=5,
+        stamp_ns=7,
+        mode="executing",
+        x_m=1.0,
+        y_m=2.0,
+        heading_rad=0.0,
+        speed_mps=1.2,
+        sim_time_s=3.0,
+        plan_id="p1",
+        progress=0.5,
+        note="",
     ),
     HostStatus(
-        agent_id="host", seq=1, stamp_ns=1, phase="exploring", step=3, agents_alive=("r1", "r2"), scans=12,
-        coverage=0.4, pf_rms_error=0.1, message="",
+        agent_id="host",
+        seq=1,
+        stamp_ns=1,
+        phase="exploring",
+        step=3,
+        agents_alive=("r1", "r2"),
+        scans=12,
+        coverage=0.4,
+        pf_rms_error=0.1,
+        message="",
     ),
 ]
 
@@ -63,7 +101,10 @@ def test_round_trip(message: Any) -> None:
 
 def test_every_message_type_has_a_sample() -> None:
     assert {m.TYPE for m in SAMPLES} >= set(MESSAGE_TYPES) - {
-        "plan_request", "plan_reply", "reservations_request", "reservations_reply",
+        "plan_request",
+        "plan_reply",
+        "reservations_request",
+        "reservations_reply",
     }
 
 
