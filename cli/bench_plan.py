@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     t1 = time.perf_counter()
     safe_roadmap = build_safe_roadmap(an)
     t2 = time.perf_counter()
-    fast_roadmap = build_fast_roadmap(an)
+    fast_roadmap = build_fast_roadmap(an, safe_roadmap=safe_roadmap)
     t3 = time.perf_counter()
 
     rng = np.random.default_rng(args.seed)

@@ -25,12 +25,8 @@ MODES = ("safe", "fast", "both")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--map", default="hall", help="built-in map name or a .png/.bmp/.yaml/.map path (hall)"
-    )
-    parser.add_argument(
-        "--resolution", type=float, default=None, help="metres per cell (image maps; overrides)"
-    )
+    parser.add_argument("--map", default="hall", help="built-in map name or a .png/.bmp/.yaml/.map path (hall)")
+    parser.add_argument("--resolution", type=float, default=None, help="metres per cell (image maps; overrides)")
     parser.add_argument("--start", default=None, help="start x,y in metres (default: far-apart pair)")
     parser.add_argument("--goal", default=None, help="goal x,y in metres (default: far-apart pair)")
     parser.add_argument("--mode", choices=MODES, default="both", help="which path(s) to plan (both)")
@@ -111,14 +107,13 @@ def run(args: argparse.Namespace) -> int:
     limits = MotionLimits(
         v_max_mps=args.v_max, accel_mps2=args.accel, decel_mps2=args.decel, turn_time_s=args.turn_time
     )
-    safe_roadmap = build_safe_roadmap(an) if "safe" in modes else None
-    fast_roadmap = build_fast_roadmap(an) if "fast" in modes else None
+    safe_roadmap = build_safe_roadmap(an)  # the fast roadmap borrows its narrow passages
+    fast_roadmap = build_fast_roadmap(an, safe_roadmap=safe_roadmap) if "fast" in modes else None
     routes = []
     paths = []
     try:
         for mode in modes:
             if mode == "safe":
-                assert safe_roadmap is not None
                 route = plan_safe(an, safe_roadmap, start, goal)
             else:
                 assert fast_roadmap is not None
@@ -142,7 +137,8 @@ def run(args: argparse.Namespace) -> int:
         }
     recording = None
     if args.record is not None:
-        recording = _record(args.record, an, safe_roadmap, fast_roadmap, routes, paths)
+        shown = safe_roadmap if "safe" in modes else None
+        recording = _record(args.record, an, shown, fast_roadmap, routes, paths)
     _print_table(workspace.name, an, start, goal, summary, limits, recording)
     if args.json:
         print(json.dumps(summary))
@@ -156,9 +152,7 @@ def _farthest(
     return max(pair, key=lambda p: math.hypot(p[0] - point[0], p[1] - point[1]))
 
 
-def _record(
-    path: Path, an: Any, safe_roadmap: Any, fast_roadmap: Any, routes: list[Any], paths: list[Any]
-) -> str:
+def _record(path: Path, an: Any, safe_roadmap: Any, fast_roadmap: Any, routes: list[Any], paths: list[Any]) -> str:
     import rerun as rr
 
     from host.record_planning import log_planning
@@ -167,9 +161,7 @@ def _record(
     rec = rr.RecordingStream("corridor", recording_id=str(uuid.uuid4()))
     rec.save(str(path))
     try:
-        log_planning(
-            rec, an, safe_roadmap=safe_roadmap, fast_roadmap=fast_roadmap, routes=routes, paths=paths
-        )
+        log_planning(rec, an, safe_roadmap=safe_roadmap, fast_roadmap=fast_roadmap, routes=routes, paths=paths)
     finally:
         rec.flush()
         rec.disconnect()
@@ -195,9 +187,7 @@ def _print_table(
         f"decel {limits.decel_mps2:g} m/s², "
         f"{limits.turn_time_s:g} s per orientation change"
     )
-    header = (
-        f"{'path':<6}{'nodes':>7}{'length [m]':>13}{'time [s]':>11}{'complexity':>13}{'clearance [m]':>15}"
-    )
+    header = f"{'path':<6}{'nodes':>7}{'length [m]':>13}{'time [s]':>11}{'complexity':>13}{'clearance [m]':>15}"
     print(header)
     for mode, row in summary.items():
         print(

@@ -44,10 +44,12 @@ Weights and cost:
   count like node turns).
 - eq (25), fast path:   the least-cost route over the visibility graph with S and G joined to
   every vertex they see.
-Safety first: by default the safe search keeps only the centreline stretches whose clearance
-reaches b* (the best bottleneck clearance between S and G, from a widest-path search over the
-same legs), capped at wall margin + robot radius, so the safe path goes through the roomiest
-passages and is then the least-Cf route among those (`keep_clearance=False`: least Cf alone).
+Safety first (beyond the paper): by default the safe search keeps only the legs whose clearance
+(connection segments included) reaches b*, the best bottleneck clearance between S and G (a
+widest-path search over the same legs), optionally capped (`clearance_cap_m`), so the safe path
+goes through the roomiest passages and is the least-Cf route among those; `keep_clearance=False`
+gives the paper's least Cf alone. Without a cap, the traffic-density term only chooses among
+routes through passages as roomy as the best one; a cap (say wall margin + radius) leaves room.
 Search: A* over legs with the admissible heuristic w_length·|x − G|. Start and goal carry no turn
 cost (their orientation is free).
 """
@@ -181,9 +183,7 @@ class FastRoadmap:
 # Safe roadmap
 
 
-def build_safe_roadmap(
-    an: AreaOfNavigation, *, prune_spur_m: float = 1.0, prune_spur_ratio: float = 1.5
-) -> nx.Graph:
+def build_safe_roadmap(an: AreaOfNavigation, *, prune_spur_m: float = 1.0, prune_spur_ratio: float = 1.5) -> nx.Graph:
     """The safe roadmap (format in the module docstring) of an AN."""
     from skimage.morphology import skeletonize
 
@@ -272,9 +272,7 @@ def _add_chain_edge(
     graph.add_edge(u, v, polyline=points, u=u, min_clearance_m=least)
 
 
-def _prune_spurs(
-    graph: nx.MultiGraph, an: AreaOfNavigation, *, prune_spur_m: float, prune_spur_ratio: float
-) -> None:
+def _prune_spurs(graph: nx.MultiGraph, an: AreaOfNavigation, *, prune_spur_m: float, prune_spur_ratio: float) -> None:
     changed = True
     while changed:
         changed = False
@@ -340,7 +338,7 @@ def _to_simple_graph(multigraph: nx.MultiGraph, an: AreaOfNavigation) -> nx.Grap
             if len(candidate) >= 2 and an.covers_line(candidate):
                 simplified = candidate
                 break
-        clear = least if math.isfinite(least) else float(an.clearance_points(points).min())
+        clear = min(least, polyline_clearance(an, simplified))
         graph.add_edge(
             u,
             v,
@@ -382,9 +380,13 @@ def _to_simple_graph(multigraph: nx.MultiGraph, an: AreaOfNavigation) -> nx.Grap
 # Fast roadmap
 
 
-def build_fast_roadmap(an: AreaOfNavigation) -> FastRoadmap:
-    """The reduced visibility graph over the reflex vertices of the simplified AN polygon, each
-    nudged into the AN; edges are checked against the AN polygon itself."""
+def build_fast_roadmap(an: AreaOfNavigation, *, safe_roadmap: nx.Graph | None = None) -> FastRoadmap:
+    """The reduced visibility graph over the reflex vertices of the smoothed AN polygon.
+
+    With `safe_roadmap`, the centreline vertices of the narrow passages that the smoothing closed
+    (outside the smoothed polygon, plus one vertex on each side) join the graph too, seen against
+    the AN itself, so that the fast roadmap reaches wherever the safe one does.
+    """
     res = an.resolution_m
     eroded = an.geometry.buffer(-FAST_ERODE_CELLS * res, join_style="mitre", mitre_limit=2.0)
     smooth = eroded.simplify(FAST_SIMPLIFY_CELLS * res, preserve_topology=True)
@@ -440,6 +442,10 @@ def build_fast_roadmap(an: AreaOfNavigation) -> FastRoadmap:
         visible = shapely.covers(polygon, lines)
         for i, j in zip(i_all[visible].tolist(), j_all[visible].tolist(), strict=True):
             graph.add_edge(i, j, length_m=float(np.hypot(*(vertex_array[i] - vertex_array[j]))))
+    if safe_roadmap is not None:
+        vertex_array, prev_array, next_array, component = _add_narrow_vertices(
+            an, safe_roadmap, graph, polygon, reach, vertex_array, prev_array, next_array, component
+        )
     legs = _fast_legs(graph, vertex_array)
     return FastRoadmap(
         graph=graph,
@@ -451,6 +457,69 @@ def build_fast_roadmap(an: AreaOfNavigation) -> FastRoadmap:
         ring_next_m=next_array,
         _legs=legs,
     )
+
+
+def _add_narrow_vertices(
+    an: AreaOfNavigation,
+    safe_roadmap: nx.Graph,
+    graph: nx.Graph,
+    polygon: Polygon | MultiPolygon,
+    reach: NDArray[np.bool_],
+    vertices: Points,
+    prevs: Points,
+    nexts: Points,
+    component: NDArray[np.int64],
+) -> tuple[Points, Points, Points, NDArray[np.int64]]:
+    """Join the vertices of narrow safe-roadmap edges to the visibility graph (module docstring)."""
+    res = an.resolution_m
+    narrow = an.agent_type.wall_margin_m + (FAST_ERODE_CELLS + FAST_SIMPLIFY_CELLS + 1.0) * res
+    pieces: list[Points] = []
+    for _, _, data in safe_roadmap.edges(data=True):
+        if data["min_clearance_m"] >= narrow:
+            continue
+        points = data["polyline"]
+        lost = ~shapely.contains_xy(polygon, points[:, 0], points[:, 1])
+        if not lost.any():
+            continue  # the smoothed polygon kept this passage
+        keep = lost | np.concatenate([lost[1:], [False]]) | np.concatenate([[False], lost[:-1]])
+        pieces.append(points[keep])
+    if not pieces:
+        return vertices, prevs, nexts, component
+    extra: Points = np.unique(np.round(np.concatenate(pieces), 9), axis=0).astype(np.float64)
+    extra = extra[an.contains_points(extra)]
+    if len(extra) == 0:
+        return vertices, prevs, nexts, component
+    extra_component = np.full(len(extra), -1, dtype=np.int64)
+    for index, piece in enumerate(an.components):
+        inside = shapely.contains_xy(piece, extra[:, 0], extra[:, 1]) & (extra_component < 0)
+        extra_component[inside] = index
+    first = len(vertices)
+    vertices = np.vstack([vertices, extra])
+    prevs = np.vstack([prevs, extra])  # an interior point: every line through it is "tangent"
+    nexts = np.vstack([nexts, extra])
+    component = np.concatenate([component, extra_component])
+    for index in range(first, len(vertices)):
+        graph.add_node(index, xy=(float(vertices[index, 0]), float(vertices[index, 1])))
+    for k in range(first, len(vertices)):
+        others = np.nonzero((component == component[k]) & (np.arange(len(vertices)) != k))[0]
+        others = others[(others < first) | (others > k)]
+        if len(others) == 0:
+            continue
+        at = np.broadcast_to(vertices[k], (len(others), 2))
+        others = others[_tangent(vertices[others], at, prevs[others], nexts[others])]
+        for samples in (16, 0):
+            if len(others) == 0:
+                break
+            at = np.broadcast_to(vertices[k], (len(others), 2))
+            others = others[_mask_clear(an, reach, at, vertices[others], samples=samples)]
+        if len(others) == 0:
+            continue
+        at = np.broadcast_to(vertices[k], (len(others), 2))
+        lines = shapely.linestrings(np.stack([at, vertices[others]], axis=1))
+        visible = shapely.covers(polygon, lines) | shapely.covers(an.geometry, lines)
+        for j in others[visible].tolist():
+            graph.add_edge(k, j, length_m=float(np.hypot(*(vertices[k] - vertices[j]))))
+    return vertices, prevs, nexts, component
 
 
 def _mask_clear(
@@ -498,9 +567,7 @@ def _tangent(at: Points, towards: Points, prev: Points, nxt: Points) -> NDArray[
     side_prev = _cross(direction, prev - at)
     side_next = _cross(direction, nxt - at)
     eps = 1e-12
-    result: NDArray[np.bool_] = (
-        (side_prev * side_next >= -eps) | (np.abs(side_prev) < eps) | (np.abs(side_next) < eps)
-    )
+    result: NDArray[np.bool_] = (side_prev * side_next >= -eps) | (np.abs(side_prev) < eps) | (np.abs(side_next) < eps)
     return result
 
 
@@ -763,9 +830,7 @@ def _fmt(point: tuple[float, float]) -> str:
     return f"({point[0]:g}, {point[1]:g})"
 
 
-def _check_endpoints(
-    an: AreaOfNavigation, start_xy: tuple[float, float], goal_xy: tuple[float, float]
-) -> None:
+def _check_endpoints(an: AreaOfNavigation, start_xy: tuple[float, float], goal_xy: tuple[float, float]) -> None:
     for label, (x, y), error in (("start", start_xy, StartOutsideArea), ("goal", goal_xy, GoalOutsideArea)):
         if not (math.isfinite(x) and math.isfinite(y)) or not an.contains(x, y):
             margin = an.agent_type.wall_margin_m
@@ -788,9 +853,7 @@ def _check_endpoints(
         )
 
 
-def _edge_costs(
-    graph: nx.Graph, legs: _Legs, weights: Weights, density: Mapping[EdgeKey, float] | None
-) -> list[float]:
+def _edge_costs(graph: nx.Graph, legs: _Legs, weights: Weights, density: Mapping[EdgeKey, float] | None) -> list[float]:
     costs: list[float] = []
     for leg in range(len(legs.source)):
         u, v = legs.edge[leg]
@@ -875,13 +938,14 @@ def plan_safe(
     weights: Weights | None = None,
     density: Mapping[EdgeKey, float] | None = None,
     keep_clearance: bool = True,
+    clearance_cap_m: float | None = None,
 ) -> Route:
     """The safe path (eq 24): S → centreline → along it → G, least Cf (eq 21).
 
     `density` overrides the edges' "traffic_density" (keys (u, v) in either order).
-    `keep_clearance`: use only centreline stretches at least as roomy as the best bottleneck
-    clearance b* between S and G allows, capped at a comfortable clearance (wall margin + robot
-    radius): safety first, then least Cf among the routes left. False: least Cf alone.
+    `keep_clearance`: use only legs at least as roomy as the best bottleneck clearance b* between
+    S and G (capped at `clearance_cap_m` when given): safety first, then least Cf among the routes
+    left. False: least Cf alone (eq 24 as in the paper).
     Error handling: StartOutsideArea / GoalOutsideArea / Unreachable, each naming the point.
     """
     weights = Weights() if weights is None else weights
@@ -910,13 +974,9 @@ def plan_safe(
     start_entries = _entries(an, start_xy, edge_list, lines)
     goal_entries = _entries(an, goal_xy, edge_list, lines)
     if not start_entries:
-        raise Unreachable(
-            f"start ({start_xy[0]:g}, {start_xy[1]:g}) cannot reach the safe roadmap in a straight line"
-        )
+        raise Unreachable(f"start ({start_xy[0]:g}, {start_xy[1]:g}) cannot reach the safe roadmap in a straight line")
     if not goal_entries:
-        raise Unreachable(
-            f"goal ({goal_xy[0]:g}, {goal_xy[1]:g}) cannot reach the safe roadmap in a straight line"
-        )
+        raise Unreachable(f"goal ({goal_xy[0]:g}, {goal_xy[1]:g}) cannot reach the safe roadmap in a straight line")
     node_xy: dict[int, tuple[float, float]] = {n: roadmap.nodes[n]["xy"] for n in roadmap.nodes}
     node_xy[START] = start_xy
     node_xy[GOAL] = goal_xy
@@ -931,9 +991,7 @@ def plan_safe(
         total = float(roadmap.edges[u, v]["length_m"])
         rate = per_metre.get((u, v), weights.w_length)
         c_len, c_cost = connect_cost(start_xy, entry.point)
-        approach = (
-            math.atan2(entry.point[1] - start_xy[1], entry.point[0] - start_xy[0]) if c_len > 1e-9 else None
-        )
+        approach = math.atan2(entry.point[1] - start_xy[1], entry.point[0] - start_xy[0]) if c_len > 1e-9 else None
         for toward, s_end in ((v, total), (u, 0.0)):
             part = _sub_polyline(points, entry.s_m, s_end)
             along = abs(s_end - entry.s_m)
@@ -950,7 +1008,7 @@ def plan_safe(
                 heading_in=arrive,
                 edge=(START, toward),
                 polyline=polyline,
-                clearance=_part_clearance(an, part),
+                clearance=_part_clearance(an, polyline),
             )
     for entry in goal_entries:
         u, v = entry.edge
@@ -975,7 +1033,7 @@ def plan_safe(
                 heading_in=leave if leave is not None else _wrap(arrive),
                 edge=(origin, GOAL),
                 polyline=polyline,
-                clearance=_part_clearance(an, part),
+                clearance=_part_clearance(an, polyline),
             )
         for entry_s in start_entries:
             if entry_s.edge != entry.edge:
@@ -984,9 +1042,7 @@ def plan_safe(
             along = abs(entry.s_m - entry_s.s_m)
             s_len, s_cost = connect_cost(start_xy, entry_s.point)
             approach = (
-                math.atan2(entry_s.point[1] - start_xy[1], entry_s.point[0] - start_xy[0])
-                if s_len > 1e-9
-                else None
+                math.atan2(entry_s.point[1] - start_xy[1], entry_s.point[0] - start_xy[0]) if s_len > 1e-9 else None
             )
             turn = 0.0
             if along > 1e-9:
@@ -1006,19 +1062,15 @@ def plan_safe(
                 heading_in=0.0,
                 edge=(START, GOAL),
                 polyline=polyline,
-                clearance=_part_clearance(an, part),
+                clearance=_part_clearance(an, polyline),
             )
     if keep_clearance:
-        comfortable = an.agent_type.wall_margin_m + an.agent_type.radius_m
-        threshold = min(_bottleneck(legs), comfortable) - 1e-9
-        legs.cost = [
-            c if width >= threshold else math.inf for c, width in zip(legs.cost, legs.clearance, strict=True)
-        ]
+        cap = math.inf if clearance_cap_m is None else clearance_cap_m
+        threshold = min(_bottleneck(legs), cap) - 1e-9
+        legs.cost = [c if width >= threshold else math.inf for c, width in zip(legs.cost, legs.clearance, strict=True)]
     found = _search(legs, goal_xy=goal_xy, node_xy=node_xy, weights=weights)
     if found is None:
-        raise Unreachable(
-            f"goal {_fmt(goal_xy)} is not reachable from start {_fmt(start_xy)} on the safe roadmap"
-        )
+        raise Unreachable(f"goal {_fmt(goal_xy)} is not reachable from start {_fmt(start_xy)} on the safe roadmap")
     pieces = [legs.polylines[leg] for leg in found.legs]
     polyline = _join([p for p in pieces if p is not None])
     edges = tuple(legs.edge[leg] for leg in found.legs)
@@ -1027,11 +1079,7 @@ def plan_safe(
 
 
 def _part_clearance(an: AreaOfNavigation, part: Points) -> float:
-    return (
-        polyline_clearance(an, part)
-        if len(part) >= 2
-        else an.clearance_m(float(part[0, 0]), float(part[0, 1]))
-    )
+    return polyline_clearance(an, part) if len(part) >= 2 else an.clearance_m(float(part[0, 0]), float(part[0, 1]))
 
 
 def _bottleneck(legs: _Legs) -> float:
@@ -1191,13 +1239,9 @@ def plan_fast(
                     )
     found = _search(legs, goal_xy=goal_xy, node_xy=_VertexLookup(vertices, node_xy), weights=weights)
     if found is None:
-        raise Unreachable(
-            f"goal {_fmt(goal_xy)} is not reachable from start {_fmt(start_xy)} on the fast roadmap"
-        )
+        raise Unreachable(f"goal {_fmt(goal_xy)} is not reachable from start {_fmt(start_xy)} on the fast roadmap")
     nodes = [START] + [legs.target[leg] for leg in found.legs]
-    polyline = np.array(
-        [node_xy[n] if n < 0 else (float(vertices[n, 0]), float(vertices[n, 1])) for n in nodes]
-    )
+    polyline = np.array([node_xy[n] if n < 0 else (float(vertices[n, 0]), float(vertices[n, 1])) for n in nodes])
     edges = tuple(legs.edge[leg] for leg in found.legs)
     return _route("fast", an, start_xy, goal_xy, polyline, polyline.copy(), found, edges)
 
@@ -1219,9 +1263,7 @@ class _VertexLookup(Mapping[int, tuple[float, float]]):
         return len(self._vertices)
 
 
-def _visible_vertices(
-    an: AreaOfNavigation, fast_roadmap: FastRoadmap, point: tuple[float, float]
-) -> NDArray[np.int64]:
+def _visible_vertices(an: AreaOfNavigation, fast_roadmap: FastRoadmap, point: tuple[float, float]) -> NDArray[np.int64]:
     vertices = fast_roadmap.vertices_m
     if len(vertices) == 0:
         return np.zeros(0, dtype=np.int64)
@@ -1238,14 +1280,10 @@ def _visible_vertices(
         if len(candidates) == 0:
             return candidates
         starts = np.broadcast_to(origin, (len(candidates), 2))
-        candidates = candidates[
-            _mask_clear(an, fast_roadmap.reach, starts, vertices[candidates], samples=samples)
-        ]
+        candidates = candidates[_mask_clear(an, fast_roadmap.reach, starts, vertices[candidates], samples=samples)]
     if len(candidates) == 0:
         return candidates
-    lines = shapely.linestrings(
-        np.stack([np.broadcast_to(origin, (len(candidates), 2)), vertices[candidates]], axis=1)
-    )
+    lines = shapely.linestrings(np.stack([np.broadcast_to(origin, (len(candidates), 2)), vertices[candidates]], axis=1))
     visible = shapely.covers(fast_roadmap.polygon, lines) | shapely.covers(an.geometry, lines)
     result: NDArray[np.int64] = candidates[visible]
     return result
@@ -1266,9 +1304,7 @@ def far_apart_pair(an: AreaOfNavigation) -> tuple[tuple[float, float], tuple[flo
     col = min(max(int(point.x / an.resolution_m), 0), an.width_cells - 1)
     row = min(max(int(point.y / an.resolution_m), 0), an.height_cells - 1)
     region = (
-        labels == labels[row, col]
-        if labels[row, col] > 0
-        else labels == np.bincount(labels.ravel())[1:].argmax() + 1
+        labels == labels[row, col] if labels[row, col] > 0 else labels == np.bincount(labels.ravel())[1:].argmax() + 1
     )
     inner = region & (an.inner_distance_grid_m >= 2.0 * an.resolution_m)
     if not inner.any():

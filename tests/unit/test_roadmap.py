@@ -94,7 +94,10 @@ def test_centreline_of_a_corridor_is_its_middle() -> None:
     assert roadmap.number_of_edges() == 1
     ((_, _, data),) = roadmap.edges(data=True)
     assert np.allclose(data["polyline"][:, 1], 2.0, atol=RES)
-    assert data["min_clearance_m"] == pytest.approx(1.9, abs=RES)
+    # 1.9 m to the side walls; the centreline's ends come closer to the end walls.
+    ends = min(an.clearance_m(*roadmap.nodes[n]["xy"]) for n in roadmap.nodes)
+    assert data["min_clearance_m"] == pytest.approx(min(1.9, ends), abs=RES / 2)
+    assert an.clearance_points(data["polyline"][1:-1]).min() >= 1.9 - RES
     assert data["length_m"] > 15.0
 
 
