@@ -4,10 +4,13 @@ Everything here works on compact integer arrays so that numba can compile it (`c
 machine code is kept next to this file after the first run):
 
 - cells are indices 0..n-1 of the free cells; `nbr[c, 0..3]` their 4-neighbours (-1: none);
-- the occupancy table of the grid is kept per cell as reservations sorted by entry step:
-  `res_in[c, k] <= res_out[c, k]`, half-open step windows [in, out), `res_agent[c, k]`, `res_n[c]`;
-  a parked agent's window ends at `INF`;
-- safe interval `i` of cell c is the gap [res_out[c, i-1], res_in[c, i]) (0 and INF at the ends).
+- the occupancy table of the grid keeps each cell's reservations sorted by entry step in a block
+  of a shared pool: entries off[c] .. off[c] + cnt[c] of `p_in`, `p_out` (half-open step window
+  [in, out), a parked agent's ends at INF) and `p_agent`; a block holds cap[c] reservations and
+  moves to the end of the pool with twice the room when full (most cells hold a few windows and a
+  few hot cells a hundred: fixed rows would be mostly empty and scatter the search's memory);
+- safe interval j of cell c is the gap [p_out[off + j - 1], p_in[off + j]) (0 and INF at the
+  ends); `sg[off + j]` packs (search id << 32 | best arrival) of state (c, j) for the search.
 
 The search state is (cell, safe interval); g is the earliest arrival step; the heuristic is the
 exact BFS distance to the goal, and f = max(g + h, settle) where `settle` is the start of the
@@ -30,6 +33,7 @@ import numpy as np
 
 F = TypeVar("F", bound=Callable[..., Any])
 INF = np.int32(1 << 30)
+LOW32 = np.int64(0xFFFFFFFF)
 
 _njit = cast(Callable[[F], F], numba.njit(cache=True, nogil=True))
 
@@ -39,7 +43,7 @@ WEIGHT_ONE = 64
 # Status codes of `plan_agents`.
 OK = 0
 FAILED = 1  # an agent found no path: the order must change
-GROW_TABLE = 2  # a cell's reservation array is full
+GROW_TABLE = 2  # the reservation pool is full
 GROW_NODES = 3  # the search's node pool is full
 GROW_PATHS = 4  # the output path buffer is full
 
@@ -91,31 +95,6 @@ def reachable(start: int, nbr: Any, blocked: Any, seen: Any, queue: Any) -> None
 
 
 @_njit
-def reinsert(
-    order: Any, count: int, path_cell: Any, path_time: Any, path_start: Any, path_len: Any,
-    res_in: Any, res_out: Any, res_agent: Any, res_n: Any,
-) -> None:  # fmt: skip
-    """Rebuilds the reservations from the stored paths of agents order[:count] (prefix reuse)."""
-    res_n[:] = 0
-    for pos in range(count):
-        agent = order[pos]
-        begin = path_start[agent]
-        m = path_len[agent]
-        for k in range(m):
-            t_out = int(path_time[begin + k + 1]) if k + 1 < m else int(INF)
-            _insert(
-                path_cell[begin + k],
-                int(path_time[begin + k]),
-                t_out,
-                agent,
-                res_in,
-                res_out,
-                res_agent,
-                res_n,
-            )
-
-
-@_njit
 def _heap_push(heap_key: Any, heap_node: Any, size: int, key: np.int64, node: int) -> int:
     i = size
     heap_key[i] = key
@@ -158,12 +137,12 @@ def sipp_search(
     goal: int,
     h: Any,
     nbr: Any,
-    res_in: Any,
-    res_out: Any,
-    res_agent: Any,
-    res_n: Any,
-    stamp: Any,
-    best_g: Any,
+    off: Any,
+    cnt: Any,
+    p_in: Any,
+    p_out: Any,
+    p_agent: Any,
+    sg: Any,
     search_id: int,
     node_cell: Any,
     node_iv: Any,
@@ -177,12 +156,14 @@ def sipp_search(
     """SIPP from `start` at step 0 to `goal` held forever. Returns the goal node index, -1 when no
     path exists, -2 when the node pool is full."""
     pool = node_cell.shape[0]
-    if res_n[start] > 0 and res_in[start, 0] == 0:
+    stamp = np.int64(search_id) << 32
+    o_s = off[start]
+    if cnt[start] > 0 and p_in[o_s] == 0:
         return -1
     if h[start] >= INF:
         return -1
     # The agent can only stop in the goal's last safe interval: no arrival before it starts.
-    settle = res_out[goal, res_n[goal] - 1] if res_n[goal] > 0 else 0
+    settle = p_out[off[goal] + cnt[goal] - 1] if cnt[goal] > 0 else 0
     if settle >= INF:
         return -1  # someone is parked on the goal
     n_nodes = 1
@@ -190,8 +171,7 @@ def sipp_search(
     node_iv[0] = 0
     node_g[0] = 0
     node_parent[0] = -1
-    stamp[start, 0] = search_id
-    best_g[start, 0] = 0
+    sg[o_s] = stamp
     settle_key = np.int64(settle) * WEIGHT_ONE
     f0 = np.int64(h[start]) * weight
     if f0 < settle_key:
@@ -203,44 +183,45 @@ def sipp_search(
         c = node_cell[node]
         i = node_iv[node]
         t = node_g[node]
-        if best_g[c, i] < t:
+        o_c = off[c]
+        if (sg[o_c + i] & LOW32) < t:
             continue  # a better copy of this state was expanded already
         counters[0] += 1
-        hi_c = res_in[c, i] if i < res_n[c] else INF
+        n_c = cnt[c]
+        hi_c = p_in[o_c + i] if i < n_c else INF
         if c == goal and hi_c == INF:
             return int(node)
         for k in range(4):
             v = nbr[c, k]
             if v < 0 or h[v] >= INF:
                 continue
-            nv = res_n[v]
+            nv = cnt[v]
+            o_v = off[v]
             # First interval of v that ends after t + 1: binary search on the sorted entries.
             lo_j = 0
             hi_j = nv
             while lo_j < hi_j:
                 mid = (lo_j + hi_j) >> 1
-                if res_in[v, mid] > t + 1:
+                if p_in[o_v + mid] > t + 1:
                     hi_j = mid
                 else:
                     lo_j = mid + 1
             for j in range(lo_j, nv + 1):
-                lo_v = res_out[v, j - 1] if j > 0 else 0
-                hi_v = res_in[v, j] if j < nv else INF
-                if hi_v <= t + 1:
-                    continue
+                lo_v = p_out[o_v + j - 1] if j > 0 else 0
+                hi_v = p_in[o_v + j] if j < nv else INF
                 if lo_v > hi_c:
                     break
                 a = t + 1 if t + 1 > lo_v else lo_v
                 if a > hi_c or a >= hi_v:
                     continue
-                if a == hi_c and a == lo_v and j > 0 and res_agent[c, i] == res_agent[v, j - 1]:
+                if a == hi_c and a == lo_v and j > 0 and p_agent[o_c + i] == p_agent[o_v + j - 1]:
                     continue  # swap with the agent that enters c as we leave it
-                if stamp[v, j] == search_id and best_g[v, j] <= a:
+                packed = sg[o_v + j]
+                if (packed & ~LOW32) == stamp and (packed & LOW32) <= a:
                     continue
                 if n_nodes >= pool:
                     return -2
-                stamp[v, j] = search_id
-                best_g[v, j] = a
+                sg[o_v + j] = stamp | np.int64(a)
                 node_cell[n_nodes] = v
                 node_iv[n_nodes] = j
                 node_g[n_nodes] = a
@@ -255,20 +236,64 @@ def sipp_search(
 
 
 @_njit
+def _room(cap_c: int, need: int) -> int:
+    """The block capacity a cell needs to hold `need` reservations (doubling)."""
+    while cap_c < need:
+        cap_c *= 2
+    return cap_c
+
+
+@_njit
 def _insert(
-    c: int, t_in: int, t_out: int, agent: int, res_in: Any, res_out: Any, res_agent: Any, res_n: Any
-) -> None:
-    n = res_n[c]
+    c: int, t_in: int, t_out: int, agent: int,
+    off: Any, cap: Any, cnt: Any, p_in: Any, p_out: Any, p_agent: Any, sg: Any, pool_end: Any,
+) -> None:  # fmt: skip
+    """Inserts one window, moving the cell's block when full (the caller checked the pool room)."""
+    n = cnt[c]
+    if n == cap[c]:
+        new_cap = 2 * cap[c]
+        new_off = pool_end[0]
+        pool_end[0] = new_off + new_cap + 1
+        old = off[c]
+        for k in range(n):
+            p_in[new_off + k] = p_in[old + k]
+            p_out[new_off + k] = p_out[old + k]
+            p_agent[new_off + k] = p_agent[old + k]
+        for k in range(new_cap + 1):
+            sg[new_off + k] = 0
+        off[c] = new_off
+        cap[c] = new_cap
+    o = off[c]
     k = n
-    while k > 0 and res_in[c, k - 1] > t_in:
-        res_in[c, k] = res_in[c, k - 1]
-        res_out[c, k] = res_out[c, k - 1]
-        res_agent[c, k] = res_agent[c, k - 1]
+    while k > 0 and p_in[o + k - 1] > t_in:
+        p_in[o + k] = p_in[o + k - 1]
+        p_out[o + k] = p_out[o + k - 1]
+        p_agent[o + k] = p_agent[o + k - 1]
         k -= 1
-    res_in[c, k] = t_in
-    res_out[c, k] = t_out
-    res_agent[c, k] = agent
-    res_n[c] = n + 1
+    p_in[o + k] = t_in
+    p_out[o + k] = t_out
+    p_agent[o + k] = agent
+    cnt[c] = n + 1
+
+
+@_njit
+def reinsert(
+    order: Any, count: int, path_cell: Any, path_time: Any, path_start: Any, path_len: Any,
+    off: Any, cap: Any, cnt: Any, p_in: Any, p_out: Any, p_agent: Any, sg: Any, pool_end: Any,
+) -> None:  # fmt: skip
+    """Rebuilds the reservations from the stored paths of agents order[:count] (prefix reuse);
+    they held these windows before, so no block has to grow."""
+    cnt[:] = 0
+    for pos in range(count):
+        agent = order[pos]
+        begin = path_start[agent]
+        m = path_len[agent]
+        for k in range(m):
+            t_out = int(path_time[begin + k + 1]) if k + 1 < m else int(INF)
+            _insert(
+                path_cell[begin + k], int(path_time[begin + k]), t_out, agent,
+                off, cap, cnt, p_in, p_out, p_agent, sg, pool_end,
+            )  # fmt: skip
 
 
 @_njit
@@ -279,12 +304,14 @@ def plan_agents(
     starts: Any,
     goals: Any,
     nbr: Any,
-    res_in: Any,
-    res_out: Any,
-    res_agent: Any,
-    res_n: Any,
-    stamp: Any,
-    best_g: Any,
+    off: Any,
+    cap: Any,
+    cnt: Any,
+    p_in: Any,
+    p_out: Any,
+    p_agent: Any,
+    sg: Any,
+    pool_end: Any,
     search_base: int,
     h_rows: Any,
     node_cell: Any,
@@ -317,26 +344,9 @@ def plan_agents(
         lower[agent] = h[start]
         before = counters[0]
         found = sipp_search(
-            start,
-            goal,
-            h,
-            nbr,
-            res_in,
-            res_out,
-            res_agent,
-            res_n,
-            stamp,
-            best_g,
-            search_base + pos,
-            node_cell,
-            node_iv,
-            node_g,
-            node_parent,
-            heap_key,
-            heap_node,
-            counters,
-            weight,
-        )
+            start, goal, h, nbr, off, cnt, p_in, p_out, p_agent, sg, search_base + pos + 1,
+            node_cell, node_iv, node_g, node_parent, heap_key, heap_node, counters, weight,
+        )  # fmt: skip
         counters[1 + agent] = counters[0] - before
         if found == -1:
             return FAILED, pos, fill
@@ -357,22 +367,23 @@ def plan_agents(
             path_time[fill + k] = node_g[node]
             node = node_parent[node]
             k -= 1
-        capacity = res_in.shape[1]
-        full = False
+        needed = np.int64(0)
         for k in range(count):
             c = path_cell[fill + k]
             scratch[c] += 1
-            if res_n[c] + scratch[c] > capacity:
-                full = True
         for k in range(count):
-            scratch[path_cell[fill + k]] = 0
-        if full:
+            c = path_cell[fill + k]
+            if scratch[c] > 0:
+                if cnt[c] + scratch[c] > cap[c]:
+                    needed += _room(cap[c], cnt[c] + scratch[c]) * 2 + 32
+                scratch[c] = 0
+        if pool_end[0] + needed > p_in.shape[0]:
             return GROW_TABLE, pos, fill
         for k in range(count):
             c = path_cell[fill + k]
             t_in = path_time[fill + k]
             t_out = int(path_time[fill + k + 1]) if k + 1 < count else int(INF)
-            _insert(c, t_in, t_out, agent, res_in, res_out, res_agent, res_n)
+            _insert(c, t_in, t_out, agent, off, cap, cnt, p_in, p_out, p_agent, sg, pool_end)
         path_start[agent] = fill
         path_len[agent] = count
         fill += count

@@ -84,9 +84,7 @@ def read_scen(path: str | Path) -> list[ScenarioTask]:
             sx, sy, gx, gy = (int(word) for word in words[4:8])
             optimal = float(words[8])
         except ValueError:
-            raise ScenarioError(
-                f"scenario {str(path)!r} line {number}: coordinates must be integers"
-            ) from None
+            raise ScenarioError(f"scenario {str(path)!r} line {number}: coordinates must be integers") from None
         tasks.append(ScenarioTask(start_x=sx, start_y=sy, goal_x=gx, goal_y=gy, optimal_length=optimal))
     if not tasks:
         raise ScenarioError(f"scenario {str(path)!r} has no task lines")
@@ -303,16 +301,21 @@ class GridMapfResult:
 class _Buffers:
     """Growable work arrays of the kernel, reused across restarts."""
 
+    BLOCK = 4  # initial reservations per cell
+
     def __init__(self, n_cells: int, n_agents: int) -> None:
-        self.capacity = 8
-        self.res_in = np.zeros((n_cells, self.capacity), dtype=np.int32)
-        self.res_out = np.zeros((n_cells, self.capacity), dtype=np.int32)
-        self.res_agent = np.zeros((n_cells, self.capacity), dtype=np.int32)
-        self.res_n = np.zeros(n_cells, dtype=np.int32)
-        self.stamp = np.full((n_cells, self.capacity + 1), -1, dtype=np.int64)
-        self.best_g = np.zeros((n_cells, self.capacity + 1), dtype=np.int32)
+        block = self.BLOCK + 1
+        self.off = np.arange(n_cells, dtype=np.int64) * block
+        self.cap = np.full(n_cells, self.BLOCK, dtype=np.int32)
+        self.cnt = np.zeros(n_cells, dtype=np.int32)
+        size = 2 * n_cells * block
+        self.p_in = np.zeros(size, dtype=np.int32)
+        self.p_out = np.zeros(size, dtype=np.int32)
+        self.p_agent = np.zeros(size, dtype=np.int32)
+        self.sg = np.zeros(size, dtype=np.int64)
+        self.pool_end = np.array([n_cells * block], dtype=np.int64)
         self.h_rows = np.empty((0, n_cells), dtype=np.int32)
-        self.queues = np.empty((0, n_cells), dtype=np.int32)
+        self.queues = np.empty((1, n_cells), dtype=np.int32)
         self.scratch = np.zeros(n_cells, dtype=np.int32)
         self.pool = max(1 << 16, 4 * n_cells)
         self._alloc_nodes()
@@ -331,19 +334,24 @@ class _Buffers:
         self.heap_key = np.empty(self.pool, dtype=np.int64)
         self.heap_node = np.empty(self.pool, dtype=np.int32)
 
+    @property
+    def table(
+        self,
+    ) -> tuple[
+        NDArray[np.int64], IntArray, IntArray, IntArray, IntArray, IntArray, NDArray[np.int64], NDArray[np.int64]
+    ]:
+        return self.off, self.cap, self.cnt, self.p_in, self.p_out, self.p_agent, self.sg, self.pool_end
+
     def clear_table(self) -> None:
-        self.res_n[:] = 0
+        self.cnt[:] = 0
         self.path_len[:] = 0
 
     def grow_table(self) -> None:
-        extra = self.capacity
-        self.capacity *= 2
-        pad = ((0, 0), (0, extra))
-        self.res_in = np.pad(self.res_in, pad)
-        self.res_out = np.pad(self.res_out, pad)
-        self.res_agent = np.pad(self.res_agent, pad)
-        self.stamp = np.pad(self.stamp, pad, constant_values=-1)
-        self.best_g = np.pad(self.best_g, pad)
+        size = 2 * len(self.p_in)
+        self.p_in = np.resize(self.p_in, size)
+        self.p_out = np.resize(self.p_out, size)
+        self.p_agent = np.resize(self.p_agent, size)
+        self.sg = np.resize(self.sg, size)
 
     def grow_nodes(self) -> None:
         self.pool *= 2
@@ -439,8 +447,7 @@ def solve_grid_mapf(
             buffers.queues = np.empty_like(buffers.h_rows)
         kernel.bfs_many(goals[current[position:last]], graph.nbr, buffers.h_rows, buffers.queues)
         status, reached, fill = kernel.plan_agents(
-            current, position, last, starts, goals, graph.nbr,
-            buffers.res_in, buffers.res_out, buffers.res_agent, buffers.res_n, buffers.stamp, buffers.best_g,
+            current, position, last, starts, goals, graph.nbr, *buffers.table,
             search_base, buffers.h_rows,
             buffers.node_cell, buffers.node_iv, buffers.node_g, buffers.node_parent,
             buffers.heap_key, buffers.heap_node,
@@ -472,7 +479,7 @@ def solve_grid_mapf(
                 current = np.array([*rest[:blocker], failed, *rest[blocker:]], dtype=np.int32)
                 kernel.reinsert(
                     current, blocker, buffers.path_cell, buffers.path_time, buffers.path_start,
-                    buffers.path_len, buffers.res_in, buffers.res_out, buffers.res_agent, buffers.res_n,
+                    buffers.path_len, *buffers.table,
                 )  # fmt: skip
                 repairs += 1
                 position = blocker
