@@ -20,6 +20,9 @@ pruned repeatedly, and nodes left with degree 2 are merged away.
                  "length_m":        float, polyline length
                  "min_clearance_m": float, least distance from the centreline to an obstacle
                  "traffic_density": float, default 0.0, fed by the occupancy table (eq 19 TrD)
+    graph attrs: "_corridor_legs", "_corridor_lines" cache the search structures (filled by
+                 `build_safe_roadmap`). Edge attributes may change between queries (densities are
+                 read per query); to change the topology, build a new graph.
 
 Fast roadmap — the visibility graph over the AN polygon's vertices, plus S and G per query. The
 AN polygon is eroded by 0.9 cells and simplified by 0.8 cells: a smooth polygon that stays
@@ -190,7 +193,21 @@ def build_safe_roadmap(an: AreaOfNavigation, *, prune_spur_m: float = 1.0, prune
     skeleton = skeletonize(np.pad(an.mask, 1, constant_values=False))[1:-1, 1:-1]  # type: ignore[no-untyped-call]
     multigraph = _skeleton_graph(skeleton, an)
     _prune_spurs(multigraph, an, prune_spur_m=prune_spur_m, prune_spur_ratio=prune_spur_ratio)
-    return _to_simple_graph(multigraph, an)
+    graph = _to_simple_graph(multigraph, an)
+    _safe_legs(graph, an)  # fill the search caches now, so concurrent queries only read them
+    _edge_lines(graph)
+    return graph
+
+
+def _edge_lines(roadmap: nx.Graph) -> tuple[list[EdgeKey], NDArray[np.object_]]:
+    """The edges and their polylines as shapely lines, cached in `roadmap.graph`."""
+    cached = roadmap.graph.get("_corridor_lines")
+    if isinstance(cached, tuple) and len(cached[0]) == roadmap.number_of_edges():
+        return cached
+    edge_list: list[EdgeKey] = [(u, v) for u, v in roadmap.edges]
+    lines = np.array([LineString(_oriented(roadmap.edges[e], start=e[0])) for e in edge_list], dtype=object)
+    roadmap.graph["_corridor_lines"] = (edge_list, lines)
+    return edge_list, lines
 
 
 _OFFSETS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
@@ -956,15 +973,7 @@ def plan_safe(
     legs = base.copy()
     legs.cost = _edge_costs(roadmap, base, weights, density)
     static_count = len(legs.source)
-    edge_list: list[EdgeKey] = [(u, v) for u, v in roadmap.edges]
-    lines_key = roadmap.graph.get("_corridor_lines")
-    if not (isinstance(lines_key, tuple) and len(lines_key[0]) == len(edge_list)):
-        lines_key = (
-            edge_list,
-            np.array([LineString(_oriented(roadmap.edges[e], start=e[0])) for e in edge_list], dtype=object),
-        )
-        roadmap.graph["_corridor_lines"] = lines_key
-    edge_list, lines = lines_key
+    edge_list, lines = _edge_lines(roadmap)
     look = 2.0 * an.resolution_m
     per_metre = {}
     for leg in range(static_count):

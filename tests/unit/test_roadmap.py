@@ -159,9 +159,7 @@ def test_fast_path_in_the_open_is_the_straight_line() -> None:
     assert route.turn_cost == 0.0
 
 
-def reference_shortest(
-    obstacle: shapely.Polygon, start: tuple[float, float], goal: tuple[float, float]
-) -> float:
+def reference_shortest(obstacle: shapely.Polygon, start: tuple[float, float], goal: tuple[float, float]) -> float:
     """An independent visibility-graph shortest path around one convex obstacle (networkx)."""
     corners = list(obstacle.exterior.coords)[:-1]
     points = [start, goal, *corners]
@@ -283,3 +281,19 @@ def test_bad_weights() -> None:
         Weights(w_turn=-1.0)
     with pytest.raises(ValueError, match="w_length"):
         Weights(w_length=0.0)
+
+
+def test_planner_facade() -> None:
+    from traffic.single_agent import build_planner
+
+    an = area_from_workspace(load_workspace("rooms"))
+    planner = build_planner(an)
+    pairs = planner.sample_endpoints(3, seed=1)
+    assert len(pairs) == 3 and pairs == planner.sample_endpoints(3, seed=1)
+    for start, goal in pairs:
+        safe, fast = planner.plan(start, goal, mode="safe"), planner.plan(start, goal, mode="fast")
+        assert fast.route.length_m <= safe.route.length_m + 1e-9
+        assert an.contains_points(safe.path.points_m).all() and an.contains_points(fast.path.points_m).all()
+        assert safe.report.nodes == safe.path.nodes
+    with pytest.raises(ValueError, match="mode"):
+        planner.plan(pairs[0][0], pairs[0][1], mode="scenic")
