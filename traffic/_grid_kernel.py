@@ -69,10 +69,11 @@ def bfs_distances(goal: int, nbr: Any, dist: Any, queue: Any) -> None:
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
-def bfs_many(goals: Any, nbr: Any, dist: Any, queues: Any) -> None:
+def bfs_many(goals: Any, nbr: Any, dist: Any) -> None:
     """`bfs_distances` for several goals at once (rows of `dist`), spread over the cores."""
     for k in numba.prange(goals.shape[0]):
-        bfs_distances(goals[k], nbr, dist[k], queues[k])
+        queue = np.empty(nbr.shape[0], dtype=np.int32)
+        bfs_distances(goals[k], nbr, dist[k], queue)
 
 
 @_njit
@@ -314,6 +315,7 @@ def plan_agents(
     pool_end: Any,
     search_base: int,
     h_rows: Any,
+    h_row_of: Any,
     node_cell: Any,
     node_iv: Any,
     node_g: Any,
@@ -340,7 +342,7 @@ def plan_agents(
         agent = order[pos]
         start = starts[agent]
         goal = goals[agent]
-        h = h_rows[pos - first]  # exact distances to this agent's goal (bfs_many)
+        h = h_rows[h_row_of[agent]]  # exact distances to this agent's goal (bfs_many)
         lower[agent] = h[start]
         before = counters[0]
         found = sipp_search(

@@ -6,9 +6,10 @@ following an agent into the cell it leaves in the same step is allowed (the Movi
 Stern et al. 2019). An agent that has arrived stays on its goal for ever.
 
 Algorithm (prioritised planning with safe intervals, Silver 2005; Phillips & Likhachev 2011):
-1. Agents are planned one at a time in a priority order (default: shortest Manhattan distance
-   first; measured on 500 random tasks: sum of costs 1.01-1.03 × the lower bound on a warehouse
-   and den520d, against 1.13-1.40 × for longest first). Each agent runs SIPP over (cell, safe
+1. Agents are planned one at a time in a priority order (default: shortest true distance first;
+   measured on 500 random tasks: sum of costs 1.005-1.02 × the lower bound on den520d, ost003d,
+   brc202d and a warehouse, against 1.02-1.09 × for shortest Manhattan distance first and
+   1.13-1.40 × for longest first). Each agent runs SIPP over (cell, safe
    interval) states against the reservations of the agents before it, with the exact BFS
    distance to its goal as heuristic (consistent, so the first goal pop is optimal for that
    agent), and reserves its whole path atomically with the goal held to t = ∞ (the paper's
@@ -406,12 +407,15 @@ def solve_grid_mapf(
     order: Sequence[int] | None = None,
     chunk: int = 32,
     heuristic_weight: float = 1.0,
+    heuristic_memory_bytes: int = 512 << 20,
     clock: Callable[[], float] = time.perf_counter,
 ) -> GridMapfResult:
     """Prioritised SIPP on the grid for `tasks` (see the module docstring).
 
-    `order` is the first priority order (default `manhattan_order`). The time limit is checked
-    between chunks of `chunk` agents. Error handling: tasks off the map or on blocked cells raise
+    `order` is the first priority order (default: shortest true distance first). The BFS distance
+    tables of all agents are kept when they fit in `heuristic_memory_bytes` (4 bytes per agent
+    and cell), else recomputed per chunk. The time limit is checked between chunks of `chunk`
+    agents. Error handling: tasks off the map or on blocked cells raise
     ScenarioError (call `check_tasks` first for the full check); running out of time or an
     unreachable goal gives `solved=False` with `failure` saying why.
     """
@@ -428,8 +432,25 @@ def solve_grid_mapf(
         raise ValueError(f"heuristic weight must be in [1, 4], got {heuristic_weight}")
     weight_fixed = round(heuristic_weight * kernel.WEIGHT_ONE)
     rng = np.random.default_rng(seed)
-    current = np.array(manhattan_order(tasks) if order is None else list(order), dtype=np.int32)
     buffers = _Buffers(graph.n_cells, n_agents)
+    keep_all = n_agents * graph.n_cells * 4 <= heuristic_memory_bytes
+    h_row_of = np.zeros(n_agents, dtype=np.int32)
+    if keep_all:
+        buffers.h_rows = np.empty((n_agents, graph.n_cells), dtype=np.int32)
+        kernel.bfs_many(goals, graph.nbr, buffers.h_rows)
+        h_row_of = np.arange(n_agents, dtype=np.int32)
+        distances = buffers.h_rows[np.arange(n_agents), starts]
+    else:
+        distances = np.empty(n_agents, dtype=np.int64)
+        rows = np.empty((min(chunk, n_agents), graph.n_cells), dtype=np.int32)
+        for begin in range(0, n_agents, chunk):
+            end = min(n_agents, begin + chunk)
+            kernel.bfs_many(goals[begin:end], graph.nbr, rows)
+            distances[begin:end] = rows[np.arange(end - begin), starts[begin:end]]
+    if order is None:
+        current = np.argsort(distances, kind="stable").astype(np.int32)
+    else:
+        current = np.array(list(order), dtype=np.int32)
     search_base = 0
     restarts = 0
     position = 0
@@ -437,18 +458,22 @@ def solve_grid_mapf(
     failure = ""
     failed_agents: list[int] = []
     repairs = 0
-    while position < n_agents:
+    unreachable = np.flatnonzero(distances >= kernel.INF)
+    if len(unreachable):
+        failure = f"agent {int(unreachable[0])}: its goal cannot be reached from its start"
+    while position < n_agents and not failure:
         if clock() - started > time_limit_s:
             failure = f"time limit of {time_limit_s:g} s reached with {position} of {n_agents} agents planned"
             break
         last = min(n_agents, position + chunk)
-        if buffers.h_rows.shape[0] < last - position:
-            buffers.h_rows = np.empty((last - position, graph.n_cells), dtype=np.int32)
-            buffers.queues = np.empty_like(buffers.h_rows)
-        kernel.bfs_many(goals[current[position:last]], graph.nbr, buffers.h_rows, buffers.queues)
+        if not keep_all:
+            if buffers.h_rows.shape[0] < last - position:
+                buffers.h_rows = np.empty((last - position, graph.n_cells), dtype=np.int32)
+            kernel.bfs_many(goals[current[position:last]], graph.nbr, buffers.h_rows)
+            h_row_of[current[position:last]] = np.arange(last - position, dtype=np.int32)
         status, reached, fill = kernel.plan_agents(
             current, position, last, starts, goals, graph.nbr, *buffers.table,
-            search_base, buffers.h_rows,
+            search_base, buffers.h_rows, h_row_of,
             buffers.node_cell, buffers.node_iv, buffers.node_g, buffers.node_parent,
             buffers.heap_key, buffers.heap_node,
             buffers.path_cell, buffers.path_time, buffers.path_start, buffers.path_len, fill,
@@ -467,9 +492,6 @@ def solve_grid_mapf(
         else:
             failed = int(current[position])
             failed_agents.append(failed)
-            if buffers.lower[failed] >= kernel.INF:
-                failure = f"agent {failed}: its goal cannot be reached from its start"
-                break
             blocker = _sealing_agent(graph, buffers, current, position, starts[failed], goals[failed], goals)
             if blocker > 0:
                 # Repair: the goal region is sealed by parked agents; the failed agent goes just
@@ -510,9 +532,8 @@ def solve_grid_mapf(
         else:
             cells.append(np.zeros(0, dtype=np.int32))
             steps.append(np.zeros(0, dtype=np.int32))
-    lower_bound = int(buffers.lower[list(planned_agents)].sum()) if planned_agents else 0
-    if solved:
-        lower_bound = int(buffers.lower.sum())
+    reachable = distances < kernel.INF
+    lower_bound = int(distances[reachable].sum())
     return GridMapfResult(
         graph=graph,
         solved=solved,
