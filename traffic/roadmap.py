@@ -28,10 +28,12 @@ Fast roadmap — the visibility graph over the AN polygon's vertices, plus S and
 AN polygon is eroded by 0.9 cells and simplified by 0.8 cells: a smooth polygon that stays
 inside the AN (its staircase edges gone), whose vertices are the graph's nodes and against which
 edges are checked (after a cheap per-cell test on the AN mask). S and G are joined to the
-vertices they see inside either that polygon or the AN itself. Only the
-reflex vertices (the corners the free space wraps around) can be on a shortest path, and an edge
-is kept only if it is tangent at both ends (both ring neighbours of each end on one side of it):
-the reduced visibility graph.
+vertices they see inside either that polygon or the AN itself. Only the reflex vertices (the
+corners the free space wraps around) can be on a shortest path, and an edge is kept only if it is
+tangent at both ends (both ring neighbours of each end on one side of it): the reduced visibility
+graph. Smoothing closes passages narrower than about two cells; given the safe roadmap,
+`build_fast_roadmap` adds the centreline vertices of such closed passages (checked against the AN
+itself), so the fast roadmap reaches what the safe one reaches.
 
 Weights and cost:
 - eq (19), edge i:      W_i = w_length·L_i + w_clearance·L_i / c_i + w_density·TrD_i·L_i
