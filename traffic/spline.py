@@ -18,7 +18,11 @@ points (accelerate at `accel_mps2` from v_start, cruise at `v_max_mps`, decelera
 the heading turns by at least `min_turn_deg` — shared between its two segments. The spline is
 then checked against the limits: a segment whose sampled speed exceeds v_max, or whose
 acceleration magnitude exceeds max(accel, decel), is stretched in time and the spline refitted,
-until all segments are within limits (up to `MAX_TIMING_ROUNDS`).
+until all segments are within limits (up to `MAX_TIMING_ROUNDS`, then the whole path is stretched
+at once). Stretches longer than the acceleration distance v_max²/(2a) get evenly spaced timing
+knots on the route, so that one cubic never has to span a whole speed-up, cruise and slow-down
+(a single cubic from rest to rest peaks at 1.5 × its mean speed); timing knots are no orientation
+change and are not counted as nodes.
 
 Staying in the AN. Every spline is sampled at most half a cell apart; if a sample falls outside
 the AN, a configuration point is added on the route (at the middle, by arc length, of the
@@ -106,6 +110,7 @@ class TimedPath:
     complexity: float
     min_clearance_m: float
     refinements: int
+    timing_knots: int
     max_speed_mps: float
     max_accel_mps2: float
 
@@ -115,7 +120,8 @@ class TimedPath:
 
     @property
     def nodes(self) -> int:
-        return int(len(self.knots_m))
+        """Configuration points (route nodes and refinements; not the timing knots)."""
+        return int(len(self.knots_m)) - self.timing_knots
 
     @property
     def report(self) -> PathReport:
@@ -129,15 +135,11 @@ class TimedPath:
 
     def sample(self, t_s: float | NDArray[np.float64]) -> SplineSample:
         """Positions and velocities at times `t_s` (clamped to [t_0, t_n])."""
-        positions, velocities, _ = _evaluate(
-            self.knots_m, self.times_s, self.knot_velocities_mps, np.atleast_1d(t_s)
-        )
+        positions, velocities, _ = _evaluate(self.knots_m, self.times_s, self.knot_velocities_mps, np.atleast_1d(t_s))
         return SplineSample(positions_m=positions, velocities_mps=velocities)
 
     def acceleration(self, t_s: float | NDArray[np.float64]) -> Points:
-        _, _, accelerations = _evaluate(
-            self.knots_m, self.times_s, self.knot_velocities_mps, np.atleast_1d(t_s)
-        )
+        _, _, accelerations = _evaluate(self.knots_m, self.times_s, self.knot_velocities_mps, np.atleast_1d(t_s))
         return accelerations
 
 
@@ -193,10 +195,7 @@ def _evaluate(
     m0, m1 = velocities[segment] * duration, velocities[segment + 1] * duration
     tau2, tau3 = tau * tau, tau * tau * tau
     position = (
-        (2 * tau3 - 3 * tau2 + 1) * p0
-        + (tau3 - 2 * tau2 + tau) * m0
-        + (-2 * tau3 + 3 * tau2) * p1
-        + (tau3 - tau2) * m1
+        (2 * tau3 - 3 * tau2 + 1) * p0 + (tau3 - 2 * tau2 + tau) * m0 + (-2 * tau3 + 3 * tau2) * p1 + (tau3 - tau2) * m1
     )
     velocity = (
         (6 * tau2 - 6 * tau) * p0
@@ -262,16 +261,26 @@ def turn_angles_rad(points_m: Points) -> NDArray[np.float64]:
 
 
 def knot_times_s(
-    points_m: Points, limits: MotionLimits, *, v_start_mps: float = 0.0, v_end_mps: float = 0.0
+    points_m: Points,
+    limits: MotionLimits,
+    *,
+    v_start_mps: float = 0.0,
+    v_end_mps: float = 0.0,
+    timing: NDArray[np.bool_] | None = None,
 ) -> NDArray[np.float64]:
-    """Knot times: the trapezoidal profile along the chords plus the orientation-change times."""
+    """Knot times: the trapezoidal profile along the chords plus the orientation-change times.
+
+    `timing` marks knots added only to carry the speed profile: they are no orientation change,
+    and the turn angle at a configuration point is taken between its configuration neighbours.
+    """
     points = np.asarray(points_m, dtype=np.float64)
     chords = np.hypot(*np.diff(points, axis=0).T)
     cumulative = np.concatenate([[0.0], np.cumsum(chords)])
-    times = profile_time_s(
-        cumulative, float(cumulative[-1]), limits, v_start_mps=v_start_mps, v_end_mps=v_end_mps
-    )
-    turns = np.where(turn_angles_rad(points) >= math.radians(limits.min_turn_deg), limits.turn_time_s, 0.0)
+    times = profile_time_s(cumulative, float(cumulative[-1]), limits, v_start_mps=v_start_mps, v_end_mps=v_end_mps)
+    angles = np.zeros(len(points))
+    configuration = np.ones(len(points), dtype=np.bool_) if timing is None else ~timing
+    angles[configuration] = turn_angles_rad(points[configuration])
+    turns = np.where(angles >= math.radians(limits.min_turn_deg), limits.turn_time_s, 0.0)
     added = np.cumsum(turns) - 0.5 * turns
     result: NDArray[np.float64] = times + added
     # Guard against zero-length chords (coincident points are removed before, but be strict).
@@ -319,9 +328,7 @@ def _dense_within(
         np.maximum.at(longest, owner[:-1], steps)
         if np.all(longest <= step_m):
             break
-        counts = np.where(
-            longest > step_m, np.ceil(counts * longest / step_m * 1.2).astype(np.int64) + 1, counts
-        )
+        counts = np.where(longest > step_m, np.ceil(counts * longest / step_m * 1.2).astype(np.int64) + 1, counts)
     return t, owner, position, velocity, acceleration
 
 
@@ -352,6 +359,17 @@ def _retime(
         stretch = np.clip(np.where(factor > LIMIT_SLACK, factor, 1.0), 1.0, 2.0)
         durations = np.diff(times) * stretch
         times = np.concatenate([[times[0]], times[0] + np.cumsum(durations)])
+        velocities = solve_knot_velocities(points, times, v_start_mps=v_start, v_end_mps=v_end)
+    else:
+        # Not settled segment by segment: stretch the whole path. With the ends at rest the curve
+        # keeps its shape, speeds scale by 1/k and accelerations by 1/k², so one step suffices.
+        _, owner, _, velocity, acceleration = _dense(points, times, velocities, counts)
+        k = max(
+            1.0,
+            float(np.hypot(*velocity.T).max()) / limits.v_max_mps,
+            math.sqrt(float(np.hypot(*acceleration.T).max()) / a_max),
+        )
+        times = times[0] + (times - times[0]) * k
         velocities = solve_knot_velocities(points, times, v_start_mps=v_start, v_end_mps=v_end)
     return times, velocities
 
@@ -399,8 +417,15 @@ def fit_spline(
         if len(knots) < 2:
             knots = np.vstack([polyline[0], polyline[-1]])
             knots_s = np.array([0.0, cumulative[-1]])
+        configuration_count = len(knots)
+        knots_all_s, timing = _with_timing_knots(knots_s, limits)
+        knots = _at_arc(polyline, cumulative, knots_all_s)
         times = knot_times_s(
-            knots, limits, v_start_mps=float(np.hypot(*v_start)), v_end_mps=float(np.hypot(*v_end))
+            knots,
+            limits,
+            v_start_mps=float(np.hypot(*v_start)),
+            v_end_mps=float(np.hypot(*v_end)),
+            timing=timing,
         )
         times, velocities = _retime(knots, times, limits, step, v_start, v_end)
         t, owner, position, velocity, acceleration = _dense_within(knots, times, velocities, step)
@@ -420,13 +445,14 @@ def fit_spline(
                 complexity=route.complexity,
                 min_clearance_m=float(clearance.min()),
                 refinements=refinement,
+                timing_knots=len(knots) - configuration_count,
                 max_speed_mps=float(np.hypot(*velocity.T).max()),
                 max_accel_mps2=float(np.hypot(*acceleration.T).max()),
             )
             if ok.all():
                 return fitted
         bad_segments = np.unique(owner[~ok])
-        middles = 0.5 * (knots_s[bad_segments] + knots_s[bad_segments + 1])
+        middles = 0.5 * (knots_all_s[bad_segments] + knots_all_s[bad_segments + 1])
         knots_s = np.sort(np.concatenate([knots_s, middles]))
     if fitted is not None:
         return fitted  # inside the AN; the clearance floor is a goal, not a guarantee
@@ -435,6 +461,25 @@ def fit_spline(
         f"({route.goal_m[0]:g}, {route.goal_m[1]:g}) leaves the area of navigation "
         f"after {max_refinements} refinements"
     )
+
+
+def _with_timing_knots(
+    knots_s: NDArray[np.float64], limits: MotionLimits
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Arc positions of the configuration knots plus evenly spaced timing knots on every stretch
+    longer than the acceleration distance v_max² / (2 a), so one cubic never spans a whole
+    speed-up, cruise and slow-down; and the mask of the timing knots."""
+    spacing = limits.v_max_mps**2 / (2.0 * max(limits.accel_mps2, limits.decel_mps2))
+    positions: list[float] = [float(knots_s[0])]
+    timing: list[bool] = [False]
+    for a, b in zip(knots_s[:-1].tolist(), knots_s[1:].tolist(), strict=True):
+        pieces = max(1, int(math.ceil((b - a) / spacing - 1e-9)))
+        for k in range(1, pieces):
+            positions.append(a + (b - a) * k / pieces)
+            timing.append(True)
+        positions.append(b)
+        timing.append(False)
+    return np.array(positions), np.array(timing, dtype=np.bool_)
 
 
 def _arc_positions(polyline: Points, cumulative: NDArray[np.float64], points: Points) -> NDArray[np.float64]:

@@ -106,10 +106,15 @@ def test_trapezoidal_profile_by_hand() -> None:
 
 def test_straight_spline_timing_by_hand() -> None:
     an = open_room()
-    # One cubic from rest to rest over 30 m peaks at 1.5 × the mean speed: T = 1.5 · 30 / 3 = 15 s.
+    # 30 m: timing knots let the spline follow the 13 s trapezoid closely; one cubic from rest to
+    # rest would peak at 1.5 × its mean speed and need T = 1.5 · 30 / 3 = 15 s.
     long = fit_spline(straight_route((5.0, 10.0), (35.0, 10.0)), an)
-    assert long.duration_s == pytest.approx(15.0, rel=0.01)
+    assert 13.0 <= long.duration_s <= 13.0 * 1.06
     assert long.max_speed_mps <= 3.0 * 1.01
+    assert long.report.nodes == 2 and long.timing_knots == 6
+    single = fit_spline(straight_route((5.0, 10.0), (35.0, 10.0)), an, MotionLimits(v_max_mps=30.0))
+    assert single.duration_s == pytest.approx(math.sqrt(6 * 30.0), rel=0.01)  # one cubic, a binds
+    assert single.timing_knots == 0 and single.report.nodes == 2
     # Over 4 m the acceleration binds: 6 L / T² = 1 m/s² → T = √24 s.
     short = fit_spline(straight_route((5.0, 10.0), (9.0, 10.0)), an)
     assert short.duration_s == pytest.approx(math.sqrt(24.0), rel=0.01)
@@ -209,13 +214,14 @@ def test_refinement_adds_configuration_points() -> None:
         edges=(),
     )
     assert an.covers_line(points)
-    path = fit_spline(route, an)
-    assert path.refinements >= 1
+    no_timing_knots = MotionLimits(v_max_mps=30.0, accel_mps2=1.0)  # spacing 450 m: none added
+    path = fit_spline(route, an, no_timing_knots)
+    assert path.refinements >= 1 and path.timing_knots == 0
     assert path.nodes > 3
     assert an.contains_points(path.points_m).all()
     assert_c2_at_knots(path)
     with pytest.raises(SplineError, match="leaves the area of navigation"):
-        fit_spline(route, an, max_refinements=0)
+        fit_spline(route, an, no_timing_knots, max_refinements=0)
 
 
 def test_bad_limits() -> None:
