@@ -4,7 +4,8 @@ Series (one run, same instances for both solvers):
 - the MovingAI maps under ../shared/maps (relative to the repository): random-32-32-10 with its
   `.scen` file (first N lines), and the game maps den520d, ost003d, brc202d with seeded random
   scenarios (distinct starts and goals in the largest connected region);
-- a generated warehouse in the style of warehouse-10-20-10-2-1 (161 × 63) with random scenarios;
+- generated warehouses in the style of warehouse-10-20-10-2-1 (161 × 63) and
+  warehouse-20-40-10-2-2 (339 × 163) with random scenarios;
 - for each: agents vs planning runtime, sum of costs / lower bound (sum of BFS shortest paths),
   success, and conflicts found by the independent validator.
 
@@ -55,21 +56,13 @@ else:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--maps", type=Path, default=DEFAULT_MAPS, help="folder of MovingAI maps (../shared/maps)"
-    )
+    parser.add_argument("--maps", type=Path, default=DEFAULT_MAPS, help="folder of MovingAI maps (../shared/maps)")
     parser.add_argument(
         "--agents", default="100,200,500", help="agent counts for the big maps, comma-separated (100,200,500)"
     )
-    parser.add_argument(
-        "--time-limit", type=float, default=30.0, metavar="S", help="our time limit per instance"
-    )
-    parser.add_argument(
-        "--peer-python", type=Path, help="a Python with pymapf installed (or $CORRIDOR_PEER_PYTHON)"
-    )
-    parser.add_argument(
-        "--peer-time-limit", type=float, default=90.0, metavar="S", help="peer limit per instance (90)"
-    )
+    parser.add_argument("--time-limit", type=float, default=30.0, metavar="S", help="our time limit per instance")
+    parser.add_argument("--peer-python", type=Path, help="a Python with pymapf installed (or $CORRIDOR_PEER_PYTHON)")
+    parser.add_argument("--peer-time-limit", type=float, default=90.0, metavar="S", help="peer limit per instance (90)")
     parser.add_argument("--peer-agents", default="50,100", help="agent counts the peer runs on (50,100)")
     parser.add_argument(
         "--peer-maps", default="random-32-32-10,warehouse", help="maps (name prefixes) the peer runs on"
@@ -94,8 +87,12 @@ def run(args: argparse.Namespace) -> int:
     )
     if peer_python is not None and not _peer_available(peer_python):
         raise UsageError(f"--peer-python {str(peer_python)!r} cannot import pymapf")
+    big_warehouse = warehouse_grid(
+        shelf_columns=20, shelf_rows=40, shelf_length=10, aisle_width=2, shelf_width=2, margin=50
+    )
     maps: list[tuple[str, Any, list[Any] | None]] = [
-        ("warehouse-10-20-10-2-1 (generated)", warehouse_grid(), None)
+        ("warehouse-10-20-10-2-1 (generated)", warehouse_grid(), None),
+        ("warehouse-20-40-10-2-2 (generated)", big_warehouse, None),
     ]
     if args.maps.is_dir():
         for name in ("den520d", "ost003d", "brc202d"):
@@ -162,9 +159,7 @@ def _peer_available(python: Path) -> bool:
     return done.returncode == 0
 
 
-def _run_peer(
-    python: Path, blocked: Any, tasks: list[Any], lower_bound: int, limit_s: float
-) -> dict[str, Any]:
+def _run_peer(python: Path, blocked: Any, tasks: list[Any], lower_bound: int, limit_s: float) -> dict[str, Any]:
     import numpy as np
 
     from traffic.validate import validate_grid_paths
@@ -210,7 +205,7 @@ def _print_row(row: dict[str, Any]) -> None:
     text = (
         f"{row['map']:<36} {row['agents']:>4} agents | corridor: "
         f"{'ok  ' if ours['solved'] else 'FAIL'} {ours['runtime_s']:7.3f} s  SoC/LB {ratio:5.3f}  "
-        f"conflicts {ours['conflicts']}  restarts {ours['restarts']}"
+        f"conflicts {ours['conflicts']}  restarts {ours['restarts']}  repairs {ours['repairs']}"
     )
     peer = row.get("peer")
     if peer is not None:
@@ -250,9 +245,7 @@ def _lane_latency(*, seed: int) -> dict[str, Any]:
                         a, b, u=a, polyline=np.linspace(pa, pb, 4), length_m=spacing,
                         min_clearance_m=1.0 if two_lane else 0.6, traffic_density=0.0,
                     )  # fmt: skip
-    lanes = build_lanes(
-        roadmap, agent_diameter_m=0.5, navigation_error_m=0.25, segment_length_m=2.5, strategy=2
-    )
+    lanes = build_lanes(roadmap, agent_diameter_m=0.5, navigation_error_m=0.25, segment_length_m=2.5, strategy=2)
     rng = np.random.default_rng(seed)
     lane_segments = [s for s, seg in lanes.segments.items() if seg.kind == "lane"]
     table = OccupancyTable(headway_s=0.5)

@@ -7,8 +7,9 @@ an `OccupancyTable` (atomic per agent) and checked by the independent validator.
 
 `--json` prints one JSON object as the last line: agents, solved, sum_of_costs, lower_bound (sum of
 shortest-path lengths), makespan, runtime_s (planning), conflicts (found by the validator), plus
-restarts, table_s (committing the windows to the occupancy table), validate_s, and jit_load_s
-(loading the compiled kernel before the timed run; the very first run on a machine compiles it).
+restarts, repairs, expansions (SIPP states expanded), table_s (committing the windows to the
+occupancy table), validate_s, and jit_load_s (loading the compiled kernel before the timed run;
+the very first run on a machine compiles it).
 `--out FILE` writes {"paths": [[[x, y], ...], ...]}: one path per agent in scenario order, x =
 column and y = row as in the .scen file, one position per step from t = 0 to arrival.
 """
@@ -23,13 +24,9 @@ from typing import Any
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--map", required=True, type=Path, help="MovingAI .map file")
-    parser.add_argument(
-        "--scen", required=True, type=Path, help="MovingAI .scen file (its first N tasks are used)"
-    )
+    parser.add_argument("--scen", required=True, type=Path, help="MovingAI .scen file (its first N tasks are used)")
     parser.add_argument("--agents", required=True, type=int, help="number of agents N")
-    parser.add_argument(
-        "--time-limit", type=float, default=60.0, metavar="S", help="planning time limit, s (60)"
-    )
+    parser.add_argument("--time-limit", type=float, default=60.0, metavar="S", help="planning time limit, s (60)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the restart shuffles (0)")
     parser.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     parser.add_argument("--out", type=Path, help="write the paths as JSON to this file")
@@ -48,9 +45,7 @@ def run(args: argparse.Namespace) -> int:
         blocked = read_movingai_grid(args.map)
         tasks = read_scen(args.scen)
         if args.agents > len(tasks):
-            raise UsageError(
-                f"--agents {args.agents} is more than the {len(tasks)} tasks in {str(args.scen)!r}"
-            )
+            raise UsageError(f"--agents {args.agents} is more than the {len(tasks)} tasks in {str(args.scen)!r}")
         tasks = tasks[: args.agents]
         check_tasks(blocked, tasks)
     except (WorkspaceError, ScenarioError) as error:
@@ -111,6 +106,8 @@ def solve_and_check(
         "runtime_s": round(result.runtime_s, 6),
         "conflicts": len(conflicts) + ends_wrong,
         "restarts": result.restarts,
+        "repairs": result.repairs,
+        "expansions": result.expansions,
         "table_s": round(table_s, 6),
         "validate_s": round(validate_s, 6),
         "jit_load_s": round(jit_load_s, 6),
