@@ -60,9 +60,7 @@ def log_lanes(rec: rr.RecordingStream, lanes: LaneGraph, *, entity: str = "world
         rec.log(entity, rr.LineStrips3D(strips, colors=colours, radii=0.03, labels=labels), static=True)
 
 
-def segment_states(
-    lanes: LaneGraph, table: OccupancyTable, t_s: float, *, horizon_s: float = 10.0
-) -> dict[str, int]:
+def segment_states(lanes: LaneGraph, table: OccupancyTable, t_s: float, *, horizon_s: float = 10.0) -> dict[str, int]:
     """0 free, 1 reserved within (t, t + horizon], 2 held at t, for every segment of the graph."""
     states = dict.fromkeys(lanes.segments, 0)
     for segment_id in table.segment_ids():
@@ -107,9 +105,7 @@ def log_occupancy(
     if strips:
         rec.log(entity, rr.LineStrips3D(strips, colors=strip_colours, radii=0.08))
     if junctions:
-        radii = [
-            lanes.segments[s].length_m / 2 for s, seg in lanes.segments.items() if seg.kind == "junction"
-        ]
+        radii = [lanes.segments[s].length_m / 2 for s, seg in lanes.segments.items() if seg.kind == "junction"]
         rec.log(f"{entity}/junctions", rr.Points3D(junctions, colors=junction_colours, radii=radii))
     rec.log("metrics/reservations", rr.Scalars(float(len(table.reservations()))))
     rec.log("metrics/occupied_segments", rr.Scalars(float(sum(1 for v in states.values() if v == 2))))

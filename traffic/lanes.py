@@ -123,9 +123,7 @@ class LaneGraph:
     def junction_of(self, node: Hashable) -> str:
         return _junction_id(node)
 
-    def lane_segments(
-        self, u: Hashable, v: Hashable, *, direction: Direction | None = None
-    ) -> list[list[str]]:
+    def lane_segments(self, u: Hashable, v: Hashable, *, direction: Direction | None = None) -> list[list[str]]:
         """Segment ids of the lanes of corridor (u, v), each in the travel order u → v (lanes whose
         direction does not allow u → v are left out); `direction` filters further."""
         found: list[list[str]] = []
@@ -282,9 +280,7 @@ def build_lanes(
                 graph.segments[segment.segment_id] = segment
                 graph._successors[segment.segment_id] = []
                 ids.append(segment.segment_id)
-            lane = Lane(
-                lane_id=lane_id, edge=(u, v), offset_m=offset, direction=direction, segment_ids=tuple(ids)
-            )
+            lane = Lane(lane_id=lane_id, edge=(u, v), offset_m=offset, direction=direction, segment_ids=tuple(ids))
             graph.lanes[lane_id] = lane
             lane_ids.append(lane_id)
             if direction in ("forward", "both"):

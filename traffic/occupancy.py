@@ -85,9 +85,7 @@ class OccupancyTable:
         self._agent_plans: dict[str, dict[str, None]] = {}  # ordered set of plan ids
 
     # ---- reading --------------------------------------------------------------------------
-    def reservations(
-        self, segment_id: SegmentId | None = None, agent_id: str | None = None
-    ) -> list[Reservation]:
+    def reservations(self, segment_id: SegmentId | None = None, agent_id: str | None = None) -> list[Reservation]:
         """Reservations on a segment (sorted by t_in_s), of an agent, both, or all."""
         if segment_id is not None:
             found = list(self._segments.get(segment_id, ()))
@@ -162,8 +160,7 @@ class OccupancyTable:
         """The patches after `version`, oldest first (empty when up to date)."""
         if version < self._first_version:
             raise ValueError(
-                f"history before version {self._first_version} is not kept (asked from {version}); "
-                "re-import a snapshot"
+                f"history before version {self._first_version} is not kept (asked from {version}); re-import a snapshot"
             )
         index = bisect.bisect_right([c.version for c in self._log], version)
         return self._log[index:]
@@ -182,9 +179,7 @@ class OccupancyTable:
         ]
         for r in new:
             if not (r.t_out_s > r.t_in_s) or math.isnan(r.t_in_s):
-                raise ValueError(
-                    f"segment {r.segment_id!r}: window [{r.t_in_s}, {r.t_out_s}) is empty or invalid"
-                )
+                raise ValueError(f"segment {r.segment_id!r}: window [{r.t_in_s}, {r.t_out_s}) is empty or invalid")
         by_segment: dict[SegmentId, list[Reservation]] = {}
         for r in new:
             other = self.conflict_of(r)

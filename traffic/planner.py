@@ -193,9 +193,7 @@ def plan_sipp(
         found = intervals.get(segment_id)
         if found is None:
             ids = [segment_id, *graph.conflicting(segment_id)]
-            found = intervals[segment_id] = safe_intervals(
-                table, ids, t_from_s=t_start_s, ignore_agent=agent_id
-            )
+            found = intervals[segment_id] = safe_intervals(table, ids, t_from_s=t_start_s, ignore_agent=agent_id)
         return found
 
     tau: dict[SegmentId, float] = {}
@@ -229,9 +227,7 @@ def plan_sipp(
         lo_s, hi_s = intervals_of(s)[iv]
         leave = t + tau_of(s)
         if s == goal and (hi_s == math.inf if park_at_goal else leave <= hi_s + EPS_S):
-            return _make_plan(
-                nodes, node, agent_id, plan_id or agent_id, t_start_s, leave, park_at_goal, expansions
-            )
+            return _make_plan(nodes, node, agent_id, plan_id or agent_id, t_start_s, leave, park_at_goal, expansions)
         if leave > hi_s + EPS_S:
             continue  # cannot get through s before the next agent comes
         for v in graph.successors(s):

@@ -144,9 +144,7 @@ def _swaps(rows: list[Reservation]) -> list[Conflict]:
         group.sort(key=lambda r: r.t_in_s)
         for first, second in zip(group, group[1:], strict=False):
             if abs(first.t_out_s - second.t_in_s) <= TIME_EPS_S and first.segment_id != second.segment_id:
-                moves[(first.segment_id, second.segment_id, round(second.t_in_s / TIME_EPS_S))].append(
-                    agent_id
-                )
+                moves[(first.segment_id, second.segment_id, round(second.t_in_s / TIME_EPS_S))].append(agent_id)
     found: list[Conflict] = []
     for (u, v, tick), agents in moves.items():
         for b in moves.get((v, u, tick), ()):
@@ -249,18 +247,14 @@ def validate_grid_paths(
     for i, p in enumerate(paths):
         step = np.abs(np.diff(p.astype(np.int64), axis=0)).sum(axis=1)
         for t in np.flatnonzero(step > 1)[:max_reports]:
-            found.append(
-                Conflict(kind="move", agent_a=str(i), agent_b=str(i), t_s=float(t + 1), detail="jump")
-            )
+            found.append(Conflict(kind="move", agent_a=str(i), agent_b=str(i), t_s=float(t + 1), detail="jump"))
         if blocked is not None:
             xs, ys = p[:, 0], p[:, 1]
             outside = (xs < 0) | (ys < 0) | (xs >= blocked.shape[1]) | (ys >= blocked.shape[0])
             bad = outside.copy()
             bad[~outside] = blocked[ys[~outside], xs[~outside]]
             for t in np.flatnonzero(bad)[:max_reports]:
-                found.append(
-                    Conflict(kind="move", agent_a=str(i), agent_b=str(i), t_s=float(t), detail="blocked")
-                )
+                found.append(Conflict(kind="move", agent_a=str(i), agent_b=str(i), t_s=float(t), detail="blocked"))
     # Vertex conflicts: equal cells in one column of `flat`.
     order = np.argsort(flat, axis=0, kind="stable")
     ranked = np.take_along_axis(flat, order, axis=0)
@@ -271,9 +265,7 @@ def validate_grid_paths(
         a, b = int(order[k, t]), int(order[k + 1, t])
         y, x = divmod(int(flat[a, t]), width)
         found.append(
-            Conflict(
-                kind="overlap", agent_a=str(a), agent_b=str(b), t_s=float(t), detail=f"vertex at ({x}, {y})"
-            )
+            Conflict(kind="overlap", agent_a=str(a), agent_b=str(b), t_s=float(t), detail=f"vertex at ({x}, {y})")
         )
     # Swap conflicts: a move u -> v at step t while another agent moves v -> u.
     u, v = flat[:, :-1], flat[:, 1:]

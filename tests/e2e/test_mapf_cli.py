@@ -61,9 +61,7 @@ def instance(tmp_path: Path) -> tuple[Path, Path]:
 def test_json_summary_and_paths_file(instance: tuple[Path, Path], tmp_path: Path) -> None:
     map_path, scen_path = instance
     out = tmp_path / "paths.json"
-    done = _corridor(
-        "--map", str(map_path), "--scen", str(scen_path), "--agents", "8", "--json", "--out", str(out)
-    )
+    done = _corridor("--map", str(map_path), "--scen", str(scen_path), "--agents", "8", "--json", "--out", str(out))
     assert done.returncode == 0, done.stderr
     summary = json.loads(done.stdout.strip().splitlines()[-1])
     for key in ("agents", "solved", "sum_of_costs", "lower_bound", "makespan", "runtime_s", "conflicts"):
@@ -98,9 +96,7 @@ def test_bad_input_is_one_line_and_exit_2(instance: tuple[Path, Path], tmp_path:
         assert len(done.stderr.strip().splitlines()) == 1 and "Traceback" not in done.stderr
 
 
-@pytest.mark.skipif(
-    not (SHARED_MAPS / "random-32-32-10.map").exists(), reason="shared maps not beside the repo"
-)
+@pytest.mark.skipif(not (SHARED_MAPS / "random-32-32-10.map").exists(), reason="shared maps not beside the repo")
 def test_movingai_benchmark_instance() -> None:
     done = _corridor(
         "--map", str(SHARED_MAPS / "random-32-32-10.map"),

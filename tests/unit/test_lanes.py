@@ -19,9 +19,7 @@ DIAMETER_M, ERROR_M = 0.5, 0.25  # lane width 1.0 m
 def _edge(graph: nx.Graph, a: str, b: str, clearance_m: float) -> None:
     pa, pb = np.array(graph.nodes[a]["xy"]), np.array(graph.nodes[b]["xy"])
     polyline = np.linspace(pa, pb, 5)
-    graph.add_edge(
-        a, b, polyline=polyline, length_m=float(np.hypot(*(pb - pa))), min_clearance_m=clearance_m, u=a
-    )
+    graph.add_edge(a, b, polyline=polyline, length_m=float(np.hypot(*(pb - pa))), min_clearance_m=clearance_m, u=a)
 
 
 def _straight(clearance_m: float) -> nx.Graph:
@@ -46,9 +44,7 @@ def _one_lane_with_pockets() -> nx.Graph:
 
 def test_lane_count_width_direction_and_segment_lengths() -> None:
     assert lane_width(DIAMETER_M, ERROR_M) == 1.0
-    lanes = build_lanes(
-        _straight(2.0), agent_diameter_m=DIAMETER_M, navigation_error_m=ERROR_M, segment_length_m=2.0
-    )
+    lanes = build_lanes(_straight(2.0), agent_diameter_m=DIAMETER_M, navigation_error_m=ERROR_M, segment_length_m=2.0)
     assert [lanes.lanes[k].direction for k in lanes.edge_lanes[("A", "B")]] == [
         "forward",
         "forward",
@@ -63,13 +59,9 @@ def test_lane_count_width_direction_and_segment_lengths() -> None:
     assert all(lanes.segments[s].length_m == pytest.approx(2.0) for s in lane.segment_ids)
     first = lanes.segments[lane.segment_ids[0]].polyline_m
     assert first[0] == pytest.approx([2.0, -1.5]) and first[-1] == pytest.approx([4.0, -1.5])
-    three = build_lanes(
-        _straight(1.6), agent_diameter_m=DIAMETER_M, navigation_error_m=ERROR_M, segment_length_m=2.0
-    )
+    three = build_lanes(_straight(1.6), agent_diameter_m=DIAMETER_M, navigation_error_m=ERROR_M, segment_length_m=2.0)
     assert [three.lanes[k].direction for k in three.edge_lanes[("A", "B")]] == ["forward", "both", "backward"]
-    one = build_lanes(
-        _straight(0.6), agent_diameter_m=DIAMETER_M, navigation_error_m=ERROR_M, segment_length_m=2.0
-    )
+    one = build_lanes(_straight(0.6), agent_diameter_m=DIAMETER_M, navigation_error_m=ERROR_M, segment_length_m=2.0)
     assert [one.lanes[k].direction for k in one.edge_lanes[("A", "B")]] == ["both"]
 
 
@@ -112,9 +104,7 @@ def test_transitions_follow_lane_directions_and_strategy() -> None:
 
 
 def test_two_lane_corridor_lets_opposite_traffic_pass_without_waiting() -> None:
-    lanes = build_lanes(
-        _straight(1.0), agent_diameter_m=DIAMETER_M, navigation_error_m=ERROR_M, segment_length_m=2.0
-    )
+    lanes = build_lanes(_straight(1.0), agent_diameter_m=DIAMETER_M, navigation_error_m=ERROR_M, segment_length_m=2.0)
     table = OccupancyTable()
     requests = [
         Request(agent_id="east", start="j:A", goal="j:B", speed=1.0),
@@ -151,17 +141,14 @@ def test_head_on_in_a_one_lane_corridor_is_resolved_by_waiting() -> None:
     result = plan_prioritized(lanes, table, requests, time_limit_s=5.0)
     assert result.solved
     delays = {
-        r.agent_id: result.plans[r.agent_id].arrival_s - lanes.heuristic_s(r.goal, r.speed)[r.start]
-        for r in requests
+        r.agent_id: result.plans[r.agent_id].arrival_s - lanes.heuristic_s(r.goal, r.speed)[r.start] for r in requests
     }
     assert min(delays.values()) == pytest.approx(0.0)
     assert max(delays.values()) > 10.0  # the second waited for the first to clear the 18 m corridor
     assert validate(table.reservations(), headway_s=0.5) == []
     # Without waiting both would be in the corridor at once: the validator sees that.
     free = [
-        plan_sipp(
-            lanes, OccupancyTable(), agent_id=r.agent_id, start=r.start, goal=r.goal, t_start_s=0.0, speed=1.0
-        )
+        plan_sipp(lanes, OccupancyTable(), agent_id=r.agent_id, start=r.start, goal=r.goal, t_start_s=0.0, speed=1.0)
         for r in requests
     ]
     rows = [
@@ -200,9 +187,7 @@ def test_lane_change_passes_a_parked_agent_only_with_strategy_2() -> None:
 
 def test_corridor_density_from_the_table_goes_onto_the_roadmap() -> None:
     roadmap = _straight(0.6)
-    lanes = build_lanes(
-        roadmap, agent_diameter_m=DIAMETER_M, navigation_error_m=ERROR_M, segment_length_m=2.0
-    )
+    lanes = build_lanes(roadmap, agent_diameter_m=DIAMETER_M, navigation_error_m=ERROR_M, segment_length_m=2.0)
     segments = lanes.lanes[lanes.edge_lanes[("A", "B")][0]].segment_ids
     table = OccupancyTable()
     table.reserve_plan("a", "a", [(segments[0], 0.0, 5.0), (segments[1], 5.0, 10.0)])

@@ -33,9 +33,7 @@ def test_sipp_waits_for_a_crossing_agent_instead_of_colliding() -> None:
     table.reserve_plan("b", "pb", [(2, 2.0, 3.0)])
     plan = plan_sipp(graph, table, agent_id="a", start=0, goal=4, t_start_s=0.0, speed=1.0)
     assert plan is not None
-    rows = [
-        Reservation(segment_id=s, agent_id="a", plan_id="a", t_in_s=i, t_out_s=o) for s, i, o in plan.windows
-    ]
+    rows = [Reservation(segment_id=s, agent_id="a", plan_id="a", t_in_s=i, t_out_s=o) for s, i, o in plan.windows]
     rows += table.reservations()
     assert validate(rows) == []
     # a reaches cell 2 at t = 2 at the earliest, when b holds it: it waits one step in cell 1.
@@ -134,9 +132,7 @@ def test_kernel_and_generic_sipp_agree_on_single_agent_costs() -> None:
     for task in random_tasks(blocked, 8, seed=3):
         kernel = solve_grid_mapf(graph, [task], time_limit_s=5.0)
         start, goal = task.start_y * 12 + task.start_x, task.goal_y * 12 + task.goal_x
-        plan = plan_sipp(
-            graph, OccupancyTable(), agent_id="a", start=start, goal=goal, t_start_s=0.0, speed=1.0
-        )
+        plan = plan_sipp(graph, OccupancyTable(), agent_id="a", start=start, goal=goal, t_start_s=0.0, speed=1.0)
         assert plan is not None and kernel.solved
         assert plan.arrival_s == kernel.sum_of_costs == kernel.lower_bound
 

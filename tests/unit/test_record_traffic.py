@@ -19,9 +19,7 @@ def _lanes() -> LaneGraph:
     graph = nx.Graph()
     graph.add_node("A", xy=(0.0, 0.0), kind="end")
     graph.add_node("B", xy=(20.0, 0.0), kind="end")
-    graph.add_edge(
-        "A", "B", u="A", polyline=np.array([[0.0, 0.0], [20.0, 0.0]]), length_m=20.0, min_clearance_m=1.0
-    )
+    graph.add_edge("A", "B", u="A", polyline=np.array([[0.0, 0.0], [20.0, 0.0]]), length_m=20.0, min_clearance_m=1.0)
     return build_lanes(graph, agent_diameter_m=0.5, navigation_error_m=0.25, segment_length_m=2.0)
 
 
