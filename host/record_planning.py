@@ -65,9 +65,7 @@ def log_area_of_navigation(rec: rr.RecordingStream, an: AreaOfNavigation) -> Non
     rec.log(f"{entity}/mask", _grid(mask, an.resolution_m, "RvizMap"), static=True)
 
 
-def log_safe_roadmap(
-    rec: rr.RecordingStream, roadmap: nx.Graph, *, entity: str = "world/roadmap/safe"
-) -> None:
+def log_safe_roadmap(rec: rr.RecordingStream, roadmap: nx.Graph, *, entity: str = "world/roadmap/safe") -> None:
     """The centreline graph: edge polylines and nodes (junctions dark, ends light)."""
     strips = [_xyz(data["polyline"], 0.02) for _, _, data in roadmap.edges(data=True)]
     labels = [f"{u}-{v} {data['length_m']:.1f} m" for u, v, data in roadmap.edges(data=True)]
@@ -87,9 +85,7 @@ def log_safe_roadmap(
         )
 
 
-def log_fast_roadmap(
-    rec: rr.RecordingStream, fast: FastRoadmap, *, entity: str = "world/roadmap/fast"
-) -> None:
+def log_fast_roadmap(rec: rr.RecordingStream, fast: FastRoadmap, *, entity: str = "world/roadmap/fast") -> None:
     """The visibility graph: edges and vertices."""
     vertices = fast.vertices_m
     strips = [_xyz(vertices[[u, v]], 0.015) for u, v in fast.graph.edges]
@@ -132,17 +128,13 @@ def log_timed_path(
         rr.LineStrips3D([_xyz(path.points_m, 0.04)], colors=[colour], radii=[0.06], labels=[label]),
         static=True,
     )
-    rec.log(
-        f"{entity}/knots", rr.Points3D(_xyz(path.knots_m, 0.04), colors=[colour], radii=[0.14]), static=True
-    )
+    rec.log(f"{entity}/knots", rr.Points3D(_xyz(path.knots_m, 0.04), colors=[colour], radii=[0.14]), static=True)
     times = np.arange(0.0, path.duration_s + step_s, step_s)
     sample = path.sample(times)
     speeds = np.hypot(*sample.velocities_mps.T)
     for t, position, speed in zip(times.tolist(), sample.positions_m, speeds.tolist(), strict=True):
         rec.set_time("sim_time", duration=t)
-        rec.log(
-            f"{prefix}/{path.mode}/agent", rr.Points3D(_xyz(position, 0.05), colors=[colour], radii=[0.3])
-        )
+        rec.log(f"{prefix}/{path.mode}/agent", rr.Points3D(_xyz(position, 0.05), colors=[colour], radii=[0.3]))
         rec.log(f"metrics/plan/{path.mode}/speed_mps", rr.Scalars(speed))
 
 

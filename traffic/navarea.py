@@ -88,13 +88,9 @@ class AgentType:
             ("corner_error_m", self.corner_error_m),
         ):
             if not (math.isfinite(value) and value >= 0):
-                raise NavigationAreaError(
-                    f"agent type {self.name!r}: {label} must be finite and >= 0, got {value}"
-                )
+                raise NavigationAreaError(f"agent type {self.name!r}: {label} must be finite and >= 0, got {value}")
         if self.radius_m <= 0:
-            raise NavigationAreaError(
-                f"agent type {self.name!r}: radius_m must be positive, got {self.radius_m}"
-            )
+            raise NavigationAreaError(f"agent type {self.name!r}: radius_m must be positive, got {self.radius_m}")
         if self.relative_error >= 1:
             raise NavigationAreaError(
                 f"agent type {self.name!r}: relative_error must be < 1, got {self.relative_error}"
@@ -164,9 +160,7 @@ class AreaOfNavigation:
 
     def covers_line(self, points_m: NDArray[np.float64]) -> bool:
         """True when the polyline through `points_m` lies inside the AN (boundary included)."""
-        return bool(
-            shapely.covers(self.geometry, shapely.linestrings(np.asarray(points_m, dtype=np.float64)))
-        )
+        return bool(shapely.covers(self.geometry, shapely.linestrings(np.asarray(points_m, dtype=np.float64))))
 
     def clearance_m(self, x_m: float, y_m: float) -> float:
         """Distance (metres) from the point to the nearest obstacle or unknown cell; 0 outside the map."""
@@ -180,9 +174,7 @@ class AreaOfNavigation:
         values: NDArray[np.float64] = ndimage.map_coordinates(
             self.clearance_grid_m, [rows, cols], order=1, mode="constant", cval=0.0
         )
-        outside = (
-            (pts[:, 0] < 0) | (pts[:, 1] < 0) | (pts[:, 0] >= self.width_m) | (pts[:, 1] >= self.height_m)
-        )
+        outside = (pts[:, 0] < 0) | (pts[:, 1] < 0) | (pts[:, 0] >= self.width_m) | (pts[:, 1] >= self.height_m)
         values[outside] = 0.0
         return np.maximum(values, 0.0)
 
@@ -295,10 +287,7 @@ def areas_per_type(
     grid: NDArray[np.bool_] | NDArray[np.int8], *, resolution_m: float, agent_types: tuple[AgentType, ...]
 ) -> dict[str, AreaOfNavigation]:
     """One AN per agent type (§3.1: inhomogeneous fleets need one each), keyed by type name."""
-    return {
-        kind.name: area_of_navigation(grid, resolution_m=resolution_m, agent_type=kind)
-        for kind in agent_types
-    }
+    return {kind.name: area_of_navigation(grid, resolution_m=resolution_m, agent_type=kind) for kind in agent_types}
 
 
 def accessibility(an: AreaOfNavigation) -> Accessibility:
@@ -355,14 +344,10 @@ def _free_mask(grid: NDArray[np.bool_] | NDArray[np.int8]) -> BoolGrid:
 def _parts(geometry: BaseGeometry) -> list[Polygon]:
     if isinstance(geometry, Polygon):
         return [geometry] if not geometry.is_empty else []
-    return [
-        part for part in getattr(geometry, "geoms", []) if isinstance(part, Polygon) and not part.is_empty
-    ]
+    return [part for part in getattr(geometry, "geoms", []) if isinstance(part, Polygon) and not part.is_empty]
 
 
-def mask_to_geometry(
-    mask: BoolGrid, *, resolution_m: float, tolerance_cells: float
-) -> Polygon | MultiPolygon:
+def mask_to_geometry(mask: BoolGrid, *, resolution_m: float, tolerance_cells: float) -> Polygon | MultiPolygon:
     """The region of a cell mask as polygons in world metres (marching squares at 0.5, simplified).
 
     Contours are closed by a blocked pad; in (x = col, y = row) coordinates outer rings run
@@ -413,9 +398,7 @@ def mask_to_geometry(
     return MultiPolygon(polygons)
 
 
-def free_space_corners(
-    free: BoolGrid, *, resolution_m: float, corner_angle_deg: float
-) -> NDArray[np.float64]:
+def free_space_corners(free: BoolGrid, *, resolution_m: float, corner_angle_deg: float) -> NDArray[np.float64]:
     """Corners of the free space (world metres, (N, 2)): vertices of its simplified boundary whose
     turning angle exceeds `corner_angle_deg` (both the convex corners of obstacles and the inner
     corners of rooms)."""

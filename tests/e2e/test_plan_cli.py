@@ -81,12 +81,8 @@ def test_plan_given_points_one_mode() -> None:
 
 
 def test_plan_bad_points_exit_2() -> None:
-    assert_one_line_error(
-        corridor("plan", "--start", "24,23"), "start (24, 23)", "outside the area of navigation"
-    )
-    assert_one_line_error(
-        corridor("plan", "--goal", "0.2,0.2"), "goal (0.2, 0.2)", "outside the area of navigation"
-    )
+    assert_one_line_error(corridor("plan", "--start", "24,23"), "start (24, 23)", "outside the area of navigation")
+    assert_one_line_error(corridor("plan", "--goal", "0.2,0.2"), "goal (0.2, 0.2)", "outside the area of navigation")
     assert_one_line_error(corridor("plan", "--start", "500,3"), "start (500, 3)", "outside the map")
     assert_one_line_error(corridor("plan", "--start", "3;4"), "--start must be x,y")
     assert_one_line_error(corridor("plan", "--map", "no-such-map"), "does not exist")

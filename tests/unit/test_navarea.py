@@ -92,9 +92,7 @@ def test_corner_error_zone() -> None:
 def test_workspace_and_free_mask_agree() -> None:
     workspace = load_workspace("hall")
     from_workspace = area_from_workspace(workspace)
-    from_mask = area_of_navigation(
-        ~workspace.occupied, resolution_m=workspace.resolution_m, agent_type=AgentType()
-    )
+    from_mask = area_of_navigation(~workspace.occupied, resolution_m=workspace.resolution_m, agent_type=AgentType())
     assert np.array_equal(from_workspace.mask, from_mask.mask)
     assert from_workspace.area_m2 == pytest.approx(from_mask.area_m2)
 
