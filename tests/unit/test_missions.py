@@ -1,0 +1,175 @@
+"""traffic.missions: docks off the through lanes, dispatch on the occupancy table, re-planning on
+delay and loss — executed in-process with perfect agents, checked by the independent validator."""
+
+from __future__ import annotations
+
+import math
+from functools import cache
+
+import numpy as np
+import pytest
+
+from traffic.lanes import LaneGraph, build_lanes
+from traffic.missions import Dispatch, Dispatcher, MissionParams, add_docks
+from traffic.navarea import AgentType, AreaOfNavigation, area_from_workspace
+from traffic.occupancy import OccupancyTable
+from traffic.robot import start_poses
+from traffic.roadmap import build_safe_roadmap
+from traffic.validate import Trajectory, validate
+from traffic.world import load_workspace
+
+RADIUS_M = 0.25
+
+
+@cache
+def hall_area() -> AreaOfNavigation:
+    return area_from_workspace(load_workspace("hall"), AgentType(radius_m=RADIUS_M))
+
+
+def hall_lanes() -> tuple[LaneGraph, list[str]]:
+    an = hall_area()
+    lanes = build_lanes(
+        build_safe_roadmap(an), agent_diameter_m=2 * RADIUS_M, navigation_error_m=0.1, segment_length_m=1.0
+    )
+    return lanes, add_docks(lanes, count=12, inside=an.contains)
+
+
+def make_dispatcher(n_agents: int, missions: int) -> tuple[Dispatcher, dict[str, tuple[float, float]]]:
+    lanes, docks = hall_lanes()
+    ids = [f"r{i + 1}" for i in range(n_agents)]
+    poses = start_poses(load_workspace("hall"), n_agents=n_agents, seed=0, radius_m=RADIUS_M)
+    dispatcher = Dispatcher(
+        lanes=lanes, table=OccupancyTable(), docks=docks, agent_ids=ids,
+        params=MissionParams(missions_per_agent=missions, seed=1),
+    )  # fmt: skip
+    return dispatcher, {a: (p.x_m, p.y_m) for a, p in zip(ids, poses, strict=True)}
+
+
+def position(dispatch: Dispatch, t_s: float) -> tuple[float, float]:
+    return (
+        float(np.interp(t_s, dispatch.times_s, dispatch.points_m[:, 0])),
+        float(np.interp(t_s, dispatch.times_s, dispatch.points_m[:, 1])),
+    )
+
+
+def run(dispatcher: Dispatcher, plans: dict[str, Dispatch], *, until_s: float, step_s: float = 0.5, hook=None) -> float:  # type: ignore[no-untyped-def]
+    now = 0.0
+    while not dispatcher.finished and now < until_s:
+        now += step_s
+        if hook is not None:
+            for d in hook(now, plans):
+                plans[d.agent_id] = d
+        for agent_id, d in list(plans.items()):
+            parked = math.isinf(d.windows[-1][2]) and str(d.windows[-1][0]) == d.goal
+            if parked and now >= d.times_s[-1]:
+                for new in dispatcher.on_arrived(agent_id, d.plan_id, now):
+                    plans[new.agent_id] = new
+        for new in dispatcher.retry(now):
+            plans[new.agent_id] = new
+    return now
+
+
+def assert_no_conflict(dispatcher: Dispatcher, now_s: float) -> None:
+    tracks = dispatcher.executed_tracks(now_s)
+    trajectories = {a: Trajectory(t_s=t, xy_m=p) for a, (t, p) in tracks.items()}
+    conflicts = validate(
+        dispatcher.executed_windows(now_s), trajectories=trajectories, radii_m={a: RADIUS_M for a in tracks}
+    )
+    assert conflicts == []
+
+
+def test_docks_are_spurs_off_the_through_lanes() -> None:
+    lanes, docks = hall_lanes()
+    an = hall_area()
+    assert len(docks) == 12
+    for dock in docks:
+        ((x, y),) = lanes.segments[dock].polyline_m
+        assert an.contains(float(x), float(y))
+        exits = lanes.successors(dock)
+        assert len(exits) == 1 and lanes.segments[exits[0]].kind == "lane"
+        entries = [s for s in lanes.segment_ids() if dock in lanes.successors(s)]
+        assert len(entries) == 1
+        # no transition passes through a dock: its only way in and out are its two lane neighbours
+        assert entries[0] != exits[0] and dock not in lanes.successors(exits[0])
+    points = [lanes.segments[d].polyline_m[0] for d in docks]
+    gaps = [math.dist(a, b) for i, a in enumerate(points) for b in points[i + 1 :]]
+    assert min(gaps) >= 2 * lanes.lane_width_m - 1e-9
+
+
+def test_all_missions_complete_without_conflict() -> None:
+    dispatcher, positions = make_dispatcher(6, 3)
+    plans = {d.agent_id: d for d in dispatcher.start(positions, 0.0)}
+    assert len(plans) == 6
+    now = run(dispatcher, plans, until_s=2000)
+    assert dispatcher.finished and dispatcher.missions_completed == 18
+    assert dispatcher.replans == 0
+    assert_no_conflict(dispatcher, now)
+    # every agent ends parked on a distinct dock, held to infinity
+    parked = {r.segment_id for r in dispatcher.table.reservations() if math.isinf(r.t_out_s)}
+    assert len(parked) == 6 and parked <= set(dispatcher.docks)
+
+
+def test_late_agent_is_replanned_and_the_run_stays_conflict_free() -> None:
+    dispatcher, positions = make_dispatcher(6, 2)
+    plans = {d.agent_id: d for d in dispatcher.start(positions, 0.0)}
+    delayed = {"done": False}
+
+    def delay(now: float, current: dict[str, Dispatch]) -> list[Dispatch]:
+        if delayed["done"] or now < 8.0:
+            return []
+        delayed["done"] = True
+        d = current["r2"]
+        where = position(d, now - 6.0)  # r2 is 6 s behind its schedule
+        assert dispatcher.lateness_s("r2", where, now) == pytest.approx(6.0, abs=0.6)
+        replanned = dispatcher.on_late("r2", where, now)
+        assert replanned[0].agent_id == "r2" and replanned[0].plan_id != d.plan_id
+        assert replanned[0].times_s[0] == now and tuple(replanned[0].points_m[0]) == where
+        return replanned
+
+    now = run(dispatcher, plans, until_s=2000, hook=delay)
+    assert delayed["done"] and dispatcher.replans >= 1
+    assert dispatcher.missions_completed == 12
+    assert_no_conflict(dispatcher, now)
+
+
+def test_lost_agent_holds_its_segment_forever_and_nobody_crosses_it() -> None:
+    dispatcher, positions = make_dispatcher(6, 2)
+    plans = {d.agent_id: d for d in dispatcher.start(positions, 0.0)}
+    lost: dict[str, object] = {}
+
+    def kill(now: float, current: dict[str, Dispatch]) -> list[Dispatch]:
+        if lost or now < 6.0:
+            return []
+        d = current["r3"]
+        dispatcher.lateness_s("r3", position(d, now), now)
+        replanned = dispatcher.on_lost("r3", now)
+        holds = [r for r in dispatcher.table.reservations(agent_id="r3") if math.isinf(r.t_out_s)]
+        assert len(holds) == 1
+        lost.update(segment=holds[0].segment_id, t=now)
+        del current["r3"]
+        return replanned
+
+    now = run(dispatcher, plans, until_s=3000, hook=kill)
+    assert dispatcher.finished and dispatcher.missions_completed >= 10
+    assert dispatcher.agents["r3"].status == "lost"
+    segment, t_lost = lost["segment"], float(lost["t"])  # type: ignore[arg-type]
+    crossing = [
+        r
+        for r in dispatcher.executed_windows(now)
+        if r.segment_id == segment and r.agent_id != "r3" and r.t_out_s > t_lost
+    ]
+    assert crossing == []
+    assert_no_conflict(dispatcher, now)
+
+
+def test_export_restore_round_trip() -> None:
+    dispatcher, positions = make_dispatcher(3, 2)
+    plans = {d.agent_id: d for d in dispatcher.start(positions, 0.0)}
+    run(dispatcher, plans, until_s=20)
+    document = dispatcher.export()
+    table = OccupancyTable.import_(dispatcher.table.export())
+    lanes, docks = hall_lanes()
+    twin = Dispatcher(lanes=lanes, table=table, docks=docks, agent_ids=["r1", "r2", "r3"], params=dispatcher.params)
+    twin.restore(document)
+    assert twin.export() == document
+    assert table.reservations() == dispatcher.table.reservations()

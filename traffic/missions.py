@@ -1,0 +1,554 @@
+"""Missions on reserved trajectories, pure (DESIGN §3.7-3.8): docks, dispatch and re-planning.
+
+**Docks.** Docking positions sit off the through lanes: a dock is a spur beside the outermost lane
+of a corridor, one lane width further out, reachable only from the lane segment before it and left
+only into the segment after it (in the lane's direction). No transition passes through a dock, so a
+parked agent (which holds its dock to t = ∞) never blocks through traffic.
+
+**Dispatch.** Every agent first holds the lane segment nearest to where exploration left it
+(window to ∞). Missions are handed out one at a time per agent: the goal is a dock no other agent
+holds or is heading to (seeded choice); the plan is a SIPP search (`traffic.planner.plan_sipp`) on
+the lane graph against the occupancy table from the agent's current segment, reserved atomically.
+An agent that cannot be planned now (its way is held) keeps holding its segment and is retried.
+
+**Re-planning** (DESIGN §3.8), all in the table, so the result stays conflict-free by construction:
+- *Late* agent L (behind its schedule by more than the slack) is physically on segment S. Agents
+  whose windows on S start after now are its victims: each keeps its plan up to the segment before
+  S, holds that one, and is re-planned from it (same entry time, so its motion is continuous). L's
+  plan is released and L is re-planned from S starting now.
+- *Lost* agent (liveliness gone): its future windows are released, its current segment is held
+  to ∞ as an obstacle, and every agent whose future windows touch that segment is re-planned the
+  same way.
+
+**Executed history.** Every window an agent actually held (plans truncated where they were
+replaced) is kept, so an independent validator can check what really happened.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from traffic.lanes import LaneGraph, Segment
+from traffic.occupancy import OccupancyTable, Reservation, ReservationConflict, SegmentId, Window
+from traffic.planner import HeuristicCache, plan_sipp
+
+Points = NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class MissionParams:
+    missions_per_agent: int = 3
+    speed_mps: float = 1.0
+    slack_s: float = 3.0  # late beyond this → re-plan
+    start_margin_s: float = 1.0  # a new plan starts this long after it is made (delivery time)
+    seed: int = 0
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class Dispatch:
+    """A plan to send to an agent: its segment windows and its timed trajectory."""
+
+    agent_id: str
+    plan_id: str
+    mission_index: int
+    goal: str
+    windows: tuple[Window, ...]
+    times_s: Points
+    points_m: Points
+
+
+@dataclass(slots=True)
+class _Agent:
+    agent_id: str
+    status: str = "waiting"  # waiting | moving | parked | done | lost
+    segment: str = ""  # where it is (held) when not moving
+    completed: int = 0
+    goal: str = ""
+    dispatch: Dispatch | None = None
+    plan_counter: int = 0
+    matched_index: int = 0
+    ready_s: float = 0.0  # a waiting agent is retried once it stands on its held segment
+
+
+def _normal(points: Points) -> tuple[float, float]:
+    dx, dy = points[-1] - points[0]
+    norm = math.hypot(dx, dy) or 1.0
+    return -dy / norm, dx / norm
+
+
+def add_docks(lanes: LaneGraph, *, count: int, inside: Any, spacing_m: float | None = None) -> list[str]:
+    """Add up to `count` dock spurs to the lane graph (module docstring); returns their ids.
+
+    `inside(x, y) -> bool` says whether a point is in the area of navigation. Candidates are the
+    boundaries between consecutive segments of every corridor's outermost lanes, tried in a
+    deterministic order spread over the corridors; docks are at least `spacing_m` apart (default
+    two lane widths).
+    """
+    width = lanes.lane_width_m
+    spacing = 2.0 * width if spacing_m is None else spacing_m
+    candidates: list[tuple[int, str, str, tuple[float, float]]] = []
+    for lane_id in sorted(lanes.lanes):
+        lane = lanes.lanes[lane_id]
+        siblings = [lanes.lanes[i] for i in lanes.edge_lanes.get(lane.edge, [])]
+        if lane.direction == "both" or not siblings:
+            continue
+        if abs(lane.offset_m) < max(abs(s.offset_m) for s in siblings) - 1e-9:
+            continue  # only the outermost lanes on either side
+        order = list(lane.segment_ids) if lane.direction == "forward" else list(reversed(lane.segment_ids))
+        for position, (before, after) in enumerate(zip(order, order[1:], strict=False)):
+            seg = lanes.segments[before]
+            path = seg.polyline_m if lane.direction == "forward" else seg.polyline_m[::-1]
+            nx_, ny_ = _normal(path)
+            side = 1.0 if lane.offset_m > 0 else -1.0  # outward: away from the centreline
+            if lane.direction == "backward":
+                side = -side
+            x = float(path[-1, 0] + side * nx_ * width)
+            y = float(path[-1, 1] + side * ny_ * width)
+            candidates.append((position, before, after, (x, y)))
+    candidates.sort(key=lambda c: (c[0] % 7, c[0], c[1]))
+    junctions = [(seg.polyline_m[0], seg.length_m / 2.0) for seg in lanes.segments.values() if seg.kind == "junction"]
+    lane_points = {sid: seg.polyline_m for sid, seg in lanes.segments.items() if seg.kind == "lane"}
+    docks: list[str] = []
+    placed: list[tuple[float, float]] = []
+    for _, before, after, (x, y) in candidates:
+        if len(docks) >= count:
+            break
+        if not inside(x, y) or any(math.hypot(x - px, y - py) < spacing for px, py in placed):
+            continue
+        # clear of junction crossings and of every other lane's centreline by a lane width
+        if any(math.hypot(x - node[0], y - node[1]) < r_j + width for node, r_j in junctions):
+            continue
+        if any(
+            sid not in (before, after) and float(np.min(np.hypot(pts[:, 0] - x, pts[:, 1] - y))) < width - 1e-9
+            for sid, pts in lane_points.items()
+        ):
+            continue
+        dock_id = f"dock:{len(docks)}"
+        lanes.segments[dock_id] = Segment(
+            segment_id=dock_id, kind="junction", length_m=width, polyline_m=np.array([[x, y]]), node=dock_id
+        )
+        lanes._successors[dock_id] = [after]
+        lanes._successors[before].append(dock_id)
+        docks.append(dock_id)
+        placed.append((x, y))
+    lanes._distance_cache.clear()
+    return docks
+
+
+def trajectory_of(lanes: LaneGraph, windows: Sequence[Window], speed_mps: float) -> tuple[Points, Points]:
+    """Timed positions of a plan with strictly increasing times (repeats are nudged by 1 µs)."""
+    times, points = lanes.trajectory(windows, speed_mps)
+    keep_t: list[float] = []
+    keep_p: list[Points] = []
+    for t, p in zip(times, points, strict=True):
+        if keep_t and t <= keep_t[-1]:
+            if np.allclose(p, keep_p[-1]):
+                continue
+            t = keep_t[-1] + 1e-6
+        keep_t.append(float(t))
+        keep_p.append(p)
+    return np.array(keep_t), np.array(keep_p).reshape(-1, 2)
+
+
+class Dispatcher:
+    """Mission state of a fleet on one lane graph and one occupancy table (module docstring)."""
+
+    def __init__(
+        self,
+        *,
+        lanes: LaneGraph,
+        table: OccupancyTable,
+        docks: Sequence[str],
+        agent_ids: Sequence[str],
+        params: MissionParams,
+    ) -> None:
+        if len(docks) < 1:
+            raise ValueError("missions need at least one dock")
+        self.lanes = lanes
+        self.table = table
+        self.docks = list(docks)
+        self.params = params
+        self.agents = {agent_id: _Agent(agent_id) for agent_id in sorted(agent_ids)}
+        self.rng = np.random.default_rng(params.seed)
+        self.heuristics = HeuristicCache(lanes)
+        self.history: list[Reservation] = []
+        self.tracks: dict[str, list[tuple[Points, Points]]] = {a: [] for a in self.agents}
+        self.replans = 0
+        self.events: list[str] = []
+
+    # -- bookkeeping ---------------------------------------------------------------------------
+    @property
+    def missions_completed(self) -> int:
+        return sum(a.completed for a in self.agents.values())
+
+    @property
+    def finished(self) -> bool:
+        return all(a.status in ("done", "lost") for a in self.agents.values())
+
+    def _hold(self, agent: _Agent, segment: str, t_from_s: float) -> None:
+        agent.plan_counter += 1
+        plan_id = f"{agent.agent_id}.h{agent.plan_counter}"
+        self.table.release_agent(agent.agent_id)
+        try:
+            self.table.reserve_plan(agent.agent_id, plan_id, [(segment, t_from_s, math.inf)])
+        except ReservationConflict as conflict:
+            self.events.append(f"{agent.agent_id}: cannot hold {segment}: {conflict}")
+        agent.segment = segment
+        agent.dispatch = None
+
+    def _truncate_history(self, agent: _Agent, now_s: float) -> None:
+        """Record the part of the agent's current plan that happened before now (windows and
+        trajectory)."""
+        if agent.dispatch is None:
+            return
+        d = agent.dispatch
+        before = d.times_s < now_s
+        if before.any():
+            self.tracks.setdefault(agent.agent_id, []).append((d.times_s[before], d.points_m[before]))
+        for segment, t_in, t_out in agent.dispatch.windows:
+            if t_in < now_s:
+                self.history.append(
+                    Reservation(
+                        segment_id=segment,
+                        agent_id=agent.agent_id,
+                        plan_id=agent.dispatch.plan_id,
+                        t_in_s=t_in,
+                        t_out_s=min(t_out, now_s),
+                    )
+                )
+
+    def _free_docks(self, agent: _Agent) -> list[str]:
+        taken = {a.goal for a in self.agents.values() if a is not agent and a.status in ("moving", "waiting")}
+        taken |= {a.segment for a in self.agents.values() if a is not agent and a.status != "moving"}
+        return [d for d in self.docks if d not in taken and d != agent.segment]
+
+    def _plan(self, agent: _Agent, start: str, t_start_s: float, prefix: Sequence[Window] = ()) -> Dispatch | None:
+        """Plan `agent` from `start` at `t_start_s` to its goal; reserve prefix + plan atomically."""
+        self.table.release_agent(agent.agent_id)
+        plan = plan_sipp(
+            self.lanes,
+            self.table,
+            agent_id=agent.agent_id,
+            start=start,
+            goal=agent.goal,
+            t_start_s=t_start_s,
+            speed=self.params.speed_mps,
+            heuristics=self.heuristics,
+            max_expansions=200_000,
+        )
+        if plan is None:
+            return None
+        windows = tuple(prefix) + tuple(plan.windows)
+        agent.plan_counter += 1
+        plan_id = f"{agent.agent_id}.m{agent.completed}.p{agent.plan_counter}"
+        try:
+            self.table.reserve_plan(agent.agent_id, plan_id, windows)
+        except ReservationConflict:
+            return None
+        times, points = trajectory_of(self.lanes, windows, self.params.speed_mps)
+        dispatch = Dispatch(
+            agent_id=agent.agent_id,
+            plan_id=plan_id,
+            mission_index=agent.completed,
+            goal=agent.goal,
+            windows=windows,
+            times_s=times,
+            points_m=points,
+        )
+        agent.dispatch = dispatch
+        agent.status = "moving"
+        agent.matched_index = 0
+        return dispatch
+
+    def _next_mission(self, agent: _Agent, now_s: float) -> Dispatch | None:
+        if agent.completed >= self.params.missions_per_agent:
+            agent.status = "done"
+            return None
+        if agent.status != "waiting" or not agent.goal:
+            free = self._free_docks(agent)
+            if not free:
+                agent.status = "waiting"
+                return None
+            agent.goal = free[int(self.rng.integers(len(free)))]
+        start = agent.segment
+        dispatch = self._plan(agent, start, now_s + self.params.start_margin_s)
+        if dispatch is None:
+            agent.status = "waiting"
+            self._hold(agent, start, now_s)
+        return dispatch
+
+    # -- events ----------------------------------------------------------------------------------
+    def start(self, positions: Mapping[str, tuple[float, float]], now_s: float) -> list[Dispatch]:
+        """Hold every agent's nearest free segment, then hand out the first missions."""
+        claimed: set[str] = set()
+        for agent_id, agent in self.agents.items():
+            x, y = positions[agent_id]
+            order = sorted(
+                (s for s, seg in self.lanes.segments.items() if seg.kind == "lane" and s not in claimed),
+                key=lambda s: math.dist(self.lanes.midpoint(s), (x, y)),
+            )
+            agent.segment = order[0]
+            claimed.add(order[0])
+            self._hold(agent, order[0], now_s)
+        return self.retry(now_s)
+
+    def retry(self, now_s: float) -> list[Dispatch]:
+        """Give waiting agents a mission if their way is free now."""
+        sent = []
+        for agent in self.agents.values():
+            if agent.status == "waiting" and now_s >= agent.ready_s:
+                if agent.dispatch is not None:  # a stop-before plan: it is on its way to the pivot
+                    self._truncate_history(agent, now_s)
+                dispatch = self._next_mission(agent, now_s)
+                if dispatch is not None:
+                    sent.append(dispatch)
+        return sent
+
+    def on_arrived(self, agent_id: str, plan_id: str, now_s: float) -> list[Dispatch]:
+        """The agent reports it finished `plan_id` (parked at its goal)."""
+        agent = self.agents[agent_id]
+        if agent.status != "moving" or agent.dispatch is None or agent.dispatch.plan_id != plan_id:
+            return []
+        agent.completed += 1
+        agent.segment = agent.goal
+        agent.status = "parked"
+        self.events.append(f"{agent_id}: mission {agent.completed} complete at {agent.goal}")
+        if agent.completed >= self.params.missions_per_agent:
+            agent.status = "done"  # its last window holds the dock to ∞
+            return []
+        self._truncate_history(agent, now_s)
+        dispatch = self._next_mission(agent, now_s)
+        return [] if dispatch is None else [dispatch]
+
+    def lateness_s(self, agent_id: str, position: tuple[float, float], now_s: float) -> float:
+        from traffic.execution import match_on_plan
+
+        agent = self.agents[agent_id]
+        if agent.status != "moving" or agent.dispatch is None:
+            return 0.0
+        d = agent.dispatch
+        match = match_on_plan(d.times_s, d.points_m, position, now_s, from_index=agent.matched_index)
+        agent.matched_index = match.index
+        return match.lateness_s
+
+    def _current_segment(self, agent: _Agent, now_s: float) -> str:
+        if agent.dispatch is None:
+            return agent.segment
+        scheduled_s = float(agent.dispatch.times_s[min(agent.matched_index, len(agent.dispatch.times_s) - 1)])
+        for segment, t_in, t_out in agent.dispatch.windows:
+            if t_in <= scheduled_s < t_out:
+                return str(segment)
+        return str(agent.dispatch.windows[-1][0])
+
+    def _victims(self, segment: str, now_s: float, exclude: str) -> list[_Agent]:
+        found = {r.agent_id for r in self.table.reservations(segment) if r.agent_id != exclude and r.t_out_s > now_s}
+        return [self.agents[a] for a in sorted(found) if self.agents[a].status in ("moving", "waiting")]
+
+    def _cut(self, victim: _Agent, segment: str, now_s: float) -> tuple[list[Window], Window] | None:
+        """Cut the victim's plan before its first window on `segment` that ends after now: it keeps
+        the prefix and its window on the segment before (the pivot), reserved as they were.
+        Returns (prefix, pivot window), or None when the plan cannot be cut there."""
+        if victim.dispatch is None:
+            return None
+        windows = list(victim.dispatch.windows)
+        k = next((i for i, (s, _, t_out) in enumerate(windows) if s == segment and t_out > now_s), None)
+        if k is None or k == 0:
+            return None
+        prefix, pivot = windows[: k - 1], windows[k - 1]
+        self._truncate_history(victim, now_s)
+        self.table.release_agent(victim.agent_id)
+        victim.plan_counter += 1
+        self.table.reserve_plan(victim.agent_id, f"{victim.agent_id}.c{victim.plan_counter}", (*prefix, pivot))
+        victim.dispatch = None
+        victim.status = "waiting"
+        victim.segment = str(pivot[0])
+        return prefix, pivot
+
+    def _stop_at_pivot(self, victim: _Agent, prefix: list[Window], pivot: Window) -> Dispatch:
+        """The victim keeps its prefix and stays on the pivot until further notice."""
+        segment, t_in, _ = pivot
+        self.table.release_agent(victim.agent_id)
+        hold: tuple[Window, ...] = (*prefix, (segment, t_in, math.inf))
+        victim.plan_counter += 1
+        plan_id = f"{victim.agent_id}.w{victim.plan_counter}"
+        self.table.reserve_plan(victim.agent_id, plan_id, hold)
+        times, points = trajectory_of(self.lanes, hold, self.params.speed_mps)
+        victim.dispatch = Dispatch(
+            agent_id=victim.agent_id, plan_id=plan_id, mission_index=victim.completed, goal=victim.goal,
+            windows=hold, times_s=times, points_m=points,
+        )  # fmt: skip
+        victim.status = "waiting"
+        victim.matched_index = 0
+        victim.ready_s = t_in + self.lanes.traversal_time_s(segment, self.params.speed_mps)
+        return victim.dispatch
+
+    def _blocked(self, blocker: _Agent, segment: str, now_s: float) -> list[Dispatch]:
+        """`blocker` now physically holds `segment` (to ∞ for now). Every agent due to enter it is
+        cut before it and re-planned from there; one that cannot be re-planned stops on its pivot,
+        which in turn makes the agents due on the pivot victims (bounded cascade)."""
+        cuts: dict[str, tuple[list[Window], Window]] = {}
+        queue: list[_Agent] = []
+
+        def cut_all(on: str, exclude: str) -> None:
+            for victim in self._victims(on, now_s, exclude):
+                if victim.agent_id in cuts or victim is blocker:
+                    continue
+                cut = self._cut(victim, on, now_s)
+                if cut is not None:
+                    cuts[victim.agent_id] = cut
+                    queue.append(victim)
+
+        cut_all(segment, blocker.agent_id)
+        self._hold(blocker, segment, now_s)
+        sent: list[Dispatch] = []
+        rounds = 0
+        while queue and rounds < 4 * len(self.agents):
+            rounds += 1
+            victim = queue.pop(0)
+            prefix, pivot = cuts[victim.agent_id]
+            dispatch = self._plan(victim, str(pivot[0]), pivot[1], prefix)
+            if dispatch is None:
+                self.table.reserve_plan(victim.agent_id, f"{victim.agent_id}.c{victim.plan_counter}", (*prefix, pivot))
+                cut_all(str(pivot[0]), victim.agent_id)
+                try:
+                    dispatch = self._stop_at_pivot(victim, prefix, pivot)
+                except ReservationConflict as conflict:  # someone starts on the pivot: cannot stop there
+                    self.events.append(f"{victim.agent_id}: cannot stop on {pivot[0]}: {conflict}")
+                    continue
+            self.replans += 1
+            sent.append(dispatch)
+        return sent
+
+    def on_late(self, agent_id: str, position: tuple[float, float], now_s: float) -> list[Dispatch]:
+        """Re-plan a late agent and the agents its presence now blocks (module docstring)."""
+        agent = self.agents[agent_id]
+        if agent.status != "moving" or agent.dispatch is None:
+            return []
+        segment = self._current_segment(agent, now_s)
+        self.events.append(f"{agent_id}: late on {segment}, re-planning")
+        self._truncate_history(agent, now_s)
+        sent = self._blocked(agent, segment, now_s)
+        dispatch = self._plan(agent, segment, now_s + self.params.start_margin_s)
+        self.replans += 1
+        if dispatch is None:
+            agent.status = "waiting"
+            self._hold(agent, segment, now_s)
+            agent.ready_s = now_s
+            return sent
+        # start from where the agent really is, not from the segment's entry
+        if len(dispatch.times_s) > 1:
+            dispatch = Dispatch(
+                agent_id=dispatch.agent_id, plan_id=dispatch.plan_id, mission_index=dispatch.mission_index,
+                goal=dispatch.goal, windows=dispatch.windows,
+                times_s=np.concatenate([[now_s], dispatch.times_s[1:]]),
+                points_m=np.vstack([np.array([position]), dispatch.points_m[1:]]),
+            )  # fmt: skip
+            agent.dispatch = dispatch
+        return [dispatch, *sent]
+
+    def on_lost(self, agent_id: str, now_s: float) -> list[Dispatch]:
+        """A lost agent is an obstacle on its current segment forever; re-plan around it."""
+        agent = self.agents[agent_id]
+        if agent.status == "lost":
+            return []
+        segment = self._current_segment(agent, now_s)
+        self._truncate_history(agent, now_s)
+        self.events.append(f"{agent_id}: lost on {segment}; held as an obstacle")
+        sent = self._blocked(agent, segment, now_s)
+        agent.status = "lost"
+        return sent
+
+    def executed_tracks(self, now_s: float) -> dict[str, tuple[Points, Points]]:
+        """Every agent's planned motion as executed so far: (t_s, xy_m), times increasing."""
+        found: dict[str, tuple[Points, Points]] = {}
+        for agent_id, agent in self.agents.items():
+            parts = list(self.tracks.get(agent_id, []))
+            if agent.dispatch is not None:
+                d = agent.dispatch
+                parts.append((d.times_s[d.times_s < now_s], d.points_m[d.times_s < now_s]))
+            times_kept: list[Points] = []
+            points_kept: list[Points] = []
+            last = -math.inf
+            for t, p in parts:  # a re-planned plan repeats its kept prefix: take only what is new
+                new = t > last
+                if new.any():
+                    times_kept.append(t[new])
+                    points_kept.append(p[new])
+                    last = float(t[new][-1])
+            if times_kept:
+                found[agent_id] = (np.concatenate(times_kept), np.vstack(points_kept))
+        return found
+
+    def executed_windows(self, now_s: float) -> list[Reservation]:
+        """Every window held so far: the history plus the current plans up to now."""
+        rows = list(self.history)
+        for agent in self.agents.values():
+            if agent.dispatch is not None:
+                for segment, t_in, t_out in agent.dispatch.windows:
+                    if t_in < now_s:
+                        rows.append(
+                            Reservation(
+                                segment_id=segment, agent_id=agent.agent_id, plan_id=agent.dispatch.plan_id,
+                                t_in_s=t_in, t_out_s=min(t_out, now_s),
+                            )
+                        )  # fmt: skip
+        return rows
+
+    # -- persistence -----------------------------------------------------------------------------
+    def export(self) -> dict[str, Any]:
+        def dispatch_doc(d: Dispatch | None) -> dict[str, Any] | None:
+            if d is None:
+                return None
+            return {
+                "plan_id": d.plan_id, "mission_index": d.mission_index, "goal": d.goal,
+                "windows": [[s, a, None if math.isinf(b) else b] for s, a, b in d.windows],
+                "times_s": d.times_s.tolist(), "points_m": d.points_m.tolist(),
+            }  # fmt: skip
+
+        return {
+            "agents": {
+                a.agent_id: {
+                    "status": a.status, "segment": a.segment, "completed": a.completed, "goal": a.goal,
+                    "plan_counter": a.plan_counter, "dispatch": dispatch_doc(a.dispatch),
+                }
+                for a in self.agents.values()
+            },
+            "history": [[r.segment_id, r.agent_id, r.plan_id, r.t_in_s, r.t_out_s] for r in self.history],
+            "tracks": {a: [[t.tolist(), p.tolist()] for t, p in parts] for a, parts in self.tracks.items()},
+            "replans": self.replans,
+            "rng": self.rng.bit_generator.state,
+        }  # fmt: skip
+
+    def restore(self, document: Mapping[str, Any]) -> None:
+        """Load the state written by `export` (the table is restored separately)."""
+        for agent_id, doc in document["agents"].items():
+            agent = self.agents.setdefault(agent_id, _Agent(agent_id))
+            agent.status, agent.segment, agent.completed = doc["status"], doc["segment"], int(doc["completed"])
+            agent.goal, agent.plan_counter = doc["goal"], int(doc["plan_counter"])
+            d = doc["dispatch"]
+            agent.dispatch = (
+                None
+                if d is None
+                else Dispatch(
+                    agent_id=agent_id, plan_id=d["plan_id"], mission_index=int(d["mission_index"]), goal=d["goal"],
+                    windows=tuple((s, float(a), math.inf if b is None else float(b)) for s, a, b in d["windows"]),
+                    times_s=np.array(d["times_s"], dtype=np.float64),
+                    points_m=np.array(d["points_m"], dtype=np.float64).reshape(-1, 2),
+                )
+            )  # fmt: skip
+        self.history = [
+            Reservation(segment_id=s, agent_id=a, plan_id=p, t_in_s=float(t0), t_out_s=float(t1))
+            for s, a, p, t0, t1 in document["history"]
+        ]
+        self.tracks = {
+            a: [(np.array(t, dtype=np.float64), np.array(p, dtype=np.float64).reshape(-1, 2)) for t, p in parts]
+            for a, parts in document.get("tracks", {}).items()
+        }
+        self.replans = int(document["replans"])
+        self.rng.bit_generator.state = document["rng"]
