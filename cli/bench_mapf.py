@@ -68,6 +68,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--peer-maps", default="random-32-32-10,warehouse", help="maps (name prefixes) the peer runs on"
     )
     parser.add_argument("--seed", type=int, default=1, help="seed of the random scenarios (1)")
+    parser.add_argument(
+        "--heuristic-weight", type=float, default=1.1, metavar="W", help="our SIPP weighted-A* factor (1.1)"
+    )
     parser.add_argument("--skip-lanes", action="store_true", help="leave out the lane-graph latency part")
     parser.add_argument("--json", action="store_true", help="print one JSON object as the last line")
 
@@ -143,7 +146,7 @@ def _instance(
     from traffic.grid import random_tasks
 
     tasks = scen_tasks[:n] if scen_tasks is not None else random_tasks(blocked, n, seed=args.seed)
-    ours = solve_and_check(blocked, tasks, time_limit_s=args.time_limit, seed=args.seed)
+    ours = solve_and_check(blocked, tasks, time_limit_s=args.time_limit, seed=args.seed, weight=args.heuristic_weight)
     row: dict[str, Any] = {"map": name, "agents": n, "ours": ours}
     peer_maps = [prefix for prefix in args.peer_maps.split(",") if prefix]
     if peer_python is not None and n in peer_counts and any(name.startswith(p) for p in peer_maps):

@@ -28,6 +28,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--agents", required=True, type=int, help="number of agents N")
     parser.add_argument("--time-limit", type=float, default=60.0, metavar="S", help="planning time limit, s (60)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the restart shuffles (0)")
+    parser.add_argument(
+        "--heuristic-weight",
+        type=float,
+        default=1.1,
+        metavar="W",
+        help="weighted-A* factor of each agent's SIPP search, 1 = exact (1.1)",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     parser.add_argument("--out", type=Path, help="write the paths as JSON to this file")
 
@@ -41,6 +48,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--agents must be at least 1, got {args.agents}")
     if not (args.time_limit > 0):
         raise UsageError(f"--time-limit must be positive, got {args.time_limit}")
+    if not (1.0 <= args.heuristic_weight <= 4.0):
+        raise UsageError(f"--heuristic-weight must be in [1, 4], got {args.heuristic_weight}")
     try:
         blocked = read_movingai_grid(args.map)
         tasks = read_scen(args.scen)
@@ -52,7 +61,9 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(str(error)) from None
     if args.out is not None and not args.out.parent.is_dir():
         raise UsageError(f"--out: directory {str(args.out.parent)!r} does not exist")
-    summary = solve_and_check(blocked, tasks, time_limit_s=args.time_limit, seed=args.seed, out=args.out)
+    summary = solve_and_check(
+        blocked, tasks, time_limit_s=args.time_limit, seed=args.seed, out=args.out, weight=args.heuristic_weight
+    )
     if args.json:
         print(json.dumps(summary))
     else:
@@ -68,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def solve_and_check(
-    blocked: Any, tasks: Any, *, time_limit_s: float, seed: int, out: Path | None = None
+    blocked: Any, tasks: Any, *, time_limit_s: float, seed: int, out: Path | None = None, weight: float = 1.1
 ) -> dict[str, Any]:
     """Plans, commits to an occupancy table, validates; the summary of `--json` (shared with the bench)."""
     import time
@@ -79,7 +90,7 @@ def solve_and_check(
 
     jit_load_s = warm_up()
     graph = GridGraph(blocked)
-    result = solve_grid_mapf(graph, tasks, time_limit_s=time_limit_s, seed=seed)
+    result = solve_grid_mapf(graph, tasks, time_limit_s=time_limit_s, seed=seed, heuristic_weight=weight)
     started = time.perf_counter()
     table = OccupancyTable()
     if result.solved:
