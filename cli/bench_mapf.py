@@ -58,7 +58,7 @@ else:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--maps", type=Path, default=DEFAULT_MAPS, help="folder of MovingAI maps (../shared/maps)")
     parser.add_argument(
-        "--agents", default="100,200,500", help="agent counts for the big maps, comma-separated (100,200,500)"
+        "--agents", default="100,200,500,1000", help="agent counts for the big maps, comma-separated (100,200,500,1000)"
     )
     parser.add_argument("--time-limit", type=float, default=30.0, metavar="S", help="our time limit per instance")
     parser.add_argument("--peer-python", type=Path, help="a Python with pymapf installed (or $CORRIDOR_PEER_PYTHON)")
