@@ -34,12 +34,30 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--round-timeout", type=float, default=5.0, help="seconds a round waits for scans (5)")
     parser.add_argument("--startup-timeout", type=float, default=30.0, help="seconds to wait for the fleet (30)")
     parser.add_argument("--min-round", type=float, default=0.0, help="pace: seconds a round lasts at least (0)")
+    parser.add_argument(
+        "--missions", type=int, default=0, help="missions per agent after exploration (0: explore only)"
+    )
+    parser.add_argument("--time-scale", type=float, default=10.0, help="simulated seconds per wall second (10)")
+    parser.add_argument("--speed", type=float, default=1.0, help="agent speed on the lanes, m/s (1)")
+    parser.add_argument("--slack", type=float, default=3.0, help="lateness (sim s) that triggers a re-plan (3)")
+    parser.add_argument("--mission-timeout", type=float, default=300.0, help="wall seconds for the missions (300)")
+    parser.add_argument("--state", metavar="DIR", default=None, help="persist host state here; resume if present")
 
 
 def host_config(args: argparse.Namespace) -> Any:
     from host.config import HostConfig
+    from host.fleet import FleetConfig
     from protocol.keys import KeyError_, check_id
 
+    if args.missions < 0:
+        raise UsageError("--missions must not be negative")
+    if not (args.time_scale > 0 and args.speed > 0 and args.slack > 0):
+        raise UsageError("--time-scale, --speed and --slack must be positive")
+    exploration = exploration_config(args)
+    missions = FleetConfig(
+        missions_per_agent=args.missions, time_scale=args.time_scale, speed_mps=args.speed, slack_s=args.slack,
+        robot_radius_m=exploration.robot_radius_m, timeout_s=args.mission_timeout, seed=args.seed,
+    )  # fmt: skip
     try:
         check_id("fleet", args.fleet)
     except KeyError_ as error:
@@ -47,10 +65,12 @@ def host_config(args: argparse.Namespace) -> Any:
     return HostConfig(
         fleet=args.fleet,
         expected_agents=args.agents,
-        exploration=exploration_config(args),
+        exploration=exploration,
         round_timeout_s=args.round_timeout,
         startup_timeout_s=args.startup_timeout,
         min_round_s=args.min_round,
+        missions=missions,
+        state_dir=args.state,
     )
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from host.fleet import FleetConfig
 from traffic.exploration import ExplorationConfig
 
 
@@ -16,3 +17,5 @@ class HostConfig:
     startup_timeout_s: float = 30.0  # wait for `expected_agents` tokens, then start with those present
     status_period_s: float = 1.0
     min_round_s: float = 0.0  # pace: a round lasts at least this long (watching a run live, tests)
+    missions: FleetConfig = field(default_factory=FleetConfig)  # missions_per_agent = 0: explore only
+    state_dir: str | None = None  # persist (and resume from) here

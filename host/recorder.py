@@ -12,7 +12,10 @@ Entities:
     world/free                  the 2D projection: free / unknown / obstacle, per round
     world/agents/<id>           pose (point), world/agents/<id>/rays (16 sonar rays), .../path
     metrics/coverage, metrics/pf_rms_error, metrics/free_space_iou, metrics/scans   per round
-    events                      text log of faults, losses, re-plans
+    world/an/<type>, world/roadmap/{safe,fast}, world/plan/...   area of navigation, roadmaps, sample paths
+    world/lanes, world/segments, world/docks                     lanes; segments coloured by occupancy on sim_time
+    world/agents/<id>/plan      the plan an agent was sent (sim_time)
+    events                      text log of plans, faults, losses, re-plans
 """
 
 from __future__ import annotations
@@ -21,12 +24,20 @@ import math
 import uuid
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import rerun as rr
 from numpy.typing import NDArray
 
+if TYPE_CHECKING:
+    from host.fleet import Layout
+
+from protocol.messages import AgentState
 from traffic.exploration import ExplorationResult, ScanRecord
+from traffic.lanes import LaneGraph
+from traffic.missions import Dispatch
+from traffic.occupancy import OccupancyTable
 from traffic.pfmap import MapMetrics, PFParams, PFSnapshot, project_free
 from traffic.robot import Pose
 from traffic.sonar import sensor_directions_rad
@@ -151,6 +162,57 @@ class Recorder:
         ends_y = pose.y_m + ranges * np.sin(directions)
         strips = [[[pose.x_m, pose.y_m, 0.0], [float(x), float(y), 0.0]] for x, y in zip(ends_x, ends_y, strict=True)]
         self.rec.log(f"{entity}/rays", rr.LineStrips3D(strips, colors=[colour], radii=[0.02]))
+
+    # -- mission phase -----------------------------------------------------------------------
+    def log_layout(self, layout: Layout) -> None:
+        """The AN, both roadmaps, a sample safe and fast path, lanes, segments and docks (static)."""
+        from host.record_planning import log_planning
+        from host.record_traffic import log_lanes
+
+        routes, paths = [], []
+        for start, goal in layout.planner.sample_endpoints(1, seed=0):
+            for mode in ("safe", "fast"):
+                try:
+                    planned = layout.planner.plan(start, goal, mode=mode)
+                except ValueError:
+                    continue
+                routes.append(planned.route)
+                paths.append(planned.path)
+        log_planning(
+            self.rec, layout.an, safe_roadmap=layout.planner.safe_roadmap, fast_roadmap=layout.planner.fast_roadmap,
+            routes=routes, paths=paths,
+        )  # fmt: skip
+        log_lanes(self.rec, layout.lanes)
+        docks = [layout.lanes.segments[d].polyline_m[0] for d in layout.docks]
+        self.rec.log(
+            "world/docks",
+            rr.Points3D([[float(x), float(y), 0.0] for x, y in docks], radii=0.2, colors=[(255, 215, 0)],
+                        labels=list(layout.docks)),
+            static=True,
+        )  # fmt: skip
+
+    def log_dispatch(self, dispatch: Dispatch, *, now_s: float) -> None:
+        """A plan sent to an agent: its trajectory (planned) on `sim_time`."""
+        self.rec.set_time("sim_time", duration=max(now_s, 0.0))
+        strip = [[float(x), float(y), 0.0] for x, y in dispatch.points_m]
+        self.rec.log(
+            f"world/agents/{dispatch.agent_id}/plan",
+            rr.LineStrips3D([strip], colors=[agent_colour(dispatch.agent_id)], radii=0.05, labels=[dispatch.plan_id]),
+        )
+        self.rec.log("events", rr.TextLog(f"{dispatch.agent_id}: plan {dispatch.plan_id} to {dispatch.goal}"))
+
+    def log_agent_state(self, state: AgentState) -> None:
+        self.rec.set_time("sim_time", duration=state.sim_time_s)
+        self.rec.log(
+            f"world/agents/{state.agent_id}",
+            rr.Points3D([[state.x_m, state.y_m, 0.0]], colors=[agent_colour(state.agent_id)], radii=[0.25],
+                        labels=[state.agent_id]),
+        )  # fmt: skip
+
+    def log_occupancy(self, lanes: LaneGraph, table: OccupancyTable, *, now_s: float) -> None:
+        from host.record_traffic import log_occupancy
+
+        log_occupancy(self.rec, lanes, table, t_s=max(now_s, 0.0))
 
     # -- events --------------------------------------------------------------------------------
     def log_event(

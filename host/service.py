@@ -31,14 +31,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from host.config import HostConfig
+from host.fleet import MAP_DOC, MISSION_DOC, FleetPhase, FleetSummary
 from host.recorder import Recorder
+from host.store import Store
 from protocol.codec import decode, encode
 from protocol.errors import ProtocolError
 from protocol.keys import KeyError_, Keys
 from protocol.messages import HostStatus, MoveCommand, Scan, StopCommand
 from protocol.transport import Bus, LivelinessEvent, Received
 from traffic.exploration import ExplorationSession, ScanRecord
-from traffic.pfmap import MapMetrics, evaluate_map
+from traffic.pfmap import MapMetrics, evaluate_map, project_free
 from traffic.robot import Pose
 from traffic.world import Workspace
 
@@ -70,6 +72,12 @@ class HostSummary:
     wall_s: float
     recording: str | None
     failure: str | None
+    missions: int = 0
+    missions_completed: int = 0
+    conflicts: int = 0
+    min_separation_margin_m: float | None = None
+    replans: int = 0
+    resumed: bool = False
 
 
 @dataclass(slots=True)
@@ -125,6 +133,10 @@ class HostService:
         self._seq = 0
         self._changed = asyncio.Event()
         self.failure: str | None = None
+        self.store = Store(config.state_dir) if config.state_dir else None
+        self.fleet: FleetPhase | None = None
+        self.fleet_summary: FleetSummary | None = None
+        self._exploration_steps = 0
 
     def _next_seq(self) -> int:
         self._seq += 1
@@ -342,6 +354,7 @@ class HostService:
 
     async def run(self, stop: asyncio.Event) -> HostSummary:
         started = time.monotonic()
+        self._stop = stop
         scans = self.bus.subscribe(self.keys.all_scans, maxsize=8192)
         alive = self.bus.watch_liveliness(self.keys.alive_agents)
         self.bus.declare_token(self.keys.alive_host)
@@ -370,10 +383,13 @@ class HostService:
             self.dismiss_fleet("host stopped")
         metrics = self.state.last_metrics
         self.publish_status("finished")
+        if self.store is not None:
+            self.store.close()
+        fleet = self.fleet_summary
         return HostSummary(
             agents=len(self.state.ever_seen),
             agents_lost=tuple(self.state.lost),
-            steps=self.session.move_rounds,
+            steps=self.session.move_rounds or self._exploration_steps,
             scans=self.state.scans_total,
             coverage=metrics.coverage if metrics else 0.0,
             pf_rms_error=metrics.pf_rms_error if metrics else math.nan,
@@ -383,12 +399,78 @@ class HostService:
             wall_s=time.monotonic() - started,
             recording=self.recorder.path if self.recorder is not None else None,
             failure=self.failure,
+            missions=fleet.missions if fleet else 0,
+            missions_completed=fleet.missions_completed if fleet else 0,
+            conflicts=fleet.conflicts if fleet else 0,
+            min_separation_margin_m=fleet.min_separation_margin_m if fleet else None,
+            replans=fleet.replans if fleet else 0,
+            resumed=fleet.resumed if fleet else False,
         )
+
+    def _is_alive(self, agent_id: str) -> bool:
+        view = self.state.agents.get(agent_id)
+        return view is not None and view.alive
+
+    def _new_fleet_phase(self) -> FleetPhase:
+        return FleetPhase(
+            bus=self.bus, keys=self.keys, config=self.config.missions, recorder=self.recorder, store=self.store,
+            is_alive=self._is_alive, next_seq=self._next_seq,
+        )  # fmt: skip
+
+    async def _missions(self, stop: asyncio.Event) -> None:
+        """Plan and run the missions on the explored map (or resume them from the store)."""
+        self.state.phase = "planning"
+        self.publish_status("building the area of navigation, roadmaps and lanes")
+        saved = self.store.load(MISSION_DOC) if self.store is not None else None
+        grid_saved = self.store.load_array("map/grid") if self.store is not None else None
+        if saved is not None and grid_saved is not None and self.store is not None:
+            meta = self.store.load(MAP_DOC) or {}
+            grid, agent_ids = grid_saved, list(meta["agent_ids"])
+            self._exploration_steps = int(meta.get("steps", 0))
+            self.state.scans_total = int(meta.get("scans", 0))
+        else:
+            pf = self.config.exploration.pf
+            grid = project_free(
+                self.session.snapshot(), threshold=pf.free_threshold, obstacle_share_max=pf.obstacle_share_max
+            )
+            agent_ids = self.state.live_ids()
+            if self.store is not None:
+                self.store.save(
+                    MAP_DOC,
+                    {"agent_ids": agent_ids, "steps": self.session.move_rounds, "scans": self.state.scans_total},
+                    arrays={"map/grid": grid},
+                )
+        fleet = self._new_fleet_phase()
+        self.fleet = fleet
+        try:
+            await fleet.prepare(grid, resolution_m=self.workspace.resolution_m, agent_ids=agent_ids)
+        except ValueError as error:
+            raise RuntimeError(f"cannot lay out missions on this map: {error}") from None
+        if saved is not None:
+            fleet.restore(saved)
+        positions = {
+            a: (view.pose.x_m, view.pose.y_m)
+            for a, view in self.state.agents.items()
+            if a in agent_ids and view.pose is not None
+        }
+        self.state.phase = "executing"
+        self.publish_status(f"{self.config.missions.missions_per_agent} mission(s) per agent")
+        self.fleet_summary = await fleet.run(positions, stop)
+
+    def _resumable(self) -> bool:
+        return self.store is not None and self.store.load(MISSION_DOC) is not None
 
     async def _mission(self) -> None:
         try:
-            await self.wait_for_fleet()
-            await self.explore()
+            if self._resumable():
+                log.warning("resuming the mission saved in %s", self.config.state_dir)
+                await self._wait_until(lambda: bool(self.state.live_ids()), self.config.startup_timeout_s)
+                await self._missions(self._stop)
+            else:
+                await self.wait_for_fleet()
+                await self.explore()
+                if self.config.missions.missions_per_agent > 0:
+                    await self._missions(self._stop)
             self.state.phase = "done"
             self.dismiss_fleet("mission complete")
         except RuntimeError as error:

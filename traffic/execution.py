@@ -2,9 +2,9 @@
 how close agents came to each other on what they actually did.
 
 Lateness: a plan is a polyline with times (t_k, p_k). An agent reporting position p at mission time
-t is matched to the nearest point of the plan at or after its previous match (monotone, so a
-route that passes a place twice is not confused); if that point is scheduled at time τ, the agent
-is t − τ late. Positive lateness beyond the slack triggers a re-plan.
+t is projected on the nearest piece of the plan at or after its previous match (monotone, so a
+route that passes a place twice is not confused); if that point is scheduled at time τ
+(interpolated along the piece), the agent is t − τ late. Positive lateness beyond the slack triggers a re-plan.
 
 Separation: every agent's reported states form a track (t, x, y). Tracks are resampled on a
 common clock (linear interpolation, each track only inside its own time span) and the smallest
@@ -42,21 +42,35 @@ def match_on_plan(
 ) -> Lateness:
     """Lateness of an agent at `position_m` at mission time `now_s` (see module docstring).
 
-    Only plan samples in [from_index, from_index + window) are searched: matches never go backwards.
+    The position is projected on the plan's pieces (sample i to i+1) in [from_index, from_index +
+    window): matches never go backwards. On a piece the scheduled time is interpolated; on a piece
+    of zero length (waiting) it is `now_s` clamped to the wait, so an agent waiting on time is not
+    late. Among equally near pieces, the latest one not scheduled after now wins.
     """
-    start = min(max(from_index, 0), len(times_s) - 1)
-    stop = min(start + window, len(times_s))
-    segment = points_m[start:stop]
-    dist = np.hypot(segment[:, 0] - position_m[0], segment[:, 1] - position_m[1])
-    # Among near-equal distances (standing still on a sample that repeats) take the latest
-    # scheduled one that is not in the future, so an agent parked on time is not late.
+    n = len(times_s)
+    start = min(max(from_index, 0), n - 1)
+    stop = min(start + window, n)
+    if stop - start < 2:
+        dist = float(math.hypot(points_m[start, 0] - position_m[0], points_m[start, 1] - position_m[1]))
+        return Lateness(lateness_s=float(now_s - times_s[start]), index=start, distance_m=dist)
+    a_pts = points_m[start : stop - 1]
+    b_pts = points_m[start + 1 : stop]
+    t_a = times_s[start : stop - 1]
+    t_b = times_s[start + 1 : stop]
+    d = b_pts - a_pts
+    length2 = (d * d).sum(axis=1)
+    p = np.array(position_m, dtype=np.float64)
+    moving = length2 > 1e-12
+    frac = np.zeros(len(d))
+    frac[moving] = np.clip(((p - a_pts[moving]) * d[moving]).sum(axis=1) / length2[moving], 0.0, 1.0)
+    nearest = a_pts + frac[:, None] * d
+    dist = np.hypot(nearest[:, 0] - p[0], nearest[:, 1] - p[1])
+    scheduled = np.where(moving, t_a + frac * (t_b - t_a), np.clip(now_s, t_a, t_b))
     best = float(dist.min())
     candidates = np.flatnonzero(dist <= best + 1e-6)
-    scheduled = times_s[start + candidates]
-    on_time = candidates[scheduled <= now_s]
+    on_time = candidates[scheduled[candidates] <= now_s + 1e-9]
     pick = int(on_time[-1] if on_time.size else candidates[0])
-    index = start + pick
-    return Lateness(lateness_s=float(now_s - times_s[index]), index=index, distance_m=float(dist[pick]))
+    return Lateness(lateness_s=float(now_s - scheduled[pick]), index=start + pick, distance_m=float(dist[pick]))
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

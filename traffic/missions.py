@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from traffic.lanes import LaneGraph, Segment
-from traffic.occupancy import OccupancyTable, Reservation, ReservationConflict, SegmentId, Window
+from traffic.occupancy import OccupancyTable, Reservation, ReservationConflict, Window
 from traffic.planner import HeuristicCache, plan_sipp
 
 Points = NDArray[np.float64]
@@ -141,19 +141,79 @@ def add_docks(lanes: LaneGraph, *, count: int, inside: Any, spacing_m: float | N
     return docks
 
 
+def _lane_path(lanes: LaneGraph, windows: Sequence[Window], k: int) -> Points:
+    """Lane segment k's polyline in travel order, known from its neighbours in the plan."""
+    segment = lanes.segments[str(windows[k][0])]
+    path = segment.polyline_m
+    if k + 1 < len(windows):
+        target = _anchor(lanes, str(windows[k + 1][0]))
+        forward = math.dist(path[-1], target) <= math.dist(path[0], target)
+    elif k > 0:
+        source = _anchor(lanes, str(windows[k - 1][0]))
+        forward = math.dist(path[0], source) <= math.dist(path[-1], source)
+    else:
+        forward = segment.direction != "backward"
+    return path if forward else path[::-1]
+
+
+def _anchor(lanes: LaneGraph, segment_id: str) -> tuple[float, float]:
+    segment = lanes.segments[segment_id]
+    if segment.kind == "lane":
+        return lanes.midpoint(segment_id)
+    x, y = segment.polyline_m[0]
+    return float(x), float(y)
+
+
 def trajectory_of(lanes: LaneGraph, windows: Sequence[Window], speed_mps: float) -> tuple[Points, Points]:
-    """Timed positions of a plan with strictly increasing times (repeats are nudged by 1 µs)."""
-    times, points = lanes.trajectory(windows, speed_mps)
+    """Timed positions of a plan, times strictly increasing.
+
+    In each window the agent moves at `speed_mps` and then waits: along a lane segment from its
+    entry end to its exit end; through a junction (or dock) from where it came in, over the node
+    point, to the entry of the next segment — a zone of length 2·r_j crossed at speed, never a jump.
+    A window shorter than its path (it cannot be, with SIPP's traversal times) is crossed faster.
+    """
+    times: list[float] = []
+    points: list[tuple[float, float]] = []
+    lane_paths = {
+        k: _lane_path(lanes, windows, k) for k, w in enumerate(windows) if lanes.segments[str(w[0])].kind == "lane"
+    }
+    for k, (segment_id, t_in, t_out) in enumerate(windows):
+        if k in lane_paths:
+            path = lane_paths[k]
+        else:
+            node = lanes.segments[str(segment_id)].polyline_m[0]
+            pieces = [points[-1]] if points else []
+            pieces.append((float(node[0]), float(node[1])))
+            if k + 1 < len(windows):
+                following = lane_paths.get(k + 1)
+                if following is not None:
+                    pieces.append((float(following[0, 0]), float(following[0, 1])))
+                else:  # junction to junction: their shared boundary, on the way between the nodes
+                    nx_, ny_ = _anchor(lanes, str(windows[k + 1][0]))
+                    gap = math.hypot(nx_ - node[0], ny_ - node[1])
+                    reach = min(lanes.segments[str(segment_id)].length_m / 2.0, gap / 2.0) / max(gap, 1e-9)
+                    pieces.append((float(node[0] + (nx_ - node[0]) * reach), float(node[1] + (ny_ - node[1]) * reach)))
+            path = np.array(pieces, dtype=np.float64)
+        steps = np.hypot(*np.diff(path, axis=0).T) if len(path) > 1 else np.zeros(0)
+        cumulative = np.concatenate([[0.0], np.cumsum(steps)])
+        available = (t_out - t_in) if math.isfinite(t_out) else math.inf
+        pace = 1.0 / speed_mps if cumulative[-1] <= 0 else min(1.0 / speed_mps, available / cumulative[-1])
+        for s_m, xy in zip(cumulative, path, strict=True):
+            times.append(t_in + s_m * pace)
+            points.append((float(xy[0]), float(xy[1])))
+        if math.isfinite(t_out) and t_out > times[-1]:
+            times.append(t_out)
+            points.append(points[-1])
     keep_t: list[float] = []
-    keep_p: list[Points] = []
+    keep_p: list[tuple[float, float]] = []
     for t, p in zip(times, points, strict=True):
-        if keep_t and t <= keep_t[-1]:
-            if np.allclose(p, keep_p[-1]):
+        if keep_t and t <= keep_t[-1] + 1e-9:
+            if math.dist(p, keep_p[-1]) < 1e-9:
                 continue
             t = keep_t[-1] + 1e-6
         keep_t.append(float(t))
         keep_p.append(p)
-    return np.array(keep_t), np.array(keep_p).reshape(-1, 2)
+    return np.array(keep_t), np.array(keep_p, dtype=np.float64).reshape(-1, 2)
 
 
 class Dispatcher:
