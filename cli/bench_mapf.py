@@ -65,7 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--peer-time-limit", type=float, default=90.0, metavar="S", help="peer limit per instance (90)")
     parser.add_argument("--peer-agents", default="50,100", help="agent counts the peer runs on (50,100)")
     parser.add_argument(
-        "--peer-maps", default="random-32-32-10,warehouse", help="maps (name prefixes) the peer runs on"
+        "--peer-maps", default="random-32-32-10,warehouse-10-20", help="maps (name prefixes) the peer runs on"
     )
     parser.add_argument("--seed", type=int, default=1, help="seed of the random scenarios (1)")
     parser.add_argument(

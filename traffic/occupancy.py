@@ -173,18 +173,24 @@ class OccupancyTable:
         on one segment are thus always pairwise disjoint. Returns the new version."""
         if plan_id in self._plans:
             raise ValueError(f"plan {plan_id!r} is already reserved; release it first")
-        new = [
-            Reservation(segment_id=s, agent_id=agent_id, plan_id=plan_id, t_in_s=float(a), t_out_s=float(b))
-            for s, a, b in windows
-        ]
+        new = [_reservation(s, agent_id, plan_id, float(a), float(b)) for s, a, b in windows]
         for r in new:
             if not (r.t_out_s > r.t_in_s) or math.isnan(r.t_in_s):
                 raise ValueError(f"segment {r.segment_id!r}: window [{r.t_in_s}, {r.t_out_s}) is empty or invalid")
         by_segment: dict[SegmentId, list[Reservation]] = {}
+        segments, all_starts, h, bisect_left = self._segments, self._starts, self.headway_s, bisect.bisect_left
         for r in new:
-            other = self.conflict_of(r)
-            if other is not None:
-                raise ReservationConflict(r, other)
+            rows = segments.get(r.segment_id)
+            if rows is not None:
+                # conflict_of, inlined (this loop runs for every window of every plan)
+                t_in, t_out = r.t_in_s, r.t_out_s
+                for k in range(bisect_left(all_starts[r.segment_id], t_out + h) - 1, -1, -1):
+                    other = rows[k]
+                    if other.t_out_s + h <= t_in:
+                        break
+                    margin = 0.0 if other.agent_id == agent_id else h
+                    if other.t_out_s + margin > t_in and other.t_in_s < t_out + margin:
+                        raise ReservationConflict(r, other)
             by_segment.setdefault(r.segment_id, []).append(r)
         for rows in by_segment.values():
             if len(rows) > 1:
@@ -277,28 +283,63 @@ class OccupancyTable:
         return self.version
 
     def _add(self, rows: Iterable[Reservation]) -> None:
+        plan_id: str | None = None
+        plan: list[Reservation] = []
         for r in rows:
-            segment = self._segments.setdefault(r.segment_id, [])
-            starts = self._starts.setdefault(r.segment_id, [])
-            index = bisect.bisect_right(starts, r.t_in_s)
-            segment.insert(index, r)
-            starts.insert(index, r.t_in_s)
-            self._plans.setdefault(r.plan_id, []).append(r)
-            self._agent_plans.setdefault(r.agent_id, {})[r.plan_id] = None
+            segment = self._segments.get(r.segment_id)
+            if segment is None:
+                self._segments[r.segment_id] = [r]
+                self._starts[r.segment_id] = [r.t_in_s]
+            else:
+                starts = self._starts[r.segment_id]
+                index = bisect.bisect_right(starts, r.t_in_s)
+                segment.insert(index, r)
+                starts.insert(index, r.t_in_s)
+            if r.plan_id != plan_id:
+                plan_id = r.plan_id
+                plan = self._plans.setdefault(plan_id, [])
+                self._agent_plans.setdefault(r.agent_id, {})[plan_id] = None
+            plan.append(r)
 
     def _remove(self, rows: Iterable[Reservation]) -> None:
+        gone: dict[str, set[Reservation]] = {}
         for r in rows:
             segment = self._segments[r.segment_id]
-            index = segment.index(r)
+            starts = self._starts[r.segment_id]
+            index = bisect.bisect_left(starts, r.t_in_s)
+            while segment[index] != r:  # windows on a segment are disjoint: found at once
+                index += 1
             del segment[index]
-            del self._starts[r.segment_id][index]
+            del starts[index]
             if not segment:
                 del self._segments[r.segment_id], self._starts[r.segment_id]
-            plan = self._plans[r.plan_id]
-            plan.remove(r)
-            if not plan:
-                del self._plans[r.plan_id]
-                plans = self._agent_plans[r.agent_id]
-                del plans[r.plan_id]
-                if not plans:
-                    del self._agent_plans[r.agent_id]
+            gone.setdefault(r.plan_id, set()).add(r)
+        for plan_id, removed in gone.items():
+            rows_left = [x for x in self._plans[plan_id] if x not in removed]
+            if rows_left:
+                self._plans[plan_id] = rows_left
+                continue
+            agent_id = next(iter(removed)).agent_id
+            del self._plans[plan_id]
+            plans = self._agent_plans[agent_id]
+            del plans[plan_id]
+            if not plans:
+                del self._agent_plans[agent_id]
+
+
+# Building a frozen dataclass costs ~2 µs (object.__setattr__ per field) and grid mode makes 10^5-10^6
+# reservations, so the table fills the slots of new ones directly (same object, same invariants).
+_RESERVATION_SLOTS = tuple(
+    getattr(Reservation, name).__set__ for name in ("segment_id", "agent_id", "plan_id", "t_in_s", "t_out_s")
+)
+
+
+def _reservation(segment_id: SegmentId, agent_id: str, plan_id: str, t_in_s: float, t_out_s: float) -> Reservation:
+    r: Reservation = object.__new__(Reservation)
+    set_segment, set_agent, set_plan, set_in, set_out = _RESERVATION_SLOTS
+    set_segment(r, segment_id)
+    set_agent(r, agent_id)
+    set_plan(r, plan_id)
+    set_in(r, t_in_s)
+    set_out(r, t_out_s)
+    return r
