@@ -13,7 +13,8 @@ segment are the gaps between its reservations, each shrunk by h on both sides.
 Reading and writing are separate (the rmf_traffic schedule idea): readers call `free_intervals`,
 `reservations`, `density`; writers call `reserve_plan` (atomic: all windows of a plan or none),
 `release_agent`, `release_plan`, `expire`. Every write bumps `version` and appends a `Change` to
-the log, so a mirror that applied version v can follow with `changes_since(v)` and `apply`.
+the log, so a mirror that applied version v can follow with `changes_since(v)` and `apply`;
+`trim_log` bounds the log (older mirrors then re-import a snapshot).
 The traffic density TrD of eq (19) is `density`: the share of segment-time in a window that is
 reserved.
 
@@ -164,6 +165,12 @@ class OccupancyTable:
             )
         index = bisect.bisect_right([c.version for c in self._log], version)
         return self._log[index:]
+
+    def trim_log(self, up_to_version: int) -> None:
+        """Forgets the patches up to `up_to_version` (mirrors older than that must re-import)."""
+        keep = min(up_to_version, self.version)
+        self._log = [c for c in self._log if c.version > keep]
+        self._first_version = max(self._first_version, keep)
 
     # ---- writing --------------------------------------------------------------------------
     def reserve_plan(self, agent_id: str, plan_id: str, windows: Sequence[Window]) -> int:

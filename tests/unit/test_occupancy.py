@@ -93,6 +93,10 @@ def test_changes_since_replays_to_the_same_table() -> None:
     assert table.changes_since(table.version) == []
     with pytest.raises(ValueError, match="does not follow"):
         mirror.apply(table.changes_since(0)[0])
+    table.trim_log(3)
+    assert [c.version for c in table.changes_since(3)] == [4, 5]
+    with pytest.raises(ValueError, match="not kept"):
+        table.changes_since(2)
 
 
 def test_export_import_round_trip_through_json() -> None:
