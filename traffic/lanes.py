@@ -18,7 +18,8 @@ distance from the centreline to the nearest obstacle).
    incident corridor (any lane leaving that node); a corridor too short for a segment joins its
    two junctions directly. Strategy 1 keeps agents in their lane; strategy 2 adds lane changes
    to the adjacent same-direction lane, one segment ahead (s_i of lane k → s_{i+1} of lane k'),
-   which SIPP takes only when that segment is free.
+   which SIPP takes only when that segment is free; changes towards k + 1 leave from even i,
+   towards k − 1 from odd i, so two lane changes never cross (an X that the table would not see).
 
 The lane graph is a `traffic.planner.SegmentGraph`: traversal time = segment length / speed.
 `corridor_densities` feeds the occupancy table's density back into the roadmap edges ("TrD" of
@@ -79,6 +80,7 @@ class LaneGraph:
     edge_lanes: dict[tuple[Hashable, Hashable], list[str]] = field(default_factory=dict)
     _successors: dict[str, list[str]] = field(default_factory=dict)
     _distance_cache: dict[str, dict[SegmentId, float]] = field(default_factory=dict)
+    _conflicts: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
     # SegmentGraph -----------------------------------------------------------------------------
     def segment_ids(self) -> list[SegmentId]:
@@ -91,8 +93,8 @@ class LaneGraph:
         return self.segments[str(segment_id)].length_m / speed
 
     def conflicting(self, segment_id: SegmentId) -> tuple[SegmentId, ...]:
-        del segment_id
-        return ()
+        """Segments too close to this one to be held at the same time (see `_geometric_conflicts`)."""
+        return self._conflicts.get(str(segment_id), ())
 
     def heuristic_s(self, goal: SegmentId, speed: float) -> dict[SegmentId, float]:
         """Least time from entering each segment to entering `goal` (reverse Dijkstra, metres
@@ -151,39 +153,107 @@ class LaneGraph:
                 best, best_d = s, d
         return best
 
-    def trajectory(self, windows: Sequence[Window], speed: float) -> tuple[Points, Points]:
-        """Timed positions of a plan: (t_s (K,), xy_m (K, 2)). In every window the agent runs
-        along the segment at `speed` from its entry end and waits at the exit end; a junction is
-        crossed through its node point. The end of an infinite window is left out."""
+    def trajectory(
+        self, windows: Sequence[Window], speed: float, *, hold_back_m: float | None = None
+    ) -> tuple[Points, Points]:
+        """Timed positions of a plan: (t_s (K,), xy_m (K, 2)), continuous and piecewise linear.
+
+        The agent starts and parks at the middle of its first and last segment. In every other
+        window it enters where it left the previous segment, runs at `speed` to a hold point
+        `hold_back_m` (default: the lane width, so a waiting agent keeps a body's length from
+        whoever is entering the next segment) before the exit, waits there if the window is
+        longer than needed, and reaches the exit when the window ends. A lane change is a sideways
+        step of one lane width at the end of the segment it leaves (not a diagonal through the
+        next segment of its old lane); a junction is crossed through its node point.
+        """
+        hold = self.lane_width_m if hold_back_m is None else hold_back_m
+        oriented: list[Points] = []
+        for k, (segment_id, _, _) in enumerate(windows):
+            segment = self.segments[str(segment_id)]
+            previous = str(windows[k - 1][0]) if k > 0 else None
+            following = str(windows[k + 1][0]) if k + 1 < len(windows) else None
+            if segment.kind == "junction" or self._travels_forward(segment, previous, following):
+                oriented.append(segment.polyline_m)
+            else:
+                oriented.append(segment.polyline_m[::-1])
         times: list[float] = []
-        points: list[tuple[float, float]] = []
+        points: list[NDArray[np.float64]] = []
+        last = len(windows) - 1
         for k, (segment_id, t_in, t_out) in enumerate(windows):
             segment = self.segments[str(segment_id)]
-            path = segment.polyline_m
-            if segment.kind == "lane" and k + 1 < len(windows):
-                path = self._oriented(segment, str(windows[k + 1][0]), entering=False)
-            elif segment.kind == "lane" and k > 0:
-                path = self._oriented(segment, str(windows[k - 1][0]), entering=True)
-            cumulative = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
-            for s_m, xy in zip(cumulative, path, strict=True):
-                times.append(t_in + s_m / speed)
-                points.append((float(xy[0]), float(xy[1])))
-            if math.isfinite(t_out) and t_out > times[-1]:
-                times.append(t_out)
-                points.append(points[-1])
-        t = np.maximum.accumulate(np.array(times))
-        return t, np.array(points)
+            path = oriented[k]
+            if segment.kind == "junction":
+                # previous exit -> node -> entry of the next lane segment, all inside the zone
+                parts = [points[-1][None, :]] if points else []
+                parts.append(path[:1])
+                if k < last and self.segments[str(windows[k + 1][0])].kind == "lane":
+                    parts.append(oriented[k + 1][:1])
+                path = np.vstack(parts)
+            else:
+                length = _length(path)
+                if k == 0 and len(path) > 1:
+                    path = _cut(path, length / 2.0, length)  # starts in the middle
+                elif points and self.segments[str(windows[k - 1][0])].kind == "lane":
+                    path = np.vstack([points[-1][None, :], path[1:]])  # along the lane, or a lane change
+                if k == last and k > 0:
+                    path = _cut(path, 0.0, max(_length(path) - length / 2.0, 0.0))  # parks in the middle
+                elif k < last:
+                    ahead = self.segments[str(windows[k + 1][0])]
+                    if ahead.kind == "lane" and ahead.lane != segment.lane:
+                        # lane change: the sideways step is made at the end of this segment
+                        path = np.vstack([path, oriented[k + 1][:1]])
+            knots = _timed_path(path, t_in, t_out if k < last else math.inf, speed, hold)
+            for t_knot, xy in knots:
+                if times and t_knot <= times[-1] and np.allclose(xy, points[-1]):
+                    continue
+                times.append(t_knot)
+                points.append(xy)
+        return np.maximum.accumulate(np.array(times)), np.array(points)
 
-    def _oriented(self, segment: Segment, neighbour: str, *, entering: bool) -> Points:
-        """The segment polyline in travel order, knowing the next (or previous) segment."""
-        forward = segment.polyline_m
-        other = self.segments[neighbour]
-        ox, oy = self.midpoint(neighbour) if other.kind == "lane" else tuple(other.polyline_m[0])
-        d_end = math.hypot(forward[-1, 0] - ox, forward[-1, 1] - oy)
-        d_start = math.hypot(forward[0, 0] - ox, forward[0, 1] - oy)
-        next_at_end = d_end <= d_start
-        keep = next_at_end if not entering else not next_at_end
-        return forward if keep else forward[::-1]
+    def _travels_forward(self, segment: Segment, previous: str | None, following: str | None) -> bool:
+        """Whether the agent runs along the segment's polyline order (u → v) in this plan."""
+        if segment.direction != "both":
+            return segment.direction == "forward"
+        assert segment.edge is not None
+        u, v = segment.edge
+        for other_id, ahead in ((following, True), (previous, False)):
+            if other_id is None:
+                continue
+            other = self.segments[other_id]
+            if other.kind == "lane" and other.edge == segment.edge:
+                return (other.index > segment.index) == ahead
+            if other.kind == "junction" and u != v:
+                return (other.node == v) == ahead
+        return True
+
+
+def _timed_path(
+    path: Points, t_in: float, t_out: float, speed: float, hold_m: float
+) -> list[tuple[float, NDArray[np.float64]]]:
+    """Knots along `path` entered at t_in: run at `speed` to the hold point, wait, reach the end at
+    t_out (or stop at the end when t_out is ∞). A window too short for `speed` is run faster."""
+    cumulative = (
+        np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))]) if len(path) > 1 else np.zeros(1)
+    )
+    length = float(cumulative[-1])
+    if length == 0.0:
+        return [(t_in, path[0].astype(np.float64))]
+    if not math.isfinite(t_out):
+        return [(t_in + s / speed, xy.astype(np.float64)) for s, xy in zip(cumulative, path, strict=True)]
+    run_speed = max(speed, length / max(t_out - t_in, 1e-9))
+    hold_s = max(0.0, length - min(hold_m, length / 2.0))
+    wait_until = t_out - (length - hold_s) / run_speed
+    knots: list[tuple[float, NDArray[np.float64]]] = []
+    for s, xy in zip(cumulative, path, strict=True):
+        if s <= hold_s:
+            knots.append((t_in + s / run_speed, xy.astype(np.float64)))
+    hold_xy = np.array(_point_at(path, hold_s))
+    knots.append((t_in + hold_s / run_speed, hold_xy))
+    knots.append((max(wait_until, t_in + hold_s / run_speed), hold_xy))
+    for s, xy in zip(cumulative, path, strict=True):
+        if s > hold_s:
+            knots.append((wait_until + (s - hold_s) / run_speed, xy.astype(np.float64)))
+    return knots
 
 
 def _junction_id(node: Hashable) -> str:
@@ -301,11 +371,96 @@ def build_lanes(
                     continue
                 step = 1 if left.direction == "forward" else -1
                 for x, y in ((left, right), (right, left)):
+                    # Changes towards higher lane numbers start from even segments, towards lower
+                    # ones from odd segments: two agents can never cross each other's diagonal.
+                    parity = 0 if y.lane_id == right_id else 1
                     for i in range(m):
                         j = i + step
-                        if 0 <= j < m:
+                        if 0 <= j < m and i % 2 == parity:
                             link(x.segment_ids[i], y.segment_ids[j])
+    graph._conflicts = _geometric_conflicts(graph, clearance_m=agent_diameter_m)
     return graph
+
+
+def _geometric_conflicts(graph: LaneGraph, *, clearance_m: float) -> dict[str, tuple[str, ...]]:
+    """Pairs of segments whose agents could come closer than `clearance_m` (one agent diameter):
+    where a jagged centreline folds its lanes onto each other, lanes of corridors meeting at an
+    acute angle, a junction whose crossing passes near the waiting point of a lane end. Left out:
+    consecutive segments of one lane (agents wait a lane width before the end, see
+    `LaneGraph.trajectory`) and a junction with the lane ends whose waiting point is clear of its
+    crossings. Symmetric."""
+    import shapely
+    from shapely import STRtree
+
+    ids = list(graph.segments)
+    ends: dict[str, list[NDArray[np.float64]]] = {s: [] for s in ids if graph.segments[s].kind == "junction"}
+    hold_points: dict[tuple[str, str], NDArray[np.float64]] = {}
+    for s in ids:
+        segment = graph.segments[s]
+        if segment.kind != "lane":
+            continue
+        for junction in set(graph._successors[s]) | {t for t in ids if s in graph._successors.get(t, ())}:
+            if graph.segments[junction].kind != "junction":
+                continue
+            node_xy = graph.segments[junction].polyline_m[0]
+            line = segment.polyline_m
+            near_end = line if np.hypot(*(line[-1] - node_xy)) <= np.hypot(*(line[0] - node_xy)) else line[::-1]
+            ends[junction].append(near_end[-1])
+            length = _length(near_end)
+            hold_points[(junction, s)] = np.array(
+                [_point_at(near_end, max(0.0, length - graph.lane_width_m)), _point_at(near_end, length / 2.0)]
+            )  # where an agent waits before the junction, and where it starts or parks
+    for junction in ends:  # corridors too short for lanes: the crossing runs node to node
+        for other in graph._successors[junction]:
+            if graph.segments[other].kind == "junction":
+                ends[junction].append(graph.segments[other].polyline_m[0])
+    geometry = []
+    for s in ids:
+        segment = graph.segments[s]
+        if segment.kind == "lane":
+            geometry.append(
+                shapely.LineString(segment.polyline_m)
+                if len(segment.polyline_m) > 1
+                else shapely.Point(segment.polyline_m[0])
+            )
+        else:
+            node_xy = segment.polyline_m[0]
+            lines = [shapely.LineString([node_xy, end]) for end in ends[s] if np.hypot(*(end - node_xy)) > 0]
+            geometry.append(shapely.MultiLineString(lines) if lines else shapely.Point(node_xy))
+    tree = STRtree(geometry)
+    left, right = tree.query(geometry, predicate="dwithin", distance=clearance_m)
+    found: dict[str, set[str]] = {}
+    for a_index, b_index in zip(left.tolist(), right.tolist(), strict=True):
+        if a_index >= b_index:
+            continue
+        a, b = ids[a_index], ids[b_index]
+        sa, sb = graph.segments[a], graph.segments[b]
+        if (
+            sa.kind == "lane"
+            and sb.kind == "lane"
+            and sa.edge == sb.edge
+            and sa.lane == sb.lane
+            and abs(sa.index - sb.index) == 1
+        ):
+            continue
+        if sa.kind != sb.kind:
+            junction, lane = (a, b) if sa.kind == "junction" else (b, a)
+            hold = hold_points.get((junction, lane))
+            if hold is not None:
+                node_xy = graph.segments[junction].polyline_m[0]
+                own_end = graph.segments[lane].polyline_m
+                crossings = [
+                    shapely.LineString([node_xy, end]) for end in ends[junction]
+                    if min(np.hypot(*(end - own_end[0])), np.hypot(*(end - own_end[-1]))) > 1e-9
+                ]  # fmt: skip
+                if (
+                    not crossings
+                    or shapely.MultiLineString(crossings).distance(shapely.MultiPoint(hold)) >= clearance_m
+                ):
+                    continue
+        found.setdefault(a, set()).add(b)
+        found.setdefault(b, set()).add(a)
+    return {s: tuple(sorted(others)) for s, others in found.items()}
 
 
 def corridor_densities(

@@ -46,17 +46,22 @@ class Conflict:
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
 class Trajectory:
-    """Timed positions: `t_s` (K,) increasing, `xy_m` (K, 2); linear in between. The agent is at
-    its first point before t_s[0] and stays at its last point after t_s[-1] (parked) unless
-    `parked` is False, in which case it is gone after t_s[-1]."""
+    """Timed positions: `t_s` (K,) increasing, `xy_m` (K, 2); linear in between. The agent waits
+    at its first point before t_s[0] unless `waiting_before` is False (then it is not there yet),
+    and stays at its last point after t_s[-1] unless `parked` is False (then it is gone)."""
 
     t_s: NDArray[np.float64]
     xy_m: NDArray[np.float64]
     parked: bool = True
+    waiting_before: bool = True
 
     @property
     def until_s(self) -> float:
         return math.inf if self.parked else float(self.t_s[-1])
+
+    @property
+    def since_s(self) -> float:
+        return -math.inf if self.waiting_before else float(self.t_s[0])
 
     def __post_init__(self) -> None:
         if self.t_s.ndim != 1 or self.xy_m.shape != (len(self.t_s), 2) or len(self.t_s) == 0:
@@ -192,7 +197,10 @@ def _closest_approach(a: str, ta: Trajectory, b: str, tb: Trajectory, limit_m: f
     """The time of least distance between two piecewise-linear motions, if it is below `limit_m`."""
     times = np.union1d(ta.t_s, tb.t_s)
     until = min(ta.until_s, tb.until_s)
-    times = times[times <= until]
+    since = max(ta.since_s, tb.since_s)
+    if since > until:
+        return None
+    times = times[(times >= since) & (times <= until)]
     if len(times) == 0:
         return None
     d = ta.at(times) - tb.at(times)  # relative position at every knot, linear in between

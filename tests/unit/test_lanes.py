@@ -236,3 +236,62 @@ def test_lanes_on_a_real_safe_roadmap_plan_without_conflicts() -> None:
         trajectories[request.agent_id] = Trajectory(t_s=t, xy_m=xy)
     radii = {r.agent_id: agent.radius_m for r in requests}
     assert validate(table.reservations(), headway_s=0.5, trajectories=trajectories, radii_m=radii) == []
+
+
+@pytest.mark.parametrize("strategy", [1, 2])
+def test_seeded_lane_instances_keep_separation_with_lane_changes(strategy: int) -> None:
+    graph = nx.Graph()
+    graph.add_node("A", xy=(0.0, 0.0), kind="end")
+    graph.add_node("B", xy=(40.0, 0.0), kind="end")
+    _edge(graph, "A", "B", 2.0)  # 4 lanes: two each way, lane changes with strategy 2
+    lanes = build_lanes(
+        graph, agent_diameter_m=DIAMETER_M, navigation_error_m=ERROR_M, segment_length_m=2.0, strategy=strategy
+    )
+    lane_segments = [s for s, seg in lanes.segments.items() if seg.kind == "lane"]
+    rng = np.random.default_rng(strategy)
+    for _ in range(6):
+        picks = rng.choice(len(lane_segments), 20, replace=False)
+        requests = [
+            Request(
+                agent_id=f"r{k}",
+                start=lane_segments[picks[2 * k]],
+                goal=lane_segments[picks[2 * k + 1]],
+                speed=float(rng.uniform(0.5, 2.0)),
+                t_start_s=float(rng.uniform(0.0, 10.0)),
+                park_at_goal=False,
+            )  # fmt: skip
+            for k in range(10)
+        ]
+        table = OccupancyTable(headway_s=0.3)
+        result = plan_prioritized(lanes, table, requests, time_limit_s=10.0)
+        assert result.solved
+        trajectories = {}
+        for request in requests:
+            t, xy = lanes.trajectory(result.plans[request.agent_id].windows, request.speed)
+            trajectories[request.agent_id] = Trajectory(t_s=t, xy_m=xy, parked=False, waiting_before=False)
+            assert np.all(np.diff(t) >= 0)
+        radii = {r.agent_id: DIAMETER_M / 2 for r in requests}
+        conflicts = validate(
+            table.reservations(), headway_s=0.3, conflicting=lanes.conflicting, trajectories=trajectories, radii_m=radii
+        )
+        assert conflicts == []
+
+
+def test_corridors_meeting_at_an_acute_angle_get_geometric_conflicts() -> None:
+    graph = nx.Graph()
+    graph.add_node("J", xy=(0.0, 0.0), kind="junction")
+    graph.add_node("E1", xy=(20.0, 0.0), kind="end")
+    graph.add_node("E2", xy=(20.0 * math.cos(0.08), 20.0 * math.sin(0.08)), kind="end")  # 4.6 degrees apart
+    _edge(graph, "J", "E1", 0.6)
+    _edge(graph, "J", "E2", 0.6)
+    lanes = build_lanes(graph, agent_diameter_m=DIAMETER_M, navigation_error_m=ERROR_M, segment_length_m=2.0)
+    first_1 = lanes.lanes["J-E1/0"].segment_ids[0]
+    first_2 = lanes.lanes["J-E2/0"].segment_ids[0]
+    last_1 = lanes.lanes["J-E1/0"].segment_ids[-1]
+    assert first_2 in lanes.conflicting(first_1) and first_1 in lanes.conflicting(first_2)
+    assert all(not str(s).startswith("J-E2") for s in lanes.conflicting(last_1))  # 1.5 m apart there
+    # The planner treats them as one: two agents never hold both at once.
+    table = OccupancyTable()
+    table.reserve_plan("x", "x", [(first_1, 0.0, 50.0)])
+    plan = plan_sipp(lanes, table, agent_id="a", start="j:J", goal="j:E2", t_start_s=0.0, speed=1.0)
+    assert plan is not None and all(not (s == first_2 and t_in < 50.0) for s, t_in, _ in plan.windows)
