@@ -121,6 +121,31 @@ class LaneGraph:
         dist = dijkstra(matrix, directed=True, indices=index[goal])
         return {ids[k]: float(d) for k, d in enumerate(dist) if math.isfinite(d)}
 
+    def add_segment(
+        self,
+        segment: Segment,
+        *,
+        successors: Sequence[str] = (),
+        predecessors: Sequence[str] = (),
+        conflicting: Sequence[str] = (),
+    ) -> None:
+        """Adds a segment (e.g. a docking position off the through lanes) with its transitions and
+        conflicts; heuristic caches are dropped."""
+        if segment.segment_id in self.segments:
+            raise LaneError(f"segment {segment.segment_id!r} exists already")
+        for other in (*successors, *predecessors, *conflicting):
+            if other not in self.segments:
+                raise LaneError(f"segment {segment.segment_id!r}: unknown neighbour {other!r}")
+        self.segments[segment.segment_id] = segment
+        self._successors[segment.segment_id] = list(successors)
+        for other in predecessors:
+            self._successors[other].append(segment.segment_id)
+        if conflicting:
+            self._conflicts[segment.segment_id] = tuple(conflicting)
+            for other in conflicting:
+                self._conflicts[other] = (*self._conflicts.get(other, ()), segment.segment_id)
+        self._distance_cache.clear()
+
     # Queries ----------------------------------------------------------------------------------
     def junction_of(self, node: Hashable) -> str:
         return _junction_id(node)

@@ -8,7 +8,7 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from traffic.lanes import LaneError, build_lanes, corridor_densities, lane_width
+from traffic.lanes import LaneError, Segment, build_lanes, corridor_densities, lane_width
 from traffic.occupancy import OccupancyTable, Reservation
 from traffic.planner import Request, plan_prioritized, plan_sipp
 from traffic.validate import Trajectory, validate
@@ -295,3 +295,16 @@ def test_corridors_meeting_at_an_acute_angle_get_geometric_conflicts() -> None:
     table.reserve_plan("x", "x", [(first_1, 0.0, 50.0)])
     plan = plan_sipp(lanes, table, agent_id="a", start="j:J", goal="j:E2", t_start_s=0.0, speed=1.0)
     assert plan is not None and all(not (s == first_2 and t_in < 50.0) for s, t_in, _ in plan.windows)
+
+
+def test_a_dock_added_off_the_lane_is_planned_to() -> None:
+    lanes = build_lanes(_straight(0.6), agent_diameter_m=DIAMETER_M, navigation_error_m=ERROR_M, segment_length_m=2.0)
+    lane = lanes.lanes["A-B/0"].segment_ids
+    dock = Segment(segment_id="dock:1", kind="lane", length_m=1.0, polyline_m=np.array([[9.0, 1.0], [9.0, 2.0]]))
+    lanes.add_segment(dock, successors=[lane[4]], predecessors=[lane[3]], conflicting=[lane[4]])
+    assert "dock:1" in lanes.successors(lane[3]) and lane[3] not in lanes.conflicting("dock:1")
+    assert "dock:1" in lanes.conflicting(lane[4])
+    plan = plan_sipp(lanes, OccupancyTable(), agent_id="a", start="j:A", goal="dock:1", t_start_s=0.0, speed=1.0)
+    assert plan is not None and plan.segments[-2:] == [lane[3], "dock:1"]
+    with pytest.raises(LaneError):
+        lanes.add_segment(dock)
