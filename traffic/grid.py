@@ -412,15 +412,16 @@ def solve_grid_mapf(
 ) -> GridMapfResult:
     """Prioritised SIPP on the grid for `tasks` (see the module docstring).
 
-    `order` is the first priority order (default: shortest true distance first).
-    `heuristic_weight` w makes each search weighted A* (f = g + w·h): an agent's arrival is at
-    most w times its best against the table; 1.0 gives exact per-agent optima. Measured with 500
-    agents (den520d, ost003d, brc202d, warehouse): w = 1.1 expands 2-3× fewer states than 1.0 for a
-    sum of costs 0.1-0.5 % higher. The BFS distance
-    tables of all agents are kept when they fit in `heuristic_memory_bytes` (4 bytes per agent
-    and cell), else recomputed per chunk. The time limit is checked between chunks of `chunk`
-    agents. Error handling: tasks off the map or on blocked cells raise
-    ScenarioError (call `check_tasks` first for the full check); running out of time or an
+    `order` is the first priority order, a permutation of the task indices (default: shortest
+    true distance first). `heuristic_weight` w makes each search weighted A* (f = g + w·h): an
+    agent's arrival is at most w times its best against the table; 1.0 gives exact per-agent
+    optima. Measured with 500 agents (den520d, ost003d, brc202d, warehouse): w = 1.1 expands 2-3×
+    fewer states than 1.0 for a sum of costs 0.1-0.5 % higher. The BFS distance tables of all
+    agents are kept when they fit in `heuristic_memory_bytes` (4 bytes per agent and cell), else
+    recomputed per chunk. The time limit is checked between chunks of `chunk` agents.
+
+    Error handling: tasks off the map or on blocked cells raise ScenarioError (call `check_tasks`
+    first for the full check), a bad `order` or weight ValueError; running out of time or an
     unreachable goal gives `solved=False` with `failure` saying why.
     """
     from traffic import _grid_kernel as kernel
@@ -455,6 +456,8 @@ def solve_grid_mapf(
         current = np.argsort(distances, kind="stable").astype(np.int32)
     else:
         current = np.array(list(order), dtype=np.int32)
+        if sorted(current.tolist()) != list(range(n_agents)):
+            raise ValueError("order must be a permutation of the task indices")
     search_base = 0
     restarts = 0
     position = 0
