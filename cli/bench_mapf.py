@@ -67,7 +67,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--peer-maps", default="random-32-32-10,warehouse-10-20", help="maps (name prefixes) the peer runs on"
     )
-    parser.add_argument("--seed", type=int, default=1, help="seed of the random scenarios (1)")
+    parser.add_argument("--seed", type=int, default=1, help="seed of the first random scenario (1)")
+    parser.add_argument(
+        "--seeds", type=int, default=2, help="random scenarios per map and agent count (2; the peer runs the first)"
+    )
     parser.add_argument(
         "--heuristic-weight", type=float, default=1.1, metavar="W", help="our SIPP weighted-A* factor (1.1)"
     )
@@ -113,12 +116,29 @@ def run(args: argparse.Namespace) -> int:
         print(f"note: no maps folder {str(args.maps)!r}; generated warehouse only", file=sys.stderr)
 
     rows: list[dict[str, Any]] = []
+    if args.seeds < 1:
+        raise UsageError(f"--seeds must be at least 1, got {args.seeds}")
+    summary: list[dict[str, Any]] = []
     for name, blocked, scen_tasks in maps:
         series = [50, 100] if scen_tasks is not None else counts
         for n in series:
-            rows.append(_instance(name, blocked, scen_tasks, n, args, peer_python, peer_counts))
-            if not args.json:
-                _print_row(rows[-1])
+            seeds = [args.seed] if scen_tasks is not None else list(range(args.seed, args.seed + args.seeds))
+            group = []
+            for seed in seeds:
+                use_peer = peer_python if seed == seeds[0] else None
+                rows.append(_instance(name, blocked, scen_tasks, n, args, use_peer, peer_counts, seed=seed))
+                group.append(rows[-1]["ours"])
+                if not args.json:
+                    _print_row(rows[-1])
+            summary.append(_summarise(name, n, group))
+    if not args.json:
+        print("\nsummary over seeds (corridor): map, agents, solved, median / max runtime, max SoC/LB, conflicts")
+        for entry in summary:
+            print(
+                f"{entry['map']:<36} {entry['agents']:>5}  {entry['solved']}/{entry['runs']} solved  "
+                f"{entry['median_runtime_s']:.3f} / {entry['max_runtime_s']:.3f} s  "
+                f"SoC/LB <= {entry['max_soc_over_lb']:.3f}  conflicts {entry['conflicts']}"
+            )
     lanes = None if args.skip_lanes else _lane_latency(seed=args.seed)
     if not args.json:
         if lanes is not None:
@@ -129,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
                 f"({lanes['found']} found a plan)"
             )
     else:
-        print(json.dumps({"instances": rows, "lane_graph": lanes}))
+        print(json.dumps({"instances": rows, "summary": summary, "lane_graph": lanes}))
     return 0
 
 
@@ -141,17 +161,36 @@ def _instance(
     args: argparse.Namespace,
     peer_python: Path | None,
     peer_counts: list[int],
+    *,
+    seed: int,
 ) -> dict[str, Any]:
     from cli.mapf import solve_and_check
     from traffic.grid import random_tasks
 
-    tasks = scen_tasks[:n] if scen_tasks is not None else random_tasks(blocked, n, seed=args.seed)
-    ours = solve_and_check(blocked, tasks, time_limit_s=args.time_limit, seed=args.seed, weight=args.heuristic_weight)
-    row: dict[str, Any] = {"map": name, "agents": n, "ours": ours}
+    tasks = scen_tasks[:n] if scen_tasks is not None else random_tasks(blocked, n, seed=seed)
+    ours = solve_and_check(blocked, tasks, time_limit_s=args.time_limit, seed=seed, weight=args.heuristic_weight)
+    row: dict[str, Any] = {"map": name, "agents": n, "seed": seed, "ours": ours}
     peer_maps = [prefix for prefix in args.peer_maps.split(",") if prefix]
     if peer_python is not None and n in peer_counts and any(name.startswith(p) for p in peer_maps):
         row["peer"] = _run_peer(peer_python, blocked, tasks, ours["lower_bound"], args.peer_time_limit)
     return row
+
+
+def _summarise(name: str, n: int, group: list[dict[str, Any]]) -> dict[str, Any]:
+    import statistics
+
+    runtimes = [g["runtime_s"] for g in group]
+    ratios = [g["sum_of_costs"] / g["lower_bound"] for g in group if g["lower_bound"]]
+    return {
+        "map": name,
+        "agents": n,
+        "runs": len(group),
+        "solved": sum(bool(g["solved"]) for g in group),
+        "median_runtime_s": round(statistics.median(runtimes), 4),
+        "max_runtime_s": round(max(runtimes), 4),
+        "max_soc_over_lb": round(max(ratios), 4) if ratios else math.nan,
+        "conflicts": sum(g["conflicts"] for g in group),
+    }
 
 
 def _peer_available(python: Path) -> bool:
@@ -206,7 +245,7 @@ def _print_row(row: dict[str, Any]) -> None:
     ours = row["ours"]
     ratio = ours["sum_of_costs"] / ours["lower_bound"] if ours["lower_bound"] else math.nan
     text = (
-        f"{row['map']:<36} {row['agents']:>4} agents | corridor: "
+        f"{row['map']:<36} {row['agents']:>4} agents seed {row['seed']} | corridor: "
         f"{'ok  ' if ours['solved'] else 'FAIL'} {ours['runtime_s']:7.3f} s  SoC/LB {ratio:5.3f}  "
         f"conflicts {ours['conflicts']}  restarts {ours['restarts']}  repairs {ours['repairs']}"
     )
