@@ -76,6 +76,7 @@ class FleetSummary:
     min_separation_margin_m: float
     replans: int
     agents_lost: tuple[str, ...]
+    agents_stuck: tuple[str, ...]
     sim_time_s: float
     state_msgs: int
     bad_states: int
@@ -177,6 +178,8 @@ class FleetPhase:
                 slack_s=self.config.slack_s, seed=self.config.seed,
             ),
         )  # fmt: skip
+        # subscribe now: once the host says "executing", states must reach it
+        self.states: Inbox[Received] = self.bus.subscribe(self.keys.all_states, maxsize=16384)
         self.bus.serve(self.keys.host_plan, self._answer_plan)
         self.bus.serve(self.keys.host_reservations, self._answer_reservations)
         if self.recorder is not None:
@@ -264,6 +267,7 @@ class FleetPhase:
                 self.recorder.log_dispatch(d, now_s=self.now_s())
         if dispatches:
             self._dirty = True
+            self.persist()  # before anything else happens: no reservation is ever only in memory
 
     def resend_current(self) -> None:
         """After a restart: every agent gets its current plan again (agents ignore repeats)."""
@@ -334,7 +338,7 @@ class FleetPhase:
 
     async def run(self, positions: Mapping[str, tuple[float, float]], stop: asyncio.Event) -> FleetSummary:
         assert self.dispatcher is not None and self.layout is not None
-        states: Inbox[Received] = self.bus.subscribe(self.keys.all_states, maxsize=16384)
+        states = self.states
         if self.resumed:
             self.resend_current()
         else:
@@ -369,15 +373,16 @@ class FleetPhase:
         d = self.dispatcher
         now = self.now_s()
         radii = {a: self.config.robot_radius_m for a in d.agents}
-        planned = {a: Trajectory(t_s=t, xy_m=p) for a, (t, p) in d.executed_tracks(now).items()}
-        conflicts = validate(d.executed_windows(now), trajectories=planned, radii_m=radii)
-        for conflict in conflicts[:10]:
-            log.error("validator: %s", conflict)
+        # the real trajectories: what the agents reported (10 Hz, linear in between), not the plans
         actual = {
             a: (np.asarray(t.t_s), np.asarray(t.x_m), np.asarray(t.y_m))
             for a, t in self.tracks.items()
             if len(t.t_s) >= 2
         }
+        real = {a: Trajectory(t_s=t, xy_m=np.column_stack([x, y]), parked=False) for a, (t, x, y) in actual.items()}
+        conflicts = validate(d.executed_windows(now), trajectories=real, radii_m=radii)
+        for conflict in conflicts[:10]:
+            log.error("validator: %s", conflict)
         separation = min_separation(actual, radii)
         return FleetSummary(
             missions=self.config.missions_per_agent * len(d.agents),
@@ -386,6 +391,7 @@ class FleetPhase:
             min_separation_margin_m=separation.margin_m,
             replans=d.replans,
             agents_lost=tuple(sorted(a for a, agent in d.agents.items() if agent.status == "lost")),
+            agents_stuck=tuple(d.stuck),
             sim_time_s=now,
             state_msgs=self.state_msgs,
             bad_states=self.bad_states,

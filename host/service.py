@@ -78,6 +78,8 @@ class HostSummary:
     min_separation_margin_m: float | None = None
     replans: int = 0
     resumed: bool = False
+    bad_states: int = 0
+    agents_stuck: tuple[str, ...] = ()
 
 
 @dataclass(slots=True)
@@ -405,6 +407,8 @@ class HostService:
             min_separation_margin_m=fleet.min_separation_margin_m if fleet else None,
             replans=fleet.replans if fleet else 0,
             resumed=fleet.resumed if fleet else False,
+            bad_states=fleet.bad_states if fleet else 0,
+            agents_stuck=fleet.agents_stuck if fleet else (),
         )
 
     def _is_alive(self, agent_id: str) -> bool:

@@ -66,7 +66,7 @@ class Dispatch:
 @dataclass(slots=True)
 class _Agent:
     agent_id: str
-    status: str = "waiting"  # waiting | moving | parked | done | lost
+    status: str = "waiting"  # waiting | moving | parked | done | lost | stuck
     segment: str = ""  # where it is (held) when not moving
     completed: int = 0
     goal: str = ""
@@ -80,6 +80,20 @@ def _normal(points: Points) -> tuple[float, float]:
     dx, dy = points[-1] - points[0]
     norm = math.hypot(dx, dy) or 1.0
     return -dy / norm, dx / norm
+
+
+DOCK_CLEARANCE_SHARE = 0.85  # a dock keeps this share of a lane width from every lane's centreline
+
+
+def _distance_to_polyline(points: Points, x: float, y: float) -> float:
+    if len(points) == 1:
+        return math.hypot(points[0, 0] - x, points[0, 1] - y)
+    a, b = points[:-1], points[1:]
+    d = b - a
+    length2 = np.maximum((d * d).sum(axis=1), 1e-18)
+    t = np.clip(((np.array([x, y]) - a) * d).sum(axis=1) / length2, 0.0, 1.0)
+    nearest = a + t[:, None] * d
+    return float(np.min(np.hypot(nearest[:, 0] - x, nearest[:, 1] - y)))
 
 
 def add_docks(lanes: LaneGraph, *, count: int, inside: Any, spacing_m: float | None = None) -> list[str]:
@@ -121,13 +135,10 @@ def add_docks(lanes: LaneGraph, *, count: int, inside: Any, spacing_m: float | N
             break
         if not inside(x, y) or any(math.hypot(x - px, y - py) < spacing for px, py in placed):
             continue
-        # clear of junction crossings and of every other lane's centreline by a lane width
+        # clear of junction crossings, and of every lane's centreline (its own lane's included)
         if any(math.hypot(x - node[0], y - node[1]) < r_j + width for node, r_j in junctions):
             continue
-        if any(
-            sid not in (before, after) and float(np.min(np.hypot(pts[:, 0] - x, pts[:, 1] - y))) < width - 1e-9
-            for sid, pts in lane_points.items()
-        ):
+        if any(_distance_to_polyline(pts, x, y) < DOCK_CLEARANCE_SHARE * width for pts in lane_points.values()):
             continue
         dock_id = f"dock:{len(docks)}"
         lanes.segments[dock_id] = Segment(
@@ -164,13 +175,23 @@ def _anchor(lanes: LaneGraph, segment_id: str) -> tuple[float, float]:
     return float(x), float(y)
 
 
+HOLD_BACK_SHARE = 0.6  # a lane segment's waiting point lies this share of its length before its exit
+
+
+def _at_arc(path: Points, cumulative: Points, s_m: float) -> tuple[float, float]:
+    return float(np.interp(s_m, cumulative, path[:, 0])), float(np.interp(s_m, cumulative, path[:, 1]))
+
+
 def trajectory_of(lanes: LaneGraph, windows: Sequence[Window], speed_mps: float) -> tuple[Points, Points]:
     """Timed positions of a plan, times strictly increasing.
 
-    In each window the agent moves at `speed_mps` and then waits: along a lane segment from its
-    entry end to its exit end; through a junction (or dock) from where it came in, over the node
-    point, to the entry of the next segment — a zone of length 2·r_j crossed at speed, never a jump.
-    A window shorter than its path (it cannot be, with SIPP's traversal times) is crossed faster.
+    In each window the agent moves at `speed_mps`, waits at the window's waiting point, and moves
+    on so that it crosses into the next segment exactly at t_out. It never waits on a segment
+    boundary, where an agent entering the next segment from another lane or a dock would meet it:
+    on a lane it waits `HOLD_BACK_SHARE` of the segment before its exit; in a junction (or dock) it
+    crosses from where it came in, over the node point (where it waits), to the entry of the next
+    segment — a zone of length 2·r_j crossed at speed, never a jump. A window shorter than its
+    path (it cannot be, with SIPP's traversal times) is crossed faster.
     """
     times: list[float] = []
     points: list[tuple[float, float]] = []
@@ -180,6 +201,7 @@ def trajectory_of(lanes: LaneGraph, windows: Sequence[Window], speed_mps: float)
     for k, (segment_id, t_in, t_out) in enumerate(windows):
         if k in lane_paths:
             path = lane_paths[k]
+            hold_back = HOLD_BACK_SHARE
         else:
             node = lanes.segments[str(segment_id)].polyline_m[0]
             pieces = [points[-1]] if points else []
@@ -194,16 +216,35 @@ def trajectory_of(lanes: LaneGraph, windows: Sequence[Window], speed_mps: float)
                     reach = min(lanes.segments[str(segment_id)].length_m / 2.0, gap / 2.0) / max(gap, 1e-9)
                     pieces.append((float(node[0] + (nx_ - node[0]) * reach), float(node[1] + (ny_ - node[1]) * reach)))
             path = np.array(pieces, dtype=np.float64)
+            hold_back = -1.0  # wait on the node
         steps = np.hypot(*np.diff(path, axis=0).T) if len(path) > 1 else np.zeros(0)
         cumulative = np.concatenate([[0.0], np.cumsum(steps)])
+        total = float(cumulative[-1])
+        if hold_back < 0:
+            node_index = 1 if points and len(path) > 1 else 0
+            s_hold = float(cumulative[node_index])
+        else:
+            s_hold = max(total * (1.0 - hold_back), 0.0)
         available = (t_out - t_in) if math.isfinite(t_out) else math.inf
-        pace = 1.0 / speed_mps if cumulative[-1] <= 0 else min(1.0 / speed_mps, available / cumulative[-1])
+        pace = 1.0 / speed_mps if total <= 0 else min(1.0 / speed_mps, available / total)
+        if not math.isfinite(t_out):
+            s_hold = total  # the last window: go all the way and stay
+        # to the waiting point at speed
         for s_m, xy in zip(cumulative, path, strict=True):
-            times.append(t_in + s_m * pace)
-            points.append((float(xy[0]), float(xy[1])))
-        if math.isfinite(t_out) and t_out > times[-1]:
-            times.append(t_out)
-            points.append(points[-1])
+            if s_m < s_hold - 1e-9:
+                times.append(t_in + s_m * pace)
+                points.append((float(xy[0]), float(xy[1])))
+        times.append(t_in + s_hold * pace)
+        points.append(_at_arc(path, cumulative, s_hold))
+        if math.isfinite(t_out):
+            leave_s = t_out - (total - s_hold) * pace  # wait, then reach the exit at t_out
+            if leave_s > times[-1]:
+                times.append(leave_s)
+                points.append(points[-1])
+            for s_m, xy in zip(cumulative, path, strict=True):
+                if s_m > s_hold + 1e-9:
+                    times.append(leave_s + (s_m - s_hold) * pace)
+                    points.append((float(xy[0]), float(xy[1])))
     keep_t: list[float] = []
     keep_p: list[tuple[float, float]] = []
     for t, p in zip(times, points, strict=True):
@@ -249,7 +290,29 @@ class Dispatcher:
 
     @property
     def finished(self) -> bool:
-        return all(a.status in ("done", "lost") for a in self.agents.values())
+        return all(a.status in ("done", "lost", "stuck") for a in self.agents.values())
+
+    @property
+    def stuck(self) -> list[str]:
+        """Agents that can reach no free dock any more (walled in by agents held forever)."""
+        return sorted(a.agent_id for a in self.agents.values() if a.status == "stuck")
+
+    def _reachable(self, agent: _Agent, start: str) -> set[str]:
+        """Segments reachable from `start` avoiding those other agents hold to ∞."""
+        blocked = {
+            str(r.segment_id)
+            for r in self.table.reservations()
+            if math.isinf(r.t_out_s) and r.agent_id != agent.agent_id
+        }
+        seen, frontier = {start}, [start]
+        while frontier:
+            current = frontier.pop()
+            for nxt in self.lanes.successors(current):
+                nxt = str(nxt)
+                if nxt not in seen and nxt not in blocked:
+                    seen.add(nxt)
+                    frontier.append(nxt)
+        return seen
 
     def _hold(self, agent: _Agent, segment: str, t_from_s: float) -> None:
         agent.plan_counter += 1
@@ -330,13 +393,20 @@ class Dispatcher:
         if agent.completed >= self.params.missions_per_agent:
             agent.status = "done"
             return None
-        if agent.status != "waiting" or not agent.goal:
+        start = agent.segment
+        reachable = self._reachable(agent, start)
+        if agent.status != "waiting" or not agent.goal or agent.goal not in reachable:
             free = self._free_docks(agent)
             if not free:
                 agent.status = "waiting"
                 return None
-            agent.goal = free[int(self.rng.integers(len(free)))]
-        start = agent.segment
+            choices = [d for d in free if d in reachable]
+            if not choices:
+                agent.status = "stuck"
+                self.events.append(f"{agent.agent_id}: no free dock is reachable from {start}; it stays there")
+                self._hold(agent, start, now_s)
+                return None
+            agent.goal = choices[int(self.rng.integers(len(choices)))]
         dispatch = self._plan(agent, start, now_s + self.params.start_margin_s)
         if dispatch is None:
             agent.status = "waiting"

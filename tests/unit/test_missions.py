@@ -13,8 +13,8 @@ from traffic.lanes import LaneGraph, build_lanes
 from traffic.missions import Dispatch, Dispatcher, MissionParams, add_docks
 from traffic.navarea import AgentType, AreaOfNavigation, area_from_workspace
 from traffic.occupancy import OccupancyTable
-from traffic.robot import start_poses
 from traffic.roadmap import build_safe_roadmap
+from traffic.robot import start_poses
 from traffic.validate import Trajectory, validate
 from traffic.world import load_workspace
 
@@ -150,8 +150,17 @@ def test_lost_agent_holds_its_segment_forever_and_nobody_crosses_it() -> None:
         return replanned
 
     now = run(dispatcher, plans, until_s=3000, hook=kill)
-    assert dispatcher.finished and dispatcher.missions_completed >= 10
+    assert dispatcher.finished
     assert dispatcher.agents["r3"].status == "lost"
+    for agent_id, agent in dispatcher.agents.items():
+        if agent_id == "r3":
+            continue
+        assert agent.status in ("done", "stuck")
+        if agent.status == "stuck":  # walled in by the lost agent: no free dock is reachable
+            reachable = dispatcher._reachable(agent, agent.segment)
+            assert not set(dispatcher._free_docks(agent)) & reachable
+        else:
+            assert agent.completed == 2
     segment, t_lost = lost["segment"], float(lost["t"])  # type: ignore[arg-type]
     crossing = [
         r

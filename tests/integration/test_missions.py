@@ -1,0 +1,172 @@
+"""Missions over Zenoh with real processes: completion without conflict, a delay, a killed agent,
+a killed and restarted host, and bad messages in the middle of it all."""
+
+from __future__ import annotations
+
+import asyncio
+import re
+import signal
+from pathlib import Path
+
+from host.fleet import MISSION_DOC
+from host.store import Store
+from protocol.codec import decode, encode
+from protocol.keys import Keys
+from protocol.messages import AgentState, HostStatus, ReservationsReply, ReservationsRequest
+from protocol.transport import Bus, Inbox, Received, loopback_agent_config, open_bus
+from tests.integration.procs import corridor, json_summary, reaped
+from traffic.occupancy import OccupancyTable
+
+KEYS = Keys("default")
+FAST = ("--time-scale", "20", "--speed", "1.0")
+
+
+def check_clean_run(summary: dict[str, object], *, missions: int) -> None:
+    assert summary["failure"] is None
+    assert summary["missions"] == missions
+    assert summary["conflicts"] == 0
+    margin = summary["min_separation_margin_m"]
+    assert isinstance(margin, float) and margin >= 0.0
+
+
+def test_up_runs_missions_to_completion_without_conflict() -> None:
+    up = corridor("up", "--agents", "3", "--missions", "2", "--no-record", "--json", *FAST)
+    with reaped(up):
+        out, err = up.communicate(timeout=240)
+    assert up.returncode == 0, err[-3000:]
+    summary = json_summary(out)
+    check_clean_run(summary, missions=6)
+    assert summary["missions_completed"] == 6
+    assert set(summary["agent_exit_codes"].values()) == {0}  # type: ignore[union-attr]
+
+
+def test_delayed_agent_triggers_a_replan() -> None:
+    up = corridor(
+        "up", "--agents", "3", "--missions", "1", "--no-record", "--json", *FAST, "--agent-fault", "r2=delay:4:15"
+    )
+    with reaped(up):
+        out, err = up.communicate(timeout=240)
+    assert up.returncode == 0, err[-3000:]
+    summary = json_summary(out)
+    check_clean_run(summary, missions=3)
+    assert summary["missions_completed"] == 3
+    assert summary["replans"] >= 1  # type: ignore[operator]
+    assert "r2 is" in err and "late: re-planning" in err
+
+
+async def wait_for_phase(status: Inbox[Received], phase: str, timeout_s: float = 120) -> HostStatus:
+    async with asyncio.timeout(timeout_s):
+        while True:
+            message = decode((await status.get()).payload, expect=HostStatus)
+            if message.phase == phase:
+                return message
+
+
+async def reservations(bus: Bus) -> set[tuple[str, str, str, float, float]]:
+    request = ReservationsRequest(agent_id="probe", seq=1, stamp_ns=1, filter_agent_id="", t_from_s=0.0)
+    async with asyncio.timeout(20):
+        while True:
+            replies = await bus.query(KEYS.host_reservations, encode(request), timeout_s=5)
+            if replies:
+                reply = decode(replies[0], expect=ReservationsReply)
+                return set(
+                    zip(reply.segment_ids, reply.agent_ids, reply.plan_ids, reply.t_in_s, reply.t_out_s, strict=True)
+                )
+            await asyncio.sleep(0.2)
+
+
+def agents(port: str, n: int) -> list:  # type: ignore[type-arg]
+    return [corridor("agent", "--id", f"r{i}", "--port", port, "--fleet-size", str(n)) for i in range(1, n + 1)]
+
+
+async def test_killed_agent_is_an_obstacle_and_the_others_finish(free_port: int) -> None:
+    port = str(free_port)
+    host = corridor("host", "--agents", "3", "--missions", "2", "--port", port, "--json", *FAST)
+    fleet = agents(port, 3)
+    with reaped(host, *fleet):
+        async with open_bus(loopback_agent_config(free_port)) as bus:
+            status = bus.subscribe(KEYS.host_status)
+            await wait_for_phase(status, "executing")
+            # (peers do not relay each other's data: this probe sees the host, not the agents)
+            await asyncio.sleep(0.5)  # 10 s of mission time: r2 is on its way to its first dock
+            fleet[1].send_signal(signal.SIGKILL)
+            out, err = host.communicate(timeout=240)
+    assert host.returncode == 0, err[-3000:]
+    summary = json_summary(out)
+    check_clean_run(summary, missions=6)
+    assert summary["agents_lost"] == ["r2"]
+    # r1 and r3 finish their two missions, unless the wreck walls one of them in (then it says so)
+    stuck = summary["agents_stuck"]
+    assert isinstance(stuck, list) and set(stuck) <= {"r1", "r3"}
+    assert summary["missions_completed"] >= 4 - 2 * len(stuck)
+    assert "r2 lost during its mission" in err
+
+
+async def test_host_killed_mid_run_resumes_with_the_same_reservations(free_port: int, tmp_path: Path) -> None:
+    port = str(free_port)
+    state = tmp_path / "state"
+    args = ("host", "--agents", "3", "--missions", "2", "--port", port, "--json", "--state", str(state), *FAST)
+    host = corridor(*args)
+    fleet = agents(port, 3)
+    with reaped(host, *fleet):
+        async with open_bus(loopback_agent_config(free_port)) as bus:
+            status = bus.subscribe(KEYS.host_status)
+            await wait_for_phase(status, "executing")
+            await asyncio.sleep(0.5)
+            before = await reservations(bus)
+            assert before
+            host.send_signal(signal.SIGKILL)
+            host.wait(timeout=10)
+            # what the dead host left on disk is everything it had reserved
+            with Store(state) as store:
+                saved = OccupancyTable.import_(store.load(MISSION_DOC)["table"])
+            on_disk = {(str(r.segment_id), r.agent_id, r.plan_id, r.t_in_s, r.t_out_s) for r in saved.reservations()}
+            assert before <= on_disk
+            restarted = corridor(*args)
+            with reaped(restarted):
+                await wait_for_phase(status, "executing")
+                after = await reservations(bus)
+                # nothing is lost: a row is still there, or its agent has moved on to a newer plan
+                lost = {r for r in before if r not in after and not _superseded(r, after)}
+                assert lost == set()
+                out, err = restarted.communicate(timeout=240)
+    assert restarted.returncode == 0, err[-3000:]
+    summary = json_summary(out)
+    assert summary["resumed"] is True
+    check_clean_run(summary, missions=6)
+    assert summary["missions_completed"] == 6
+    for agent in fleet:
+        assert agent.wait(timeout=20) == 0
+
+
+def _plan_number(plan_id: str) -> int:
+    return int(re.sub(r"^.*\.[a-z](\d+)$", r"\1", plan_id))
+
+
+def _superseded(row: tuple[str, str, str, float, float], after: set[tuple[str, str, str, float, float]]) -> bool:
+    """The agent holds a newer plan now (its mission went on after the restart)."""
+    newer = [_plan_number(r[2]) for r in after if r[1] == row[1]]
+    return bool(newer) and max(newer) > _plan_number(row[2])
+
+
+async def test_bad_and_forged_states_do_not_disturb_a_run(free_port: int) -> None:
+    port = str(free_port)
+    host = corridor("host", "--agents", "2", "--missions", "1", "--port", port, "--json", *FAST)
+    fleet = agents(port, 2)
+    with reaped(host, *fleet):
+        async with open_bus(loopback_agent_config(free_port)) as bus:
+            status = bus.subscribe(KEYS.host_status)
+            await wait_for_phase(status, "executing")
+            forged = AgentState(
+                agent_id="r1", seq=10**12, stamp_ns=1, mode="parked", x_m=0.0, y_m=0.0, heading_rad=0.0,
+                speed_mps=0.0, sim_time_s=1.0, plan_id="nope", progress=1.0, note="",
+            )  # fmt: skip
+            for payload in (b"junk", b"\x00" * 100_000, encode(forged)):
+                bus.put(KEYS.agent_state("r2"), payload)  # wrong agent / garbage on r2's key
+            bus.put(KEYS.agent_cmd("r1"), b"not a command")  # the agent drops it and keeps going
+            out, err = host.communicate(timeout=240)
+    assert host.returncode == 0, err[-3000:]
+    summary = json_summary(out)
+    check_clean_run(summary, missions=2)
+    assert summary["missions_completed"] == 2
+    assert summary["bad_states"] == 3
