@@ -74,6 +74,7 @@ class _Agent:
     plan_counter: int = 0
     matched_index: int = 0
     ready_s: float = 0.0  # a waiting agent is retried once it stands on its held segment
+    failed_version: int = -1  # table version of its last failed attempt (no change: no retry)
 
 
 def _normal(points: Points) -> tuple[float, float]:
@@ -141,14 +142,13 @@ def add_docks(lanes: LaneGraph, *, count: int, inside: Any, spacing_m: float | N
         if any(_distance_to_polyline(pts, x, y) < DOCK_CLEARANCE_SHARE * width for pts in lane_points.values()):
             continue
         dock_id = f"dock:{len(docks)}"
-        lanes.segments[dock_id] = Segment(
-            segment_id=dock_id, kind="junction", length_m=width, polyline_m=np.array([[x, y]]), node=dock_id
+        lanes.add_segment(
+            Segment(segment_id=dock_id, kind="junction", length_m=width, polyline_m=np.array([[x, y]]), node=dock_id),
+            successors=[after],
+            predecessors=[before],
         )
-        lanes._successors[dock_id] = [after]
-        lanes._successors[before].append(dock_id)
         docks.append(dock_id)
         placed.append((x, y))
-    lanes._distance_cache.clear()
     return docks
 
 
@@ -299,11 +299,14 @@ class Dispatcher:
 
     def _reachable(self, agent: _Agent, start: str) -> set[str]:
         """Segments reachable from `start` avoiding those other agents hold to ∞."""
-        blocked = {
+        held = {
             str(r.segment_id)
             for r in self.table.reservations()
             if math.isinf(r.t_out_s) and r.agent_id != agent.agent_id
         }
+        blocked = held | {str(c) for segment in held for c in self.lanes.conflicting(segment)}
+        if start in blocked:
+            return {start}  # it stands in a zone that conflicts with a wreck: it cannot leave
         seen, frontier = {start}, [start]
         while frontier:
             current = frontier.pop()
@@ -411,6 +414,7 @@ class Dispatcher:
         if dispatch is None:
             agent.status = "waiting"
             self._hold(agent, start, now_s)
+            agent.failed_version = self.table.version
         return dispatch
 
     # -- events ----------------------------------------------------------------------------------
@@ -432,7 +436,7 @@ class Dispatcher:
         """Give waiting agents a mission if their way is free now."""
         sent = []
         for agent in self.agents.values():
-            if agent.status == "waiting" and now_s >= agent.ready_s:
+            if agent.status == "waiting" and now_s >= agent.ready_s and agent.failed_version != self.table.version:
                 if agent.dispatch is not None:  # a stop-before plan: it is on its way to the pivot
                     self._truncate_history(agent, now_s)
                 dispatch = self._next_mission(agent, now_s)
