@@ -11,9 +11,10 @@ distance from the centreline to the nearest obstacle).
    u → v, the left-hand half v → u (an odd middle lane stays two-way); a single lane is two-way
    and head-on meetings on it are resolved by the reservations (one agent waits).
 3. Every node is a junction zone, one exclusive segment of length 2·r_j with
-   r_j = max(w, widest incident corridor / 2); corridors are trimmed by r_j at both ends and cut
-   into m = ⌈L / segment_length⌉ segments of equal length (the same cut for all lanes of a
-   corridor, so lane k segment i sits beside lane k' segment i).
+   r_j = max(w, widest incident corridor / 2); corridors are trimmed by r_j at both ends, each
+   lane line is the trimmed centreline offset with mitred joins (inner corners cut, not folded),
+   and every lane is cut into m = ⌈L / segment_length⌉ pieces of equal length (the same m for
+   all lanes of a corridor, so lane k segment i sits beside lane k' segment i).
 4. Transitions: along a lane in its direction(s); lane end → junction → lane start of every
    incident corridor (any lane leaving that node); a corridor too short for a segment joins its
    two junctions directly. Strategy 1 keeps agents in their lane; strategy 2 adds lane changes
@@ -266,7 +267,13 @@ def _timed_path(
     if not math.isfinite(t_out):
         return [(t_in + s / speed, xy.astype(np.float64)) for s, xy in zip(cumulative, path, strict=True)]
     run_speed = max(speed, length / max(t_out - t_in, 1e-9))
-    hold_s = max(0.0, length - min(hold_m, length / 2.0))
+    # The hold point is the last point of the path at least `hold_m` from its end as the crow
+    # flies (a jagged centreline makes the distance along the path longer), not before its middle.
+    samples = np.linspace(length / 2.0, length, 64)
+    xs = np.interp(samples, cumulative, path[:, 0])
+    ys = np.interp(samples, cumulative, path[:, 1])
+    far = np.flatnonzero(np.hypot(xs - path[-1, 0], ys - path[-1, 1]) >= hold_m)
+    hold_s = float(samples[far[-1]]) if len(far) else length / 2.0
     wait_until = t_out - (length - hold_s) / run_speed
     knots: list[tuple[float, NDArray[np.float64]]] = []
     for s, xy in zip(cumulative, path, strict=True):
@@ -350,7 +357,6 @@ def build_lanes(
             continue
         n = n_lanes[key]
         m = max(1, math.ceil((s1 - s0) / segment_length_m - 1e-9))
-        cuts = np.linspace(s0, s1, m + 1)
         lane_ids: list[str] = []
         for k in range(n):
             offset = (k - (n - 1) / 2.0) * w
@@ -360,12 +366,14 @@ def build_lanes(
                 direction = "forward" if offset < 0 else "backward"
             lane_id = f"{u}-{v}/{k}"
             ids = []
+            lane_line = _offset_line(_cut(polyline, s0, s1), offset)
+            lane_length = _length(lane_line)
             for i in range(m):
-                piece = _offset(_cut(polyline, float(cuts[i]), float(cuts[i + 1])), offset)
+                piece = _cut(lane_line, lane_length * i / m, lane_length * (i + 1) / m)
                 segment = Segment(
                     segment_id=f"{lane_id}/{i}",
                     kind="lane",
-                    length_m=float(cuts[i + 1] - cuts[i]),
+                    length_m=max(lane_length / m, 1e-3),
                     polyline_m=piece,
                     edge=(u, v),
                     lane=k,
@@ -401,7 +409,18 @@ def build_lanes(
                     parity = 0 if y.lane_id == right_id else 1
                     for i in range(m):
                         j = i + step
-                        if 0 <= j < m and i % 2 == parity:
+                        if not (0 <= j < m and i % 2 == parity):
+                            continue
+                        # Only where the lanes run side by side (not around a bend, where the
+                        # offset lanes shift against each other): the sideways step is one width,
+                        # and the segments are long enough (2 widths) that whoever waits or starts
+                        # beside the step keeps a width away from it.
+                        here = graph.segments[x.segment_ids[i]].polyline_m
+                        there = graph.segments[y.segment_ids[j]].polyline_m
+                        leave, enter = (here[-1], there[0]) if step == 1 else (here[0], there[-1])
+                        beside = graph.segments[y.segment_ids[i]]
+                        roomy = min(graph.segments[x.segment_ids[i]].length_m, beside.length_m) >= 2 * w
+                        if roomy and float(np.hypot(*(leave - enter))) <= 1.2 * w:
                             link(x.segment_ids[i], y.segment_ids[j])
     graph._conflicts = _geometric_conflicts(graph, clearance_m=agent_diameter_m)
     return graph
@@ -429,7 +448,17 @@ def _geometric_conflicts(graph: LaneGraph, *, clearance_m: float) -> dict[str, t
                 continue
             node_xy = graph.segments[junction].polyline_m[0]
             line = segment.polyline_m
-            near_end = line if np.hypot(*(line[-1] - node_xy)) <= np.hypot(*(line[0] - node_xy)) else line[::-1]
+            assert segment.edge is not None
+            u, v = segment.edge
+            # Polylines run u -> v: which end touches this junction follows from the topology (a
+            # folded offset lane may have its other end nearer to the node).
+            if u != v:
+                at_v_end = graph.segments[junction].node == v
+            elif len(graph.lanes[f"{u}-{v}/{segment.lane}"].segment_ids) > 1:
+                at_v_end = segment.index > 0
+            else:  # a one-segment loop: both ends touch it; take the nearer
+                at_v_end = bool(np.hypot(*(line[-1] - node_xy)) <= np.hypot(*(line[0] - node_xy)))
+            near_end = line if at_v_end else line[::-1]
             ends[junction].append(near_end[-1])
             length = _length(near_end)
             hold_points[(junction, s)] = np.array(
@@ -538,6 +567,20 @@ def _cut(points: Points, s0_m: float, s1_m: float) -> Points:
     start = _point_at(points, s0_m)
     end = _point_at(points, s1_m)
     return np.vstack([np.array([start]), points[inner], np.array([end])])
+
+
+def _offset_line(points: Points, offset_m: float) -> Points:
+    """The lane line `offset_m` to the left of a centreline (shapely's offset with round joins:
+    inner corners are cut cleanly instead of folding); averaged vertex normals if that fails."""
+    if offset_m == 0.0 or len(points) < 2:
+        return points.copy()
+    import shapely
+
+    line = shapely.offset_curve(shapely.LineString(points), offset_m, join_style="round", quad_segs=4)
+    if isinstance(line, shapely.LineString) and not line.is_empty and len(line.coords) >= 2:
+        result: Points = np.asarray(line.coords, dtype=np.float64)
+        return result
+    return _offset(points, offset_m)
 
 
 def _offset(points: Points, offset_m: float) -> Points:

@@ -308,3 +308,49 @@ def test_a_dock_added_off_the_lane_is_planned_to() -> None:
     assert plan is not None and plan.segments[-2:] == [lane[3], "dock:1"]
     with pytest.raises(LaneError):
         lanes.add_segment(dock)
+
+
+@pytest.mark.parametrize("name", ["hall", "rooms"])
+@pytest.mark.parametrize("strategy", [1, 2])
+def test_seeded_instances_on_real_roadmaps_keep_separation(name: str, strategy: int) -> None:
+    from traffic.navarea import AgentType, area_from_workspace
+    from traffic.roadmap import build_safe_roadmap
+    from traffic.world import load_workspace
+
+    agent = AgentType()
+    roadmap = build_safe_roadmap(area_from_workspace(load_workspace(name), agent))
+    lanes = build_lanes(
+        roadmap, agent_diameter_m=2 * agent.radius_m, navigation_error_m=agent.absolute_error_m,
+        segment_length_m=2.0, strategy=strategy,
+    )  # fmt: skip
+    lane_segments = [s for s, seg in lanes.segments.items() if seg.kind == "lane"]
+    rng = np.random.default_rng(11)
+    solved = 0
+    for _ in range(5):
+        picks = rng.choice(len(lane_segments), 24, replace=False)
+        requests = [
+            Request(
+                agent_id=f"r{k}",
+                start=lane_segments[picks[2 * k]],
+                goal=lane_segments[picks[2 * k + 1]],
+                speed=float(rng.uniform(0.5, 2.0)),
+                t_start_s=float(rng.uniform(0.0, 10.0)),
+                park_at_goal=False,
+            )  # fmt: skip
+            for k in range(12)
+        ]
+        table = OccupancyTable(headway_s=0.3)
+        result = plan_prioritized(lanes, table, requests, time_limit_s=10.0)
+        if not result.solved:
+            continue
+        solved += 1
+        trajectories = {}
+        for request in requests:
+            t, xy = lanes.trajectory(result.plans[request.agent_id].windows, request.speed)
+            trajectories[request.agent_id] = Trajectory(t_s=t, xy_m=xy, parked=False, waiting_before=False)
+        radii = {r.agent_id: agent.radius_m for r in requests}
+        conflicts = validate(
+            table.reservations(), headway_s=0.3, conflicting=lanes.conflicting, trajectories=trajectories, radii_m=radii
+        )
+        assert conflicts == []
+    assert solved >= 4
