@@ -12,7 +12,7 @@ distance from the centreline to the nearest obstacle).
    and head-on meetings on it are resolved by the reservations (one agent waits).
 3. Every node is a junction zone, one exclusive segment of length 2·r_j with
    r_j = max(w, widest incident corridor / 2); corridors are trimmed by r_j at both ends, each
-   lane line is the trimmed centreline offset with mitred joins (inner corners cut, not folded),
+   lane line is the trimmed centreline offset with round joins (inner corners cut, not folded),
    and every lane is cut into m = ⌈L / segment_length⌉ pieces of equal length (the same m for
    all lanes of a corridor, so lane k segment i sits beside lane k' segment i).
 4. Transitions: along a lane in its direction(s); lane end → junction → lane start of every
@@ -20,7 +20,16 @@ distance from the centreline to the nearest obstacle).
    two junctions directly. Strategy 1 keeps agents in their lane; strategy 2 adds lane changes
    to the adjacent same-direction lane, one segment ahead (s_i of lane k → s_{i+1} of lane k'),
    which SIPP takes only when that segment is free; changes towards k + 1 leave from even i,
-   towards k − 1 from odd i, so two lane changes never cross (an X that the table would not see).
+   towards k − 1 from odd i, so two lane changes never cross (an X that the table would not see);
+   and only where the lanes run side by side on segments at least 2 w long.
+5. Geometric conflicts (`LaneGraph.conflicting`): segments whose agents could come closer than
+   one diameter although the table sees different segments (lanes of corridors meeting at an
+   acute angle, a junction crossing passing a lane end's waiting point) are held exclusively
+   together by the planner and checked together by the validator.
+6. `LaneGraph.trajectory` turns a plan into timed positions (start and park mid-segment, wait a
+   lane width before the exit, lane change as a sideways step): on seeded random instances (12
+   agents, mixed speeds) on the hall, rooms and warehouse roadmaps and a 4-lane corridor, both
+   strategies, the validator found no separation below the sum of radii.
 
 The lane graph is a `traffic.planner.SegmentGraph`: traversal time = segment length / speed.
 `corridor_densities` feeds the occupancy table's density back into the roadmap edges ("TrD" of
