@@ -68,9 +68,9 @@ async def _bench(args: argparse.Namespace) -> dict[str, Any]:
         first = 1
         for group in groups:
             command = [
-                sys.executable, "-m", "cli.main", "agent", "--id", "b", "--count", str(len(group)), "--first", str(first),
-                "--fleet", "bench", "--port", str(port), "--fleet-size", str(args.agents), "--index", str(first - 1),
-                "--state-rate-hz", str(args.rate_hz), "--exit-with-parent",
+                sys.executable, "-m", "cli.main", "agent", "--id", "b", "--count", str(len(group)),
+                "--first", str(first), "--fleet", "bench", "--port", str(port), "--fleet-size", str(args.agents),
+                "--index", str(first - 1), "--state-rate-hz", str(args.rate_hz), "--exit-with-parent",
             ]  # fmt: skip
             processes.append(await asyncio.create_subprocess_exec(*command, stdin=asyncio.subprocess.DEVNULL))
             first += len(group)

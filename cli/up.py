@@ -1,11 +1,12 @@
 """`corridor up`: the whole mission in one command — the host plus N agent processes over Zenoh.
 
     corridor up [--agents 6] [--steps 40] [--strategy directional-1] [--map hall] [--seed 0]
-                [--record runs/demo.rrd] [--json]
+                [--missions 1] [--time-scale 10] [--record runs/demo.rrd] [--json]
 
 The host runs in this process (its own Zenoh session, listening on tcp/127.0.0.1:PORT, a free port
 unless `--port` is given); each agent is a separate `corridor agent` process that talks to it only
-over Zenoh. With no flags: Table 1 on the default map, recorded under runs/.
+over Zenoh. With no flags: Table 1 exploration on the default map, then one mission per agent on
+the lanes built from the explored map (`--missions 0`: explore only), recorded under runs/.
 
 Shutdown: at the end of the mission the host dismisses the fleet (StopCommand); Ctrl-C (SIGINT) or
 SIGTERM ends the mission early the same way. Agents that have not exited 5 s later get SIGTERM,
@@ -35,7 +36,7 @@ AGENT_EXIT_GRACE_S = 5.0
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_exploration_arguments(parser)
     add_host_arguments(parser)
-    parser.set_defaults(port=0)
+    parser.set_defaults(port=0, missions=1)
     parser.add_argument("--no-record", action="store_true", help="do not write a Rerun recording")
     parser.add_argument(
         "--agent-fault",

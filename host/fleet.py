@@ -263,8 +263,11 @@ class FleetPhase:
                 t_out_s=tuple(float(w[2]) for w in d.windows),
             )  # fmt: skip
             self.bus.put(self.keys.agent_cmd(d.agent_id), encode(command))
-            if self.recorder is not None:
+            if self.recorder is not None and self.dispatcher is not None and self.layout is not None:
                 self.recorder.log_dispatch(d, now_s=self.now_s())
+                self.recorder.log_reservations(
+                    self.layout.lanes, self.dispatcher.table, d.agent_id, horizon_s=float(d.times_s[-1]) + 10.0
+                )
         if dispatches:
             self._dirty = True
             self.persist()  # before anything else happens: no reservation is ever only in memory
@@ -379,8 +382,13 @@ class FleetPhase:
             for a, t in self.tracks.items()
             if len(t.t_s) >= 2
         }
-        real = {a: Trajectory(t_s=t, xy_m=np.column_stack([x, y]), parked=False) for a, (t, x, y) in actual.items()}
-        conflicts = validate(d.executed_windows(now), trajectories=real, radii_m=radii)
+        real = {
+            a: Trajectory(t_s=t, xy_m=np.column_stack([x, y]), parked=False, waiting_before=False)
+            for a, (t, x, y) in actual.items()
+        }
+        conflicts = validate(
+            d.executed_windows(now), conflicting=self.layout.lanes.conflicting, trajectories=real, radii_m=radii
+        )
         for conflict in conflicts[:10]:
             log.error("validator: %s", conflict)
         separation = min_separation(actual, radii)

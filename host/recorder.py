@@ -201,6 +201,12 @@ class Recorder:
         )
         self.rec.log("events", rr.TextLog(f"{dispatch.agent_id}: plan {dispatch.plan_id} to {dispatch.goal}"))
 
+    def log_reservations(self, lanes: LaneGraph, table: OccupancyTable, agent_id: str, *, horizon_s: float) -> None:
+        """The agent's reserved windows as a space-time chart (reservations/<agent_id>)."""
+        from host.record_traffic import log_reserved_windows
+
+        log_reserved_windows(self.rec, lanes, table.reservations(agent_id=agent_id), horizon_s=horizon_s)
+
     def log_agent_state(self, state: AgentState) -> None:
         self.rec.set_time("sim_time", duration=state.sim_time_s)
         self.rec.log(

@@ -18,7 +18,7 @@ def run_cli(*args: str, timeout_s: float = 120) -> subprocess.CompletedProcess[s
 
 def test_up_three_agents_records_everything(tmp_path: Path) -> None:
     record = tmp_path / "up.rrd"
-    done = run_cli("up", "--agents", "3", "--steps", "4", "--record", str(record), "--json")
+    done = run_cli("up", "--agents", "3", "--steps", "4", "--missions", "0", "--record", str(record), "--json")
     assert done.returncode == 0, done.stderr[-3000:]
     summary = json.loads(done.stdout.strip().splitlines()[-1])
     assert summary["agents"] == 3

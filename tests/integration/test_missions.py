@@ -8,6 +8,8 @@ import re
 import signal
 from pathlib import Path
 
+import pytest
+
 from host.fleet import MISSION_DOC
 from host.store import Store
 from protocol.codec import decode, encode
@@ -15,6 +17,7 @@ from protocol.keys import Keys
 from protocol.messages import AgentState, HostStatus, ReservationsReply, ReservationsRequest
 from protocol.transport import Bus, Inbox, Received, loopback_agent_config, open_bus
 from tests.integration.procs import corridor, json_summary, reaped
+from tests.rrd import entity_paths, timelines
 from traffic.occupancy import OccupancyTable
 
 KEYS = Keys("default")
@@ -29,8 +32,9 @@ def check_clean_run(summary: dict[str, object], *, missions: int) -> None:
     assert isinstance(margin, float) and margin >= 0.0
 
 
-def test_up_runs_missions_to_completion_without_conflict() -> None:
-    up = corridor("up", "--agents", "3", "--missions", "2", "--no-record", "--json", *FAST)
+def test_up_runs_missions_to_completion_without_conflict(tmp_path: Path) -> None:
+    record = tmp_path / "missions.rrd"
+    up = corridor("up", "--agents", "3", "--missions", "2", "--record", str(record), "--json", *FAST)
     with reaped(up):
         out, err = up.communicate(timeout=240)
     assert up.returncode == 0, err[-3000:]
@@ -38,6 +42,14 @@ def test_up_runs_missions_to_completion_without_conflict() -> None:
     check_clean_run(summary, missions=6)
     assert summary["missions_completed"] == 6
     assert set(summary["agent_exit_codes"].values()) == {0}  # type: ignore[union-attr]
+    entities = entity_paths(record)
+    for entity in (
+        "world/an/sim", "world/roadmap/safe", "world/roadmap/fast", "world/lanes", "world/segments", "world/docks",
+        "world/agents/r1/plan", "metrics/reservations", "reservations/r1", "events",
+    ):  # fmt: skip
+        assert entity in entities, sorted(entities)
+    assert any(e.startswith("world/plan/") for e in entities)
+    assert {"step", "sim_time"} <= timelines(record)
 
 
 def test_delayed_agent_triggers_a_replan() -> None:
@@ -170,3 +182,42 @@ async def test_bad_and_forged_states_do_not_disturb_a_run(free_port: int) -> Non
     check_clean_run(summary, missions=2)
     assert summary["missions_completed"] == 2
     assert summary["bad_states"] == 3
+
+
+async def test_plan_queryable_answers_on_the_hosts_map_and_count_agents_share_a_process(free_port: int) -> None:
+    """`host/plan` serves safe and fast paths on the map the host built; one `--count 3` process
+    carries the whole fleet (three ids, three tokens)."""
+    from protocol.messages import PlanReply, PlanRequest
+
+    port = str(free_port)
+    host = corridor("host", "--agents", "3", "--missions", "1", "--port", port, "--json", *FAST)
+    fleet = corridor("agent", "--id", "r", "--count", "3", "--port", port, "--fleet-size", "3")
+    with reaped(host, fleet):
+        async with open_bus(loopback_agent_config(free_port)) as bus:
+            status = bus.subscribe(KEYS.host_status)
+            seen = await wait_for_phase(status, "executing")
+            assert seen.agents_alive == ("r1", "r2", "r3")
+            replies = {}
+            for mode in ("safe", "fast"):
+                request = PlanRequest(
+                    agent_id="probe", seq=1, stamp_ns=1, start_x_m=3.0, start_y_m=3.0, goal_x_m=44.0, goal_y_m=28.0,
+                    mode=mode,
+                )  # fmt: skip
+                answer = await bus.query(KEYS.host_plan, encode(request), timeout_s=10)
+                replies[mode] = decode(answer[0], expect=PlanReply)
+            outside = PlanRequest(
+                agent_id="probe", seq=2, stamp_ns=1, start_x_m=-5.0, start_y_m=3.0, goal_x_m=44.0, goal_y_m=28.0,
+                mode="fast",
+            )  # fmt: skip
+            refused = decode((await bus.query(KEYS.host_plan, encode(outside), timeout_s=10))[0], expect=PlanReply)
+            out, err = host.communicate(timeout=240)
+    for reply in replies.values():
+        assert reply.error == "" and reply.nodes >= 2 and len(reply.xs_m) >= 2
+        assert (reply.xs_m[0], reply.ys_m[0]) == pytest.approx((3.0, 3.0), abs=0.05)
+        assert (reply.xs_m[-1], reply.ys_m[-1]) == pytest.approx((44.0, 28.0), abs=0.05)
+    assert replies["fast"].length_m <= replies["safe"].length_m + 1e-6
+    assert "start" in refused.error and "outside" in refused.error
+    assert host.returncode == 0, err[-3000:]
+    summary = json_summary(out)
+    check_clean_run(summary, missions=3)
+    assert fleet.wait(timeout=20) == 0

@@ -73,7 +73,10 @@ def assert_no_conflict(dispatcher: Dispatcher, now_s: float) -> None:
     tracks = dispatcher.executed_tracks(now_s)
     trajectories = {a: Trajectory(t_s=t, xy_m=p) for a, (t, p) in tracks.items()}
     conflicts = validate(
-        dispatcher.executed_windows(now_s), trajectories=trajectories, radii_m={a: RADIUS_M for a in tracks}
+        dispatcher.executed_windows(now_s),
+        conflicting=dispatcher.lanes.conflicting,
+        trajectories=trajectories,
+        radii_m={a: RADIUS_M for a in tracks},
     )
     assert conflicts == []
 
