@@ -39,14 +39,9 @@ def _xyz(points_m: NDArray[np.float64], z_m: float = 0.0) -> NDArray[np.float64]
 
 
 def _grid(values_u8: NDArray[np.uint8], resolution_m: float, colormap: str) -> rr.GridMap:
-    height, width = values_u8.shape
-    return rr.GridMap(
-        data=np.ascontiguousarray(values_u8).tobytes(),
-        format=rr.components.ImageFormat(width=width, height=height, color_model="L", channel_datatype="U8"),
-        cell_size=resolution_m,
-        translation=[0.0, 0.0, 0.0],
-        colormap=getattr(rr.components.Colormap, colormap),
-    )
+    from host.recorder import grid_map
+
+    return grid_map(values_u8, resolution_m, colormap=colormap)
 
 
 def _rings(an: AreaOfNavigation) -> Iterable[NDArray[np.float64]]:

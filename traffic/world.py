@@ -178,18 +178,23 @@ def load_movingai(path: str | Path, *, resolution_m: float | None = None) -> Wor
     )
 
 
-def load_image(path: str | Path, *, resolution_m: float, threshold: float = 0.5, negate: bool = False) -> Workspace:
-    """Dark pixels (grey level below `threshold`, 0..1) are obstacles."""
+def _read_grey(path: Path, *, label: str) -> NDArray[np.float64]:
+    """Grey levels in [0, 1] of an image file. Raises WorkspaceError starting with `label`."""
     from PIL import Image, UnidentifiedImageError
 
-    path = Path(path)
     try:
         with Image.open(path) as image:
-            grey = np.asarray(image.convert("L"), dtype=np.float64) / 255.0
+            return np.asarray(image.convert("L"), dtype=np.float64) / 255.0
     except FileNotFoundError:
-        raise WorkspaceError(f"map {str(path)!r} does not exist") from None
+        raise WorkspaceError(f"{label} does not exist") from None
     except (UnidentifiedImageError, OSError) as error:
-        raise WorkspaceError(f"map {str(path)!r}: not a readable image ({error})") from None
+        raise WorkspaceError(f"{label}: not a readable image ({error})") from None
+
+
+def load_image(path: str | Path, *, resolution_m: float, threshold: float = 0.5, negate: bool = False) -> Workspace:
+    """Dark pixels (grey level below `threshold`, 0..1) are obstacles."""
+    path = Path(path)
+    grey = _read_grey(path, label=f"map {str(path)!r}")
     occupancy = grey if negate else 1.0 - grey
     occupied = occupancy > threshold
     return Workspace(name=path.stem, occupied=np.ascontiguousarray(occupied[::-1]), resolution_m=resolution_m)
@@ -216,15 +221,7 @@ def load_ros_map(yaml_path: str | Path, *, resolution_m: float | None = None) ->
     image_path = Path(str(meta["image"]))
     if not image_path.is_absolute():
         image_path = yaml_path.parent / image_path
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        with Image.open(image_path) as image:
-            grey = np.asarray(image.convert("L"), dtype=np.float64) / 255.0
-    except FileNotFoundError:
-        raise WorkspaceError(f"map {str(yaml_path)!r}: image {str(image_path)!r} does not exist") from None
-    except (UnidentifiedImageError, OSError) as error:
-        raise WorkspaceError(f"map {str(yaml_path)!r}: image not readable ({error})") from None
+    grey = _read_grey(image_path, label=f"map {str(yaml_path)!r}: image {str(image_path)!r}")
     occupancy = grey if negate else 1.0 - grey
     free = occupancy < free_thresh
     # occupied (> occupied_thresh) and unknown (between the thresholds) are both not free.

@@ -2,31 +2,11 @@
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[2]
+from tests.e2e.cli import corridor, last_json
+
 REQUIRED = {"agents", "steps", "scans", "coverage", "pf_rms_error", "free_space_iou", "recording"}
-
-
-def corridor(*args: str, timeout_s: float = 120.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "cli.main", *args],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=timeout_s,
-        check=False,
-    )
-
-
-def last_json(stdout: str) -> dict[str, object]:
-    lines = [line for line in stdout.splitlines() if line.strip()]
-    value = json.loads(lines[-1])
-    assert isinstance(value, dict)
-    return value
 
 
 def test_explore_json_summary_and_progress() -> None:

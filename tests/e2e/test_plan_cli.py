@@ -4,34 +4,15 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
 
+from tests.e2e.cli import corridor, last_json
 from tests.rrd import entity_paths
 
-REPO = Path(__file__).resolve().parents[2]
 FIELDS = {"nodes", "length_m", "execution_time_s", "complexity", "min_clearance_m"}
-
-
-def corridor(*args: str, timeout_s: float = 120.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "cli.main", *args],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=timeout_s,
-        check=False,
-    )
-
-
-def last_json(stdout: str) -> dict[str, dict[str, float]]:
-    lines = [line for line in stdout.splitlines() if line.strip()]
-    value = json.loads(lines[-1])
-    assert isinstance(value, dict)
-    return value
 
 
 def assert_one_line_error(done: subprocess.CompletedProcess[str], *fragments: str) -> None:

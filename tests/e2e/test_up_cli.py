@@ -2,25 +2,17 @@
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
 from pathlib import Path
 
+from tests.e2e.cli import corridor, last_json
 from tests.rrd import entity_paths, scalar_series, timelines
-
-
-def run_cli(*args: str, timeout_s: float = 120) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "cli.main", *args], capture_output=True, text=True, timeout=timeout_s, check=False
-    )
 
 
 def test_up_three_agents_records_everything(tmp_path: Path) -> None:
     record = tmp_path / "up.rrd"
-    done = run_cli("up", "--agents", "3", "--steps", "4", "--missions", "0", "--record", str(record), "--json")
+    done = corridor("up", "--agents", "3", "--steps", "4", "--missions", "0", "--record", str(record), "--json")
     assert done.returncode == 0, done.stderr[-3000:]
-    summary = json.loads(done.stdout.strip().splitlines()[-1])
+    summary = last_json(done.stdout)
     assert summary["agents"] == 3
     assert summary["steps"] == 4  # move rounds; round 0 is the scan at the start poses
     assert summary["scans"] == 3 * 5
@@ -47,7 +39,7 @@ def test_up_three_agents_records_everything(tmp_path: Path) -> None:
 
 
 def test_up_missing_map_is_a_usage_error(tmp_path: Path) -> None:
-    done = run_cli("up", "--map", str(tmp_path / "nope.map"), "--no-record")
+    done = corridor("up", "--map", str(tmp_path / "nope.map"), "--no-record")
     assert done.returncode == 2
     assert "does not exist" in done.stderr
     assert "Traceback" not in done.stderr
