@@ -298,11 +298,13 @@ class Dispatcher:
         return sorted(a.agent_id for a in self.agents.values() if a.status == "stuck")
 
     def _reachable(self, agent: _Agent, start: str) -> set[str]:
-        """Segments reachable from `start` avoiding those other agents hold to ∞."""
+        """Segments reachable from `start` avoiding those held forever (by lost, finished or stuck
+        agents, and the zones in conflict with them); waiting agents' holds are temporary."""
+        permanent = {a.agent_id for a in self.agents.values() if a.status in ("lost", "done", "stuck")}
         held = {
             str(r.segment_id)
             for r in self.table.reservations()
-            if math.isinf(r.t_out_s) and r.agent_id != agent.agent_id
+            if math.isinf(r.t_out_s) and r.agent_id != agent.agent_id and r.agent_id in permanent
         }
         blocked = held | {str(c) for segment in held for c in self.lanes.conflicting(segment)}
         if start in blocked:
@@ -355,8 +357,8 @@ class Dispatcher:
         return [d for d in self.docks if d not in taken and d != agent.segment]
 
     def _plan(self, agent: _Agent, start: str, t_start_s: float, prefix: Sequence[Window] = ()) -> Dispatch | None:
-        """Plan `agent` from `start` at `t_start_s` to its goal; reserve prefix + plan atomically."""
-        self.table.release_agent(agent.agent_id)
+        """Plan `agent` from `start` at `t_start_s` to its goal; on success its reservations are
+        replaced by prefix + plan atomically, on failure the table is left as it was."""
         plan = plan_sipp(
             self.lanes,
             self.table,
@@ -373,9 +375,16 @@ class Dispatcher:
         windows = tuple(prefix) + tuple(plan.windows)
         agent.plan_counter += 1
         plan_id = f"{agent.agent_id}.m{agent.completed}.p{agent.plan_counter}"
+        previous = self.table.reservations(agent_id=agent.agent_id)
+        self.table.release_agent(agent.agent_id)
         try:
             self.table.reserve_plan(agent.agent_id, plan_id, windows)
-        except ReservationConflict:
+        except ReservationConflict:  # cannot happen with a correct search: put things back
+            by_plan: dict[str, list[Window]] = {}
+            for r in previous:
+                by_plan.setdefault(r.plan_id, []).append((r.segment_id, r.t_in_s, r.t_out_s))
+            for old_id, rows in by_plan.items():
+                self.table.reserve_plan(agent.agent_id, old_id, rows)
             return None
         times, points = trajectory_of(self.lanes, windows, self.params.speed_mps)
         dispatch = Dispatch(
@@ -413,9 +422,16 @@ class Dispatcher:
         dispatch = self._plan(agent, start, now_s + self.params.start_margin_s)
         if dispatch is None:
             agent.status = "waiting"
-            self._hold(agent, start, now_s)
+            if not self._holds_forever(agent, start):
+                self._hold(agent, start, now_s)
             agent.failed_version = self.table.version
         return dispatch
+
+    def _holds_forever(self, agent: _Agent, segment: str) -> bool:
+        return any(
+            str(r.segment_id) == segment and math.isinf(r.t_out_s)
+            for r in self.table.reservations(agent_id=agent.agent_id)
+        )
 
     # -- events ----------------------------------------------------------------------------------
     def start(self, positions: Mapping[str, tuple[float, float]], now_s: float) -> list[Dispatch]:
@@ -442,6 +458,18 @@ class Dispatcher:
                 dispatch = self._next_mission(agent, now_s)
                 if dispatch is not None:
                     sent.append(dispatch)
+        active = [a for a in self.agents.values() if a.status not in ("done", "lost", "stuck")]
+        if (
+            active
+            and not sent
+            and all(
+                a.status == "waiting" and a.failed_version == self.table.version and now_s >= a.ready_s for a in active
+            )
+        ):
+            # nobody moves and nothing can change: every one of them waits for another (deadlock)
+            for agent in active:
+                agent.status = "stuck"
+                self.events.append(f"{agent.agent_id}: deadlocked with {len(active) - 1} other waiting agent(s)")
         return sent
 
     def on_arrived(self, agent_id: str, plan_id: str, now_s: float) -> list[Dispatch]:
@@ -547,8 +575,7 @@ class Dispatcher:
             victim = queue.pop(0)
             prefix, pivot = cuts[victim.agent_id]
             dispatch = self._plan(victim, str(pivot[0]), pivot[1], prefix)
-            if dispatch is None:
-                self.table.reserve_plan(victim.agent_id, f"{victim.agent_id}.c{victim.plan_counter}", (*prefix, pivot))
+            if dispatch is None:  # its cut plan (prefix + pivot window) is still reserved
                 cut_all(str(pivot[0]), victim.agent_id)
                 try:
                     dispatch = self._stop_at_pivot(victim, prefix, pivot)
@@ -570,10 +597,10 @@ class Dispatcher:
         sent = self._blocked(agent, segment, now_s)
         dispatch = self._plan(agent, segment, now_s + self.params.start_margin_s)
         self.replans += 1
-        if dispatch is None:
+        if dispatch is None:  # it keeps holding its segment (see _blocked) and is retried
             agent.status = "waiting"
-            self._hold(agent, segment, now_s)
             agent.ready_s = now_s
+            agent.failed_version = self.table.version
             return sent
         # start from where the agent really is, not from the segment's entry
         if len(dispatch.times_s) > 1:
