@@ -434,15 +434,20 @@ class HostService:
             self.state.scans_total = int(meta.get("scans", 0))
         else:
             pf = self.config.exploration.pf
-            grid = project_free(
-                self.session.snapshot(), threshold=pf.free_threshold, obstacle_share_max=pf.obstacle_share_max
-            )
+            snapshot = self.session.snapshot()
+            grid = project_free(snapshot, threshold=pf.free_threshold, obstacle_share_max=pf.obstacle_share_max)
             agent_ids = self.state.live_ids()
-            if self.store is not None:
+            if self.store is not None:  # the PF map itself, its projection, and who the fleet is
                 self.store.save(
                     MAP_DOC,
                     {"agent_ids": agent_ids, "steps": self.session.move_rounds, "scans": self.state.scans_total},
-                    arrays={"map/grid": grid},
+                    arrays={
+                        "map/grid": grid,
+                        "pf/u": snapshot.u,
+                        "pf/estimated": snapshot.estimated,
+                        "pf/obstacle_evidence": snapshot.obstacle_evidence,
+                        "pf/visited": snapshot.visited,
+                    },
                 )
         fleet = self._new_fleet_phase()
         self.fleet = fleet

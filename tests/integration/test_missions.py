@@ -8,6 +8,7 @@ import re
 import signal
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from host.fleet import MISSION_DOC
@@ -132,6 +133,9 @@ async def test_host_killed_mid_run_resumes_with_the_same_reservations(free_port:
             # what the dead host left on disk is everything it had reserved
             with Store(state) as store:
                 saved = OccupancyTable.import_(store.load(MISSION_DOC)["table"])
+                pf_u = store.load_array("pf/u")
+                assert pf_u is not None and pf_u.shape == (64, 96)  # the PF map of the hall
+                assert np.isfinite(pf_u).mean() > 0.5
             on_disk = {(str(r.segment_id), r.agent_id, r.plan_id, r.t_in_s, r.t_out_s) for r in saved.reservations()}
             assert before <= on_disk
             restarted = corridor(*args)
