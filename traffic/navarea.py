@@ -45,7 +45,7 @@ from scipy import ndimage
 from shapely.geometry import MultiPolygon, Point, Polygon
 from shapely.geometry.base import BaseGeometry
 
-from traffic.world import Workspace
+from traffic.world import GridExtent, Workspace
 
 BoolGrid = NDArray[np.bool_]
 FloatGrid = NDArray[np.float64]
@@ -109,7 +109,7 @@ class AgentType:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
-class AreaOfNavigation:
+class AreaOfNavigation(GridExtent):
     """The AN of one agent type on one map.
 
     `mask[row, col]` is True on cells whose centre is in the AN (row 0 at the bottom);
@@ -129,20 +129,8 @@ class AreaOfNavigation:
     corners_m: NDArray[np.float64]
 
     @property
-    def height_cells(self) -> int:
-        return int(self.mask.shape[0])
-
-    @property
-    def width_cells(self) -> int:
-        return int(self.mask.shape[1])
-
-    @property
-    def width_m(self) -> float:
-        return self.width_cells * self.resolution_m
-
-    @property
-    def height_m(self) -> float:
-        return self.height_cells * self.resolution_m
+    def grid_shape(self) -> tuple[int, int]:
+        return int(self.mask.shape[0]), int(self.mask.shape[1])
 
     @property
     def area_m2(self) -> float:

@@ -39,8 +39,35 @@ class WorkspaceError(ValueError):
     """A workspace could not be loaded: the message names the file and what was wrong."""
 
 
+class GridExtent:
+    """Sizes of a map stored as a grid of square cells (rows, cols) of `resolution_m` metres."""
+
+    __slots__ = ()
+    resolution_m: float
+
+    @property
+    def grid_shape(self) -> tuple[int, int]:
+        raise NotImplementedError
+
+    @property
+    def height_cells(self) -> int:
+        return self.grid_shape[0]
+
+    @property
+    def width_cells(self) -> int:
+        return self.grid_shape[1]
+
+    @property
+    def width_m(self) -> float:
+        return self.width_cells * self.resolution_m
+
+    @property
+    def height_m(self) -> float:
+        return self.height_cells * self.resolution_m
+
+
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
-class Workspace:
+class Workspace(GridExtent):
     """A ground-truth occupancy grid. `occupied[row, col]`, row 0 at the bottom (y up)."""
 
     name: str
@@ -57,20 +84,8 @@ class Workspace:
         self.occupied.flags.writeable = False
 
     @property
-    def height_cells(self) -> int:
-        return int(self.occupied.shape[0])
-
-    @property
-    def width_cells(self) -> int:
-        return int(self.occupied.shape[1])
-
-    @property
-    def width_m(self) -> float:
-        return self.width_cells * self.resolution_m
-
-    @property
-    def height_m(self) -> float:
-        return self.height_cells * self.resolution_m
+    def grid_shape(self) -> tuple[int, int]:
+        return int(self.occupied.shape[0]), int(self.occupied.shape[1])
 
     @property
     def free(self) -> BoolGrid:
