@@ -23,15 +23,11 @@ STRATEGIES = ("directional-1", "directional-2", "random")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--agents", type=int, default=6, help="number of agents (Table 1: 6)")
-    parser.add_argument(
-        "--steps", type=int, default=40, help="move rounds after the first scan (Table 1: 40)"
-    )
+    parser.add_argument("--steps", type=int, default=40, help="move rounds after the first scan (Table 1: 40)")
     parser.add_argument("--strategy", choices=STRATEGIES, default="directional-1", help="motion strategy")
     parser.add_argument("--map", default="hall", help="built-in map name or a .png/.bmp/.yaml/.map path")
     parser.add_argument("--resolution", type=float, default=None, help="metres per cell (images, overrides)")
-    parser.add_argument(
-        "--seed", type=int, default=0, help="seed of start poses, sonar noise, random strategy"
-    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of start poses, sonar noise, random strategy")
     parser.add_argument(
         "--association",
         choices=("first-order", "exact"),
@@ -149,8 +145,7 @@ def run(args: argparse.Namespace) -> int:
         f"explored {workspace.name} with {config.n_agents} agents ({config.strategy}, seed {config.seed}): "
         f"{result.move_rounds} steps, {result.n_scans} scans, coverage {metrics.coverage:.3f}, "
         f"free-space IoU {metrics.free_space_iou:.3f}, eq-18 error {metrics.pf_rms_error:.3f}, "
-        f"finished by {result.finished_by}, {wall_s:.2f} s"
-        + (f", recording {recording}" if recording else "")
+        f"finished by {result.finished_by}, {wall_s:.2f} s" + (f", recording {recording}" if recording else "")
     )
     if args.json:
         print(json.dumps(summary))

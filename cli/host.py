@@ -108,6 +108,7 @@ async def serve_host(args: argparse.Namespace, zenoh_config: Any, *, install_sig
                 config=config,
                 recorder=recorder,
                 on_round=lambda report: progress_line(report, config.exploration.steps),
+                on_progress=lambda text: print(text, file=sys.stderr, flush=True),
             )
             return await service.run(stop)
     except TransportError as error:

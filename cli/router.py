@@ -83,9 +83,7 @@ def load_router_config(config_path: Path | None, listen: list[str] | None) -> An
             raise UsageError(f"config file {str(config_path)!r} is not valid: {_one_line(error)}") from None
         mode = json.loads(config.get_json("mode"))
         if mode not in (None, "router"):
-            raise UsageError(
-                f"config file {str(config_path)!r} has mode {mode!r}; corridor router needs 'router'"
-            )
+            raise UsageError(f"config file {str(config_path)!r} has mode {mode!r}; corridor router needs 'router'")
         config.insert_json5("mode", '"router"')
         for entry in FILE_ENTRIES:
             named = json.loads(config.get_json(entry))

@@ -134,6 +134,7 @@ class FleetPhase:
         store: Store | None,
         is_alive: Callable[[str], bool],
         next_seq: Callable[[], int],
+        on_progress: Callable[[str], None] | None = None,
     ) -> None:
         self.bus = bus
         self.keys = keys
@@ -142,6 +143,7 @@ class FleetPhase:
         self.store = store
         self.is_alive = is_alive  # liveliness, kept current by the host service
         self.next_seq = next_seq
+        self.on_progress = on_progress
         self.layout: Layout | None = None
         self.dispatcher: Dispatcher | None = None
         self.epoch_ns = 0
@@ -151,6 +153,10 @@ class FleetPhase:
         self.resumed = False
         self._lost_done: set[str] = set()
         self._dirty = False
+
+    def _progress(self, text: str) -> None:
+        if self.on_progress is not None:
+            self.on_progress(f"[sim {max(self.now_s(), 0.0):7.1f} s] {text}")
 
     # -- clock ---------------------------------------------------------------------------------
     def now_s(self) -> float:
@@ -308,11 +314,18 @@ class FleetPhase:
         if agent.dispatch is None or state.plan_id != agent.dispatch.plan_id:
             return  # still on an older plan: the new one is on its way
         if state.mode == "parked":
+            before = self.dispatcher.missions_completed
             self.send(self.dispatcher.on_arrived(sender, state.plan_id, now))
+            if self.dispatcher.missions_completed > before:
+                total = self.config.missions_per_agent * len(self.dispatcher.agents)
+                self._progress(
+                    f"mission {self.dispatcher.missions_completed}/{total}: {sender} docked at {agent.segment}"
+                )
             return
         lateness = self.dispatcher.lateness_s(sender, (state.x_m, state.y_m), now)
         if lateness > self.config.slack_s:
             log.warning("%s is %.1f s late: re-planning", sender, lateness)
+            self._progress(f"{sender} is {lateness:.1f} s late: re-planning it and whoever it blocks")
             replanned = self.dispatcher.on_late(sender, (state.x_m, state.y_m), now)
             if self.recorder is not None:
                 self.recorder.log_event(f"{sender} late by {lateness:.1f} s: re-planned {len(replanned)} agent(s)",
@@ -329,6 +342,7 @@ class FleetPhase:
                 log.warning(
                     "%s lost during its mission: held as an obstacle, %d agent(s) re-planned", agent_id, len(replanned)
                 )
+                self._progress(f"{agent_id} lost: held as an obstacle, {len(replanned)} agent(s) re-planned")
                 if self.recorder is not None:
                     self.recorder.log_event(f"{agent_id} lost: re-planned {len(replanned)} agent(s)", level="ERROR",
                                             sim_time_s=now)  # fmt: skip
@@ -348,6 +362,11 @@ class FleetPhase:
             self.epoch_ns = time.time_ns()
             self._dirty = True
             self.send(self.dispatcher.start(positions, self.now_s()))
+        layout = self.layout
+        self._progress(
+            f"missions: {len(self.dispatcher.agents)} agents, {self.config.missions_per_agent} each, "
+            f"{len(layout.lanes.segments)} segments, {len(layout.docks)} docks"
+        )
         self.persist()
         deadline = time.monotonic() + self.config.timeout_s
         next_tick = time.monotonic()

@@ -118,6 +118,7 @@ class HostService:
         config: HostConfig,
         recorder: Recorder | None = None,
         on_round: Callable[[RoundReport], None] | None = None,
+        on_progress: Callable[[str], None] | None = None,
     ) -> None:
         self.bus = bus
         self.keys = Keys(config.fleet)
@@ -125,6 +126,7 @@ class HostService:
         self.config = config
         self.recorder = recorder
         self.on_round = on_round
+        self.on_progress = on_progress
         self.state = HostState()
         self.session = ExplorationSession(
             width_cells=workspace.width_cells,
@@ -418,7 +420,7 @@ class HostService:
     def _new_fleet_phase(self) -> FleetPhase:
         return FleetPhase(
             bus=self.bus, keys=self.keys, config=self.config.missions, recorder=self.recorder, store=self.store,
-            is_alive=self._is_alive, next_seq=self._next_seq,
+            is_alive=self._is_alive, next_seq=self._next_seq, on_progress=self.on_progress,
         )  # fmt: skip
 
     async def _missions(self, stop: asyncio.Event) -> None:
