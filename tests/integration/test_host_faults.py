@@ -109,3 +109,30 @@ async def test_host_survives_malformed_oversized_and_wrong_version(free_port: in
         assert summary["bad_messages"] == {"malformed": 7, "spoofed": 1}
         assert "dropped a bad scan" in err
         assert first.wait(timeout=20) == 0
+
+
+async def test_frozen_agent_is_dropped_after_the_lease(free_port: int) -> None:
+    """SIGSTOP: the process is alive but silent; its token goes with the 2 s lease and the rounds
+    go on without it (each waiting at most the round timeout meanwhile)."""
+    import signal
+
+    port = str(free_port)
+    host = corridor(
+        "host", "--agents", "2", "--steps", "12", "--port", port, "--json", "--round-timeout", "1", "--min-round", "0.3"
+    )
+    agents = [corridor("agent", "--id", f"r{i}", "--port", port, "--fleet-size", "2") for i in (1, 2)]
+    with reaped(host, *agents):
+        async with open_bus(loopback_agent_config(free_port)) as bus:
+            status = bus.subscribe(KEYS.host_status)
+            await wait_for_step(status, 2)
+            agents[1].send_signal(signal.SIGSTOP)
+            try:
+                out, err = host.communicate(timeout=120)
+            finally:
+                agents[1].send_signal(signal.SIGCONT)
+    assert host.returncode == 0, err[-3000:]
+    summary = json_summary(out)
+    assert summary["agents_lost"] == ["r2"]
+    assert summary["steps"] == 12
+    assert summary["failure"] is None
+    assert "no scan from r2" in err  # the rounds before the lease ran out waited for it, then went on
