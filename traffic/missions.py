@@ -191,7 +191,8 @@ def trajectory_of(lanes: LaneGraph, windows: Sequence[Window], speed_mps: float)
     on a lane it waits `HOLD_BACK_SHARE` of the segment before its exit; in a junction (or dock) it
     crosses from where it came in, over the node point (where it waits), to the entry of the next
     segment — a zone of length 2·r_j crossed at speed, never a jump. A window shorter than its
-    path (it cannot be, with SIPP's traversal times) is crossed faster.
+    path (it cannot be, with SIPP's traversal times) is crossed faster. Every stretch of motion
+    between two stops is then a C² spline through these knots (`smooth_stretches`).
     """
     times: list[float] = []
     points: list[tuple[float, float]] = []
@@ -254,7 +255,49 @@ def trajectory_of(lanes: LaneGraph, windows: Sequence[Window], speed_mps: float)
             t = keep_t[-1] + 1e-6
         keep_t.append(float(t))
         keep_p.append(p)
-    return np.array(keep_t), np.array(keep_p, dtype=np.float64).reshape(-1, 2)
+    return smooth_stretches(np.array(keep_t), np.array(keep_p, dtype=np.float64).reshape(-1, 2))
+
+
+SPLINE_SAMPLE_S = 0.2
+
+
+def smooth_stretches(times_s: Points, points_m: Points, *, sample_s: float = SPLINE_SAMPLE_S) -> tuple[Points, Points]:
+    """The timed polyline as C² cubic splines (eq 22, `traffic.spline.solve_knot_velocities`),
+    one per stretch of motion between two stops, clamped to zero velocity at both ends, through
+    every knot at its time; sampled every `sample_s` (knots kept). Stops stay as they are."""
+    from traffic.spline import _evaluate, solve_knot_velocities
+
+    n = len(times_s)
+    if n < 3:
+        return times_s, points_m
+    moving = np.hypot(*np.diff(points_m, axis=0).T) > 1e-9  # piece k: sample k → k+1
+    out_t: list[Points] = []
+    out_p: list[Points] = []
+    k = 0
+    while k < n - 1:
+        if not moving[k]:
+            out_t.append(times_s[k : k + 1])
+            out_p.append(points_m[k : k + 1])
+            k += 1
+            continue
+        end = k
+        while end < n - 1 and moving[end]:
+            end += 1  # stretch covers samples k..end
+        knots_t, knots_p = times_s[k : end + 1], points_m[k : end + 1]
+        if len(knots_t) >= 3:
+            velocities = solve_knot_velocities(knots_p, knots_t)
+            fine = np.arange(knots_t[0], knots_t[-1], sample_s)
+            grid = np.unique(np.concatenate([fine, knots_t[:-1]]))
+            position, _, _ = _evaluate(knots_p, knots_t, velocities, grid)
+            out_t.append(grid)
+            out_p.append(position)
+        else:
+            out_t.append(knots_t[:-1])
+            out_p.append(knots_p[:-1])
+        k = end
+    out_t.append(times_s[-1:])
+    out_p.append(points_m[-1:])
+    return np.concatenate(out_t), np.vstack(out_p)
 
 
 class Dispatcher:
