@@ -175,6 +175,19 @@ def _anchor(lanes: LaneGraph, segment_id: str) -> tuple[float, float]:
     return float(x), float(y)
 
 
+KNOT_SPACING_M = 0.5  # at most this far apart along a path (junction legs are several metres)
+
+
+def _densify(path: Points, spacing_m: float) -> Points:
+    if len(path) < 2:
+        return path
+    pieces = [path[:1]]
+    for a, b in zip(path[:-1], path[1:], strict=True):
+        n = max(1, math.ceil(math.dist(a, b) / spacing_m))
+        pieces.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
+    return np.vstack(pieces)
+
+
 HOLD_BACK_SHARE = 0.6  # a lane segment's waiting point lies this share of its length before its exit
 
 
@@ -218,14 +231,13 @@ def trajectory_of(lanes: LaneGraph, windows: Sequence[Window], speed_mps: float)
                     pieces.append((float(node[0] + (nx_ - node[0]) * reach), float(node[1] + (ny_ - node[1]) * reach)))
             path = np.array(pieces, dtype=np.float64)
             hold_back = -1.0  # wait on the node
+        # where it waits: on the node (junction, dock) or HOLD_BACK_SHARE before a lane's exit
+        node_s = math.dist(path[0], path[1]) if hold_back < 0 and points and len(path) > 1 else 0.0
+        path = _densify(path, KNOT_SPACING_M)  # knots close enough that the spline hugs the path
         steps = np.hypot(*np.diff(path, axis=0).T) if len(path) > 1 else np.zeros(0)
         cumulative = np.concatenate([[0.0], np.cumsum(steps)])
         total = float(cumulative[-1])
-        if hold_back < 0:
-            node_index = 1 if points and len(path) > 1 else 0
-            s_hold = float(cumulative[node_index])
-        else:
-            s_hold = max(total * (1.0 - hold_back), 0.0)
+        s_hold = node_s if hold_back < 0 else max(total * (1.0 - hold_back), 0.0)
         available = (t_out - t_in) if math.isfinite(t_out) else math.inf
         pace = 1.0 / speed_mps if total <= 0 else min(1.0 / speed_mps, available / total)
         if not math.isfinite(t_out):
@@ -261,6 +273,23 @@ def trajectory_of(lanes: LaneGraph, windows: Sequence[Window], speed_mps: float)
 SPLINE_SAMPLE_S = 0.2
 
 
+MIN_KNOT_GAP_S = 0.05
+
+
+def _spaced_knots(times_s: Points, points_m: Points) -> tuple[Points, Points]:
+    """Knots at least MIN_KNOT_GAP_S apart (both ends kept): near-equal knot times make the
+    tridiagonal system of eq 22 ill-conditioned and the curve overshoot."""
+    keep = [0]
+    for i in range(1, len(times_s)):
+        if times_s[i] - times_s[keep[-1]] >= MIN_KNOT_GAP_S:
+            keep.append(i)
+        elif i == len(times_s) - 1:
+            keep[-1] = i if len(keep) > 1 else keep[-1]
+            if keep[-1] != i:
+                keep.append(i)
+    return times_s[keep], points_m[keep]
+
+
 def smooth_stretches(times_s: Points, points_m: Points, *, sample_s: float = SPLINE_SAMPLE_S) -> tuple[Points, Points]:
     """The timed polyline as C² cubic splines (eq 22, `traffic.spline.solve_knot_velocities`),
     one per stretch of motion between two stops, clamped to zero velocity at both ends, through
@@ -283,7 +312,7 @@ def smooth_stretches(times_s: Points, points_m: Points, *, sample_s: float = SPL
         end = k
         while end < n - 1 and moving[end]:
             end += 1  # stretch covers samples k..end
-        knots_t, knots_p = times_s[k : end + 1], points_m[k : end + 1]
+        knots_t, knots_p = _spaced_knots(times_s[k : end + 1], points_m[k : end + 1])
         if len(knots_t) >= 3:
             velocities = solve_knot_velocities(knots_p, knots_t)
             fine = np.arange(knots_t[0], knots_t[-1], sample_s)
