@@ -356,6 +356,15 @@ class HostService:
             command = StopCommand(agent_id=agent_id, seq=self._next_seq(), stamp_ns=time.time_ns(), reason=reason)
             self._send(agent_id, encode(command))
 
+    async def wait_for_departures(self, timeout_s: float = 5.0) -> None:
+        """Keep the session open until the dismissed agents' tokens are gone (they got the stop
+        command and left), at most `timeout_s`: closing at once could drop the queued commands on
+        their way through a router."""
+        left = await self._wait_until(lambda: not (self.state.dismissed & set(self.state.live_ids())), timeout_s)
+        if not left:
+            staying = sorted(self.state.dismissed & set(self.state.live_ids()))
+            log.warning("agents %s did not leave within %.0f s of their dismissal", ", ".join(staying), timeout_s)
+
     async def run(self, stop: asyncio.Event) -> HostSummary:
         started = time.monotonic()
         self._stop = stop
@@ -484,9 +493,11 @@ class HostService:
                     await self._missions(self._stop)
             self.state.phase = "done"
             self.dismiss_fleet("mission complete")
+            await self.wait_for_departures()
         except RuntimeError as error:
             self.state.phase = "failed"
             self.failure = str(error)
             log.error("mission failed: %s", error)
             self.publish_status(str(error))
             self.dismiss_fleet(f"mission failed: {error}")
+            await self.wait_for_departures()
