@@ -16,8 +16,14 @@ import logging
 import os
 import re
 import signal
+from typing import TYPE_CHECKING
 
 from cli.main import UsageError
+
+if TYPE_CHECKING:
+    from agents.runtime import Fault
+    from protocol.keys import Keys
+    from traffic.world import Workspace
 
 log = logging.getLogger(__name__)
 
@@ -83,23 +89,19 @@ def run(args: argparse.Namespace) -> int:
 
 async def _serve(
     args: argparse.Namespace,
-    keys: object,
-    workspace: object,
+    keys: Keys,
+    workspace: Workspace,
     ids: list[str],
     indices: list[int],
     fleet_size: int,
-    fault: object,
+    fault: Fault | None,
 ) -> int:
-    from agents.runtime import AgentRuntime, Fault
+    from agents.runtime import AgentRuntime
     from protocol.errors import TransportError
-    from protocol.keys import Keys
     from protocol.transport import load_config, loopback_agent_config, open_bus
     from traffic.exploration import ExplorationConfig
     from traffic.robot import SimRobot, robot_seed, start_poses
-    from traffic.world import Workspace
 
-    assert isinstance(keys, Keys) and isinstance(workspace, Workspace)
-    assert fault is None or isinstance(fault, Fault)
     defaults = ExplorationConfig(n_agents=fleet_size, seed=args.seed)
     poses = start_poses(workspace, n_agents=fleet_size, seed=args.seed, radius_m=defaults.robot_radius_m)
     stop = asyncio.Event()

@@ -38,7 +38,7 @@ from protocol.codec import decode, encode
 from protocol.errors import ProtocolError
 from protocol.keys import KeyError_, Keys
 from protocol.messages import HostStatus, MoveCommand, Scan, StopCommand
-from protocol.transport import Bus, LivelinessEvent, Received
+from protocol.transport import Bus, Inbox, LivelinessEvent, Received
 from traffic.exploration import ExplorationSession, ScanRecord
 from traffic.pfmap import MapMetrics, evaluate_map, project_free
 from traffic.robot import Pose
@@ -201,17 +201,11 @@ class HostService:
                 log.warning("agent %s lost (liveliness token gone)", agent_id)
         self._changed.set()
 
-    async def _pump_scans(self, inbox: object) -> None:
-        from protocol.transport import Inbox
-
-        assert isinstance(inbox, Inbox)
+    async def _pump_scans(self, inbox: Inbox[Received]) -> None:
         async for received in inbox:
             self.ingest_scan(received)
 
-    async def _pump_liveliness(self, inbox: object) -> None:
-        from protocol.transport import Inbox
-
-        assert isinstance(inbox, Inbox)
+    async def _pump_liveliness(self, inbox: Inbox[LivelinessEvent]) -> None:
         async for event in inbox:
             self.on_liveliness(event)
 

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from traffic.execution import match_on_plan
 from traffic.lanes import LaneGraph, Segment
 from traffic.occupancy import OccupancyTable, Reservation, ReservationConflict, Window
 from traffic.planner import HeuristicCache, plan_sipp
@@ -561,8 +562,6 @@ class Dispatcher:
         return [] if dispatch is None else [dispatch]
 
     def lateness_s(self, agent_id: str, position: tuple[float, float], now_s: float) -> float:
-        from traffic.execution import match_on_plan
-
         agent = self.agents[agent_id]
         if agent.status != "moving" or agent.dispatch is None:
             return 0.0
