@@ -49,7 +49,7 @@ def _measure(
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from cli.explore import load_map
+    from cli.common import load_workspace_or_exit
     from cli.main import UsageError
     from traffic.pfmap import PFMap, PFParams
     from traffic.robot import start_poses
@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--batch and --scans must be >= 1 and --seconds positive")
     if not (math.isfinite(args.association_radius) and args.association_radius > 0):
         raise UsageError("--association-radius must be positive")
-    workspace = load_map(args.map, None)
+    workspace = load_workspace_or_exit(args.map, None)
     sonar = SonarConfig()
     params = PFParams(association=args.association, association_radius_cells=args.association_radius)
     rng = np.random.default_rng(args.seed)

@@ -15,32 +15,59 @@ STRATEGIES = ("directional-1", "directional-2", "random")
 
 def add_exploration_arguments(parser: argparse.ArgumentParser) -> None:
     """The Table 1 configuration is the default: 6 agents, 40 steps, d_m = 8, η = 1/600, λ = 1."""
-    parser.add_argument("--agents", type=int, default=6, help="agents in the fleet (6)")
-    parser.add_argument("--steps", type=int, default=40, help="exploration step budget (40)")
+    parser.add_argument("--agents", type=int, default=6, help="agents in the fleet (Table 1: 6)")
+    parser.add_argument("--steps", type=int, default=40, help="move rounds after the first scan (Table 1: 40)")
     parser.add_argument("--strategy", choices=STRATEGIES, default="directional-1", help="motion strategy")
-    parser.add_argument("--map", default="hall", help="built-in map name or a map file (default: hall)")
-    parser.add_argument("--resolution", type=float, default=None, help="metres per cell for image maps")
-    parser.add_argument("--seed", type=int, default=0, help="seed of every random choice (0)")
+    parser.add_argument("--map", default="hall", help="built-in map name or a .png/.bmp/.yaml/.map path")
+    parser.add_argument("--resolution", type=float, default=None, help="metres per cell (images, overrides)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of start poses, sonar noise, random strategy")
+    parser.add_argument(
+        "--association",
+        choices=("first-order", "exact"),
+        default="first-order",
+        help="PF association: eq (3) or re-cast hit points",
+    )
+    parser.add_argument(
+        "--association-radius", type=float, default=None, help="association radius in cells (default: d_m = 8)"
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON summary as the last stdout line")
 
 
-def load_map(args: argparse.Namespace) -> Any:
+def load_workspace_or_exit(spec: str, resolution_m: float | None) -> Any:
+    """The map, or a UsageError (exit 2) naming what is wrong with it."""
     from traffic.world import WorkspaceError, load_workspace
 
+    if resolution_m is not None and not (math.isfinite(resolution_m) and resolution_m > 0):
+        raise UsageError(f"--resolution must be positive, got {resolution_m}")
     try:
-        return load_workspace(args.map, resolution_m=args.resolution)
+        return load_workspace(spec, resolution_m=resolution_m)
     except WorkspaceError as error:
         raise UsageError(str(error)) from None
 
 
+def load_map(args: argparse.Namespace) -> Any:
+    return load_workspace_or_exit(args.map, args.resolution)
+
+
 def exploration_config(args: argparse.Namespace) -> Any:
+    """The ExplorationConfig of these flags: the same for `up`, `host` and `explore`."""
     from traffic.exploration import ExplorationConfig, Strategy
+    from traffic.pfmap import PFParams
 
     if args.agents < 1:
-        raise UsageError("--agents must be at least 1")
+        raise UsageError(f"--agents must be at least 1, got {args.agents}")
     if args.steps < 0:
-        raise UsageError("--steps must not be negative")
-    return ExplorationConfig(n_agents=args.agents, steps=args.steps, strategy=Strategy(args.strategy), seed=args.seed)
+        raise UsageError(f"--steps must be >= 0, got {args.steps}")
+    radius = 8.0 if args.association_radius is None else args.association_radius
+    if not (math.isfinite(radius) and radius > 0):
+        raise UsageError(f"--association-radius must be positive, got {radius}")
+    return ExplorationConfig(
+        n_agents=args.agents,
+        steps=args.steps,
+        strategy=Strategy(args.strategy),
+        seed=args.seed,
+        pf=PFParams(association=args.association, association_radius_cells=radius),
+    )
 
 
 def _clean(value: Any) -> Any:

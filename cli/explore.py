@@ -12,71 +12,18 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
-import math
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-STRATEGIES = ("directional-1", "directional-2", "random")
+from cli.common import add_exploration_arguments, exploration_config, load_map
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--agents", type=int, default=6, help="number of agents (Table 1: 6)")
-    parser.add_argument("--steps", type=int, default=40, help="move rounds after the first scan (Table 1: 40)")
-    parser.add_argument("--strategy", choices=STRATEGIES, default="directional-1", help="motion strategy")
-    parser.add_argument("--map", default="hall", help="built-in map name or a .png/.bmp/.yaml/.map path")
-    parser.add_argument("--resolution", type=float, default=None, help="metres per cell (images, overrides)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of start poses, sonar noise, random strategy")
-    parser.add_argument(
-        "--association",
-        choices=("first-order", "exact"),
-        default="first-order",
-        help="PF association: eq (3) or re-cast hit points",
-    )
-    parser.add_argument(
-        "--association-radius",
-        type=float,
-        default=None,
-        help="association radius in cells (default: d_m = 8)",
-    )
+    add_exploration_arguments(parser)
     parser.add_argument("--record", type=Path, default=None, help="write a Rerun recording (.rrd)")
-    parser.add_argument("--json", action="store_true", help="print one JSON object as the last stdout line")
     parser.add_argument("--quiet", action="store_true", help="no per-round progress on stderr")
-
-
-def build_config(args: argparse.Namespace) -> Any:
-    """The ExplorationConfig for these flags (shared with `corridor up`)."""
-    from cli.main import UsageError
-    from traffic.exploration import ExplorationConfig, Strategy
-    from traffic.pfmap import PFParams
-
-    if args.agents < 1:
-        raise UsageError(f"--agents must be at least 1, got {args.agents}")
-    if args.steps < 0:
-        raise UsageError(f"--steps must be >= 0, got {args.steps}")
-    radius = 8.0 if args.association_radius is None else args.association_radius
-    if not (math.isfinite(radius) and radius > 0):
-        raise UsageError(f"--association-radius must be positive, got {radius}")
-    return ExplorationConfig(
-        n_agents=args.agents,
-        steps=args.steps,
-        strategy=Strategy(args.strategy),
-        seed=args.seed,
-        pf=PFParams(association=args.association, association_radius_cells=radius),
-    )
-
-
-def load_map(spec: str, resolution_m: float | None) -> Any:
-    from cli.main import UsageError
-    from traffic.world import WorkspaceError, load_workspace
-
-    if resolution_m is not None and not (math.isfinite(resolution_m) and resolution_m > 0):
-        raise UsageError(f"--resolution must be positive, got {resolution_m}")
-    try:
-        return load_workspace(spec, resolution_m=resolution_m)
-    except WorkspaceError as error:
-        raise UsageError(str(error)) from None
 
 
 def record(path: Path, workspace: Any, result: Any) -> str | None:
@@ -101,8 +48,8 @@ def run(args: argparse.Namespace) -> int:
     from cli.main import UsageError
     from traffic.exploration import StepReport, run_exploration
 
-    workspace = load_map(args.map, args.resolution)
-    config = build_config(args)
+    workspace = load_map(args)
+    config = exploration_config(args)
     if args.record is not None and args.record.suffix != ".rrd":
         raise UsageError(f"--record expects a .rrd path, got {str(args.record)!r}")
 

@@ -1205,49 +1205,32 @@ def plan_fast(
     legs.cost = [weights.w_length * length for length in base.length_m]
     node_xy: dict[int, tuple[float, float]] = {START: start_xy, GOAL: goal_xy}
     direct = np.array([start_xy, goal_xy])
-    if an.covers_line(direct):
-        length = math.hypot(goal_xy[0] - start_xy[0], goal_xy[1] - start_xy[1])
-        heading = math.atan2(goal_xy[1] - start_xy[1], goal_xy[0] - start_xy[0])
+    def connect(source: int, target: int, dx: float, dy: float) -> None:
+        """A straight visible connection (eq 25's SSG / CCG legs), weighted by w_connect."""
+        length = math.hypot(dx, dy)
+        heading = math.atan2(dy, dx)
         legs.add(
-            source=START,
-            target=GOAL,
+            source=source,
+            target=target,
             length_m=length,
             cost=weights.w_connect * length,
             heading_out=heading,
             heading_in=heading,
-            edge=(START, GOAL),
+            edge=(source, target),
             polyline=None,
         )
+
+    if an.covers_line(direct):
+        connect(START, GOAL, goal_xy[0] - start_xy[0], goal_xy[1] - start_xy[1])
     else:
         for endpoint, is_start in ((start_xy, True), (goal_xy, False)):
             seen = _visible_vertices(an, fast_roadmap, endpoint)
             for vertex in seen.tolist():
                 dx, dy = vertices[vertex, 0] - endpoint[0], vertices[vertex, 1] - endpoint[1]
-                length = math.hypot(dx, dy)
                 if is_start:
-                    heading = math.atan2(dy, dx)
-                    legs.add(
-                        source=START,
-                        target=vertex,
-                        length_m=length,
-                        cost=weights.w_connect * length,
-                        heading_out=heading,
-                        heading_in=heading,
-                        edge=(START, vertex),
-                        polyline=None,
-                    )
+                    connect(START, vertex, dx, dy)
                 else:
-                    heading = math.atan2(-dy, -dx)
-                    legs.add(
-                        source=vertex,
-                        target=GOAL,
-                        length_m=length,
-                        cost=weights.w_connect * length,
-                        heading_out=heading,
-                        heading_in=heading,
-                        edge=(vertex, GOAL),
-                        polyline=None,
-                    )
+                    connect(vertex, GOAL, -dx, -dy)
     found = _search(legs, goal_xy=goal_xy, node_xy=_VertexLookup(vertices, node_xy), weights=weights)
     if found is None:
         raise Unreachable(f"goal {_fmt(goal_xy)} is not reachable from start {_fmt(start_xy)} on the fast roadmap")
