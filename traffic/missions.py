@@ -579,18 +579,28 @@ class Dispatcher:
                 return str(segment)
         return str(agent.dispatch.windows[-1][0])
 
+    def _zone(self, segment: str) -> set[str]:
+        """A segment and those it conflicts with: who holds one of them keeps the others clear."""
+        return {segment, *(str(c) for c in self.lanes.conflicting(segment))}
+
     def _victims(self, segment: str, now_s: float, exclude: str) -> list[_Agent]:
-        found = {r.agent_id for r in self.table.reservations(segment) if r.agent_id != exclude and r.t_out_s > now_s}
+        found = {
+            r.agent_id
+            for zone_segment in self._zone(segment)
+            for r in self.table.reservations(zone_segment)
+            if r.agent_id != exclude and r.t_out_s > now_s
+        }
         return [self.agents[a] for a in sorted(found) if self.agents[a].status in ("moving", "waiting")]
 
     def _cut(self, victim: _Agent, segment: str, now_s: float) -> tuple[list[Window], Window] | None:
-        """Cut the victim's plan before its first window on `segment` that ends after now: it keeps
-        the prefix and its window on the segment before (the pivot), reserved as they were.
-        Returns (prefix, pivot window), or None when the plan cannot be cut there."""
+        """Cut the victim's plan before its first window after now on `segment` or a segment in
+        conflict with it: it keeps the prefix and its window on the segment before (the pivot),
+        reserved as they were. Returns (prefix, pivot window), or None when it cannot be cut."""
         if victim.dispatch is None:
             return None
         windows = list(victim.dispatch.windows)
-        k = next((i for i, (s, _, t_out) in enumerate(windows) if s == segment and t_out > now_s), None)
+        zone = self._zone(segment)
+        k = next((i for i, (s, _, t_out) in enumerate(windows) if str(s) in zone and t_out > now_s), None)
         if k is None or k == 0:
             return None
         prefix, pivot = windows[: k - 1], windows[k - 1]
