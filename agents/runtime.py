@@ -28,12 +28,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol.codec import decode, encode
-from protocol.errors import ProtocolError
-from protocol.keys import Keys
-from protocol.messages import AgentState, Message, MoveCommand, PlanCommand, Scan, StopCommand
-from protocol.transport import Bus, Received
-from traffic.robot import MoveOrder, Pose, SimRobot
+from corridor.protocol.codec import decode, encode
+from corridor.protocol.errors import ProtocolError
+from corridor.protocol.keys import Keys
+from corridor.protocol.messages import AgentState, Message, MoveCommand, PlanCommand, Scan, StopCommand
+from corridor.protocol.transport import Bus, Received
+from corridor.traffic.robot import MoveOrder, Pose, SimRobot
 
 log = logging.getLogger(__name__)
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from host.fleet import FleetConfig
-from traffic.exploration import ExplorationConfig
+from corridor.host.fleet import FleetConfig
+from corridor.traffic.exploration import ExplorationConfig
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

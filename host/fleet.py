@@ -32,24 +32,30 @@ from typing import Any
 
 import numpy as np
 
-from host.store import Store
-from protocol.codec import decode, encode
-from protocol.errors import ProtocolError
-from protocol.keys import KeyError_, Keys
-from protocol.messages import AgentState, PlanCommand, PlanReply, PlanRequest, ReservationsReply, ReservationsRequest
-from protocol.transport import Bus, Inbox, Received
-from traffic.execution import min_separation
-from traffic.lanes import LaneGraph, build_lanes
-from traffic.missions import Dispatch, Dispatcher, MissionParams, add_docks
-from traffic.navarea import AgentType, AreaOfNavigation, area_of_navigation
-from traffic.occupancy import OccupancyTable
-from traffic.roadmap import PlanningError
-from traffic.single_agent import Planner, build_planner
-from traffic.validate import Trajectory, validate
+from corridor.host.store import Store
+from corridor.protocol.codec import decode, encode
+from corridor.protocol.errors import ProtocolError
+from corridor.protocol.keys import HOST_ID, KeyError_, Keys
+from corridor.protocol.messages import (
+    AgentState,
+    PlanCommand,
+    PlanReply,
+    PlanRequest,
+    ReservationsReply,
+    ReservationsRequest,
+)
+from corridor.protocol.transport import Bus, Inbox, Received
+from corridor.traffic.execution import min_separation
+from corridor.traffic.lanes import LaneGraph, build_lanes
+from corridor.traffic.missions import Dispatch, Dispatcher, MissionParams, add_docks
+from corridor.traffic.navarea import AgentType, AreaOfNavigation, area_of_navigation
+from corridor.traffic.occupancy import OccupancyTable
+from corridor.traffic.roadmap import PlanningError
+from corridor.traffic.single_agent import Planner, build_planner
+from corridor.traffic.validate import Trajectory, validate
 
 log = logging.getLogger(__name__)
 
-HOST_ID = "host"
 MISSION_DOC = "mission"
 MAP_DOC = "map"
 

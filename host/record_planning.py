@@ -16,16 +16,18 @@ Entities:
 
 from __future__ import annotations
 
+import uuid
 from collections.abc import Iterable
+from pathlib import Path
 
 import networkx as nx
 import numpy as np
 import rerun as rr
 from numpy.typing import NDArray
 
-from traffic.navarea import AreaOfNavigation
-from traffic.roadmap import FastRoadmap, Route
-from traffic.spline import TimedPath
+from corridor.traffic.navarea import AreaOfNavigation
+from corridor.traffic.roadmap import FastRoadmap, Route
+from corridor.traffic.spline import TimedPath
 
 MODE_COLOURS = {"safe": (40, 170, 60), "fast": (30, 110, 230)}
 AN_COLOUR = (120, 120, 120)
@@ -39,7 +41,7 @@ def _xyz(points_m: NDArray[np.float64], z_m: float = 0.0) -> NDArray[np.float64]
 
 
 def _grid(values_u8: NDArray[np.uint8], resolution_m: float, colormap: str) -> rr.GridMap:
-    from host.recorder import grid_map
+    from corridor.host.recorder import grid_map
 
     return grid_map(values_u8, resolution_m, colormap=colormap)
 
@@ -175,3 +177,24 @@ def log_planning(
     for path in path_list:
         log_timed_path(rec, path)
     log_clearance(rec, an, paths=path_list)
+
+
+def save_planning(
+    path: Path,
+    an: AreaOfNavigation,
+    *,
+    safe_roadmap: nx.Graph | None,
+    fast_roadmap: FastRoadmap | None,
+    routes: list[Route],
+    paths: list[TimedPath],
+) -> str:
+    """A recording of one planning run (`corridor plan --record`) written to `path`; returns it."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rec = rr.RecordingStream("corridor", recording_id=str(uuid.uuid4()))
+    rec.save(str(path))
+    try:
+        log_planning(rec, an, safe_roadmap=safe_roadmap, fast_roadmap=fast_roadmap, routes=routes, paths=paths)
+    finally:
+        rec.flush()
+        rec.disconnect()
+    return str(path)

@@ -27,8 +27,8 @@ import numpy as np
 import rerun as rr
 from numpy.typing import NDArray
 
-from traffic.lanes import LaneGraph
-from traffic.occupancy import OccupancyTable, Reservation
+from corridor.traffic.lanes import LaneGraph
+from corridor.traffic.occupancy import OccupancyTable, Reservation
 
 FREE_COLOUR = (150, 150, 150)
 SOON_COLOUR = (245, 150, 40)

@@ -31,17 +31,17 @@ import rerun as rr
 from numpy.typing import NDArray
 
 if TYPE_CHECKING:
-    from host.fleet import Layout
+    from corridor.host.fleet import Layout
 
-from protocol.messages import AgentState
-from traffic.exploration import ExplorationResult, ScanRecord
-from traffic.lanes import LaneGraph
-from traffic.missions import Dispatch
-from traffic.occupancy import OccupancyTable
-from traffic.pfmap import MapMetrics, PFParams, PFSnapshot, project_free
-from traffic.robot import Pose
-from traffic.sonar import sensor_directions_rad
-from traffic.world import Workspace
+from corridor.protocol.messages import AgentState
+from corridor.traffic.exploration import ExplorationResult, ScanRecord
+from corridor.traffic.lanes import LaneGraph
+from corridor.traffic.missions import Dispatch
+from corridor.traffic.occupancy import OccupancyTable
+from corridor.traffic.pfmap import MapMetrics, PFParams, PFSnapshot, project_free
+from corridor.traffic.robot import Pose
+from corridor.traffic.sonar import sensor_directions_rad
+from corridor.traffic.world import Workspace
 
 PALETTE = [
     (230, 25, 75),
@@ -166,8 +166,8 @@ class Recorder:
     # -- mission phase -----------------------------------------------------------------------
     def log_layout(self, layout: Layout) -> None:
         """The AN, both roadmaps, a sample safe and fast path, lanes, segments and docks (static)."""
-        from host.record_planning import log_planning
-        from host.record_traffic import log_lanes
+        from corridor.host.record_planning import log_planning
+        from corridor.host.record_traffic import log_lanes
 
         routes, paths = [], []
         for start, goal in layout.planner.sample_endpoints(1, seed=0):
@@ -203,7 +203,7 @@ class Recorder:
 
     def log_reservations(self, lanes: LaneGraph, table: OccupancyTable, agent_id: str, *, horizon_s: float) -> None:
         """The agent's reserved windows as a space-time chart (reservations/<agent_id>)."""
-        from host.record_traffic import log_reserved_windows
+        from corridor.host.record_traffic import log_reserved_windows
 
         log_reserved_windows(self.rec, lanes, table.reservations(agent_id=agent_id), horizon_s=horizon_s)
 
@@ -216,7 +216,7 @@ class Recorder:
         )  # fmt: skip
 
     def log_occupancy(self, lanes: LaneGraph, table: OccupancyTable, *, now_s: float) -> None:
-        from host.record_traffic import log_occupancy
+        from corridor.host.record_traffic import log_occupancy
 
         log_occupancy(self.rec, lanes, table, t_s=max(now_s, 0.0))
 

@@ -30,23 +30,22 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from host.config import HostConfig
-from host.fleet import MAP_DOC, MISSION_DOC, FleetPhase, FleetSummary
-from host.recorder import Recorder
-from host.store import Store
-from protocol.codec import decode, encode
-from protocol.errors import ProtocolError
-from protocol.keys import KeyError_, Keys
-from protocol.messages import HostStatus, MoveCommand, Scan, StopCommand
-from protocol.transport import Bus, Inbox, LivelinessEvent, Received
-from traffic.exploration import ExplorationSession, ScanRecord
-from traffic.pfmap import MapMetrics, evaluate_map, project_free
-from traffic.robot import Pose
-from traffic.world import Workspace
+from corridor.host.config import HostConfig
+from corridor.host.fleet import MAP_DOC, MISSION_DOC, FleetPhase, FleetSummary
+from corridor.host.recorder import Recorder
+from corridor.host.store import Store
+from corridor.protocol.codec import decode, encode
+from corridor.protocol.errors import ProtocolError
+from corridor.protocol.keys import HOST_ID, KeyError_, Keys
+from corridor.protocol.messages import HostStatus, MoveCommand, Scan, StopCommand
+from corridor.protocol.transport import Bus, Inbox, LivelinessEvent, Received
+from corridor.traffic.exploration import ExplorationSession, ScanRecord
+from corridor.traffic.pfmap import MapMetrics, evaluate_map, project_free
+from corridor.traffic.robot import Pose
+from corridor.traffic.world import Workspace
 
 log = logging.getLogger(__name__)
 
-HOST_ID = "host"
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

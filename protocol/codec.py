@@ -14,8 +14,8 @@ from typing import Any, TypeVar, cast
 
 import msgpack
 
-from protocol.errors import FieldError, PayloadTooLarge, ProtocolError, SchemaMismatch
-from protocol.messages import MESSAGE_TYPES, SCHEMA_VERSION, Message
+from corridor.protocol.errors import FieldError, PayloadTooLarge, ProtocolError, SchemaMismatch
+from corridor.protocol.messages import MESSAGE_TYPES, SCHEMA_VERSION, Message
 
 M = TypeVar("M", bound=Message)
 

@@ -5,6 +5,7 @@
     ├── SchemaMismatch          a `schema` version this build does not speak
     └── FieldError              one field is missing, of the wrong type, not finite, out of range
     TransportError              a Zenoh session could not be opened or a config file is unusable
+    └── RouterStartError        a router could not start (port in use, unreadable certificate)
 
 Every message names what was wrong (`field 'ranges_m': expected 16 values, got 15`), so a host log
 line is enough to find the sender's bug.
@@ -35,3 +36,7 @@ class FieldError(ProtocolError):
 
 class TransportError(RuntimeError):
     """A Zenoh session could not be opened, or a config file is unusable."""
+
+
+class RouterStartError(TransportError):
+    """A router could not start (port in use, unreadable certificate, ...)."""

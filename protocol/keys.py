@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 ROOT = "corridor"
 DEFAULT_FLEET = "default"
+HOST_ID = "host"  # the sender id of every message the host publishes
 # Ids are single key chunks: no '/', no wildcards or other Zenoh-special characters.
 ID_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 

@@ -19,8 +19,8 @@ import math
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
 
-from protocol.errors import FieldError
-from protocol.keys import ID_PATTERN
+from corridor.protocol.errors import FieldError
+from corridor.protocol.keys import ID_PATTERN
 
 SCHEMA_VERSION = 1
 MAX_SENSORS = 64

@@ -22,6 +22,8 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import re
+import threading
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
@@ -31,7 +33,7 @@ from typing import Any, Generic, TypeVar
 
 import zenoh
 
-from protocol.errors import TransportError
+from corridor.protocol.errors import RouterStartError, TransportError
 
 log = logging.getLogger(__name__)
 
@@ -268,3 +270,108 @@ async def open_bus(config: zenoh.Config) -> AsyncIterator[Bus]:
         yield bus
     finally:
         bus.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# The router (`corridor router`): the Python binding in router mode.
+
+# Config entries that name files: checked before opening, so a typo is a usage error.
+ROUTER_FILE_ENTRIES = (
+    "transport/auth/usrpwd/dictionary_file",
+    "transport/link/tls/root_ca_certificate",
+    "transport/link/tls/listen_private_key",
+    "transport/link/tls/listen_certificate",
+    "transport/link/tls/connect_private_key",
+    "transport/link/tls/connect_certificate",
+)
+
+
+def one_line_error(error: BaseException) -> str:
+    """Zenoh's error text on one line, without the Rust source location."""
+    text = re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(error).strip())
+    serde = re.search(r'msg: "(.*)", location: Some\(Location \{ line: (\d+), column: (\d+)', text)
+    if serde:
+        return f"line {serde.group(2)}:{serde.group(3)}: {serde.group(1)}"
+    lines = [line.strip() for line in text.splitlines()]
+    kept = [line for line in lines if line and not line.startswith("|") and not re.match(r"^\d+\s*\|", line)]
+    return " ".join(kept).replace("--> ", "line ").replace(" = ", ": ") or type(error).__name__
+
+
+def router_config(
+    config_path: Path | None, listen: list[str] | None, *, default_listen: str
+) -> tuple[zenoh.Config, list[str]]:
+    """The router config to open (the file, or a loopback default on `default_listen`, in router
+    mode) and its listen endpoints.
+
+    Error handling: raises TransportError for a missing/invalid file, a non-router mode, a bad
+    endpoint, or a file named in the config that does not exist.
+    """
+    if config_path is None:
+        body = {
+            "mode": "router",
+            "listen": {"endpoints": [default_listen]},
+            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        }
+        config = zenoh.Config.from_json5(json.dumps(body))
+    else:
+        if not config_path.is_file():
+            raise TransportError(f"config file {str(config_path)!r} does not exist")
+        try:
+            config = zenoh.Config.from_file(str(config_path))
+        except Exception as error:  # ZError / ValueError with the parser's message
+            raise TransportError(f"config file {str(config_path)!r} is not valid: {one_line_error(error)}") from None
+        mode = json.loads(config.get_json("mode"))
+        if mode not in (None, "router"):
+            raise TransportError(f"config file {str(config_path)!r} has mode {mode!r}; corridor router needs 'router'")
+        config.insert_json5("mode", '"router"')
+        for entry in ROUTER_FILE_ENTRIES:
+            named = json.loads(config.get_json(entry))
+            if isinstance(named, str) and not Path(named).is_file():
+                raise TransportError(f"config file {str(config_path)!r}: {entry} {named!r} does not exist")
+    if listen:
+        try:
+            config.insert_json5("listen/endpoints", json.dumps(listen))
+        except Exception as error:
+            raise TransportError(f"bad --listen {listen}: {one_line_error(error)}") from None
+    endpoints = json.loads(config.get_json("listen/endpoints"))
+    if isinstance(endpoints, dict):
+        endpoints = endpoints.get("router", [])
+    return config, [str(e) for e in endpoints]
+
+
+def serve_router(
+    config: zenoh.Config,
+    *,
+    stop: threading.Event,
+    on_ready: Callable[[str], None],
+    watch_prefix: str | None = None,
+    on_token: Callable[[str, bool], None] | None = None,
+) -> None:
+    """Run a router until `stop` is set, then close it. `on_ready(zid)` once it listens;
+    `on_token(key, alive)` for every liveliness token under `watch_prefix`/alive (history included).
+
+    Error handling: a router that cannot start (port in use, unreadable certificate) raises
+    RouterStartError with Zenoh's message on one line.
+    """
+    init_log: Any = zenoh.try_init_log_from_env  # Any: untyped in the stub
+    init_log()  # RUST_LOG=... prints Zenoh's own log on stdout
+    try:
+        session: Any = zenoh.open(config)  # Any: the stub's close() is untyped
+    except Exception as error:
+        raise RouterStartError(one_line_error(error)) from None
+    try:
+        watcher = None
+        if watch_prefix is not None and on_token is not None:
+            report = on_token
+
+            def on_sample(sample: zenoh.Sample) -> None:
+                report(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+            watcher = session.liveliness().declare_subscriber(f"{watch_prefix}/alive/**", on_sample, history=True)
+        on_ready(str(session.zid()))
+        while not stop.wait(timeout=0.5):
+            pass
+        if watcher is not None:
+            watcher.undeclare()
+    finally:
+        session.close()

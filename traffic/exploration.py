@@ -47,10 +47,11 @@ from enum import StrEnum
 import numpy as np
 from numpy.typing import NDArray
 
-from traffic.pfmap import MapMetrics, PFMap, PFParams, PFSnapshot, evaluate_map
-from traffic.robot import MoveOrder, Pose, SimRobot, robot_seed, start_poses, wrap_angle
-from traffic.sonar import SonarConfig
-from traffic.world import Workspace
+from corridor.traffic.geometry import wrap_angle
+from corridor.traffic.pfmap import MapMetrics, PFMap, PFParams, PFSnapshot, evaluate_map
+from corridor.traffic.robot import MoveOrder, Pose, SimRobot, robot_seed, start_poses
+from corridor.traffic.sonar import SonarConfig
+from corridor.traffic.world import Workspace
 
 FloatArray = NDArray[np.float64]
 

@@ -34,12 +34,11 @@ import math
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
-from traffic.occupancy import Reservation
+from corridor.traffic.occupancy import Reservation
 
 BoolGrid = NDArray[np.bool_]
 IntArray = NDArray[np.int32]
@@ -60,35 +59,29 @@ class ScenarioTask:
     optimal_length: float = math.nan
 
 
-def read_scen(path: str | Path) -> list[ScenarioTask]:
-    """All tasks of a MovingAI `.scen` file (`version 1` header; tab-separated lines
-    `bucket map width height start_x start_y goal_x goal_y optimal_length`).
+def parse_scen(text: str, *, label: str) -> list[ScenarioTask]:
+    """All tasks of a MovingAI `.scen` text (`version 1` header; tab-separated lines
+    `bucket map width height start_x start_y goal_x goal_y optimal_length`). `label` names the
+    source in errors (`corridor.maps.read_scen` reads the file).
 
-    Error handling: raises ScenarioError naming the file and line for a missing file or a
-    malformed line; bounds against a map are checked by `check_tasks`.
+    Error handling: raises ScenarioError naming the source and line for a malformed line; bounds
+    against a map are checked by `check_tasks`.
     """
-    path = Path(path)
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except FileNotFoundError:
-        raise ScenarioError(f"scenario {str(path)!r} does not exist") from None
-    except (UnicodeDecodeError, IsADirectoryError) as error:
-        raise ScenarioError(f"scenario {str(path)!r}: not a text file ({error})") from None
     tasks: list[ScenarioTask] = []
-    for number, line in enumerate(lines, start=1):
+    for number, line in enumerate(text.splitlines(), start=1):
         words = line.split()
         if not words or (number == 1 and words[0] == "version"):
             continue
         if len(words) != 9:
-            raise ScenarioError(f"scenario {str(path)!r} line {number}: expected 9 fields, got {len(words)}")
+            raise ScenarioError(f"{label} line {number}: expected 9 fields, got {len(words)}")
         try:
             sx, sy, gx, gy = (int(word) for word in words[4:8])
             optimal = float(words[8])
         except ValueError:
-            raise ScenarioError(f"scenario {str(path)!r} line {number}: coordinates must be integers") from None
+            raise ScenarioError(f"{label} line {number}: coordinates must be integers") from None
         tasks.append(ScenarioTask(start_x=sx, start_y=sy, goal_x=gx, goal_y=gy, optimal_length=optimal))
     if not tasks:
-        raise ScenarioError(f"scenario {str(path)!r} has no task lines")
+        raise ScenarioError(f"{label} has no task lines")
     return tasks
 
 
@@ -228,7 +221,7 @@ class GridGraph:
 
     def heuristic_s(self, goal: int | str, speed: float) -> dict[int | str, float]:
         """Exact time-to-goal (BFS distance) of every cell that can reach `goal`."""
-        from traffic import _grid_kernel as kernel
+        from corridor.traffic import _grid_kernel as kernel
 
         dist = np.empty(self.n_cells, dtype=np.int32)
         queue = np.empty(self.n_cells, dtype=np.int32)
@@ -375,7 +368,7 @@ def _sealing_agent(
 ) -> int:
     """When the parked agents order[:position] wall `goal` off from `start`, the earliest position
     among those parked next to the goal's walled-in region; else -1."""
-    from traffic import _grid_kernel as kernel
+    from corridor.traffic import _grid_kernel as kernel
 
     parked = goals[order[:position]]
     blocked = np.zeros(graph.n_cells, dtype=np.bool_)
@@ -424,7 +417,7 @@ def solve_grid_mapf(
     first for the full check), a bad `order` or weight ValueError; running out of time or an
     unreachable goal gives `solved=False` with `failure` saying why.
     """
-    from traffic import _grid_kernel as kernel
+    from corridor.traffic import _grid_kernel as kernel
 
     started = clock()
     n_agents = len(tasks)
@@ -569,7 +562,7 @@ def warm_up() -> float:
 
 def lower_bound(graph: GridGraph, tasks: Sequence[ScenarioTask]) -> int:
     """Sum over tasks of the BFS shortest-path length (the sum-of-costs lower bound)."""
-    from traffic import _grid_kernel as kernel
+    from corridor.traffic import _grid_kernel as kernel
 
     dist = np.empty(graph.n_cells, dtype=np.int32)
     queue = np.empty(graph.n_cells, dtype=np.int32)

@@ -47,7 +47,8 @@ import networkx as nx
 import numpy as np
 from numpy.typing import NDArray
 
-from traffic.occupancy import OccupancyTable, SegmentId, Window
+from corridor.traffic.geometry import point_at_arc, polyline_length, sub_polyline
+from corridor.traffic.occupancy import OccupancyTable, SegmentId, Window
 
 Direction = Literal["forward", "backward", "both"]  # forward: from the edge's u to its v
 Points = NDArray[np.float64]
@@ -176,7 +177,7 @@ class LaneGraph:
 
     def midpoint(self, segment_id: SegmentId) -> tuple[float, float]:
         points = self.segments[str(segment_id)].polyline_m
-        x, y = _point_at(points, _length(points) / 2.0)
+        x, y = point_at_arc(points, polyline_length(points) / 2.0)
         return x, y
 
     def nearest_segment(self, x_m: float, y_m: float) -> str:
@@ -225,13 +226,13 @@ class LaneGraph:
                     parts.append(oriented[k + 1][:1])
                 path = np.vstack(parts)
             else:
-                length = _length(path)
+                length = polyline_length(path)
                 if k == 0 and len(path) > 1:
-                    path = _cut(path, length / 2.0, length)  # starts in the middle
+                    path = sub_polyline(path, length / 2.0, length)  # starts in the middle
                 elif points and self.segments[str(windows[k - 1][0])].kind == "lane":
                     path = np.vstack([points[-1][None, :], path[1:]])  # along the lane, or a lane change
                 if k == last and k > 0:
-                    path = _cut(path, 0.0, max(_length(path) - length / 2.0, 0.0))  # parks in the middle
+                    path = sub_polyline(path, 0.0, max(polyline_length(path) - length / 2.0, 0.0))  # parks mid-way
                 elif k < last:
                     ahead = self.segments[str(windows[k + 1][0])]
                     if ahead.kind == "lane" and ahead.lane != segment.lane:
@@ -288,7 +289,7 @@ def _timed_path(
     for s, xy in zip(cumulative, path, strict=True):
         if s <= hold_s:
             knots.append((t_in + s / run_speed, xy.astype(np.float64)))
-    hold_xy = np.array(_point_at(path, hold_s))
+    hold_xy = np.array(point_at_arc(path, hold_s))
     knots.append((t_in + hold_s / run_speed, hold_xy))
     knots.append((max(wait_until, t_in + hold_s / run_speed), hold_xy))
     for s, xy in zip(cumulative, path, strict=True):
@@ -356,7 +357,7 @@ def build_lanes(
         polyline = np.asarray(data["polyline"], dtype=np.float64).reshape(-1, 2)
         u, v = _orient(roadmap, a, b, data, polyline)
         key = (a, b)
-        length = _length(polyline)
+        length = polyline_length(polyline)
         s0, s1 = radius[u], length - radius[v]
         ju, jv = _junction_id(u), _junction_id(v)
         if s1 - s0 <= 1e-6:  # too short for a segment: the junctions touch
@@ -375,10 +376,10 @@ def build_lanes(
                 direction = "forward" if offset < 0 else "backward"
             lane_id = f"{u}-{v}/{k}"
             ids = []
-            lane_line = _offset_line(_cut(polyline, s0, s1), offset)
-            lane_length = _length(lane_line)
+            lane_line = _offset_line(sub_polyline(polyline, s0, s1), offset)
+            lane_length = polyline_length(lane_line)
             for i in range(m):
-                piece = _cut(lane_line, lane_length * i / m, lane_length * (i + 1) / m)
+                piece = sub_polyline(lane_line, lane_length * i / m, lane_length * (i + 1) / m)
                 segment = Segment(
                     segment_id=f"{lane_id}/{i}",
                     kind="lane",
@@ -469,9 +470,9 @@ def _geometric_conflicts(graph: LaneGraph, *, clearance_m: float) -> dict[str, t
                 at_v_end = bool(np.hypot(*(line[-1] - node_xy)) <= np.hypot(*(line[0] - node_xy)))
             near_end = line if at_v_end else line[::-1]
             ends[junction].append(near_end[-1])
-            length = _length(near_end)
+            length = polyline_length(near_end)
             hold_points[(junction, s)] = np.array(
-                [_point_at(near_end, max(0.0, length - graph.lane_width_m)), _point_at(near_end, length / 2.0)]
+                [point_at_arc(near_end, max(0.0, length - graph.lane_width_m)), point_at_arc(near_end, length / 2.0)]
             )  # where an agent waits before the junction, and where it starts or parks
     for junction in ends:  # corridors too short for lanes: the crossing runs node to node
         for other in graph._successors[junction]:
@@ -554,28 +555,6 @@ def _orient(
     if np.hypot(*(polyline[0] - xa)) <= np.hypot(*(polyline[0] - xb)):
         return a, b
     return b, a
-
-
-def _length(points: Points) -> float:
-    if len(points) < 2:
-        return 0.0
-    return float(np.hypot(*np.diff(points, axis=0).T).sum())
-
-
-def _point_at(points: Points, s_m: float) -> tuple[float, float]:
-    if len(points) == 1:
-        return float(points[0, 0]), float(points[0, 1])
-    cumulative = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(points, axis=0).T))])
-    return float(np.interp(s_m, cumulative, points[:, 0])), float(np.interp(s_m, cumulative, points[:, 1]))
-
-
-def _cut(points: Points, s0_m: float, s1_m: float) -> Points:
-    """The part of a polyline between arc lengths s0 and s1."""
-    cumulative = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(points, axis=0).T))])
-    inner = (cumulative > s0_m) & (cumulative < s1_m)
-    start = _point_at(points, s0_m)
-    end = _point_at(points, s1_m)
-    return np.vstack([np.array([start]), points[inner], np.array([end])])
 
 
 def _offset_line(points: Points, offset_m: float) -> Points:

@@ -34,10 +34,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from traffic.execution import match_on_plan
-from traffic.lanes import LaneGraph, Segment
-from traffic.occupancy import OccupancyTable, Reservation, ReservationConflict, Window
-from traffic.planner import HeuristicCache, plan_sipp
+from corridor.traffic.execution import match_on_plan
+from corridor.traffic.geometry import densify, point_at_arc
+from corridor.traffic.lanes import LaneGraph, Segment
+from corridor.traffic.occupancy import OccupancyTable, Reservation, ReservationConflict, Window
+from corridor.traffic.planner import HeuristicCache, plan_sipp
 
 Points = NDArray[np.float64]
 
@@ -179,21 +180,7 @@ def _anchor(lanes: LaneGraph, segment_id: str) -> tuple[float, float]:
 KNOT_SPACING_M = 0.5  # at most this far apart along a path (junction legs are several metres)
 
 
-def _densify(path: Points, spacing_m: float) -> Points:
-    if len(path) < 2:
-        return path
-    pieces = [path[:1]]
-    for a, b in zip(path[:-1], path[1:], strict=True):
-        n = max(1, math.ceil(math.dist(a, b) / spacing_m))
-        pieces.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
-    return np.vstack(pieces)
-
-
 HOLD_BACK_SHARE = 0.6  # a lane segment's waiting point lies this share of its length before its exit
-
-
-def _at_arc(path: Points, cumulative: Points, s_m: float) -> tuple[float, float]:
-    return float(np.interp(s_m, cumulative, path[:, 0])), float(np.interp(s_m, cumulative, path[:, 1]))
 
 
 def trajectory_of(lanes: LaneGraph, windows: Sequence[Window], speed_mps: float) -> tuple[Points, Points]:
@@ -234,7 +221,7 @@ def trajectory_of(lanes: LaneGraph, windows: Sequence[Window], speed_mps: float)
             hold_back = -1.0  # wait on the node
         # where it waits: on the node (junction, dock) or HOLD_BACK_SHARE before a lane's exit
         node_s = math.dist(path[0], path[1]) if hold_back < 0 and points and len(path) > 1 else 0.0
-        path = _densify(path, KNOT_SPACING_M)  # knots close enough that the spline hugs the path
+        path = densify(path, step_m=KNOT_SPACING_M)  # knots close enough that the spline hugs the path
         steps = np.hypot(*np.diff(path, axis=0).T) if len(path) > 1 else np.zeros(0)
         cumulative = np.concatenate([[0.0], np.cumsum(steps)])
         total = float(cumulative[-1])
@@ -249,7 +236,7 @@ def trajectory_of(lanes: LaneGraph, windows: Sequence[Window], speed_mps: float)
                 times.append(t_in + s_m * pace)
                 points.append((float(xy[0]), float(xy[1])))
         times.append(t_in + s_hold * pace)
-        points.append(_at_arc(path, cumulative, s_hold))
+        points.append(point_at_arc(path, s_hold, cumulative))
         if math.isfinite(t_out):
             leave_s = t_out - (total - s_hold) * pace  # wait, then reach the exit at t_out
             if leave_s > times[-1]:
@@ -295,7 +282,7 @@ def smooth_stretches(times_s: Points, points_m: Points, *, sample_s: float = SPL
     """The timed polyline as C² cubic splines (eq 22, `traffic.spline.solve_knot_velocities`),
     one per stretch of motion between two stops, clamped to zero velocity at both ends, through
     every knot at its time; sampled every `sample_s` (knots kept). Stops stay as they are."""
-    from traffic.spline import _evaluate, solve_knot_velocities
+    from corridor.traffic.spline import _evaluate, solve_knot_velocities
 
     n = len(times_s)
     if n < 3:

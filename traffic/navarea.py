@@ -43,9 +43,9 @@ import shapely
 from numpy.typing import NDArray
 from scipy import ndimage
 from shapely.geometry import MultiPolygon, Point, Polygon
-from shapely.geometry.base import BaseGeometry
 
-from traffic.world import GridExtent, Workspace
+from corridor.traffic.geometry import polygon_parts
+from corridor.traffic.world import GridExtent, Workspace
 
 BoolGrid = NDArray[np.bool_]
 FloatGrid = NDArray[np.float64]
@@ -241,7 +241,7 @@ def area_of_navigation(
             f"(needs {agent_type.wall_margin_m:.2f} m from every wall)"
         )
     geometry = mask_to_geometry(mask, resolution_m=res, tolerance_cells=POLYGON_TOLERANCE_CELLS)
-    parts = _parts(geometry)
+    parts = polygon_parts(geometry)
     parts.sort(key=lambda part: -part.area)
     inner = ndimage.distance_transform_edt(np.pad(mask, 1, constant_values=False))[1:-1, 1:-1] * res
     shapely.prepare(geometry)
@@ -329,12 +329,6 @@ def _free_mask(grid: NDArray[np.bool_] | NDArray[np.int8]) -> BoolGrid:
     return np.asarray(array == FREE, dtype=np.bool_)
 
 
-def _parts(geometry: BaseGeometry) -> list[Polygon]:
-    if isinstance(geometry, Polygon):
-        return [geometry] if not geometry.is_empty else []
-    return [part for part in getattr(geometry, "geoms", []) if isinstance(part, Polygon) and not part.is_empty]
-
-
 def mask_to_geometry(mask: BoolGrid, *, resolution_m: float, tolerance_cells: float) -> Polygon | MultiPolygon:
     """The region of a cell mask as polygons in world metres (marching squares at 0.5, simplified).
 
@@ -378,7 +372,7 @@ def mask_to_geometry(mask: BoolGrid, *, resolution_m: float, tolerance_cells: fl
         polygon = Polygon(ring, hole_rings).simplify(tolerance, preserve_topology=True)
         if not polygon.is_valid:
             polygon = shapely.make_valid(polygon)
-        polygons.extend(_parts(polygon))
+        polygons.extend(polygon_parts(polygon))
     if not polygons:
         return Polygon()
     if len(polygons) == 1:
@@ -393,7 +387,7 @@ def free_space_corners(free: BoolGrid, *, resolution_m: float, corner_angle_deg:
     geometry = mask_to_geometry(free, resolution_m=resolution_m, tolerance_cells=CORNER_TOLERANCE_CELLS)
     threshold = math.radians(corner_angle_deg)
     corners: list[NDArray[np.float64]] = []
-    for part in _parts(geometry):
+    for part in polygon_parts(geometry):
         for ring in [part.exterior, *part.interiors]:
             coords = np.asarray(ring.coords)[:-1]
             if len(coords) < 3:

@@ -52,8 +52,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from traffic.sonar import SonarConfig, cast_rays
-from traffic.world import Workspace
+from corridor.traffic.sonar import SonarConfig, cast_rays
+from corridor.traffic.world import Workspace
 
 FloatArray = NDArray[np.float64]
 ASSOCIATIONS = ("first-order", "exact")
@@ -361,17 +361,14 @@ class PFMap:
 # Truth and metrics
 
 
-_TRUE_PF: dict[tuple[int, int, float, float], tuple[Workspace, FloatArray]] = {}
-
-
 def true_pf(
     workspace: Workspace, sonar: SonarConfig, params: PFParams, mask: NDArray[np.bool_] | None = None
 ) -> FloatArray:
     """ū_j = Σ_i exp(−λ D_i^j) from true distances (cells) at each cell centre along the lattice
     directions 2πi/n; NaN outside `mask` (default: every truly free cell). Cached per workspace."""
-    key = (id(workspace), sonar.n_sensors, sonar.max_range_m, params.lam)
-    cached = _TRUE_PF.get(key)
-    if cached is None or cached[0] is not workspace:
+    key = ("true-pf", sonar.n_sensors, sonar.max_range_m, params.lam)
+    grid = workspace.derived.get(key)
+    if grid is None:
         free = workspace.free
         rows, cols = np.nonzero(free)
         res = workspace.resolution_m
@@ -388,11 +385,7 @@ def true_pf(
                 sonar.max_range_m,
             )
             grid[rows[start:stop], cols[start:stop]] = np.exp(-params.lam * dist / res).sum(axis=1)
-        if len(_TRUE_PF) >= 8:
-            _TRUE_PF.pop(next(iter(_TRUE_PF)))
-        _TRUE_PF[key] = (workspace, grid)
-        cached = _TRUE_PF[key]
-    grid = cached[1]
+        workspace.derived[key] = grid
     if mask is None:
         return grid.copy()
     return np.where(mask, grid, np.nan)

@@ -36,7 +36,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from traffic.occupancy import OccupancyTable, ReservationConflict, SegmentId, Window
+from corridor.traffic.occupancy import OccupancyTable, ReservationConflict, SegmentId, Window
 
 EPS_S = 1e-9
 

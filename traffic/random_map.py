@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from traffic.world import Workspace
+from corridor.traffic.world import Workspace
 
 
 def random_workspace(

@@ -74,7 +74,8 @@ from numpy.typing import NDArray
 from scipy import ndimage
 from shapely.geometry import LineString, MultiPolygon, Polygon
 
-from traffic.navarea import AreaOfNavigation
+from corridor.traffic.geometry import densify, polygon_parts, polyline_length, sub_polyline, wrap_angle
+from corridor.traffic.navarea import AreaOfNavigation
 
 Points = NDArray[np.float64]
 EdgeKey = tuple[int, int]
@@ -301,7 +302,7 @@ def _prune_spurs(graph: nx.MultiGraph, an: AreaOfNavigation, *, prune_spur_m: fl
             ((_, other, key),) = list(graph.edges(node, keys=True))
             if graph.degree(other) < 3:
                 continue
-            length = _polyline_length(graph.edges[node, other, key]["polyline"])
+            length = polyline_length(graph.edges[node, other, key]["polyline"])
             half_width = _inner_distance(an, graph.nodes[other]["xy"])
             if length < prune_spur_m or length < prune_spur_ratio * half_width:
                 graph.remove_node(node)
@@ -363,7 +364,7 @@ def _to_simple_graph(multigraph: nx.MultiGraph, an: AreaOfNavigation) -> nx.Grap
             v,
             polyline=simplified,
             u=u,
-            length_m=_polyline_length(simplified),
+            length_m=polyline_length(simplified),
             min_clearance_m=clear,
             traffic_density=0.0,
         )
@@ -409,7 +410,7 @@ def build_fast_roadmap(an: AreaOfNavigation, *, safe_roadmap: nx.Graph | None = 
     res = an.resolution_m
     eroded = an.geometry.buffer(-FAST_ERODE_CELLS * res, join_style="mitre", mitre_limit=2.0)
     smooth = eroded.simplify(FAST_SIMPLIFY_CELLS * res, preserve_topology=True)
-    parts = [p for p in _polygon_parts(smooth) if p.area > 0]
+    parts = [p for p in polygon_parts(smooth) if p.area > 0]
     polygon: Polygon | MultiPolygon = parts[0] if len(parts) == 1 else MultiPolygon(parts)
     shapely.prepare(polygon)
     vertices: list[Points] = []
@@ -565,16 +566,6 @@ def _mask_clear(
     return clear
 
 
-def _polyline_length(points: Points) -> float:
-    return float(np.hypot(*np.diff(points, axis=0).T).sum()) if len(points) > 1 else 0.0
-
-
-def _polygon_parts(geometry: Any) -> list[Polygon]:
-    if isinstance(geometry, Polygon):
-        return [geometry] if not geometry.is_empty else []
-    return [g for g in getattr(geometry, "geoms", []) if isinstance(g, Polygon) and not g.is_empty]
-
-
 def _cross(a: Points, b: Points) -> NDArray[np.float64]:
     result: NDArray[np.float64] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
     return result
@@ -682,18 +673,14 @@ def _fast_legs(graph: nx.Graph, vertices: Points) -> _Legs:
             target=u,
             length_m=length,
             cost=length,
-            heading_out=_wrap(heading + math.pi),
-            heading_in=_wrap(heading + math.pi),
+            heading_out=wrap_angle(heading + math.pi),
+            heading_in=wrap_angle(heading + math.pi),
             edge=(v, u),
             polyline=None,
             reverse=a,
         )
         legs.reverse[a] = b
     return legs
-
-
-def _wrap(angle: float) -> float:
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def _heading(points: Points, *, lookahead_m: float) -> float:
@@ -724,7 +711,7 @@ def _safe_legs(graph: nx.Graph, an: AreaOfNavigation) -> _Legs:
             length_m=length,
             cost=length,
             heading_out=out_u,
-            heading_in=_wrap(out_v + math.pi),
+            heading_in=wrap_angle(out_v + math.pi),
             edge=(u, v),
             polyline=points,
             clearance=float(data["min_clearance_m"]),
@@ -735,7 +722,7 @@ def _safe_legs(graph: nx.Graph, an: AreaOfNavigation) -> _Legs:
             length_m=length,
             cost=length,
             heading_out=out_v,
-            heading_in=_wrap(out_u + math.pi),
+            heading_in=wrap_angle(out_u + math.pi),
             edge=(v, u),
             polyline=points[::-1],
             reverse=a,
@@ -765,7 +752,7 @@ class _Found:
 
 def _turn_weight(weights: Weights, heading_in: float, heading_out: float) -> float:
     """eq (20): w_turn · (180° − α)/180°, α the angle between the two edges (deflection/π)."""
-    deflection = abs(_wrap(heading_out - heading_in))
+    deflection = abs(wrap_angle(heading_out - heading_in))
     return weights.w_turn * deflection / math.pi
 
 
@@ -890,18 +877,6 @@ def _edge_costs(graph: nx.Graph, legs: _Legs, weights: Weights, density: Mapping
     return costs
 
 
-def _sub_polyline(points: Points, s0: float, s1: float) -> Points:
-    """The part of a polyline between arc lengths s0 and s1 (reversed when s1 < s0)."""
-    line = LineString(points)
-    if s1 < s0:
-        return _sub_polyline(points, s1, s0)[::-1]
-    cumulative = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(points, axis=0).T))])
-    first = np.asarray(line.interpolate(s0).coords)[0]
-    last = np.asarray(line.interpolate(s1).coords)[0]
-    inner = points[(cumulative > s0) & (cumulative < s1)]
-    return np.vstack([first[None, :], inner, last[None, :]])
-
-
 def _tangent_heading(points: Points, s: float, *, forward: bool, look_m: float) -> float:
     line = LineString(points)
     total = line.length
@@ -1004,7 +979,7 @@ def plan_safe(
         c_len, c_cost = connect_cost(start_xy, entry.point)
         approach = math.atan2(entry.point[1] - start_xy[1], entry.point[0] - start_xy[0]) if c_len > 1e-9 else None
         for toward, s_end in ((v, total), (u, 0.0)):
-            part = _sub_polyline(points, entry.s_m, s_end)
+            part = sub_polyline(points, entry.s_m, s_end)
             along = abs(s_end - entry.s_m)
             depart = _heading(part, lookahead_m=look) if along > 1e-9 else (approach or 0.0)
             turn = _turn_weight(weights, approach, depart) if approach is not None and along > 1e-9 else 0.0
@@ -1029,7 +1004,7 @@ def plan_safe(
         c_len, c_cost = connect_cost(entry.point, goal_xy)
         leave = math.atan2(goal_xy[1] - entry.point[1], goal_xy[0] - entry.point[0]) if c_len > 1e-9 else None
         for origin, s_begin in ((u, 0.0), (v, total)):
-            part = _sub_polyline(points, s_begin, entry.s_m)
+            part = sub_polyline(points, s_begin, entry.s_m)
             along = abs(entry.s_m - s_begin)
             depart = base.heading_out[base.by_edge[(u, v) if origin == u else (v, u)]]
             arrive = _heading(part[::-1], lookahead_m=look) + math.pi if along > 1e-9 else (leave or depart)
@@ -1041,7 +1016,7 @@ def plan_safe(
                 length_m=c_len + along,
                 cost=c_cost + rate * along + turn,
                 heading_out=depart,
-                heading_in=leave if leave is not None else _wrap(arrive),
+                heading_in=leave if leave is not None else wrap_angle(arrive),
                 edge=(origin, GOAL),
                 polyline=polyline,
                 clearance=_part_clearance(an, polyline),
@@ -1049,7 +1024,7 @@ def plan_safe(
         for entry_s in start_entries:
             if entry_s.edge != entry.edge:
                 continue
-            part = _sub_polyline(points, entry_s.s_m, entry.s_m)
+            part = sub_polyline(points, entry_s.s_m, entry.s_m)
             along = abs(entry.s_m - entry_s.s_m)
             s_len, s_cost = connect_cost(start_xy, entry_s.point)
             approach = (
@@ -1058,7 +1033,7 @@ def plan_safe(
             turn = 0.0
             if along > 1e-9:
                 mid_out = _heading(part, lookahead_m=look)
-                mid_in = _wrap(_heading(part[::-1], lookahead_m=look) + math.pi)
+                mid_in = wrap_angle(_heading(part[::-1], lookahead_m=look) + math.pi)
                 if approach is not None:
                     turn += _turn_weight(weights, approach, mid_out)
                 if leave is not None:
@@ -1168,19 +1143,6 @@ def polyline_clearance(an: AreaOfNavigation, polyline: Points, *, step_m: float 
     """Least clearance (distance to obstacles) along a polyline, sampled every half cell."""
     dense = densify(polyline, step_m=0.5 * an.resolution_m if step_m is None else step_m)
     return float(an.clearance_points(dense).min())
-
-
-def densify(polyline: Points, *, step_m: float) -> Points:
-    """Points along a polyline no further apart than `step_m` (vertices kept)."""
-    if len(polyline) < 2:
-        return polyline
-    pieces: list[Points] = []
-    for a, b in zip(polyline[:-1], polyline[1:], strict=True):
-        count = max(1, int(math.ceil(math.hypot(*(b - a)) / step_m)))
-        t = np.arange(count)[:, None] / count
-        pieces.append(a + t * (b - a))
-    pieces.append(polyline[-1:])
-    return np.vstack(pieces)
 
 
 def plan_fast(

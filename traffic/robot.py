@@ -23,8 +23,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from traffic.sonar import SonarConfig, simulate_scan
-from traffic.world import Workspace
+from corridor.traffic.geometry import wrap_angle
+from corridor.traffic.sonar import SonarConfig, simulate_scan
+from corridor.traffic.world import Workspace
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -53,10 +54,6 @@ class MoveOutcome:
     pose: Pose
     travelled_m: float
     contact: bool  # stopped early because the move would hit a true obstacle
-
-
-def wrap_angle(angle_rad: float) -> float:
-    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def disc_collides(

@@ -20,9 +20,17 @@ from dataclasses import dataclass
 import networkx as nx
 import numpy as np
 
-from traffic.navarea import AreaOfNavigation
-from traffic.roadmap import FastRoadmap, Route, Weights, build_fast_roadmap, build_safe_roadmap, plan_fast, plan_safe
-from traffic.spline import MotionLimits, PathReport, TimedPath, fit_spline
+from corridor.traffic.navarea import AreaOfNavigation
+from corridor.traffic.roadmap import (
+    FastRoadmap,
+    Route,
+    Weights,
+    build_fast_roadmap,
+    build_safe_roadmap,
+    plan_fast,
+    plan_safe,
+)
+from corridor.traffic.spline import MotionLimits, PathReport, TimedPath, fit_spline
 
 MODES = ("safe", "fast")
 

@@ -30,7 +30,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from traffic.world import Workspace
+from corridor.traffic.world import Workspace
 
 FloatArray = NDArray[np.float64]
 
@@ -215,13 +215,11 @@ class _Surface:
     corner_zone: NDArray[np.bool_]
 
 
-_SURFACES: dict[int, tuple[Workspace, float, _Surface]] = {}
-
-
 def _surface(workspace: Workspace, corner_radius_m: float) -> _Surface:
-    cached = _SURFACES.get(id(workspace))
-    if cached is not None and cached[0] is workspace and cached[1] == corner_radius_m:
-        return cached[2]
+    key = ("sonar-surface", corner_radius_m)
+    cached = workspace.derived.get(key)
+    if isinstance(cached, _Surface):
+        return cached
     from scipy import ndimage
 
     occ = workspace.occupied
@@ -248,9 +246,7 @@ def _surface(workspace: Workspace, corner_radius_m: float) -> _Surface:
     else:
         zone = corners
     surface = _Surface(normal_x=nx.astype(np.float32), normal_y=ny.astype(np.float32), corner_zone=zone)
-    if len(_SURFACES) >= 8:
-        _SURFACES.pop(next(iter(_SURFACES)))
-    _SURFACES[id(workspace)] = (workspace, corner_radius_m, surface)
+    workspace.derived[key] = surface
     return surface
 
 

@@ -43,8 +43,9 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import solve_banded
 
-from traffic.navarea import AreaOfNavigation
-from traffic.roadmap import Route
+from corridor.traffic.geometry import points_at_arc
+from corridor.traffic.navarea import AreaOfNavigation
+from corridor.traffic.roadmap import Route
 
 Points = NDArray[np.float64]
 
@@ -405,7 +406,7 @@ def fit_spline(
         clearance_floor_m = route.min_clearance_m - 0.05 * an.resolution_m
     fitted: TimedPath | None = None
     for refinement in range(max_refinements + 1):
-        knots = _at_arc(polyline, cumulative, knots_s)
+        knots = points_at_arc(polyline, cumulative, knots_s)
         keep = np.ones(len(knots), dtype=np.bool_)
         last_kept = 0
         for i in range(1, len(knots) - 1):
@@ -419,7 +420,7 @@ def fit_spline(
             knots_s = np.array([0.0, cumulative[-1]])
         configuration_count = len(knots)
         knots_all_s, timing = _with_timing_knots(knots_s, limits)
-        knots = _at_arc(polyline, cumulative, knots_all_s)
+        knots = points_at_arc(polyline, cumulative, knots_all_s)
         times = knot_times_s(
             knots,
             limits,
@@ -495,9 +496,3 @@ def _arc_positions(polyline: Points, cumulative: NDArray[np.float64], points: Po
     result[0] = 0.0
     result[-1] = cumulative[-1]
     return np.maximum.accumulate(result)
-
-
-def _at_arc(polyline: Points, cumulative: NDArray[np.float64], s_m: NDArray[np.float64]) -> Points:
-    x = np.interp(s_m, cumulative, polyline[:, 0])
-    y = np.interp(s_m, cumulative, polyline[:, 1])
-    return np.stack([x, y], axis=1)

@@ -26,7 +26,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from traffic.occupancy import Reservation, SegmentId
+from corridor.traffic.occupancy import Reservation, SegmentId
 
 ConflictKind = Literal["overlap", "swap", "separation", "move"]
 TIME_EPS_S = 1e-6

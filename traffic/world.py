@@ -5,7 +5,7 @@ stored as `occupied[row, col]` with **row 0 at the bottom** (y = 0), so cell (co
 [col·res, (col+1)·res) × [row·res, (row+1)·res) and its centre is ((col+½)·res, (row+½)·res).
 Image and MovingAI files are written top row first; the loaders flip them.
 
-Sources:
+This module is pure (no file I/O): `corridor.maps.load_workspace` reads the files. Sources:
 - PNG/BMP (any image Pillow reads): dark (< 50 % grey) is obstacle; give `resolution_m`.
 - ROS map_server PGM + YAML: the YAML's `image`, `resolution`, `negate`, `occupied_thresh`,
   `free_thresh`; cells between the thresholds (unknown) count as obstacles for the ground truth.
@@ -22,8 +22,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
-from pathlib import Path
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -73,6 +73,9 @@ class Workspace(GridExtent):
     name: str
     occupied: BoolGrid
     resolution_m: float
+    # Quantities derived from this (immutable) map by pure functions, memoised on the map itself so
+    # they live and die with it: e.g. the sonar's surface normals, the true PF of the metrics.
+    derived: dict[tuple[Any, ...], Any] = field(default_factory=dict, init=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.occupied.ndim != 2 or self.occupied.dtype != np.bool_:
@@ -117,50 +120,16 @@ class Workspace(GridExtent):
 
 
 # ---------------------------------------------------------------------------------------------
-# Loading
+# Parsing (pure: text and arrays in, grids out; reading files is corridor.maps' job)
 
 
-def load_workspace(spec: str | Path, *, resolution_m: float | None = None) -> Workspace:
-    """A built-in name, or a path to a PNG/BMP, PGM+YAML (give the .yaml) or MovingAI .map file.
+def parse_movingai_grid(text: str, *, label: str) -> BoolGrid:
+    """The blocked cells of a MovingAI `.map` text, **as in the file**: row 0 is the top row (y = row
+    in `.scen` files), column = x. True = blocked. `label` names the source in errors.
 
-    Error handling: raises WorkspaceError naming the file and the problem (missing file, unknown
-    format, malformed header, no free cell); never returns a partial map.
+    Error handling: raises WorkspaceError on a malformed header/body.
     """
-    text = str(spec)
-    if text in BUILTIN_MAPS:
-        workspace = BUILTIN_MAPS[text]()
-        if resolution_m is not None:
-            workspace = Workspace(name=workspace.name, occupied=workspace.occupied, resolution_m=resolution_m)
-        return workspace
-    path = Path(text)
-    if not path.exists():
-        names = ", ".join(sorted(BUILTIN_MAPS))
-        raise WorkspaceError(f"map {text!r} does not exist (not a file, and not a built-in map: {names})")
-    if not path.is_file():
-        raise WorkspaceError(f"map {text!r} is not a file")
-    suffix = path.suffix.lower()
-    if suffix == ".map":
-        return load_movingai(path, resolution_m=resolution_m)
-    if suffix in {".yaml", ".yml"}:
-        return load_ros_map(path, resolution_m=resolution_m)
-    if suffix in IMAGE_SUFFIXES or suffix == ".pgm":
-        return load_image(path, resolution_m=1.0 if resolution_m is None else resolution_m)
-    raise WorkspaceError(f"map {text!r}: unknown format {suffix!r} (use .png/.bmp, .yaml + .pgm, or .map)")
-
-
-def read_movingai_grid(path: str | Path) -> BoolGrid:
-    """The blocked cells of a MovingAI `.map`, **as in the file**: row 0 is the top row (y = row in
-    `.scen` files), column = x. True = blocked.
-
-    Error handling: raises WorkspaceError on a missing file or a malformed header/body.
-    """
-    path = Path(path)
-    try:
-        lines = path.read_text(encoding="ascii", errors="strict").splitlines()
-    except FileNotFoundError:
-        raise WorkspaceError(f"map {str(path)!r} does not exist") from None
-    except UnicodeDecodeError as error:
-        raise WorkspaceError(f"map {str(path)!r}: not an ASCII MovingAI map ({error.reason})") from None
+    lines = text.splitlines()
     header: dict[str, str] = {}
     body_start = None
     for index, line in enumerate(lines[:8]):
@@ -171,77 +140,32 @@ def read_movingai_grid(path: str | Path) -> BoolGrid:
         if len(words) == 2:
             header[words[0]] = words[1]
     if body_start is None or "height" not in header or "width" not in header:
-        raise WorkspaceError(f"map {str(path)!r}: missing MovingAI header (type/height/width/map)")
+        raise WorkspaceError(f"{label}: missing MovingAI header (type/height/width/map)")
     try:
         height, width = int(header["height"]), int(header["width"])
     except ValueError:
-        raise WorkspaceError(f"map {str(path)!r}: height/width are not integers") from None
+        raise WorkspaceError(f"{label}: height/width are not integers") from None
     body = [line.rstrip("\r\n") for line in lines[body_start : body_start + height]]
     if len(body) != height or any(len(row) < width for row in body):
-        raise WorkspaceError(f"map {str(path)!r}: expected {height} rows of {width} cells")
+        raise WorkspaceError(f"{label}: expected {height} rows of {width} cells")
     chars = np.array([list(row[:width]) for row in body])
     passable = np.isin(chars, list(MOVINGAI_PASSABLE))
     return ~passable
 
 
-def load_movingai(path: str | Path, *, resolution_m: float | None = None) -> Workspace:
-    blocked_top_first = read_movingai_grid(path)
-    return Workspace(
-        name=Path(path).stem,
-        occupied=np.ascontiguousarray(blocked_top_first[::-1]),
-        resolution_m=1.0 if resolution_m is None else resolution_m,
-    )
+def workspace_from_top_first(name: str, occupied_top_first: BoolGrid, *, resolution_m: float) -> Workspace:
+    """A Workspace from a grid written top row first (images, MovingAI files)."""
+    return Workspace(name=name, occupied=np.ascontiguousarray(occupied_top_first[::-1]), resolution_m=resolution_m)
 
 
-def _read_grey(path: Path, *, label: str) -> NDArray[np.float64]:
-    """Grey levels in [0, 1] of an image file. Raises WorkspaceError starting with `label`."""
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        with Image.open(path) as image:
-            return np.asarray(image.convert("L"), dtype=np.float64) / 255.0
-    except FileNotFoundError:
-        raise WorkspaceError(f"{label} does not exist") from None
-    except (UnidentifiedImageError, OSError) as error:
-        raise WorkspaceError(f"{label}: not a readable image ({error})") from None
-
-
-def load_image(path: str | Path, *, resolution_m: float, threshold: float = 0.5, negate: bool = False) -> Workspace:
-    """Dark pixels (grey level below `threshold`, 0..1) are obstacles."""
-    path = Path(path)
-    grey = _read_grey(path, label=f"map {str(path)!r}")
-    occupancy = grey if negate else 1.0 - grey
-    occupied = occupancy > threshold
-    return Workspace(name=path.stem, occupied=np.ascontiguousarray(occupied[::-1]), resolution_m=resolution_m)
-
-
-def load_ros_map(yaml_path: str | Path, *, resolution_m: float | None = None) -> Workspace:
-    """ROS map_server map: YAML metadata + PGM (or PNG) image."""
-    import yaml
-
-    yaml_path = Path(yaml_path)
-    try:
-        meta = yaml.safe_load(yaml_path.read_text())
-    except yaml.YAMLError as error:
-        raise WorkspaceError(f"map {str(yaml_path)!r}: invalid YAML ({error})") from None
-    if not isinstance(meta, dict) or "image" not in meta or "resolution" not in meta:
-        raise WorkspaceError(f"map {str(yaml_path)!r}: a map_server YAML needs 'image' and 'resolution'")
-    try:
-        resolution = float(meta["resolution"]) if resolution_m is None else resolution_m
-        occupied_thresh = float(meta.get("occupied_thresh", 0.65))
-        free_thresh = float(meta.get("free_thresh", 0.196))
-        negate = bool(int(meta.get("negate", 0)))
-    except (TypeError, ValueError):
-        raise WorkspaceError(f"map {str(yaml_path)!r}: resolution/thresholds/negate must be numbers") from None
-    image_path = Path(str(meta["image"]))
-    if not image_path.is_absolute():
-        image_path = yaml_path.parent / image_path
-    grey = _read_grey(image_path, label=f"map {str(yaml_path)!r}: image {str(image_path)!r}")
-    occupancy = grey if negate else 1.0 - grey
-    free = occupancy < free_thresh
-    # occupied (> occupied_thresh) and unknown (between the thresholds) are both not free.
-    del occupied_thresh
-    return Workspace(name=yaml_path.stem, occupied=np.ascontiguousarray(~free[::-1]), resolution_m=resolution)
+def builtin_workspace(name: str, *, resolution_m: float | None = None) -> Workspace | None:
+    """The built-in map `name` (optionally at another resolution), or None when there is none."""
+    if name not in BUILTIN_MAPS:
+        return None
+    workspace = BUILTIN_MAPS[name]()
+    if resolution_m is not None:
+        workspace = Workspace(name=workspace.name, occupied=workspace.occupied, resolution_m=resolution_m)
+    return workspace
 
 
 # ---------------------------------------------------------------------------------------------

@@ -13,7 +13,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 def corridor(*args: str, timeout_s: float = 120.0) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "cli.main", *args],
+        [sys.executable, "-m", "corridor.cli.main", *args],
         cwd=REPO,
         capture_output=True,
         text=True,

@@ -10,9 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from traffic.grid import read_scen
-from traffic.validate import validate_grid_paths
-from traffic.world import read_movingai_grid
+from corridor.maps import read_movingai_grid, read_scen
+from corridor.traffic.validate import validate_grid_paths
 
 REPO = Path(__file__).resolve().parents[2]
 SHARED_MAPS = REPO.parent / "shared" / "maps"
@@ -32,7 +31,7 @@ map
 
 def _corridor(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-c", "import sys; from cli.main import main; sys.exit(main())", "mapf", *args],
+        [sys.executable, "-c", "import sys; from corridor.cli.main import main; sys.exit(main())", "mapf", *args],
         cwd=REPO,
         capture_output=True,
         text=True,

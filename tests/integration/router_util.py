@@ -24,14 +24,15 @@ from typing import Any
 
 import zenoh
 
-from protocol.keys import Keys
-from protocol.transport import Bus, Inbox, LivelinessEvent, Received, open_bus
+from corridor.protocol.keys import Keys
+from corridor.protocol.transport import Bus, Inbox, LivelinessEvent, Received, open_bus
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"
-# `python -m cli.main` would import cli.main twice (as __main__ and as cli.main, which holds the
+# `python -m corridor.cli.main` would import corridor.cli.main twice (as __main__ and as
+# corridor.cli.main, which holds the
 # UsageError the subcommands raise); calling main() avoids the duplicate.
-CORRIDOR = [sys.executable, "-c", "import sys; from cli.main import main; sys.exit(main(sys.argv[1:]))"]
+CORRIDOR = [sys.executable, "-c", "import sys; from corridor.cli.main import main; sys.exit(main(sys.argv[1:]))"]
 START_TIMEOUT_S = 15.0
 STOP_TIMEOUT_S = 10.0
 

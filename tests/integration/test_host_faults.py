@@ -7,10 +7,10 @@ import time
 
 import msgpack
 
-from protocol.codec import decode, encode
-from protocol.keys import Keys
-from protocol.messages import HostStatus, Scan
-from protocol.transport import Inbox, Received, loopback_agent_config, open_bus
+from corridor.protocol.codec import decode, encode
+from corridor.protocol.keys import Keys
+from corridor.protocol.messages import HostStatus, Scan
+from corridor.protocol.transport import Inbox, Received, loopback_agent_config, open_bus
 from tests.integration.procs import corridor, json_summary, reaped
 
 KEYS = Keys("default")

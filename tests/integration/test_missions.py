@@ -11,15 +11,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from host.fleet import MISSION_DOC
-from host.store import Store
-from protocol.codec import decode, encode
-from protocol.keys import Keys
-from protocol.messages import AgentState, HostStatus, ReservationsReply, ReservationsRequest
-from protocol.transport import Bus, Inbox, Received, loopback_agent_config, open_bus
+from corridor.host.fleet import MISSION_DOC
+from corridor.host.store import Store
+from corridor.protocol.codec import decode, encode
+from corridor.protocol.keys import Keys
+from corridor.protocol.messages import AgentState, HostStatus, ReservationsReply, ReservationsRequest
+from corridor.protocol.transport import Bus, Inbox, Received, loopback_agent_config, open_bus
+from corridor.traffic.occupancy import OccupancyTable
 from tests.integration.procs import corridor, json_summary, reaped
 from tests.rrd import entity_paths, timelines
-from traffic.occupancy import OccupancyTable
 
 KEYS = Keys("default")
 FAST = ("--time-scale", "20", "--speed", "1.0")
@@ -191,7 +191,7 @@ async def test_bad_and_forged_states_do_not_disturb_a_run(free_port: int) -> Non
 async def test_plan_queryable_answers_on_the_hosts_map_and_count_agents_share_a_process(free_port: int) -> None:
     """`host/plan` serves safe and fast paths on the map the host built; one `--count 3` process
     carries the whole fleet (three ids, three tokens)."""
-    from protocol.messages import PlanReply, PlanRequest
+    from corridor.protocol.messages import PlanReply, PlanRequest
 
     port = str(free_port)
     host = corridor("host", "--agents", "3", "--missions", "1", "--port", port, "--json", *FAST)

@@ -19,9 +19,9 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from protocol.errors import TransportError
-from protocol.keys import Keys
-from protocol.transport import LivelinessEvent, load_config, open_bus
+from corridor.protocol.errors import TransportError
+from corridor.protocol.keys import Keys
+from corridor.protocol.transport import LivelinessEvent, load_config, open_bus
 from tests.integration.procs import corridor, json_summary, reaped
 from tests.integration.router_util import (
     DEPLOY,

@@ -17,9 +17,9 @@ from pathlib import Path
 
 import pytest
 
-from protocol.errors import TransportError
-from protocol.keys import Keys
-from protocol.transport import load_config, open_bus
+from corridor.protocol.errors import TransportError
+from corridor.protocol.keys import Keys
+from corridor.protocol.transport import load_config, open_bus
 from tests.integration.router_util import (
     DEPLOY,
     RouterProcess,

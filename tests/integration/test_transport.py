@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import asyncio
 
-from protocol.keys import Keys
-from protocol.transport import loopback_agent_config, loopback_host_config, open_bus
+from corridor.protocol.keys import Keys
+from corridor.protocol.transport import loopback_agent_config, loopback_host_config, open_bus
 
 KEYS = Keys("test")
 

@@ -8,9 +8,9 @@ from typing import Any
 import msgpack
 import pytest
 
-from protocol.codec import DEFAULT_MAX_BYTES, decode, encode
-from protocol.errors import FieldError, PayloadTooLarge, ProtocolError, SchemaMismatch
-from protocol.messages import (
+from corridor.protocol.codec import DEFAULT_MAX_BYTES, decode, encode
+from corridor.protocol.errors import FieldError, PayloadTooLarge, ProtocolError, SchemaMismatch
+from corridor.protocol.messages import (
     MESSAGE_TYPES,
     AgentState,
     HostStatus,

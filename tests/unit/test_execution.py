@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from traffic.execution import match_on_plan, min_separation
+from corridor.traffic.execution import match_on_plan, min_separation
 
 
 def straight_plan() -> tuple[np.ndarray, np.ndarray]:

@@ -7,15 +7,17 @@ import math
 import numpy as np
 import pytest
 
-from traffic.exploration import (
+from corridor.maps import load_workspace
+from corridor.traffic.exploration import (
     ExplorationConfig,
     ExplorationSession,
     ScanRecord,
     Strategy,
     run_exploration,
 )
-from traffic.robot import MoveOrder, Pose, SimRobot, robot_seed, start_poses, wrap_angle
-from traffic.world import Workspace, load_workspace
+from corridor.traffic.geometry import wrap_angle
+from corridor.traffic.robot import MoveOrder, Pose, SimRobot, robot_seed, start_poses
+from corridor.traffic.world import Workspace
 
 
 @pytest.fixture(scope="module")

@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from traffic.grid import (
+from corridor.maps import read_scen
+from corridor.traffic.grid import (
     GridGraph,
     ScenarioError,
     ScenarioTask,
     check_tasks,
     lower_bound,
     random_tasks,
-    read_scen,
     solve_grid_mapf,
     warehouse_grid,
 )

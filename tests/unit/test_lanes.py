@@ -8,10 +8,10 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from traffic.lanes import LaneError, Segment, build_lanes, corridor_densities, lane_width
-from traffic.occupancy import OccupancyTable, Reservation
-from traffic.planner import Request, plan_prioritized, plan_sipp
-from traffic.validate import Trajectory, validate
+from corridor.traffic.lanes import LaneError, Segment, build_lanes, corridor_densities, lane_width
+from corridor.traffic.occupancy import OccupancyTable, Reservation
+from corridor.traffic.planner import Request, plan_prioritized, plan_sipp
+from corridor.traffic.validate import Trajectory, validate
 
 DIAMETER_M, ERROR_M = 0.5, 0.25  # lane width 1.0 m
 
@@ -198,9 +198,9 @@ def test_corridor_density_from_the_table_goes_onto_the_roadmap() -> None:
 
 
 def test_lanes_on_a_real_safe_roadmap_plan_without_conflicts() -> None:
-    from traffic.navarea import AgentType, area_from_workspace
-    from traffic.roadmap import build_safe_roadmap
-    from traffic.world import load_workspace
+    from corridor.maps import load_workspace
+    from corridor.traffic.navarea import AgentType, area_from_workspace
+    from corridor.traffic.roadmap import build_safe_roadmap
 
     agent = AgentType()
     roadmap = build_safe_roadmap(area_from_workspace(load_workspace("warehouse"), agent))
@@ -313,9 +313,9 @@ def test_a_dock_added_off_the_lane_is_planned_to() -> None:
 @pytest.mark.parametrize("name", ["hall", "rooms"])
 @pytest.mark.parametrize("strategy", [1, 2])
 def test_seeded_instances_on_real_roadmaps_keep_separation(name: str, strategy: int) -> None:
-    from traffic.navarea import AgentType, area_from_workspace
-    from traffic.roadmap import build_safe_roadmap
-    from traffic.world import load_workspace
+    from corridor.maps import load_workspace
+    from corridor.traffic.navarea import AgentType, area_from_workspace
+    from corridor.traffic.roadmap import build_safe_roadmap
 
     agent = AgentType()
     roadmap = build_safe_roadmap(area_from_workspace(load_workspace(name), agent))

@@ -9,14 +9,14 @@ from functools import cache
 import numpy as np
 import pytest
 
-from traffic.lanes import LaneGraph, build_lanes
-from traffic.missions import Dispatch, Dispatcher, MissionParams, add_docks
-from traffic.navarea import AgentType, AreaOfNavigation, area_from_workspace
-from traffic.occupancy import OccupancyTable
-from traffic.roadmap import build_safe_roadmap
-from traffic.robot import start_poses
-from traffic.validate import Trajectory, validate
-from traffic.world import load_workspace
+from corridor.maps import load_workspace
+from corridor.traffic.lanes import LaneGraph, build_lanes
+from corridor.traffic.missions import Dispatch, Dispatcher, MissionParams, add_docks
+from corridor.traffic.navarea import AgentType, AreaOfNavigation, area_from_workspace
+from corridor.traffic.occupancy import OccupancyTable
+from corridor.traffic.roadmap import build_safe_roadmap
+from corridor.traffic.robot import start_poses
+from corridor.traffic.validate import Trajectory, validate
 
 RADIUS_M = 0.25
 
@@ -188,8 +188,8 @@ def test_export_restore_round_trip() -> None:
 
 
 def test_mission_trajectories_are_c2_splines_through_every_knot() -> None:
-    from traffic.missions import smooth_stretches
-    from traffic.spline import _evaluate, solve_knot_velocities
+    from corridor.traffic.missions import smooth_stretches
+    from corridor.traffic.spline import _evaluate, solve_knot_velocities
 
     # move along an L (4 knots), stop 2 s, move on (3 knots)
     times = np.array([0.0, 1.0, 2.0, 3.0, 5.0, 6.0, 7.0])

@@ -8,15 +8,16 @@ from typing import Any
 import numpy as np
 import pytest
 
-from traffic.navarea import (
+from corridor.maps import load_workspace
+from corridor.traffic.navarea import (
     AgentType,
     NavigationAreaError,
     accessibility,
     area_from_workspace,
     area_of_navigation,
 )
-from traffic.random_map import random_workspace
-from traffic.world import Workspace, load_workspace
+from corridor.traffic.random_map import random_workspace
+from corridor.traffic.world import Workspace
 
 RES = 0.1
 

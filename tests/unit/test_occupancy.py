@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from traffic.occupancy import OccupancyTable, ReservationConflict
+from corridor.traffic.occupancy import OccupancyTable, ReservationConflict
 
 
 def test_free_intervals_are_the_gaps_between_reservations() -> None:

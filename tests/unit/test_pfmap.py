@@ -11,9 +11,10 @@ import math
 import numpy as np
 import pytest
 
-from traffic.pfmap import PFMap, PFParams, PFSnapshot, evaluate_map, project_free, true_pf
-from traffic.sonar import SonarConfig, simulate_scans
-from traffic.world import Workspace, load_workspace
+from corridor.maps import load_workspace
+from corridor.traffic.pfmap import PFMap, PFParams, PFSnapshot, evaluate_map, project_free, true_pf
+from corridor.traffic.sonar import SonarConfig, simulate_scans
+from corridor.traffic.world import Workspace
 
 E = math.exp
 RING4 = SonarConfig(n_sensors=4, max_range_m=30.0, beam_half_angle_rad=math.pi / 4)

@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from traffic.grid import GridGraph, ScenarioTask, random_tasks, solve_grid_mapf
-from traffic.occupancy import OccupancyTable, Reservation
-from traffic.planner import Request, plan_prioritized, plan_sipp
-from traffic.validate import validate, validate_grid_paths
+from corridor.traffic.grid import GridGraph, ScenarioTask, random_tasks, solve_grid_mapf
+from corridor.traffic.occupancy import OccupancyTable, Reservation
+from corridor.traffic.planner import Request, plan_prioritized, plan_sipp
+from corridor.traffic.validate import validate, validate_grid_paths
 
 
 def _open_grid(width: int, height: int) -> GridGraph:

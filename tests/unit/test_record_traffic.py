@@ -9,10 +9,10 @@ import networkx as nx
 import numpy as np
 import rerun as rr
 
-from host.record_traffic import log_lanes, log_occupancy, log_reserved_windows, segment_states
+from corridor.host.record_traffic import log_lanes, log_occupancy, log_reserved_windows, segment_states
+from corridor.traffic.lanes import LaneGraph, build_lanes
+from corridor.traffic.occupancy import OccupancyTable
 from tests.rrd import entity_paths, scalar_series, timelines
-from traffic.lanes import LaneGraph, build_lanes
-from traffic.occupancy import OccupancyTable
 
 
 def _lanes() -> LaneGraph:

@@ -11,9 +11,10 @@ import pytest
 import shapely
 from shapely.geometry import LineString, Point, box
 
-from traffic.navarea import AgentType, AreaOfNavigation, area_from_workspace, area_of_navigation
-from traffic.random_map import random_workspace
-from traffic.roadmap import (
+from corridor.maps import load_workspace
+from corridor.traffic.navarea import AgentType, AreaOfNavigation, area_from_workspace, area_of_navigation
+from corridor.traffic.random_map import random_workspace
+from corridor.traffic.roadmap import (
     FastRoadmap,
     GoalOutsideArea,
     PlanningError,
@@ -26,7 +27,6 @@ from traffic.roadmap import (
     plan_fast,
     plan_safe,
 )
-from traffic.world import load_workspace
 
 RES = 0.1
 PLAIN = AgentType(radius_m=0.4, absolute_error_m=0.1, relative_error=0.0, corner_error_m=0.0)
@@ -284,7 +284,7 @@ def test_bad_weights() -> None:
 
 
 def test_planner_facade() -> None:
-    from traffic.single_agent import build_planner
+    from corridor.traffic.single_agent import build_planner
 
     an = area_from_workspace(load_workspace("rooms"))
     planner = build_planner(an)

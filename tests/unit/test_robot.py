@@ -7,9 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from traffic.robot import MoveOrder, Pose, SimRobot, disc_collides, robot_seed, start_poses
-from traffic.sonar import SonarConfig
-from traffic.world import Workspace, load_workspace
+from corridor.maps import load_workspace
+from corridor.traffic.robot import MoveOrder, Pose, SimRobot, disc_collides, robot_seed, start_poses
+from corridor.traffic.sonar import SonarConfig
+from corridor.traffic.world import Workspace
 
 
 def room() -> Workspace:

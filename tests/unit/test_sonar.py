@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from traffic.sonar import SonarConfig, cast_rays, sensor_directions_rad, simulate_scan, simulate_scans
-from traffic.world import Workspace
+from corridor.traffic.sonar import SonarConfig, cast_rays, sensor_directions_rad, simulate_scan, simulate_scans
+from corridor.traffic.world import Workspace
 
 
 def box(width: int, height: int, resolution_m: float = 1.0) -> Workspace:

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 import shapely
 
-from traffic.navarea import AgentType, AreaOfNavigation, area_from_workspace, area_of_navigation
-from traffic.random_map import random_workspace
-from traffic.roadmap import (
+from corridor.maps import load_workspace
+from corridor.traffic.navarea import AgentType, AreaOfNavigation, area_from_workspace, area_of_navigation
+from corridor.traffic.random_map import random_workspace
+from corridor.traffic.roadmap import (
     Route,
     build_fast_roadmap,
     build_safe_roadmap,
@@ -18,7 +19,7 @@ from traffic.roadmap import (
     plan_fast,
     plan_safe,
 )
-from traffic.spline import (
+from corridor.traffic.spline import (
     MotionLimits,
     SplineError,
     TimedPath,
@@ -27,7 +28,6 @@ from traffic.spline import (
     profile_time_s,
     solve_knot_velocities,
 )
-from traffic.world import load_workspace
 
 RES = 0.1
 PLAIN = AgentType(radius_m=0.4, absolute_error_m=0.1, relative_error=0.0, corner_error_m=0.0)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from host.store import Store, StoreError
+from corridor.host.store import Store, StoreError
 
 
 def test_round_trip_and_versions(tmp_path: Path) -> None:

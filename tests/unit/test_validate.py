@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from traffic.occupancy import Reservation
-from traffic.validate import Trajectory, validate, validate_grid_paths
+from corridor.traffic.occupancy import Reservation
+from corridor.traffic.validate import Trajectory, validate, validate_grid_paths
 
 
 def _r(segment: int | str, agent: str, t_in: float, t_out: float) -> Reservation:

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from traffic.world import WorkspaceError, builtin_names, load_workspace
+from corridor.maps import load_workspace
+from corridor.traffic.world import WorkspaceError, builtin_names
 
 
 def test_builtin_maps_are_closed_and_mostly_free() -> None:

@@ -41,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv: debug)")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, summary in SUBCOMMANDS.items():
-        module = importlib.import_module(f"cli.{name}")
+        module = importlib.import_module(f"corridor.cli.{name}")
         sub = subparsers.add_parser(name, help=summary, description=summary)
         module.add_arguments(sub)
         sub.set_defaults(_module=module)
@@ -65,8 +65,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    # Run the module's registered copy: under `python -m cli.main` this file is also `__main__`,
-    # and subcommands raise `cli.main.UsageError`, not `__main__.UsageError`.
-    from cli.main import main as registered_main
+    # Run the module's registered copy: under `python -m corridor.cli.main` this file is also `__main__`,
+    # and subcommands raise `corridor.cli.main.UsageError`, not `__main__.UsageError`.
+    from corridor.cli.main import main as registered_main
 
     sys.exit(registered_main())

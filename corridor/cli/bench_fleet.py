@@ -26,7 +26,7 @@ import sys
 import time
 from typing import Any
 
-from cli.main import UsageError
+from corridor.cli.main import UsageError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -49,12 +49,12 @@ def _free_port() -> int:
 async def _bench(args: argparse.Namespace) -> dict[str, Any]:
     import numpy as np
 
-    from protocol.codec import decode, encode
-    from protocol.errors import ProtocolError
-    from protocol.keys import KeyError_, Keys
-    from protocol.messages import AgentState, PlanCommand
-    from protocol.transport import loopback_host_config, open_bus
-    from traffic.execution import match_on_plan
+    from corridor.protocol.codec import decode, encode
+    from corridor.protocol.errors import ProtocolError
+    from corridor.protocol.keys import KeyError_, Keys
+    from corridor.protocol.messages import AgentState, PlanCommand
+    from corridor.protocol.transport import loopback_host_config, open_bus
+    from corridor.traffic.execution import match_on_plan
 
     keys = Keys("bench")
     port = _free_port()
@@ -68,7 +68,7 @@ async def _bench(args: argparse.Namespace) -> dict[str, Any]:
         first = 1
         for group in groups:
             command = [
-                sys.executable, "-m", "cli.main", "agent", "--id", "b", "--count", str(len(group)),
+                sys.executable, "-m", "corridor.cli.main", "agent", "--id", "b", "--count", str(len(group)),
                 "--first", str(first), "--fleet", "bench", "--port", str(port), "--fleet-size", str(args.agents),
                 "--index", str(first - 1), "--state-rate-hz", str(args.rate_hz), "--exit-with-parent",
             ]  # fmt: skip

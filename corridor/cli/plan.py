@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import uuid
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def parse_point(text: str, *, label: str) -> tuple[float, float]:
-    from cli.main import UsageError
+    from corridor.cli.main import UsageError
 
     parts = text.replace(" ", "").split(",")
     try:
@@ -55,7 +54,7 @@ def parse_point(text: str, *, label: str) -> tuple[float, float]:
 
 
 def _positive(value: float | None, flag: str, *, allow_zero: bool = False) -> None:
-    from cli.main import UsageError
+    from corridor.cli.main import UsageError
 
     if value is None:
         return
@@ -64,9 +63,10 @@ def _positive(value: float | None, flag: str, *, allow_zero: bool = False) -> No
 
 
 def run(args: argparse.Namespace) -> int:
-    from cli.main import UsageError
-    from traffic.navarea import AgentType, NavigationAreaError, area_from_workspace
-    from traffic.roadmap import (
+    from corridor.cli.main import UsageError
+    from corridor.maps import load_workspace
+    from corridor.traffic.navarea import AgentType, NavigationAreaError, area_from_workspace
+    from corridor.traffic.roadmap import (
         PlanningError,
         build_fast_roadmap,
         build_safe_roadmap,
@@ -74,8 +74,8 @@ def run(args: argparse.Namespace) -> int:
         plan_fast,
         plan_safe,
     )
-    from traffic.spline import MotionLimits, SplineError, fit_spline
-    from traffic.world import WorkspaceError, load_workspace
+    from corridor.traffic.spline import MotionLimits, SplineError, fit_spline
+    from corridor.traffic.world import WorkspaceError
 
     _positive(args.resolution, "--resolution")
     _positive(args.agent_radius, "--agent-radius")
@@ -138,7 +138,11 @@ def run(args: argparse.Namespace) -> int:
     recording = None
     if args.record is not None:
         shown = safe_roadmap if "safe" in modes else None
-        recording = _record(args.record, an, shown, fast_roadmap, routes, paths)
+        from corridor.host.record_planning import save_planning
+
+        recording = save_planning(
+            args.record, an, safe_roadmap=shown, fast_roadmap=fast_roadmap, routes=routes, paths=paths
+        )
     _print_table(workspace.name, an, start, goal, summary, limits, recording)
     if args.json:
         print(json.dumps(summary))
@@ -150,22 +154,6 @@ def _farthest(
 ) -> tuple[float, float]:
     assert point is not None
     return max(pair, key=lambda p: math.hypot(p[0] - point[0], p[1] - point[1]))
-
-
-def _record(path: Path, an: Any, safe_roadmap: Any, fast_roadmap: Any, routes: list[Any], paths: list[Any]) -> str:
-    import rerun as rr
-
-    from host.record_planning import log_planning
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    rec = rr.RecordingStream("corridor", recording_id=str(uuid.uuid4()))
-    rec.save(str(path))
-    try:
-        log_planning(rec, an, safe_roadmap=safe_roadmap, fast_roadmap=fast_roadmap, routes=routes, paths=paths)
-    finally:
-        rec.flush()
-        rec.disconnect()
-    return str(path)
 
 
 def _print_table(

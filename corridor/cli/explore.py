@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from cli.common import add_exploration_arguments, exploration_config, load_map
+from corridor.cli.common import add_exploration_arguments, exploration_config, load_map
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -29,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def record(path: Path, workspace: Any, result: Any) -> str | None:
     """Call the integrator's recorder hook if it exists; the path written, or None."""
     try:
-        recorder = importlib.import_module("host.recorder")
+        recorder = importlib.import_module("corridor.host.recorder")
     except ImportError:
         recorder = None
     hook = getattr(recorder, "record_exploration", None)
@@ -45,8 +45,8 @@ def record(path: Path, workspace: Any, result: Any) -> str | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cli.main import UsageError
-    from traffic.exploration import StepReport, run_exploration
+    from corridor.cli.main import UsageError
+    from corridor.traffic.exploration import StepReport, run_exploration
 
     workspace = load_map(args)
     config = exploration_config(args)

@@ -15,8 +15,8 @@ import sys
 from dataclasses import asdict
 from typing import Any
 
-from cli.common import add_exploration_arguments, exploration_config, load_map, print_summary
-from cli.main import UsageError
+from corridor.cli.common import add_exploration_arguments, exploration_config, load_map, print_summary
+from corridor.cli.main import UsageError
 
 log = logging.getLogger(__name__)
 
@@ -45,9 +45,9 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def host_config(args: argparse.Namespace) -> Any:
-    from host.config import HostConfig
-    from host.fleet import FleetConfig
-    from protocol.keys import KeyError_, check_id
+    from corridor.host.config import HostConfig
+    from corridor.host.fleet import FleetConfig
+    from corridor.protocol.keys import KeyError_, check_id
 
     if args.missions < 0:
         raise UsageError("--missions must not be negative")
@@ -87,10 +87,10 @@ def progress_line(report: Any, steps: int) -> None:
 
 async def serve_host(args: argparse.Namespace, zenoh_config: Any, *, install_signals: bool = True) -> Any:
     """Run the host service to completion; returns its HostSummary."""
-    from host.recorder import Recorder
-    from host.service import HostService
-    from protocol.errors import TransportError
-    from protocol.transport import open_bus
+    from corridor.host.recorder import Recorder
+    from corridor.host.service import HostService
+    from corridor.protocol.errors import TransportError
+    from corridor.protocol.transport import open_bus
 
     workspace = load_map(args)
     config = host_config(args)
@@ -123,8 +123,8 @@ def summary_dict(summary: Any) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from protocol.errors import TransportError
-    from protocol.transport import load_config, loopback_host_config
+    from corridor.protocol.errors import TransportError
+    from corridor.protocol.transport import load_config, loopback_host_config
 
     try:
         zenoh_config = load_config(args.zenoh) if args.zenoh else loopback_host_config(args.port)

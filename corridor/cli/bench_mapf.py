@@ -34,7 +34,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-DEFAULT_MAPS = Path(__file__).resolve().parents[2] / "shared" / "maps"
+DEFAULT_MAPS = Path(__file__).resolve().parents[3] / "shared" / "maps"
 
 PEER_SCRIPT = r"""
 import json, sys, time
@@ -79,9 +79,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cli.main import UsageError
-    from traffic.grid import read_scen, warehouse_grid
-    from traffic.world import WorkspaceError, read_movingai_grid
+    from corridor.cli.main import UsageError
+    from corridor.maps import read_movingai_grid, read_scen
+    from corridor.traffic.grid import warehouse_grid
+    from corridor.traffic.world import WorkspaceError
 
     try:
         counts = [int(n) for n in args.agents.split(",") if n]
@@ -164,8 +165,8 @@ def _instance(
     *,
     seed: int,
 ) -> dict[str, Any]:
-    from cli.mapf import solve_and_check
-    from traffic.grid import random_tasks
+    from corridor.cli.mapf import solve_and_check
+    from corridor.traffic.grid import random_tasks
 
     tasks = scen_tasks[:n] if scen_tasks is not None else random_tasks(blocked, n, seed=seed)
     ours = solve_and_check(blocked, tasks, time_limit_s=args.time_limit, seed=seed, weight=args.heuristic_weight)
@@ -204,7 +205,7 @@ def _peer_available(python: Path) -> bool:
 def _run_peer(python: Path, blocked: Any, tasks: list[Any], lower_bound: int, limit_s: float) -> dict[str, Any]:
     import numpy as np
 
-    from traffic.validate import validate_grid_paths
+    from corridor.traffic.validate import validate_grid_paths
 
     spec = {
         "blocked": blocked.astype(int).tolist(),
@@ -266,9 +267,9 @@ def _lane_latency(*, seed: int) -> dict[str, Any]:
     import networkx as nx
     import numpy as np
 
-    from traffic.lanes import build_lanes
-    from traffic.occupancy import OccupancyTable
-    from traffic.planner import HeuristicCache, Request, plan_prioritized, plan_sipp
+    from corridor.traffic.lanes import build_lanes
+    from corridor.traffic.occupancy import OccupancyTable
+    from corridor.traffic.planner import HeuristicCache, Request, plan_prioritized, plan_sipp
 
     roadmap = nx.Graph()
     side, spacing = 9, 12.0

@@ -25,8 +25,8 @@ import sys
 import time
 from pathlib import Path
 
-from cli.common import add_exploration_arguments, print_summary
-from cli.host import add_host_arguments, serve_host, summary_dict
+from corridor.cli.common import add_exploration_arguments, print_summary
+from corridor.cli.host import add_host_arguments, serve_host, summary_dict
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +57,7 @@ def agent_command(args: argparse.Namespace, agent_id: str, port: int) -> list[st
     command = [
         sys.executable,
         "-m",
-        "cli.main",
+        "corridor.cli.main",
         "agent",
         "--id",
         agent_id,
@@ -106,7 +106,7 @@ async def stop_processes(processes: dict[str, asyncio.subprocess.Process], grace
 
 
 async def launch(args: argparse.Namespace) -> tuple[dict[str, object], bool]:
-    from protocol.transport import loopback_host_config
+    from corridor.protocol.transport import loopback_host_config
 
     port = args.port or free_port()
     ids = [f"r{i + 1}" for i in range(args.agents)]
@@ -132,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
         args.record = str(Path("runs") / f"up-{time.strftime('%Y%m%d-%H%M%S')}.rrd")
     if args.no_record:
         args.record = None
-    from cli.common import load_map
+    from corridor.cli.common import load_map
 
     load_map(args)  # a missing map is a usage error before any process starts
     # The agents handle SIGINT themselves; the host's handler is installed in serve_host.

@@ -8,7 +8,7 @@ import math
 import sys
 from typing import Any
 
-from cli.main import UsageError
+from corridor.cli.main import UsageError
 
 STRATEGIES = ("directional-1", "directional-2", "random")
 
@@ -35,7 +35,8 @@ def add_exploration_arguments(parser: argparse.ArgumentParser) -> None:
 
 def load_workspace_or_exit(spec: str, resolution_m: float | None) -> Any:
     """The map, or a UsageError (exit 2) naming what is wrong with it."""
-    from traffic.world import WorkspaceError, load_workspace
+    from corridor.maps import load_workspace
+    from corridor.traffic.world import WorkspaceError
 
     if resolution_m is not None and not (math.isfinite(resolution_m) and resolution_m > 0):
         raise UsageError(f"--resolution must be positive, got {resolution_m}")
@@ -51,8 +52,8 @@ def load_map(args: argparse.Namespace) -> Any:
 
 def exploration_config(args: argparse.Namespace) -> Any:
     """The ExplorationConfig of these flags: the same for `up`, `host` and `explore`."""
-    from traffic.exploration import ExplorationConfig, Strategy
-    from traffic.pfmap import PFParams
+    from corridor.traffic.exploration import ExplorationConfig, Strategy
+    from corridor.traffic.pfmap import PFParams
 
     if args.agents < 1:
         raise UsageError(f"--agents must be at least 1, got {args.agents}")

@@ -18,12 +18,12 @@ import re
 import signal
 from typing import TYPE_CHECKING
 
-from cli.main import UsageError
+from corridor.cli.main import UsageError
 
 if TYPE_CHECKING:
-    from agents.runtime import Fault
-    from protocol.keys import Keys
-    from traffic.world import Workspace
+    from corridor.agents.runtime import Fault
+    from corridor.protocol.keys import Keys
+    from corridor.traffic.world import Workspace
 
 log = logging.getLogger(__name__)
 
@@ -51,9 +51,10 @@ def index_from_id(agent_id: str) -> int | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from agents.runtime import Fault
-    from protocol.keys import KeyError_, Keys, check_id
-    from traffic.world import WorkspaceError, load_workspace
+    from corridor.agents.runtime import Fault
+    from corridor.maps import load_workspace
+    from corridor.protocol.keys import KeyError_, Keys, check_id
+    from corridor.traffic.world import WorkspaceError
 
     if args.count < 1:
         raise UsageError("--count must be at least 1")
@@ -96,11 +97,11 @@ async def _serve(
     fleet_size: int,
     fault: Fault | None,
 ) -> int:
-    from agents.runtime import AgentRuntime
-    from protocol.errors import TransportError
-    from protocol.transport import load_config, loopback_agent_config, open_bus
-    from traffic.exploration import ExplorationConfig
-    from traffic.robot import SimRobot, robot_seed, start_poses
+    from corridor.agents.runtime import AgentRuntime
+    from corridor.protocol.errors import TransportError
+    from corridor.protocol.transport import load_config, loopback_agent_config, open_bus
+    from corridor.traffic.exploration import ExplorationConfig
+    from corridor.traffic.robot import SimRobot, robot_seed, start_poses
 
     defaults = ExplorationConfig(n_agents=fleet_size, seed=args.seed)
     poses = start_poses(workspace, n_agents=fleet_size, seed=args.seed, radius_m=defaults.robot_radius_m)

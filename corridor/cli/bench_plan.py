@@ -32,11 +32,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from cli.main import UsageError
-    from traffic.navarea import AgentType, area_from_workspace
-    from traffic.random_map import random_workspace
-    from traffic.roadmap import build_fast_roadmap, build_safe_roadmap, plan_fast, plan_safe
-    from traffic.spline import fit_spline
+    from corridor.cli.main import UsageError
+    from corridor.traffic.navarea import AgentType, area_from_workspace
+    from corridor.traffic.random_map import random_workspace
+    from corridor.traffic.roadmap import build_fast_roadmap, build_safe_roadmap, plan_fast, plan_safe
+    from corridor.traffic.spline import fit_spline
 
     if args.size < 50:
         raise UsageError(f"--size must be at least 50 cells, got {args.size}")

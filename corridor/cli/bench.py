@@ -19,7 +19,7 @@ BENCHMARKS: dict[str, str] = {
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     subparsers = parser.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")
     for name, summary in BENCHMARKS.items():
-        module = importlib.import_module(f"cli.bench_{name}")
+        module = importlib.import_module(f"corridor.cli.bench_{name}")
         sub = subparsers.add_parser(name, help=summary, description=summary)
         module.add_arguments(sub)
         sub.set_defaults(_bench_module=module)

@@ -40,9 +40,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cli.main import UsageError
-    from traffic.grid import ScenarioError, check_tasks, read_scen
-    from traffic.world import WorkspaceError, read_movingai_grid
+    from corridor.cli.main import UsageError
+    from corridor.maps import read_movingai_grid, read_scen
+    from corridor.traffic.grid import ScenarioError, check_tasks
+    from corridor.traffic.world import WorkspaceError
 
     if args.agents < 1:
         raise UsageError(f"--agents must be at least 1, got {args.agents}")
@@ -84,9 +85,9 @@ def solve_and_check(
     """Plans, commits to an occupancy table, validates; the summary of `--json` (shared with the bench)."""
     import time
 
-    from traffic.grid import GridGraph, solve_grid_mapf, warm_up
-    from traffic.occupancy import OccupancyTable
-    from traffic.validate import validate_grid_paths
+    from corridor.traffic.grid import GridGraph, solve_grid_mapf, warm_up
+    from corridor.traffic.occupancy import OccupancyTable
+    from corridor.traffic.validate import validate_grid_paths
 
     jit_load_s = warm_up()
     graph = GridGraph(blocked)

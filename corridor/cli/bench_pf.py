@@ -49,11 +49,11 @@ def _measure(
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from cli.common import load_workspace_or_exit
-    from cli.main import UsageError
-    from traffic.pfmap import PFMap, PFParams
-    from traffic.robot import start_poses
-    from traffic.sonar import SonarConfig, simulate_scans
+    from corridor.cli.common import load_workspace_or_exit
+    from corridor.cli.main import UsageError
+    from corridor.traffic.pfmap import PFMap, PFParams
+    from corridor.traffic.robot import start_poses
+    from corridor.traffic.sonar import SonarConfig, simulate_scans
 
     if args.batch < 1 or args.scans < 1 or not (args.seconds > 0):
         raise UsageError("--batch and --scans must be >= 1 and --seconds positive")

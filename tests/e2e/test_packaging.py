@@ -1,0 +1,47 @@
+"""corridor installs under one namespace: next to another distribution's `traffic` package, both
+import (the air-traffic toolbox on the package index is called `traffic`)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import sysconfig
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.slow
+def test_installs_beside_a_foreign_traffic_package(tmp_path: Path) -> None:
+    wheels = tmp_path / "wheels"
+    pip = [sys.executable, "-m", "pip"]
+    subprocess.run([*pip, "wheel", "-q", "--no-deps", "-w", str(wheels), str(REPO)], check=True, timeout=300)
+    (wheel,) = wheels.glob("corridor-*.whl")
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
+    python = venv / "bin" / "python"
+    site = Path(
+        subprocess.run(
+            [str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+            capture_output=True, text=True, check=True,
+        ).stdout.strip()
+    )  # fmt: skip
+    foreign = site / "traffic"
+    foreign.mkdir(parents=True)
+    (foreign / "__init__.py").write_text('WHO = "someone else\'s traffic"\n')
+    subprocess.run([*pip, "--python", str(python), "install", "-q", "--no-deps", str(wheel)], check=True, timeout=300)
+    # corridor's dependencies come from the test's own environment (appended after the venv's own).
+    (site / "deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    probe = (
+        "import traffic, corridor, corridor.traffic.world as w; "
+        "print(traffic.WHO); print(w.__file__); print(corridor.load_workspace('hall').name)"
+    )
+    done = subprocess.run([str(python), "-c", probe], capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert done.returncode == 0, done.stderr
+    who, world_file, name = done.stdout.split("\n")[:3]
+    assert who == "someone else's traffic"
+    assert world_file.startswith(str(site / "corridor" / "traffic"))
+    assert name == "hall"
+    assert not (site / "host").exists() and not (site / "cli").exists() and not (site / "protocol").exists()
