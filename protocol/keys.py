@@ -3,7 +3,6 @@
 corridor/<fleet>/agent/<agent_id>/scan     agent → host   Scan
 corridor/<fleet>/agent/<agent_id>/state    agent → host   AgentState
 corridor/<fleet>/agent/<agent_id>/cmd      host → agent   MoveCommand, MissionPlan, ...
-corridor/<fleet>/host/map                  host → all     map summary
 corridor/<fleet>/host/status               host → all     HostStatus
 corridor/<fleet>/host/plan                 queryable      single-agent planning
 corridor/<fleet>/host/reservations         queryable      occupancy-table queries
@@ -70,10 +69,6 @@ class Keys:
     @property
     def all_cmds(self) -> str:
         return f"{self.prefix}/agent/*/cmd"
-
-    @property
-    def host_map(self) -> str:
-        return f"{self.prefix}/host/map"
 
     @property
     def host_status(self) -> str:

@@ -17,12 +17,11 @@ is in front of and beyond that sensor's echo (the shadow of the sensed obstacle)
 by another sensor's half-plane — the first-order artefact around corners — gives no evidence and
 stays non-visited. Otherwise û_j = Σ_i exp(−λ D̂_i^j) (eq 6).
 
-Which association (measured, `corridor explore` Table 1 scans on the hall re-folded both ways):
-with the default cone sonar (nearest echo of 3 rays over ±11.25°) eq (3) has the lower eq-18
-error (0.53 against 0.73 on the cells both estimate) and folds ~100× faster; the exact re-cast
-wins only for an ideal single-ray sensor (0.25 against 0.58), because a cone's nearest echo does
-not come from the centre ray the re-cast puts it on, while eq (3)'s perpendicular wall is what a
-nearest-echo reading of an oblique wall means. So eq (3) is the default; "exact" stays selectable.
+Which association: with the default cone sonar (nearest echo of 3 rays over ±11.25°) eq (3) has
+the lower eq-18 error and folds much faster than the exact re-cast (README, "Measured"); the exact
+re-cast wins only for an ideal single-ray sensor, because a cone's nearest echo does not come from
+the centre ray the re-cast puts it on, while eq (3)'s perpendicular wall is what a nearest-echo
+reading of an oblique wall means. So eq (3) is the default; "exact" stays selectable.
 
 Fusion (eqs 7-10). Ω_j collects every accepted û_j with its weight; u_j is the weight-normalised
 mean Σ û w / Σ w (eqs 9-10), except that a measurement taken at the location itself (the scan's
@@ -48,6 +47,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -56,7 +56,8 @@ from corridor.traffic.sonar import SonarConfig, cast_rays
 from corridor.traffic.world import Workspace
 
 FloatArray = NDArray[np.float64]
-ASSOCIATIONS = ("first-order", "exact")
+Association = Literal["first-order", "exact"]
+ASSOCIATIONS: tuple[Association, ...] = ("first-order", "exact")
 _NO_ECHO_CELLS = 1.0e6  # the distance a no-echo reading stands for, in cells
 
 
@@ -67,7 +68,7 @@ class PFParams:
     eta: float = 1.0 / 600.0
     lam: float = 1.0
     association_radius_cells: float = 8.0
-    association: str = "first-order"
+    association: Association = "first-order"
     free_threshold: float = 6.0  # projection: u above this counts as obstacle
     obstacle_share_max: float = 0.9  # projection: free needs less than this share of weight "behind"
 
@@ -275,7 +276,7 @@ class PFMap:
         a = d_lattice + fx[:, None] * self._lattice_cos[None, :] + fy[:, None] * self._lattice_sin[None, :]
         # û = exp(−λA) · exp(λS), an (N, n) × (n, M) product. numpy's own einsum loop, not BLAS:
         # with an inner dimension of 16 a threaded BLAS call costs far more than it saves on a
-        # busy machine (measured 8 ms against 0.5 ms for 512 scans).
+        # busy machine (an order of magnitude slower for a batch of 512 scans).
         u_hat = np.einsum("nc,cm->nm", np.exp(-lam * a), self._exp_s_t, optimize=False)
         a32 = a.astype(np.float32)
         behind = self._s32[0][None, :] > a32[:, 0:1]

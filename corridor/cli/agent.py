@@ -71,13 +71,10 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(str(error)) from None
     fault = None
     if args.fault:
-        parts = args.fault.split(":")
-        try:
-            if len(parts) != 3 or parts[0] != "delay":
-                raise ValueError
-            fault = Fault(kind=parts[0], at_s=float(parts[1]), duration_s=float(parts[2]))
-        except ValueError:
-            raise UsageError(f"--fault {args.fault!r}: expected delay:AT_S:DURATION_S") from None
+        from corridor.cli.checks import parse_fault
+
+        kind, at_s, duration_s = parse_fault(args.fault)
+        fault = Fault(kind=kind, at_s=at_s, duration_s=duration_s)
     indices = []
     for offset, agent_id in enumerate(ids):
         index = args.index + offset if args.index is not None else index_from_id(agent_id)

@@ -6,7 +6,8 @@ Each benchmark lives in `cli/bench_<name>.py` with `add_arguments(parser)` and `
 from __future__ import annotations
 
 import argparse
-import importlib
+
+from corridor.cli.main import add_subcommands
 
 BENCHMARKS: dict[str, str] = {
     "pf": "PF-map ingestion: scans folded per second at Table 1 parameters",
@@ -17,12 +18,7 @@ BENCHMARKS: dict[str, str] = {
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    subparsers = parser.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")
-    for name, summary in BENCHMARKS.items():
-        module = importlib.import_module(f"corridor.cli.bench_{name}")
-        sub = subparsers.add_parser(name, help=summary, description=summary)
-        module.add_arguments(sub)
-        sub.set_defaults(_bench_module=module)
+    add_subcommands(parser, BENCHMARKS, "corridor.cli.bench_", dest="benchmark", attribute="_bench_module")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -6,9 +6,13 @@ import argparse
 import json
 import math
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from corridor.cli.main import UsageError
+
+if TYPE_CHECKING:  # the heavy modules are imported inside the functions, to keep --help fast
+    from corridor.traffic.exploration import ExplorationConfig
+    from corridor.traffic.world import Workspace
 
 STRATEGIES = ("directional-1", "directional-2", "random")
 
@@ -30,10 +34,10 @@ def add_exploration_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--association-radius", type=float, default=None, help="association radius in cells (default: d_m = 8)"
     )
-    parser.add_argument("--json", action="store_true", help="print one JSON summary as the last stdout line")
+    parser.add_argument("--json", action="store_true", help="stdout: one JSON summary only (text goes to stderr)")
 
 
-def load_workspace_or_exit(spec: str, resolution_m: float | None) -> Any:
+def load_workspace_or_exit(spec: str, resolution_m: float | None) -> Workspace:
     """The map, or a UsageError (exit 2) naming what is wrong with it."""
     from corridor.maps import load_workspace
     from corridor.traffic.world import WorkspaceError
@@ -46,11 +50,11 @@ def load_workspace_or_exit(spec: str, resolution_m: float | None) -> Any:
         raise UsageError(str(error)) from None
 
 
-def load_map(args: argparse.Namespace) -> Any:
+def load_map(args: argparse.Namespace) -> Workspace:
     return load_workspace_or_exit(args.map, args.resolution)
 
 
-def exploration_config(args: argparse.Namespace) -> Any:
+def exploration_config(args: argparse.Namespace) -> ExplorationConfig:
     """The ExplorationConfig of these flags: the same for `up`, `host` and `explore`."""
     from corridor.traffic.exploration import ExplorationConfig, Strategy
     from corridor.traffic.pfmap import PFParams
@@ -71,9 +75,12 @@ def exploration_config(args: argparse.Namespace) -> Any:
     )
 
 
+JSON_DECIMALS = 6  # every command's JSON rounds floats the same way
+
+
 def _clean(value: Any) -> Any:
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
+    if isinstance(value, float):
+        return round(value, JSON_DECIMALS) if math.isfinite(value) else None
     if isinstance(value, dict):
         return {k: _clean(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
@@ -81,9 +88,16 @@ def _clean(value: Any) -> Any:
     return value
 
 
+def emit_json(result: dict[str, Any]) -> None:
+    """The one JSON object of a `--json` run, on stdout (floats rounded alike, NaN/inf as null)."""
+    print(json.dumps(_clean(result), sort_keys=False), flush=True)
+
+
 def print_summary(summary: dict[str, Any], *, as_json: bool, title: str) -> None:
-    """A readable block on stdout; with --json, one JSON object as the last line."""
-    print(title)
+    """A readable block (on stderr with --json, stdout otherwise), then with --json one JSON object
+    on stdout."""
+    out = sys.stderr if as_json else sys.stdout
+    print(title, file=out)
     for key, value in summary.items():
         if isinstance(value, float):
             text = f"{value:.4f}"
@@ -93,7 +107,6 @@ def print_summary(summary: dict[str, Any], *, as_json: bool, title: str) -> None
             text = ", ".join(map(str, value)) or "-"
         else:
             text = "-" if value is None else str(value)
-        print(f"  {key:<22} {text}")
+        print(f"  {key:<22} {text}", file=out)
     if as_json:
-        sys.stdout.flush()
-        print(json.dumps(_clean(summary), sort_keys=False))
+        emit_json(summary)

@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-from corridor.cli.common import add_exploration_arguments, exploration_config, load_map
+from corridor.cli.common import add_exploration_arguments, emit_json, exploration_config, load_map
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -50,15 +49,17 @@ def run(args: argparse.Namespace) -> int:
 
     workspace = load_map(args)
     config = exploration_config(args)
-    if args.record is not None and args.record.suffix != ".rrd":
-        raise UsageError(f"--record expects a .rrd path, got {str(args.record)!r}")
+    if args.record is not None:
+        from corridor.cli.checks import check_output_file
+
+        check_output_file(args.record, flag="--record", suffix=".rrd")
 
     def progress(report: StepReport) -> None:
         if not args.quiet:
             print(
                 f"step {report.step:4d}/{config.steps}  scans {report.n_scans:5d}  "
-                f"coverage {report.coverage:.3f}  IoU {report.free_space_iou:.3f}  "
-                f"eq18 {report.pf_rms_error:.3f}  contacts {report.contacts}",
+                f"coverage {report.coverage:.3f}  free_space_iou {report.free_space_iou:.3f}  "
+                f"pf_rms_error {report.pf_rms_error:.3f}  contacts {report.contacts}",
                 file=sys.stderr,
             )
 
@@ -74,9 +75,9 @@ def run(args: argparse.Namespace) -> int:
         "agents": config.n_agents,
         "steps": result.move_rounds,
         "scans": result.n_scans,
-        "coverage": round(metrics.coverage, 4),
-        "pf_rms_error": round(metrics.pf_rms_error, 4),
-        "free_space_iou": round(metrics.free_space_iou, 4),
+        "coverage": metrics.coverage,
+        "pf_rms_error": metrics.pf_rms_error,
+        "free_space_iou": metrics.free_space_iou,
         "recording": recording,
         "map": workspace.name,
         "strategy": str(config.strategy),
@@ -85,15 +86,15 @@ def run(args: argparse.Namespace) -> int:
         "association_radius_cells": config.pf.association_radius_cells,
         "finished_by": result.finished_by,
         "contacts": sum(r.contacts for r in result.reports),
-        "coverage_by_step": [round(r.coverage, 4) for r in result.reports],
-        "wall_s": round(wall_s, 3),
+        "coverage_by_step": [r.coverage for r in result.reports],
+        "wall_s": wall_s,
     }
     print(
         f"explored {workspace.name} with {config.n_agents} agents ({config.strategy}, seed {config.seed}): "
         f"{result.move_rounds} steps, {result.n_scans} scans, coverage {metrics.coverage:.3f}, "
-        f"free-space IoU {metrics.free_space_iou:.3f}, eq-18 error {metrics.pf_rms_error:.3f}, "
+        f"free_space_iou {metrics.free_space_iou:.3f}, pf_rms_error {metrics.pf_rms_error:.3f}, "
         f"finished by {result.finished_by}, {wall_s:.2f} s" + (f", recording {recording}" if recording else "")
     )
     if args.json:
-        print(json.dumps(summary))
+        emit_json(summary)
     return 0

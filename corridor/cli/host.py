@@ -13,10 +13,16 @@ import logging
 import signal
 import sys
 from dataclasses import asdict
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from corridor.cli.common import add_exploration_arguments, exploration_config, load_map, print_summary
 from corridor.cli.main import UsageError
+
+if TYPE_CHECKING:  # imported inside the functions at run time, to keep --help fast
+    import zenoh
+
+    from corridor.host.config import HostConfig
+    from corridor.host.service import HostSummary, RoundReport
 
 log = logging.getLogger(__name__)
 
@@ -28,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def add_host_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--zenoh", metavar="CONFIG", default=None, help="Zenoh JSON5 config (default: loopback)")
-    parser.add_argument("--port", type=int, default=7447, help="loopback listen port when no --zenoh (7447)")
+    parser.add_argument("--port", type=int, default=7447, help="loopback listen port when no --zenoh (0: a free port)")
     parser.add_argument("--fleet", default="default", help="fleet name in the key space")
     parser.add_argument("--record", metavar="FILE.rrd", default=None, help="write the Rerun recording here")
     parser.add_argument("--round-timeout", type=float, default=5.0, help="seconds a round waits for scans (5)")
@@ -44,15 +50,18 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--state", metavar="DIR", default=None, help="persist host state here; resume if present")
 
 
-def host_config(args: argparse.Namespace) -> Any:
+def host_config(args: argparse.Namespace) -> HostConfig:
+    from corridor.cli.checks import check_non_negative, check_port, check_positive
     from corridor.host.config import HostConfig
     from corridor.host.fleet import FleetConfig
     from corridor.protocol.keys import KeyError_, check_id
 
     if args.missions < 0:
-        raise UsageError("--missions must not be negative")
-    if not (args.time_scale > 0 and args.speed > 0 and args.slack > 0):
-        raise UsageError("--time-scale, --speed and --slack must be positive")
+        raise UsageError(f"--missions must not be negative, got {args.missions}")
+    for flag in ("time_scale", "speed", "slack", "round_timeout", "startup_timeout", "mission_timeout"):
+        check_positive(getattr(args, flag), flag="--" + flag.replace("_", "-"))
+    check_non_negative(args.min_round, flag="--min-round")
+    check_port(args.port, allow_zero=True)
     exploration = exploration_config(args)
     missions = FleetConfig(
         missions_per_agent=args.missions, time_scale=args.time_scale, speed_mps=args.speed, slack_s=args.slack,
@@ -74,18 +83,21 @@ def host_config(args: argparse.Namespace) -> Any:
     )
 
 
-def progress_line(report: Any, steps: int) -> None:
+def progress_line(report: RoundReport, steps: int) -> None:
     m = report.metrics
     missing = f"  missing {','.join(report.missing)}" if report.missing else ""
     print(
         f"step {report.step:>3}/{steps}  scans {report.scans}  coverage {m.coverage:.3f}  "
-        f"eq18 {m.pf_rms_error:.4f}  iou {m.free_space_iou:.3f}  {report.waited_s * 1000:.0f} ms{missing}",
+        f"pf_rms_error {m.pf_rms_error:.3f}  free_space_iou {m.free_space_iou:.3f}  "
+        f"{report.waited_s * 1000:.0f} ms{missing}",
         file=sys.stderr,
         flush=True,
     )
 
 
-async def serve_host(args: argparse.Namespace, zenoh_config: Any, *, install_signals: bool = True) -> Any:
+async def serve_host(
+    args: argparse.Namespace, zenoh_config: zenoh.Config, *, install_signals: bool = True
+) -> HostSummary:
     """Run the host service to completion; returns its HostSummary."""
     from corridor.host.recorder import Recorder
     from corridor.host.service import HostService
@@ -118,14 +130,25 @@ async def serve_host(args: argparse.Namespace, zenoh_config: Any, *, install_sig
             recorder.close()
 
 
-def summary_dict(summary: Any) -> dict[str, Any]:
+def summary_dict(summary: HostSummary) -> dict[str, Any]:
     return asdict(summary)
+
+
+def check_host_arguments(args: argparse.Namespace) -> None:
+    """Every flag and path of `host` (and `up`), checked before anything starts (UsageError)."""
+    from corridor.cli.checks import check_output_file
+
+    load_map(args)
+    host_config(args)
+    if args.record:
+        check_output_file(args.record, flag="--record", suffix=".rrd")
 
 
 def run(args: argparse.Namespace) -> int:
     from corridor.protocol.errors import TransportError
     from corridor.protocol.transport import load_config, loopback_host_config
 
+    check_host_arguments(args)
     try:
         zenoh_config = load_config(args.zenoh) if args.zenoh else loopback_host_config(args.port)
     except TransportError as error:

@@ -60,8 +60,10 @@ def run(args: argparse.Namespace) -> int:
         check_tasks(blocked, tasks)
     except (WorkspaceError, ScenarioError) as error:
         raise UsageError(str(error)) from None
-    if args.out is not None and not args.out.parent.is_dir():
-        raise UsageError(f"--out: directory {str(args.out.parent)!r} does not exist")
+    if args.out is not None:
+        from corridor.cli.checks import check_output_file
+
+        check_output_file(args.out, flag="--out")
     summary = solve_and_check(
         blocked, tasks, time_limit_s=args.time_limit, seed=args.seed, out=args.out, weight=args.heuristic_weight
     )

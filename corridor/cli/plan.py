@@ -77,6 +77,10 @@ def run(args: argparse.Namespace) -> int:
     from corridor.traffic.spline import MotionLimits, SplineError, fit_spline
     from corridor.traffic.world import WorkspaceError
 
+    if args.record is not None:
+        from corridor.cli.checks import check_output_file
+
+        check_output_file(args.record, flag="--record", suffix=".rrd")
     _positive(args.resolution, "--resolution")
     _positive(args.agent_radius, "--agent-radius")
     _positive(args.v_max, "--v-max")

@@ -48,10 +48,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from corridor.cli.checks import check_endpoint
     from corridor.protocol.errors import RouterStartError, TransportError
     from corridor.protocol.keys import KeyError_, Keys
     from corridor.protocol.transport import router_config, serve_router
 
+    for endpoint in args.listen or []:
+        check_endpoint(endpoint, flag="--listen")
     try:
         watch_prefix = Keys(args.watch).prefix if args.watch else None
     except KeyError_ as error:

@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 
 from corridor.cli.common import add_exploration_arguments, print_summary
-from corridor.cli.host import add_host_arguments, serve_host, summary_dict
+from corridor.cli.host import add_host_arguments, check_host_arguments, serve_host, summary_dict
 
 log = logging.getLogger(__name__)
 
@@ -128,13 +128,24 @@ async def launch(args: argparse.Namespace) -> tuple[dict[str, object], bool]:
 
 
 def run(args: argparse.Namespace) -> int:
-    if not args.record and not args.no_record:
-        args.record = str(Path("runs") / f"up-{time.strftime('%Y%m%d-%H%M%S')}.rrd")
-    if args.no_record:
-        args.record = None
-    from corridor.cli.common import load_map
+    from corridor.cli.checks import parse_fault
+    from corridor.cli.main import UsageError
 
-    load_map(args)  # a missing map is a usage error before any process starts
+    if args.zenoh:
+        raise UsageError("--zenoh: `up` runs host and agents on loopback; use `corridor host --zenoh` for a router")
+    if args.record and args.no_record:
+        raise UsageError("--record and --no-record exclude each other")
+    if not args.record and not args.no_record:
+        Path("runs").mkdir(exist_ok=True)  # the default place, and the only directory `up` creates
+        args.record = str(Path("runs") / f"up-{time.strftime('%Y%m%d-%H%M%S')}.rrd")
+    for fault in args.agent_fault:
+        target, sep, spec = fault.partition("=")
+        if not sep or target not in {f"r{i + 1}" for i in range(max(args.agents, 0))}:
+            raise UsageError(
+                f"--agent-fault {fault!r}: expected ID=KIND:AT_S:DURATION_S, ID one of r1..r{args.agents}"
+            )
+        parse_fault(spec, flag="--agent-fault")
+    check_host_arguments(args)  # every flag and path, before any process starts
     # The agents handle SIGINT themselves; the host's handler is installed in serve_host.
     signal.signal(signal.SIGINT, signal.default_int_handler)
     result, ok = asyncio.run(launch(args))

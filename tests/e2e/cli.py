@@ -23,8 +23,9 @@ def corridor(*args: str, timeout_s: float = 120.0) -> subprocess.CompletedProces
 
 
 def last_json(stdout: str) -> dict[str, Any]:
-    """The JSON object on the last non-empty stdout line."""
+    """The JSON object of a `--json` run: stdout must hold that one object and nothing else."""
     lines = [line for line in stdout.splitlines() if line.strip()]
-    value = json.loads(lines[-1])
+    assert len(lines) == 1, f"--json stdout must be one JSON object, got {len(lines)} lines: {stdout[:500]!r}"
+    value = json.loads(lines[0])
     assert isinstance(value, dict)
     return value

@@ -3,6 +3,7 @@ import (the air-traffic toolbox on the package index is called `traffic`)."""
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -17,7 +18,10 @@ REPO = Path(__file__).resolve().parents[2]
 def test_installs_beside_a_foreign_traffic_package(tmp_path: Path) -> None:
     wheels = tmp_path / "wheels"
     pip = [sys.executable, "-m", "pip"]
-    subprocess.run([*pip, "wheel", "-q", "--no-deps", "-w", str(wheels), str(REPO)], check=True, timeout=300)
+    # Build from a copy: setuptools writes build/ and *.egg-info next to the sources.
+    junk = shutil.ignore_patterns(".git", ".venv", "build", "runs", "*.egg-info", "__pycache__", ".*_cache")
+    source = shutil.copytree(REPO, tmp_path / "src", symlinks=True, ignore=junk)
+    subprocess.run([*pip, "wheel", "-q", "--no-deps", "-w", str(wheels), str(source)], check=True, timeout=300)
     (wheel,) = wheels.glob("corridor-*.whl")
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)

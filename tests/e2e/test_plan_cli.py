@@ -38,7 +38,7 @@ def test_plan_default_map_json_and_recording(tmp_path: Path) -> None:
     assert fast["execution_time_s"] < safe["execution_time_s"]
     assert fast["nodes"] < safe["nodes"]
     assert safe["min_clearance_m"] >= fast["min_clearance_m"]
-    assert "nodes" in done.stdout.splitlines()[2]  # the human table comes first
+    assert "nodes" in done.stderr.splitlines()[2]  # with --json the human table goes to stderr
     paths = entity_paths(record)
     for entity in (
         "world/an/default",

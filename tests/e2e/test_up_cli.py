@@ -35,7 +35,7 @@ def test_up_three_agents_records_everything(tmp_path: Path) -> None:
     coverage = scalar_series(record, "metrics/coverage")
     assert len(coverage) == 5
     assert coverage == sorted(coverage), "coverage never shrinks"
-    assert abs(coverage[-1] - summary["coverage"]) < 1e-9
+    assert abs(coverage[-1] - summary["coverage"]) < 1e-6  # the JSON rounds to 6 decimals
 
 
 def test_up_missing_map_is_a_usage_error(tmp_path: Path) -> None:
