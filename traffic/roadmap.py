@@ -235,9 +235,36 @@ def _skeleton_graph(skeleton: NDArray[np.bool_], an: AreaOfNavigation) -> nx.Mul
     neighbour_lists: list[list[int]] = [[int(j) for j in row if j >= 0] for row in neighbours.tolist()]
 
     graph = nx.MultiGraph()
+    centres: list[int] = []
     for label in range(cluster_count):
         members = np.nonzero(cluster == label)[0]
-        graph.add_node(label, xy=tuple(float(v) for v in xy[members].mean(axis=0)))
+        # The member cell nearest the cluster's mean: a skeleton cell, so inside the AN (the mean
+        # of a bent cluster may not be).
+        mean = xy[members].mean(axis=0)
+        centre = members[int(np.argmin(np.hypot(*(xy[members] - mean).T)))]
+        centres.append(int(centre))
+        graph.add_node(
+            label, xy=(float(xy[centre, 0]), float(xy[centre, 1])), clearance_m=float(clearance[centre])
+        )
+    parent = np.full(count, -1, dtype=np.int64)  # BFS tree of each cluster from its centre cell
+    for centre in centres:
+        parent[centre] = centre
+        frontier = [centre]
+        while frontier:
+            nxt: list[int] = []
+            for pixel in frontier:
+                for other in neighbour_lists[pixel]:
+                    if cluster[other] == cluster[centre] and parent[other] < 0:
+                        parent[other] = pixel
+                        nxt.append(other)
+            frontier = nxt
+
+    def from_centre(pixel: int) -> list[int]:
+        """The node cells from the cluster's centre to `pixel`, inside the cluster."""
+        cells = [pixel]
+        while parent[cells[-1]] != cells[-1]:
+            cells.append(int(parent[cells[-1]]))
+        return cells[::-1]
     visited = np.zeros(count, dtype=np.bool_)
 
     def trace(first: int, second: int, first_node: int) -> None:
@@ -257,7 +284,9 @@ def _skeleton_graph(skeleton: NDArray[np.bool_], an: AreaOfNavigation) -> nx.Mul
                 visited[current] = True
         end_node = int(cluster[current]) if cluster[current] >= 0 else first_node
         inner = chain[1:-1] if cluster[current] >= 0 else chain[1:]
-        _add_chain_edge(graph, first_node, end_node, inner, xy, clearance)
+        head = from_centre(first)[1:] if parent[first] >= 0 else []
+        tail = from_centre(current)[1:][::-1] if cluster[current] >= 0 and parent[current] >= 0 else []
+        _add_chain_edge(graph, first_node, end_node, [*head, *inner, *tail], xy, clearance, own=len(inner))
 
     for pixel in np.nonzero(is_node)[0].tolist():
         own = int(cluster[pixel])
@@ -271,7 +300,7 @@ def _skeleton_graph(skeleton: NDArray[np.bool_], an: AreaOfNavigation) -> nx.Mul
         label = graph.number_of_nodes()
         while label in graph:
             label += 1
-        graph.add_node(label, xy=(float(xy[pixel, 0]), float(xy[pixel, 1])))
+        graph.add_node(label, xy=(float(xy[pixel, 0]), float(xy[pixel, 1])), clearance_m=float(clearance[pixel]))
         cluster[pixel] = label
         visited[pixel] = True
         first = neighbour_lists[pixel][0]
@@ -281,9 +310,17 @@ def _skeleton_graph(skeleton: NDArray[np.bool_], an: AreaOfNavigation) -> nx.Mul
 
 
 def _add_chain_edge(
-    graph: nx.MultiGraph, u: int, v: int, inner: Sequence[int], xy: Points, clearance: NDArray[np.float64]
+    graph: nx.MultiGraph,
+    u: int,
+    v: int,
+    inner: Sequence[int],
+    xy: Points,
+    clearance: NDArray[np.float64],
+    *,
+    own: int,
 ) -> None:
-    if u == v and len(inner) < 3:
+    """An edge u → v through the skeleton cells `inner` (`own` of them outside the node clusters)."""
+    if u == v and own < 3:
         return  # a knot of node cells around a junction, not a loop
     points = np.vstack(
         [np.array(graph.nodes[u]["xy"])[None, :], xy[list(inner)], np.array(graph.nodes[v]["xy"])[None, :]]
@@ -332,8 +369,8 @@ def _merge_degree_two(graph: nx.MultiGraph) -> bool:
 
 
 def _node_clearance(graph: nx.MultiGraph, node: int) -> float:
-    value = graph.nodes[node].get("clearance_m", math.inf)
-    return float(value)
+    """Clearance of the skeleton cell a node sits on (set by `_skeleton_graph`)."""
+    return float(graph.nodes[node]["clearance_m"])
 
 
 def _oriented(data: Mapping[str, Any], *, start: int) -> Points:
@@ -466,6 +503,9 @@ def build_fast_roadmap(an: AreaOfNavigation, *, safe_roadmap: nx.Graph | None = 
         vertex_array, prev_array, next_array, component = _add_narrow_vertices(
             an, safe_roadmap, graph, polygon, reach, vertex_array, prev_array, next_array, component
         )
+        vertex_array, prev_array, next_array, component = _bridge_fragments(
+            an, safe_roadmap, graph, polygon, reach, vertex_array, prev_array, next_array, component
+        )
     legs = _fast_legs(graph, vertex_array)
     return FastRoadmap(
         graph=graph,
@@ -540,6 +580,117 @@ def _add_narrow_vertices(
         for j in others[visible].tolist():
             graph.add_edge(k, j, length_m=float(np.hypot(*(vertices[k] - vertices[j]))))
     return vertices, prevs, nexts, component
+
+
+def _fragmented_components(graph: nx.Graph, component: NDArray[np.int64], parts: int) -> list[int]:
+    """The AN components whose vertices fall into more than one connected piece of the graph."""
+    pieces: dict[int, set[int]] = {}
+    for index, members in enumerate(nx.connected_components(graph)):
+        for vertex in members:
+            part = int(component[vertex])
+            if part >= 0:
+                pieces.setdefault(part, set()).add(index)
+    return [part for part in range(parts) if len(pieces.get(part, ())) > 1]
+
+
+def _bridge_fragments(
+    an: AreaOfNavigation,
+    safe_roadmap: nx.Graph,
+    graph: nx.Graph,
+    polygon: Polygon | MultiPolygon,
+    reach: NDArray[np.bool_],
+    vertices: Points,
+    prevs: Points,
+    nexts: Points,
+    component: NDArray[np.int64],
+) -> tuple[Points, Points, Points, NDArray[np.int64]]:
+    """Connectivity guarantee: where an AN component's visibility graph is in several pieces
+    (passages the smoothing closed and the narrow-vertex pass missed), the safe roadmap's
+    centrelines in that component join the graph as chains of vertices (consecutive points linked;
+    every chain vertex seen by start and goal; the centreline nodes linked to the vertices they
+    see). The fast roadmap is then connected wherever the safe one is."""
+    fragmented = set(_fragmented_components(graph, component, len(an.components)))
+    if not fragmented:
+        return vertices, prevs, nexts, component
+    first = len(vertices)
+    new_points: list[tuple[float, float]] = []
+    new_component: list[int] = []
+    index_of: dict[tuple[float, float], int] = {}
+    hubs: list[int] = []
+    chains: list[tuple[int, int]] = []
+
+    def vertex(point: Points, part: int) -> int:
+        key = (round(float(point[0]), 9), round(float(point[1]), 9))
+        if key not in index_of:
+            index_of[key] = first + len(new_points)
+            new_points.append(key)
+            new_component.append(part)
+        return index_of[key]
+
+    for _, _, data in safe_roadmap.edges(data=True):
+        points = data["polyline"]
+        middle = points[len(points) // 2]
+        part = an.component_of(float(middle[0]), float(middle[1]))
+        if part is None or part not in fragmented:
+            continue
+        ids = [vertex(point, part) for point in points]
+        hubs.extend([ids[0], ids[-1]])
+        chains.extend((a, b) for a, b in zip(ids[:-1], ids[1:], strict=True) if a != b)
+    if not new_points:
+        return vertices, prevs, nexts, component
+    extra = np.array(new_points, dtype=np.float64)
+    vertices = np.vstack([vertices, extra])
+    prevs = np.vstack([prevs, extra])  # an interior point: every line through it is "tangent"
+    nexts = np.vstack([nexts, extra])
+    component = np.concatenate([component, np.array(new_component, dtype=np.int64)])
+    for index in range(first, len(vertices)):
+        graph.add_node(index, xy=(float(vertices[index, 0]), float(vertices[index, 1])))
+    for a, b in chains:
+        graph.add_edge(a, b, length_m=float(np.hypot(*(vertices[a] - vertices[b]))))
+    for hub in sorted(set(hubs)):
+        _link_visible(an, graph, polygon, reach, vertices, prevs, nexts, component, hub, tangent_only=True)
+    # Vertices still cut off from the main piece of their component (e.g. the two jambs of a door
+    # that see only each other along the tangent rule) are linked to every vertex they see.
+    for part in _fragmented_components(graph, component, len(an.components)):
+        members = [int(v) for v in np.nonzero(component == part)[0]]
+        pieces = sorted(nx.connected_components(graph.subgraph(members)), key=len, reverse=True)
+        for piece in pieces[1:]:
+            for lone in sorted(piece):
+                _link_visible(an, graph, polygon, reach, vertices, prevs, nexts, component, lone, tangent_only=False)
+    return vertices, prevs, nexts, component
+
+
+def _link_visible(
+    an: AreaOfNavigation,
+    graph: nx.Graph,
+    polygon: Polygon | MultiPolygon,
+    reach: NDArray[np.bool_],
+    vertices: Points,
+    prevs: Points,
+    nexts: Points,
+    component: NDArray[np.int64],
+    hub: int,
+    *,
+    tangent_only: bool,
+) -> None:
+    """Edges from vertex `hub` to the vertices of its component it sees (inside the smoothed
+    polygon or the AN), optionally only those tangent at their far end."""
+    others = np.nonzero((component == component[hub]) & (np.arange(len(vertices)) != hub))[0]
+    if tangent_only:
+        at = np.broadcast_to(vertices[hub], (len(others), 2))
+        others = others[_tangent(vertices[others], at, prevs[others], nexts[others])]
+    for samples in (16, 0):
+        if len(others) == 0:
+            break
+        at = np.broadcast_to(vertices[hub], (len(others), 2))
+        others = others[_mask_clear(an, reach, at, vertices[others], samples=samples)]
+    if len(others) == 0:
+        return
+    at = np.broadcast_to(vertices[hub], (len(others), 2))
+    lines = shapely.linestrings(np.stack([at, vertices[others]], axis=1))
+    visible = shapely.covers(polygon, lines) | shapely.covers(an.geometry, lines)
+    for j in others[visible].tolist():
+        graph.add_edge(hub, j, length_m=float(np.hypot(*(vertices[hub] - vertices[j]))))
 
 
 def _mask_clear(

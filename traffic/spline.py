@@ -27,7 +27,10 @@ change and are not counted as nodes.
 Staying in the AN. Every spline is sampled at most half a cell apart; if a sample falls outside
 the AN, a configuration point is added on the route (at the middle, by arc length, of the
 offending segment's stretch of route) and the spline is refitted. The route itself lies in the
-AN, so densifying pins the curve to it; after `max_refinements` rounds a `SplineError` is raised.
+AN, so densifying pins the curve to it. After `max_refinements` rounds `fit_spline` falls back:
+first to a configuration point at every cell along the route, then to the route polyline itself
+(at rest at each vertex: C⁰ in direction), flagged in `TimedPath.fallback`; a `SplineError` only
+when the route itself leaves the AN.
 
 Reported per path (the columns of Tables 2-3): nodes (configuration points of the final spline),
 length (of the spline), execution time (t_n), complexity (Cf of the route, eq 21) and the least
@@ -43,7 +46,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import solve_banded
 
-from corridor.traffic.geometry import points_at_arc
+from corridor.traffic.geometry import densify, points_at_arc
 from corridor.traffic.navarea import AreaOfNavigation
 from corridor.traffic.roadmap import Route
 
@@ -114,6 +117,8 @@ class TimedPath:
     timing_knots: int
     max_speed_mps: float
     max_accel_mps2: float
+    #: "" for the regular C² spline; "dense_knots" or "polyline" (C⁰) when `fit_spline` fell back.
+    fallback: str = ""
 
     @property
     def duration_s(self) -> float:
@@ -384,6 +389,7 @@ def fit_spline(
     v_end_mps: tuple[float, float] = (0.0, 0.0),
     max_refinements: int = 12,
     clearance_floor_m: float | None = None,
+    fallback: bool = True,
 ) -> TimedPath:
     """The timed C² spline of a route, every sample inside the AN (see the module docstring).
 
@@ -392,18 +398,56 @@ def fit_spline(
     Default: for a safe route, its own least clearance less a twentieth of a cell, so it keeps
     the centreline's safety; for other routes none.
 
-    Error handling: raises SplineError when no spline inside the AN is found after
-    `max_refinements` rounds of adding configuration points.
+    Fallbacks (`fallback=True`, the default), when no spline inside the AN was found after
+    `max_refinements` rounds: (1) "dense_knots": the spline again with a configuration point at
+    every vertex of the route polyline (densified to a cell) and as many rounds again; (2)
+    "polyline": the route polyline itself, stopping at every vertex (knot velocities zero: each
+    cubic then runs straight along its chord, so the path is C¹ in time and only C⁰ in
+    direction). `TimedPath.fallback` says which one was used ("" = the regular spline).
+
+    Error handling: raises SplineError when no spline inside the AN is found (with
+    `fallback=False`, after `max_refinements` rounds; else only when the route polyline itself
+    leaves the AN).
     """
     limits = MotionLimits() if limits is None else limits
     polyline = np.asarray(route.polyline_m, dtype=np.float64)
-    cumulative = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(polyline, axis=0).T))])
-    knots_s = _arc_positions(polyline, cumulative, np.asarray(route.waypoints_m, dtype=np.float64))
     v_start = np.asarray(v_start_mps, dtype=np.float64)
     v_end = np.asarray(v_end_mps, dtype=np.float64)
-    step = 0.5 * an.resolution_m
     if clearance_floor_m is None and route.mode == "safe":
         clearance_floor_m = route.min_clearance_m - 0.05 * an.resolution_m
+    fitted = _fit(route, an, limits, polyline, np.asarray(route.waypoints_m, dtype=np.float64),
+                  v_start, v_end, max_refinements, clearance_floor_m, "")  # fmt: skip
+    if fitted is not None or not fallback:
+        if fitted is None:
+            raise SplineError(
+                f"the {route.mode} spline from ({route.start_m[0]:g}, {route.start_m[1]:g}) to "
+                f"({route.goal_m[0]:g}, {route.goal_m[1]:g}) leaves the area of navigation "
+                f"after {max_refinements} refinements"
+            )
+        return fitted
+    dense = densify(polyline, step_m=an.resolution_m)
+    fitted = _fit(route, an, limits, dense, dense, v_start, v_end, max_refinements, clearance_floor_m, "dense_knots")
+    if fitted is not None:
+        return fitted
+    return _polyline_path(route, an, limits, polyline)
+
+
+def _fit(
+    route: Route,
+    an: AreaOfNavigation,
+    limits: MotionLimits,
+    polyline: Points,
+    waypoints: Points,
+    v_start: Points,
+    v_end: Points,
+    max_refinements: int,
+    clearance_floor_m: float | None,
+    fallback: str,
+) -> TimedPath | None:
+    """The refinement rounds of `fit_spline` on one polyline; None when none stays in the AN."""
+    cumulative = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(polyline, axis=0).T))])
+    knots_s = _arc_positions(polyline, cumulative, waypoints)
+    step = 0.5 * an.resolution_m
     fitted: TimedPath | None = None
     for refinement in range(max_refinements + 1):
         knots = points_at_arc(polyline, cumulative, knots_s)
@@ -449,18 +493,53 @@ def fit_spline(
                 timing_knots=len(knots) - configuration_count,
                 max_speed_mps=float(np.hypot(*velocity.T).max()),
                 max_accel_mps2=float(np.hypot(*acceleration.T).max()),
+                fallback=fallback,
             )
             if ok.all():
                 return fitted
         bad_segments = np.unique(owner[~ok])
         middles = 0.5 * (knots_all_s[bad_segments] + knots_all_s[bad_segments + 1])
         knots_s = np.sort(np.concatenate([knots_s, middles]))
-    if fitted is not None:
-        return fitted  # inside the AN; the clearance floor is a goal, not a guarantee
-    raise SplineError(
-        f"the {route.mode} spline from ({route.start_m[0]:g}, {route.start_m[1]:g}) to "
-        f"({route.goal_m[0]:g}, {route.goal_m[1]:g}) leaves the area of navigation "
-        f"after {max_refinements} refinements"
+    return fitted  # inside the AN (the clearance floor is a goal, not a guarantee), or None
+
+
+def _polyline_path(route: Route, an: AreaOfNavigation, limits: MotionLimits, polyline: Points) -> TimedPath:
+    """The C⁰ fallback: the route polyline, at rest at every vertex. A cubic Hermite segment
+    from rest to rest over a chord L in time T runs straight along the chord, peaks at 1.5·L/T
+    and accelerates at most 6·L/T², so T = max(1.5·L/v_max, √(6·L/a)); a turn at a vertex adds
+    the turn time."""
+    keep = np.concatenate([[True], np.hypot(*np.diff(polyline, axis=0).T) > 1e-9])
+    knots = polyline[keep]
+    if len(knots) < 2:
+        knots = np.vstack([polyline[0], polyline[0] + 1e-6])
+    chords = np.hypot(*np.diff(knots, axis=0).T)
+    a_max = min(limits.accel_mps2, limits.decel_mps2)
+    durations = np.maximum(1.5 * chords / limits.v_max_mps, np.sqrt(6.0 * chords / a_max))
+    turns = turn_angles_rad(knots)[1:] >= math.radians(limits.min_turn_deg)
+    durations = durations + np.where(turns, limits.turn_time_s, 0.0)
+    times = np.concatenate([[0.0], np.cumsum(np.maximum(durations, 1e-3))])
+    velocities = np.zeros_like(knots)
+    t, _, position, velocity, acceleration = _dense_within(knots, times, velocities, 0.5 * an.resolution_m)
+    if not an.covers_line(knots):
+        raise SplineError(
+            f"the {route.mode} route from ({route.start_m[0]:g}, {route.start_m[1]:g}) to "
+            f"({route.goal_m[0]:g}, {route.goal_m[1]:g}) leaves the area of navigation: no path to fit"
+        )
+    return TimedPath(
+        mode=route.mode,
+        knots_m=knots,
+        times_s=times,
+        knot_velocities_mps=velocities,
+        points_m=position,
+        sample_times_s=t,
+        length_m=float(np.hypot(*np.diff(position, axis=0).T).sum()),
+        complexity=route.complexity,
+        min_clearance_m=float(an.clearance_points(position).min()),
+        refinements=0,
+        timing_knots=0,
+        max_speed_mps=float(np.hypot(*velocity.T).max()),
+        max_accel_mps2=float(np.hypot(*acceleration.T).max()),
+        fallback="polyline",
     )
 
 

@@ -15,8 +15,10 @@ outside the AN or unreachable — with one line on stderr naming what.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -123,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
     except PlanningError as error:
         raise UsageError(str(error)) from None
     except SplineError as error:
-        print(f"corridor plan: {error}")
+        print(f"corridor plan: {error}", file=sys.stderr)
         return 1
     summary: dict[str, Any] = {}
     for route, path in zip(routes, paths, strict=True):
@@ -134,6 +136,9 @@ def run(args: argparse.Namespace) -> int:
             "execution_time_s": round(report.execution_time_s, 3),
             "complexity": round(report.complexity, 3),
             "min_clearance_m": round(report.min_clearance_m, 3),
+            # null: the C² spline; "dense_knots" / "polyline" (C⁰, stops at every vertex): the
+            # fallbacks of fit_spline when no regular spline stayed inside the AN.
+            "fallback": path.fallback or None,
         }
     recording = None
     if args.record is not None:
@@ -143,7 +148,8 @@ def run(args: argparse.Namespace) -> int:
         recording = save_planning(
             args.record, an, safe_roadmap=shown, fast_roadmap=fast_roadmap, routes=routes, paths=paths
         )
-    _print_table(workspace.name, an, start, goal, summary, limits, recording)
+    with contextlib.redirect_stdout(sys.stderr if args.json else sys.stdout):  # --json: stdout is JSON only
+        _print_table(workspace.name, an, start, goal, summary, limits, recording)
     if args.json:
         print(json.dumps(summary))
     return 0
@@ -181,6 +187,7 @@ def _print_table(
         print(
             f"{mode:<6}{row['nodes']:>7d}{row['length_m']:>13.2f}{row['execution_time_s']:>11.2f}"
             f"{row['complexity']:>13.2f}{row['min_clearance_m']:>15.2f}"
+            + (f"  (fallback: {row['fallback']})" if row["fallback"] else "")
         )
     if recording is not None:
         print(f"recording: {recording}")

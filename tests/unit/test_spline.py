@@ -221,7 +221,7 @@ def test_refinement_adds_configuration_points() -> None:
     assert an.contains_points(path.points_m).all()
     assert_c2_at_knots(path)
     with pytest.raises(SplineError, match="leaves the area of navigation"):
-        fit_spline(route, an, no_timing_knots, max_refinements=0)
+        fit_spline(route, an, no_timing_knots, max_refinements=0, fallback=False)
 
 
 def test_bad_limits() -> None:
@@ -229,3 +229,33 @@ def test_bad_limits() -> None:
         MotionLimits(v_max_mps=0.0)
     with pytest.raises(SplineError, match="turn_time_s"):
         MotionLimits(turn_time_s=-1.0)
+
+
+def test_fallback_when_the_refinements_run_out() -> None:
+    free = np.zeros((200, 200), dtype=np.bool_)
+    free[10:40, 10:190] = True  # the L-shaped corridor of the test above
+    free[10:190, 160:190] = True
+    an = area_of_navigation(free, resolution_m=RES, agent_type=PLAIN)
+    points = np.array([[2.0, 2.5], [17.5, 2.5], [17.5, 18.0]])
+    route = Route(
+        mode="fast",
+        start_m=(2.0, 2.5),
+        goal_m=(17.5, 18.0),
+        polyline_m=points,
+        waypoints_m=points,
+        length_m=float(np.hypot(*np.diff(points, axis=0).T).sum()),
+        complexity=0.0,
+        edge_cost=0.0,
+        turn_cost=0.0,
+        min_clearance_m=1.0,
+        edges=(),
+    )
+    assert an.covers_line(points)
+    limits = MotionLimits(v_max_mps=30.0, accel_mps2=1.0)
+    with pytest.raises(SplineError):
+        fit_spline(route, an, limits, max_refinements=0, fallback=False)
+    path = fit_spline(route, an, limits, max_refinements=0)
+    assert path.fallback in ("dense_knots", "polyline")
+    if path.fallback == "dense_knots":
+        assert an.contains_points(path.points_m).all()
+    assert np.allclose(path.points_m[-1], points[-1])
