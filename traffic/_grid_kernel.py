@@ -153,9 +153,11 @@ def sipp_search(
     heap_node: Any,
     counters: Any,
     weight: int,
+    max_arrival: int,
 ) -> int:
-    """SIPP from `start` at step 0 to `goal` held forever. Returns the goal node index, -1 when no
-    path exists, -2 when the node pool is full."""
+    """SIPP from `start` at step 0 to `goal` held forever, arriving by `max_arrival` at the
+    latest (INF: no bound; states whose g + h exceeds it are pruned). Returns the goal node
+    index, -1 when no path exists, -2 when the node pool is full."""
     pool = node_cell.shape[0]
     stamp = np.int64(search_id) << 32
     o_s = off[start]
@@ -165,8 +167,8 @@ def sipp_search(
         return -1
     # The agent can only stop in the goal's last safe interval: no arrival before it starts.
     settle = p_out[off[goal] + cnt[goal] - 1] if cnt[goal] > 0 else 0
-    if settle >= INF:
-        return -1  # someone is parked on the goal
+    if settle >= INF or settle > max_arrival or h[start] > max_arrival:
+        return -1  # someone is parked on the goal, or the bound cannot be met
     n_nodes = 1
     node_cell[0] = start
     node_iv[0] = 0
@@ -217,6 +219,8 @@ def sipp_search(
                     continue
                 if a == hi_c and a == lo_v and j > 0 and p_agent[o_c + i] == p_agent[o_v + j - 1]:
                     continue  # swap with the agent that enters c as we leave it
+                if a + h[v] > max_arrival:
+                    continue
                 packed = sg[o_v + j]
                 if (packed & ~LOW32) == stamp and (packed & LOW32) <= a:
                     continue
@@ -331,23 +335,37 @@ def plan_agents(
     scratch: Any,
     counters: Any,
     weight: int,
+    budget: int,
+    agent_bound: Any,
 ) -> Any:
     """Plans agents order[first:last] one after the other against the reservations, reserving
     each path (goal held to INF) before the next; counters[0] accumulates SIPP expansions,
-    counters[1 + agent] holds those of the agent's last search.
+    counters[1 + agent] holds those of the agent's last search. `budget` bounds the sum of the
+    arrivals of agents order[first:last] (INF: none): each search is bounded by what is left of
+    it after the agents before and the shortest distances of the agents after, and by
+    `agent_bound[agent]` (a failure then means "not within the bounds").
     Returns (status, index reached, path_fill): on status != OK the agent at `index reached` is
     not planned and nothing of it is reserved."""
     fill = path_fill
+    left = np.int64(budget)
+    if budget < INF:
+        for pos in range(first, last):
+            left -= h_rows[h_row_of[order[pos]], starts[order[pos]]]
     for pos in range(first, last):
         agent = order[pos]
         start = starts[agent]
         goal = goals[agent]
         h = h_rows[h_row_of[agent]]  # exact distances to this agent's goal (bfs_many)
         lower[agent] = h[start]
+        bound = int(INF)
+        if budget < INF:
+            bound = int(left + h[start])  # what is left, this agent's shortest distance given back
+        if agent_bound[agent] < bound:
+            bound = int(agent_bound[agent])
         before = counters[0]
         found = sipp_search(
             start, goal, h, nbr, off, cnt, p_in, p_out, p_agent, sg, search_base + pos + 1,
-            node_cell, node_iv, node_g, node_parent, heap_key, heap_node, counters, weight,
+            node_cell, node_iv, node_g, node_parent, heap_key, heap_node, counters, weight, bound,
         )  # fmt: skip
         counters[1 + agent] = counters[0] - before
         if found == -1:
@@ -389,4 +407,6 @@ def plan_agents(
         path_start[agent] = fill
         path_len[agent] = count
         fill += count
+        if budget < INF:
+            left -= path_time[fill - 1] - h[start]
     return OK, last, fill

@@ -252,6 +252,18 @@ class GridMapfResult:
     agent_expansions: list[int] = field(default_factory=list, repr=False)
     failed_agents: list[int] = field(default_factory=list)  # the agent that failed, per restart
     failure: str = ""
+    #: "sipp" (prioritised SIPP finished) or "lacam+lns" (the configuration-based fallback,
+    #: improved by large-neighbourhood search); "" when unsolved.
+    method: str = ""
+    initial_cost: int = -1  # sum of costs of the first complete solution (-1: none)
+    initial_s: float = -1.0  # seconds to the first complete solution (-1: none)
+    lns_iterations: int = 0
+    lns_accepted: int = 0
+
+    @property
+    def unplanned(self) -> list[int]:
+        """The agents without a path (empty when solved)."""
+        return [agent for agent, steps in enumerate(self.waypoint_steps) if len(steps) == 0]
 
     @property
     def costs(self) -> list[int]:
@@ -402,6 +414,10 @@ def solve_grid_mapf(
     heuristic_weight: float = 1.1,
     heuristic_memory_bytes: int = 512 << 20,
     clock: Callable[[], float] = time.perf_counter,
+    fallback: bool = True,
+    sipp_share: float = 0.2,
+    max_restarts: int = 32,
+    lns_iterations: int = 4000,
 ) -> GridMapfResult:
     """Prioritised SIPP on the grid for `tasks` (see the module docstring).
 
@@ -461,9 +477,14 @@ def solve_grid_mapf(
     unreachable = np.flatnonzero(distances >= kernel.INF)
     if len(unreachable):
         failure = f"agent {int(unreachable[0])}: its goal cannot be reached from its start"
+    sipp_limit_s = time_limit_s * (sipp_share if fallback else 1.0)
+    no_bound = np.full(n_agents, kernel.INF, dtype=np.int32)
     while position < n_agents and not failure:
-        if clock() - started > time_limit_s:
-            failure = f"time limit of {time_limit_s:g} s reached with {position} of {n_agents} agents planned"
+        if clock() - started > sipp_limit_s or (fallback and restarts >= max_restarts):
+            failure = (
+                f"prioritised SIPP stopped ({restarts} restarts, {clock() - started:.3g} s) "
+                f"with {position} of {n_agents} agents planned"
+            )
             break
         last = min(n_agents, position + chunk)
         if not keep_all:
@@ -477,7 +498,7 @@ def solve_grid_mapf(
             buffers.node_cell, buffers.node_iv, buffers.node_g, buffers.node_parent,
             buffers.heap_key, buffers.heap_node,
             buffers.path_cell, buffers.path_time, buffers.path_start, buffers.path_len, fill,
-            buffers.lower, buffers.scratch, buffers.counters, weight_fixed,
+            buffers.lower, buffers.scratch, buffers.counters, weight_fixed, int(kernel.INF), no_bound,
         )  # fmt: skip
         search_base += n_agents
         position = int(reached)
@@ -520,6 +541,13 @@ def solve_grid_mapf(
             fill = 0
     planned = position
     solved = planned == n_agents
+    if not solved and fallback and len(unreachable) == 0:
+        return _fallback(
+            graph, buffers, starts, goals, h_row_of, keep_all, heuristic_memory_bytes, distances,
+            started=started, time_limit_s=time_limit_s, seed=seed, weight=weight_fixed,
+            search_base=search_base, lns_iterations=lns_iterations, clock=clock,
+            sipp_note=failure, restarts=restarts, repairs=repairs,
+        )  # fmt: skip
     cells: list[IntArray] = []
     steps: list[IntArray] = []
     planned_agents = set(int(a) for a in current[:planned])
@@ -534,6 +562,7 @@ def solve_grid_mapf(
             steps.append(np.zeros(0, dtype=np.int32))
     reachable = distances < kernel.INF
     lower_bound = int(distances[reachable].sum())
+    cost = sum(int(st[-1]) for st in steps if len(st)) if solved else -1
     return GridMapfResult(
         graph=graph,
         solved=solved,
@@ -547,7 +576,109 @@ def solve_grid_mapf(
         expansions=int(buffers.counters[0]),
         agent_expansions=[int(n) for n in buffers.counters[1:]],
         failed_agents=failed_agents,
-        failure=failure,
+        failure="" if solved else failure,
+        method="sipp" if solved else "",
+        initial_cost=cost,
+        initial_s=clock() - started if solved else -1.0,
+    )
+
+
+def _fallback(
+    graph: GridGraph,
+    buffers: _Buffers,
+    starts: IntArray,
+    goals: IntArray,
+    h_row_of: IntArray,
+    keep_all: bool,
+    heuristic_memory_bytes: int,
+    distances: NDArray[np.int64] | IntArray,
+    *,
+    started: float,
+    time_limit_s: float,
+    seed: int,
+    weight: int,
+    search_base: int,
+    lns_iterations: int,
+    clock: Callable[[], float],
+    sipp_note: str,
+    restarts: int,
+    repairs: int,
+) -> GridMapfResult:
+    """LaCAM for all agents, then LNS within the rest of the budget (module docstring, step 3)."""
+    from corridor.traffic import _grid_kernel as kernel
+    from corridor.traffic import _pibt_kernel as pibt
+    from corridor.traffic.lacam import lacam, waypoints_of
+    from corridor.traffic.lns import improve
+
+    n_agents = len(starts)
+    lower_bound = int(np.asarray(distances).sum())
+
+    def unsolved(failure: str) -> GridMapfResult:
+        empty = [np.zeros(0, dtype=np.int32) for _ in range(n_agents)]
+        return GridMapfResult(
+            graph=graph, solved=False, planned=0, waypoint_cells=empty, waypoint_steps=list(empty),
+            lower_bound=lower_bound, runtime_s=clock() - started, restarts=restarts, repairs=repairs,
+            expansions=int(buffers.counters[0]), failure=failure,
+        )  # fmt: skip
+
+    if not keep_all:
+        if n_agents * graph.n_cells * 4 > 2 * heuristic_memory_bytes:
+            return unsolved(f"{sipp_note}; the distance tables of the fallback do not fit in memory")
+        buffers.h_rows = np.empty((n_agents, graph.n_cells), dtype=np.int32)
+        kernel.bfs_many(goals, graph.nbr, buffers.h_rows)
+        h_row_of = np.arange(n_agents, dtype=np.int32)
+    remaining = time_limit_s - (clock() - started)
+    found = lacam(starts, goals, graph.nbr, buffers.h_rows, h_row_of, seed=seed, time_limit_s=max(remaining, 0.0))
+    if found.configs is None:
+        return unsolved(f"{sipp_note}; {found.failure}")
+    cells, steps = waypoints_of(found.configs, goals)
+    initial_s = clock() - started
+    total = sum(len(c) for c in cells)
+    if total > len(buffers.path_cell):
+        buffers.path_cell = np.empty(2 * total, dtype=np.int32)
+        buffers.path_time = np.empty_like(buffers.path_cell)
+    fill = 0
+    for agent in range(n_agents):
+        m = len(cells[agent])
+        buffers.path_cell[fill : fill + m] = cells[agent]
+        buffers.path_time[fill : fill + m] = steps[agent]
+        buffers.path_start[agent] = fill
+        buffers.path_len[agent] = m
+        fill += m
+    include = np.ones(n_agents, dtype=np.bool_)
+    while not pibt.rebuild_table(
+        include, buffers.path_cell, buffers.path_time, buffers.path_start, buffers.path_len,
+        *buffers.table, buffers.scratch,
+    ):  # fmt: skip
+        buffers.grow_table()
+    report, _ = improve(
+        buffers, starts, goals, graph.nbr, h_row_of, search_base=search_base, weight=weight, seed=seed,
+        iterations=lns_iterations, time_limit_s=max(time_limit_s - (clock() - started), 0.0), clock=clock,
+    )  # fmt: skip
+    out_cells: list[IntArray] = []
+    out_steps: list[IntArray] = []
+    for agent in range(n_agents):
+        begin = int(buffers.path_start[agent])
+        end = begin + int(buffers.path_len[agent])
+        out_cells.append(buffers.path_cell[begin:end].copy())
+        out_steps.append(buffers.path_time[begin:end].copy())
+    return GridMapfResult(
+        graph=graph,
+        solved=True,
+        planned=n_agents,
+        waypoint_cells=out_cells,
+        waypoint_steps=out_steps,
+        lower_bound=lower_bound,
+        runtime_s=clock() - started,
+        restarts=restarts,
+        repairs=repairs,
+        expansions=int(buffers.counters[0]),
+        failure="",
+        method="lacam+lns",
+        initial_cost=report.initial_cost,
+        initial_s=initial_s,
+        lns_iterations=report.iterations,
+        lns_accepted=report.accepted,
     )
 
 
@@ -556,7 +687,9 @@ def warm_up() -> float:
     returns the seconds it took. Call before timing a solve."""
     started = time.perf_counter()
     graph = GridGraph(np.zeros((2, 2), dtype=np.bool_))
-    solve_grid_mapf(graph, [ScenarioTask(start_x=0, start_y=0, goal_x=1, goal_y=1)], time_limit_s=60.0)
+    tasks = [ScenarioTask(start_x=0, start_y=0, goal_x=1, goal_y=1)]
+    solve_grid_mapf(graph, tasks, time_limit_s=60.0)
+    solve_grid_mapf(graph, tasks, time_limit_s=60.0, sipp_share=0.0)  # the LaCAM + LNS kernels
     return time.perf_counter() - started
 
 
