@@ -18,6 +18,13 @@ validator.
 Lane graph: one plan request (SIPP) on a lane graph of about 1,000 segments with 200 agents already
 reserved: latency percentiles.
 
+Dense suite (`--suite dense`, the default; `all` adds den520d and brc202d at --agents): the
+instances where prioritised SIPP alone gives up and the LaCAM + LNS fallback takes over —
+random-32-32-10 with its .scen at 200 and 400 agents (1 s budget), a 161 × 63 warehouse with
+one-cell aisles (`traffic.mapgen.aisle_warehouse`) at 500 and 1000 agents (5 s), seeded random
+32 × 32 grids at 10 % and 20 % obstacles (1 s); per row success, method, time to the first
+solution, its SoC/LB and the final one, runtime and validator conflicts.
+
 `--json` prints one JSON object as the last line.
 """
 
@@ -74,6 +81,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--heuristic-weight", type=float, default=1.1, metavar="W", help="our SIPP weighted-A* factor (1.1)"
     )
+    parser.add_argument(
+        "--suite",
+        choices=("dense", "open", "all"),
+        default="dense",
+        help="dense: one-cell-aisle warehouse, random grids at 10-20 %%, random-32-32-10 at 400 (the LaCAM fallback); "
+        "open: the game maps at --agents; all: both (default: %(default)s)",
+    )
     parser.add_argument("--skip-lanes", action="store_true", help="leave out the lane-graph latency part")
     parser.add_argument("--json", action="store_true", help="print one JSON object as the last line")
 
@@ -94,6 +108,8 @@ def run(args: argparse.Namespace) -> int:
     )
     if peer_python is not None and not _peer_available(peer_python):
         raise UsageError(f"--peer-python {str(peer_python)!r} cannot import pymapf")
+    if args.suite in ("dense", "all"):
+        return _dense_suite(args, counts_open=counts if args.suite == "all" else [])
     big_warehouse = warehouse_grid(
         shelf_columns=20, shelf_rows=40, shelf_length=10, aisle_width=2, shelf_width=2, margin=50
     )
@@ -154,6 +170,70 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _dense_suite(args: argparse.Namespace, *, counts_open: list[int]) -> int:
+    """Rows of the dense kind (and, with --suite all, the open game maps): per row success, time
+    to the first solution, final SoC/LB, the budget, runtime and wall time, the method used."""
+    from corridor.cli.mapf import solve_and_check
+    from corridor.maps import read_movingai_grid, read_scen
+    from corridor.traffic.grid import random_tasks
+    from corridor.traffic.mapgen import aisle_warehouse, random_grid
+
+    cases: list[tuple[str, Any, list[Any] | None, int, float]] = []
+    random_map = args.maps / "random-32-32-10.map"
+    random_scen = args.maps / "random-32-32-10-random-1.scen"
+    if random_map.exists() and random_scen.exists():
+        blocked = read_movingai_grid(random_map)
+        scen_tasks = read_scen(random_scen)
+        cases += [("random-32-32-10 (.scen)", blocked, scen_tasks, n, 1.0) for n in (200, 400)]
+    else:
+        print(f"note: no random-32-32-10 in {str(args.maps)!r}; generated maps only", file=sys.stderr)
+    warehouse = aisle_warehouse(seed=args.seed, margin_cells=25)  # 161 x 63, one-cell aisles
+    cases += [("warehouse 161x63, 1-cell aisles (generated)", warehouse, None, n, 5.0) for n in (500, 1000)]
+    for density, n in ((0.1, 300), (0.2, 200)):
+        grid = random_grid(seed=args.seed, width_cells=32, height_cells=32, density=density)
+        cases.append((f"random 32x32 {int(density * 100)} % (generated)", grid, None, n, 1.0))
+    for name in ("den520d", "brc202d"):
+        path = args.maps / f"{name}.map"
+        if path.exists() and counts_open:
+            cases += [(name, read_movingai_grid(path), None, n, 30.0) for n in counts_open]
+    rows: list[dict[str, Any]] = []
+    for name, grid_blocked, given, n, budget in cases:
+        tasks = given[:n] if given is not None else random_tasks(grid_blocked, n, seed=args.seed)
+        ours, _ = solve_and_check(
+            grid_blocked, tasks, time_limit_s=budget, seed=args.seed, weight=args.heuristic_weight
+        )
+        row = {
+            "map": name,
+            "agents": n,
+            "budget_s": budget,
+            "solved": ours["solved"],
+            "method": ours["method"],
+            "first_solution_s": ours["initial_s"],
+            "first_soc_over_lb": round(ours["initial_sum_of_costs"] / ours["lower_bound"], 4)
+            if ours["solved"] and ours["lower_bound"]
+            else None,
+            "soc_over_lb": ours["soc_over_lb"],
+            "runtime_s": ours["runtime_s"],
+            "lns_iterations": ours["lns_iterations"],
+            "conflicts": ours["conflicts"],
+            "failure": ours["failure"],
+        }
+        rows.append(row)
+        if not args.json:
+            first = f"{row['first_solution_s']:.3f} s" if row["solved"] else "-"
+            print(
+                f"{name:<44} {n:>5} agents  budget {budget:4.1f} s  {'ok  ' if row['solved'] else 'FAIL'} "
+                f"{row['method'] or '-':<10} first {first:>8}  SoC/LB first "
+                f"{row['first_soc_over_lb'] if row['first_soc_over_lb'] is not None else '-'} final "
+                f"{row['soc_over_lb'] if row['soc_over_lb'] is not None else '-'}  runtime {row['runtime_s']:.3f} s  "
+                f"conflicts {row['conflicts']}",
+                flush=True,
+            )
+    if args.json:
+        print(json.dumps({"rows": rows}))
+    return 0 if all(r["solved"] and r["conflicts"] == 0 for r in rows) else 1
+
+
 def _instance(
     name: str,
     blocked: Any,
@@ -169,7 +249,7 @@ def _instance(
     from corridor.traffic.grid import random_tasks
 
     tasks = scen_tasks[:n] if scen_tasks is not None else random_tasks(blocked, n, seed=seed)
-    ours = solve_and_check(blocked, tasks, time_limit_s=args.time_limit, seed=seed, weight=args.heuristic_weight)
+    ours, _ = solve_and_check(blocked, tasks, time_limit_s=args.time_limit, seed=seed, weight=args.heuristic_weight)
     row: dict[str, Any] = {"map": name, "agents": n, "seed": seed, "ours": ours}
     peer_maps = [prefix for prefix in args.peer_maps.split(",") if prefix]
     if peer_python is not None and n in peer_counts and any(name.startswith(p) for p in peer_maps):
@@ -181,7 +261,7 @@ def _summarise(name: str, n: int, group: list[dict[str, Any]]) -> dict[str, Any]
     import statistics
 
     runtimes = [g["runtime_s"] for g in group]
-    ratios = [g["sum_of_costs"] / g["lower_bound"] for g in group if g["lower_bound"]]
+    ratios = [g["sum_of_costs"] / g["lower_bound"] for g in group if g["lower_bound"] and g["solved"]]
     return {
         "map": name,
         "agents": n,
@@ -190,7 +270,7 @@ def _summarise(name: str, n: int, group: list[dict[str, Any]]) -> dict[str, Any]
         "median_runtime_s": round(statistics.median(runtimes), 4),
         "max_runtime_s": round(max(runtimes), 4),
         "max_soc_over_lb": round(max(ratios), 4) if ratios else math.nan,
-        "conflicts": sum(g["conflicts"] for g in group),
+        "conflicts": sum(g["conflicts"] or 0 for g in group),
     }
 
 
@@ -244,7 +324,7 @@ def _run_peer(python: Path, blocked: Any, tasks: list[Any], lower_bound: int, li
 
 def _print_row(row: dict[str, Any]) -> None:
     ours = row["ours"]
-    ratio = ours["sum_of_costs"] / ours["lower_bound"] if ours["lower_bound"] else math.nan
+    ratio = ours["soc_over_lb"] if ours["soc_over_lb"] is not None else math.nan
     text = (
         f"{row['map']:<36} {row['agents']:>4} agents seed {row['seed']} | corridor: "
         f"{'ok  ' if ours['solved'] else 'FAIL'} {ours['runtime_s']:7.3f} s  SoC/LB {ratio:5.3f}  "

@@ -19,6 +19,7 @@ from corridor.traffic.grid import (
     solve_grid_mapf,
     warehouse_grid,
 )
+from corridor.traffic.validate import validate_grid_paths
 
 SCEN = "version 1\n0\tm.map\t4\t3\t0\t0\t3\t2\t5\n0\tm.map\t4\t3\t3\t0\t0\t2\t5.0\n"
 
@@ -106,10 +107,19 @@ def test_corridor_with_a_pocket_costs_are_hand_computed() -> None:
     # it at t = 4 right behind agent 0 and arrives at t = 7.
     assert result.lower_bound == 8 and result.costs == [4, 7]
     assert result.positions(1).tolist() == [[4, 0], [3, 0], [3, 1], [3, 1], [3, 0], [2, 0], [1, 0], [0, 0]]
-    # With the pocket in the middle neither order works for prioritised planning: it gives up.
+    # With the pocket in the middle neither order works for prioritised planning: alone it gives up
+    # and says which agents are unplanned ...
     blocked[1, 3], blocked[1, 2] = True, False
-    result = solve_grid_mapf(GridGraph(blocked), tasks, time_limit_s=0.2)
-    assert not result.solved and "time limit" in result.failure
+    result = solve_grid_mapf(GridGraph(blocked), tasks, time_limit_s=0.2, fallback=False)
+    assert not result.solved and "SIPP stopped" in result.failure and result.unplanned
+    assert result.method == "" and result.initial_cost == -1
+    # ... and the LaCAM fallback solves it: agent 1 ducks into the pocket at x = 2 (or 0 does).
+    result = solve_grid_mapf(GridGraph(blocked), tasks, time_limit_s=5.0, max_restarts=2, lns_iterations=50)
+    assert result.solved and result.method == "lacam+lns" and not result.unplanned
+    assert result.sum_of_costs <= result.initial_cost and result.lns_iterations == 50
+    paths = [result.positions(agent) for agent in range(2)]
+    assert validate_grid_paths(paths, blocked=blocked) == []
+    assert [p[0].tolist() for p in paths] == [[0, 0], [4, 0]] and [p[-1].tolist() for p in paths] == [[4, 0], [0, 0]]
 
 
 def test_goal_walled_in_by_a_parked_agent_is_repaired_without_restart() -> None:
