@@ -79,7 +79,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import os
     import sys
     import time
 
@@ -104,8 +103,14 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(f"--out: {str(args.out)!r} is a directory")
         if not args.out.parent.is_dir():
             raise UsageError(f"--out: directory {str(args.out.parent)!r} does not exist")
-        if not os.access(args.out.parent, os.W_OK) or (args.out.exists() and not os.access(args.out, os.W_OK)):
-            raise UsageError(f"--out: {str(args.out)!r} is not writable")
+        existed = args.out.exists()
+        try:  # a real probe (permission bits do not tell for root or /proc): append nothing
+            with args.out.open("a"):
+                pass
+        except OSError as error:
+            raise UsageError(f"--out: {str(args.out)!r} is not writable ({error.strerror})") from None
+        if not existed:
+            args.out.unlink()
     try:
         blocked = read_movingai_grid(args.map)
         tasks = read_scen(args.scen)

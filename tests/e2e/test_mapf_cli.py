@@ -106,3 +106,70 @@ def test_movingai_benchmark_instance() -> None:
     summary = json.loads(done.stdout.strip().splitlines()[-1])
     assert summary["solved"] and summary["conflicts"] == 0
     assert summary["sum_of_costs"] <= 1.2 * summary["lower_bound"]
+
+
+POCKET_MAP = """type octile
+height 2
+width 5
+map
+.....
+@@.@@
+"""
+POCKET_SCEN = "version 1\n0\tp.map\t5\t2\t0\t0\t4\t0\t4\n0\tp.map\t5\t2\t4\t0\t0\t0\t4\n"
+
+
+@pytest.fixture()
+def pocket(tmp_path: Path) -> tuple[Path, Path]:
+    """Two agents swapping ends of a corridor with one pocket in the middle: prioritised planning
+    cannot solve it in either order; the configuration-based fallback can."""
+    map_path = tmp_path / "p.map"
+    map_path.write_text(POCKET_MAP)
+    scen_path = tmp_path / "p.scen"
+    scen_path.write_text(POCKET_SCEN)
+    return map_path, scen_path
+
+
+def test_fallback_solves_what_prioritised_planning_cannot(pocket: tuple[Path, Path], tmp_path: Path) -> None:
+    map_path, scen_path = pocket
+    out = tmp_path / "paths.json"
+    base = ("--map", str(map_path), "--scen", str(scen_path), "--agents", "2", "--json")
+    done = _corridor(*base, "--max-restarts", "2", "--lns-iterations", "20", "--out", str(out))
+    assert done.returncode == 0, done.stderr
+    assert len(done.stdout.strip().splitlines()) == 1  # --json: stdout is the JSON object only
+    summary = json.loads(done.stdout)
+    assert summary["solved"] and summary["method"] == "lacam+lns" and summary["conflicts"] == 0
+    assert summary["sum_of_costs"] <= summary["initial_sum_of_costs"] and summary["unplanned"] == []
+    assert summary["wall_s"] >= summary["runtime_s"] > 0 and summary["failure"] is None
+    document = json.loads(out.read_text())
+    assert document["agents"] == 2 and document["solved"] and document["sum_of_costs"] == summary["sum_of_costs"]
+    assert document["map"] == str(map_path) and document["scenario"] == str(scen_path) and "frame" in document
+    blocked = read_movingai_grid(map_path)
+    assert validate_grid_paths([np.array(p) for p in document["paths"]], blocked=blocked) == []
+    again = _corridor(*base, "--max-restarts", "2", "--lns-iterations", "20")
+    assert json.loads(again.stdout)["sum_of_costs"] == summary["sum_of_costs"]  # iteration budgets: repeatable
+
+
+def test_an_unsolved_run_says_so(pocket: tuple[Path, Path], tmp_path: Path) -> None:
+    map_path, scen_path = pocket
+    out = tmp_path / "paths.json"
+    done = _corridor(
+        "--map", str(map_path), "--scen", str(scen_path), "--agents", "2", "--json",
+        "--no-fallback", "--time-limit", "0.2", "--out", str(out),
+    )  # fmt: skip
+    assert done.returncode == 1, done.stderr
+    summary = json.loads(done.stdout)
+    assert summary["solved"] is False and summary["failure"]
+    assert summary["sum_of_costs"] is None and summary["makespan"] is None and summary["conflicts"] is None
+    assert summary["unplanned"] and set(summary["unplanned"]) <= {0, 1}
+    document = json.loads(out.read_text())
+    assert document["solved"] is False and document["sum_of_costs"] is None
+    for agent in summary["unplanned"]:
+        assert document["paths"][agent] is None  # never an empty path that reads as planned
+
+
+def test_unwritable_out_is_refused_before_planning(pocket: tuple[Path, Path]) -> None:
+    map_path, scen_path = pocket
+    for target in ("/proc/p.json", "/nonexistent-dir/p.json"):
+        done = _corridor("--map", str(map_path), "--scen", str(scen_path), "--agents", "2", "--out", target)
+        assert done.returncode == 2, done.stderr
+        assert len(done.stderr.strip().splitlines()) == 1 and "Traceback" not in done.stderr
