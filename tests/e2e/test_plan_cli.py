@@ -12,7 +12,7 @@ from PIL import Image
 from tests.e2e.cli import corridor, last_json
 from tests.rrd import entity_paths
 
-FIELDS = {"nodes", "length_m", "execution_time_s", "complexity", "min_clearance_m"}
+FIELDS = {"nodes", "length_m", "execution_time_s", "complexity", "min_clearance_m", "fallback"}
 
 
 def assert_one_line_error(done: subprocess.CompletedProcess[str], *fragments: str) -> None:
@@ -31,14 +31,14 @@ def test_plan_default_map_json_and_recording(tmp_path: Path) -> None:
     summary = last_json(done.stdout)
     assert set(summary) == {"safe", "fast"}
     for row in summary.values():
-        assert set(row) == FIELDS
+        assert set(row) == FIELDS and row["fallback"] is None  # the regular C² spline on the hall
     safe, fast = summary["safe"], summary["fast"]
     # The paper's claim on the default map with its parameters (Tables 2-3).
     assert fast["length_m"] < safe["length_m"]
     assert fast["execution_time_s"] < safe["execution_time_s"]
     assert fast["nodes"] < safe["nodes"]
     assert safe["min_clearance_m"] >= fast["min_clearance_m"]
-    assert "nodes" in done.stdout.splitlines()[2]  # the human table comes first
+    assert len(done.stdout.strip().splitlines()) == 1 and "nodes" in done.stderr  # --json: the table on stderr
     paths = entity_paths(record)
     for entity in (
         "world/an/default",
@@ -89,3 +89,26 @@ def test_bench_plan_small_json() -> None:
         assert summary[key] > 0
     assert summary["cells"] == 200 * 200
     assert summary["fast_not_longer"] == 5
+    assert summary["failed_queries"] == 0
+
+
+def test_plan_and_bench_plan_on_generated_dense_maps(tmp_path: Path) -> None:
+    from corridor.traffic.mapgen import generate, to_movingai
+
+    for family, seed in (("random_grid", 0), ("floor_plan", 0)):
+        map_path = tmp_path / f"{family}.map"
+        map_path.write_text(to_movingai(generate(family, seed=seed)))
+        done = corridor("plan", "--map", str(map_path), "--json")  # the default far-apart pair
+        assert done.returncode == 0, done.stderr
+        assert len(done.stdout.strip().splitlines()) == 1  # --json: the table went to stderr
+        assert set(last_json(done.stdout)) == {"safe", "fast"}
+    done = corridor(
+        "bench", "plan", "--size", "300", "--queries", "3", "--families", "random_grid,floor_plan",
+        "--family-seeds", "1", "--family-pairs", "10", "--json",
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    summary = last_json(done.stdout)
+    assert summary["failed_queries"] == 0
+    assert [row["map"] for row in summary["families"]] == ["random_grid-0", "floor_plan-0"]
+    for row in summary["families"]:
+        assert row["safe_success"] == row["fast_success"] == 1.0 and row["pairs"] == 10
