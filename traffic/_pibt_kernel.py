@@ -335,9 +335,7 @@ def insert_path(
 
 
 @_njit
-def agents_on_cells(
-    cells: Any, t_max: int, off: Any, cnt: Any, p_in: Any, p_agent: Any, mark: Any, out: Any
-) -> int:
+def agents_on_cells(cells: Any, t_max: int, off: Any, cnt: Any, p_in: Any, p_agent: Any, mark: Any, out: Any) -> int:
     """The distinct agents holding a window entered before `t_max` on `cells`, into `out`
     (mark: per-agent work array, 0 on entry and on return); returns how many."""
     count = 0

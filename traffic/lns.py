@@ -91,9 +91,7 @@ def improve(
         delay = (costs - lower).astype(np.float64)
         if done % 2 == 1 and delay.sum() > 0:
             seed_agent = int(rng.choice(n, p=delay / delay.sum()))
-            path = _shortest_path_cells(
-                int(starts[seed_agent]), buffers.h_rows[h_row_of[seed_agent]], nbr, rng
-            )
+            path = _shortest_path_cells(int(starts[seed_agent]), buffers.h_rows[h_row_of[seed_agent]], nbr, rng)
             count = kernel.agents_on_cells(
                 path, int(costs[seed_agent]), buffers.off, buffers.cnt, buffers.p_in, buffers.p_agent, mark, found
             )
