@@ -10,7 +10,9 @@ worker thread, then serve queries against it.
     result.report                                            # nodes, length, time, Cf, clearance
 
 Error handling: `plan` raises StartOutsideArea / GoalOutsideArea / Unreachable (PlanningError,
-a ValueError) naming the point, or SplineError when no spline inside the AN was found.
+a ValueError) naming the point. It does not give up on a spline: when no C² spline inside the AN
+is found, `fit_spline` falls back (dense knots, then the route polyline itself, C⁰ at its
+corners) and says so in `PlannedPath.path.fallback`.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from corridor.traffic.navarea import AreaOfNavigation
 from corridor.traffic.roadmap import (
     FastRoadmap,
     Route,
+    RouteMode,
     Weights,
     build_fast_roadmap,
     build_safe_roadmap,
@@ -32,14 +35,14 @@ from corridor.traffic.roadmap import (
 )
 from corridor.traffic.spline import MotionLimits, PathReport, TimedPath, fit_spline
 
-MODES = ("safe", "fast")
+MODES: tuple[RouteMode, ...] = ("safe", "fast")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
 class PlannedPath:
     """One answered query: the graph-like route and its timed C² spline."""
 
-    mode: str
+    mode: RouteMode
     route: Route
     path: TimedPath
 
@@ -66,7 +69,7 @@ class Planner:
             route = plan_fast(self.an, self.fast_roadmap, start_xy, goal_xy, weights=self.weights)
         else:
             raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
-        return PlannedPath(mode=mode, route=route, path=fit_spline(route, self.an, self.limits))
+        return PlannedPath(mode=route.mode, route=route, path=fit_spline(route, self.an, self.limits))
 
     def sample_endpoints(self, count: int, *, seed: int) -> list[tuple[tuple[float, float], tuple[float, float]]]:
         """`count` seeded (start, goal) pairs in the largest AN component, two cells inside it."""

@@ -48,7 +48,7 @@ from scipy.linalg import solve_banded
 
 from corridor.traffic.geometry import densify, points_at_arc
 from corridor.traffic.navarea import AreaOfNavigation
-from corridor.traffic.roadmap import Route
+from corridor.traffic.roadmap import Route, RouteMode
 
 Points = NDArray[np.float64]
 
@@ -104,7 +104,7 @@ class TimedPath:
     against the AN.
     """
 
-    mode: str
+    mode: RouteMode
     knots_m: Points
     times_s: NDArray[np.float64]
     knot_velocities_mps: Points
