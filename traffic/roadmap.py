@@ -291,55 +291,14 @@ def plan_safe(
         return length, weights.w_connect * length
 
     for entry in start_entries:
-        u, v = entry.edge
-        points = _oriented(roadmap.edges[u, v], start=u)
-        total = float(roadmap.edges[u, v]["length_m"])
-        rate = per_metre.get((u, v), weights.w_length)
-        c_len, c_cost = connect_cost(start_xy, entry.point)
-        approach = math.atan2(entry.point[1] - start_xy[1], entry.point[0] - start_xy[0]) if c_len > 1e-9 else None
-        for toward, s_end in ((v, total), (u, 0.0)):
-            part = sub_polyline(points, entry.s_m, s_end)
-            along = abs(s_end - entry.s_m)
-            depart = _heading(part, lookahead_m=look) if along > 1e-9 else (approach or 0.0)
-            turn = _turn_weight(weights, approach, depart) if approach is not None and along > 1e-9 else 0.0
-            arrive = base.heading_in[base.by_edge[(u, v) if toward == v else (v, u)]]
-            polyline = np.vstack([np.array(start_xy)[None, :], part])
-            legs.add(
-                source=START,
-                target=toward,
-                length_m=c_len + along,
-                cost=c_cost + rate * along + turn,
-                heading_out=approach or depart,
-                heading_in=arrive,
-                edge=(START, toward),
-                polyline=polyline,
-                clearance=_part_clearance(an, polyline),
-            )
+        _connection_legs(an, roadmap, base, legs, start_xy, entry, per_metre, weights, look, at_start=True)
     for entry in goal_entries:
+        _connection_legs(an, roadmap, base, legs, goal_xy, entry, per_metre, weights, look, at_start=False)
         u, v = entry.edge
         points = _oriented(roadmap.edges[u, v], start=u)
-        total = float(roadmap.edges[u, v]["length_m"])
         rate = per_metre.get((u, v), weights.w_length)
         c_len, c_cost = connect_cost(entry.point, goal_xy)
         leave = math.atan2(goal_xy[1] - entry.point[1], goal_xy[0] - entry.point[0]) if c_len > 1e-9 else None
-        for origin, s_begin in ((u, 0.0), (v, total)):
-            part = sub_polyline(points, s_begin, entry.s_m)
-            along = abs(entry.s_m - s_begin)
-            depart = base.heading_out[base.by_edge[(u, v) if origin == u else (v, u)]]
-            arrive = _heading(part[::-1], lookahead_m=look) + math.pi if along > 1e-9 else (leave or depart)
-            turn = _turn_weight(weights, arrive, leave) if leave is not None and along > 1e-9 else 0.0
-            polyline = np.vstack([part, np.array(goal_xy)[None, :]])
-            legs.add(
-                source=origin,
-                target=GOAL,
-                length_m=c_len + along,
-                cost=c_cost + rate * along + turn,
-                heading_out=depart,
-                heading_in=leave if leave is not None else wrap_angle(arrive),
-                edge=(origin, GOAL),
-                polyline=polyline,
-                clearance=_part_clearance(an, polyline),
-            )
         for entry_s in start_entries:
             if entry_s.edge != entry.edge:
                 continue
@@ -381,6 +340,68 @@ def plan_safe(
     edges = tuple(legs.edge[leg] for leg in found.legs)
     waypoints = _linearise(an, polyline)
     return _route("safe", an, start_xy, goal_xy, polyline, waypoints, found, edges)
+
+
+def _connection_legs(
+    an: AreaOfNavigation,
+    roadmap: nx.Graph,
+    base: _Legs,
+    legs: _Legs,
+    point: tuple[float, float],
+    entry: _Entry,
+    per_metre: Mapping[EdgeKey, float],
+    weights: Weights,
+    look: float,
+    *,
+    at_start: bool,
+) -> None:
+    """eq (24)'s connections at one end: the legs from the start through entry point g to either
+    end node of g's edge (`at_start`), or from either end node through exit point h to the goal —
+    the same legs travelled backwards, so both are built as "from the endpoint outwards".
+    Cost: w_connect per metre of the straight connection, the edge's cost per metre along it,
+    and the turn at g (or h) between the connection and the edge."""
+    u, v = entry.edge
+    points = _oriented(roadmap.edges[u, v], start=u)
+    total = float(roadmap.edges[u, v]["length_m"])
+    rate = per_metre.get((u, v), weights.w_length)
+    c_len = math.hypot(entry.point[0] - point[0], entry.point[1] - point[1])
+    c_cost = weights.w_connect * c_len
+    inwards = math.atan2(entry.point[1] - point[1], entry.point[0] - point[0]) if c_len > 1e-9 else None
+    for node, s_node in ((v, total), (u, 0.0)) if at_start else ((u, 0.0), (v, total)):
+        other = u if node == v else v
+        outwards = sub_polyline(points, entry.s_m, s_node)  # from the entry point to the node
+        along = abs(s_node - entry.s_m)
+        along_heading = _heading(outwards, lookahead_m=look) if along > 1e-9 else None
+        turn = 0.0
+        if inwards is not None and along_heading is not None:
+            turn = _turn_weight(weights, inwards, along_heading)
+        polyline = np.vstack([np.array(point)[None, :], outwards])
+        own = inwards if inwards is not None else (along_heading if along_heading is not None else 0.0)
+        if at_start:
+            legs.add(
+                source=START,
+                target=node,
+                length_m=c_len + along,
+                cost=c_cost + rate * along + turn,
+                heading_out=own,
+                heading_in=base.heading_in[base.by_edge[(other, node)]],
+                edge=(START, node),
+                polyline=polyline,
+                clearance=_part_clearance(an, polyline),
+            )
+        else:
+            backwards = polyline[::-1]
+            legs.add(
+                source=node,
+                target=GOAL,
+                length_m=c_len + along,
+                cost=c_cost + rate * along + turn,
+                heading_out=base.heading_out[base.by_edge[(node, other)]],
+                heading_in=wrap_angle(own + math.pi),
+                edge=(node, GOAL),
+                polyline=backwards,
+                clearance=_part_clearance(an, backwards),
+            )
 
 
 def _part_clearance(an: AreaOfNavigation, part: Points) -> float:
