@@ -60,6 +60,7 @@ def improve(
     iterations: int,
     time_limit_s: float,
     group_size: int = 4,
+    node_cap: int = 1 << 16,
     clock: Callable[[], float] = time.perf_counter,
 ) -> tuple[LnsReport, int]:
     """Improves the paths held in `buffers` (path_start/path_len per agent, all reserved in its
@@ -97,6 +98,16 @@ def improve(
             )
             others = [int(a) for a in found[:count] if a != seed_agent]
             rng.shuffle(others)
+            # First those that pass the seed's goal after it could have settled there: they make
+            # it wait (the SIPP goal interval starts after the last of them).
+            goal_cell = np.array([goals[seed_agent]], dtype=np.int32)
+            count = kernel.agents_on_cells(
+                goal_cell, int(grid_kernel.INF), buffers.off, buffers.cnt, buffers.p_in, buffers.p_agent, mark, found
+            )
+            late = [int(a) for a in found[:count] if a != seed_agent]
+            rng.shuffle(late)
+            late_set = set(late)
+            others = [*late, *(a for a in others if a not in late_set)]
             group = [seed_agent, *others[: k - 1]]
             while len(group) < k:
                 extra = int(rng.integers(n))
@@ -130,7 +141,7 @@ def improve(
             position = int(reached)
             if status == grid_kernel.GROW_TABLE:
                 buffers.grow_table()
-            elif status == grid_kernel.GROW_NODES:
+            elif status == grid_kernel.GROW_NODES and buffers.pool < node_cap:
                 buffers.grow_nodes()
             elif status == grid_kernel.GROW_PATHS:
                 buffers.grow_paths()
