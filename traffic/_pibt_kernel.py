@@ -353,3 +353,39 @@ def agents_on_cells(cells: Any, t_max: int, off: Any, cnt: Any, p_in: Any, p_age
     for k in range(count):
         mark[out[k]] = 0
     return count
+
+
+@_njit
+def remove_paths(
+    agents: Any,
+    path_start: Any,
+    path_len: Any,
+    path_cell: Any,
+    path_time: Any,
+    off: Any,
+    cnt: Any,
+    p_in: Any,
+    p_out: Any,
+    p_agent: Any,
+) -> None:
+    """`remove_path` for several agents in one call."""
+    for k in range(agents.shape[0]):
+        a = agents[k]
+        remove_path(a, path_start[a], path_len[a], path_cell, path_time, off, cnt, p_in, p_out, p_agent)
+
+
+@_njit
+def insert_paths(
+    agents: Any, path_start: Any, path_len: Any, path_cell: Any, path_time: Any,
+    off: Any, cap: Any, cnt: Any, p_in: Any, p_out: Any, p_agent: Any, sg: Any, pool_end: Any, scratch: Any,
+) -> int:  # fmt: skip
+    """`insert_path` for agents in order; returns how many were inserted (fewer: grow the pool
+    and call again with the rest)."""
+    for k in range(agents.shape[0]):
+        a = agents[k]
+        if not insert_path(
+            a, path_start[a], path_len[a], path_cell, path_time,
+            off, cap, cnt, p_in, p_out, p_agent, sg, pool_end, scratch,
+        ):  # fmt: skip
+            return k
+    return int(agents.shape[0])

@@ -115,15 +115,15 @@ def improve(
                     group.append(extra)
         else:
             group = [int(a) for a in rng.choice(n, size=k, replace=False)]
-        old_start = buffers.path_start[group].copy()
-        old_len = buffers.path_len[group].copy()
+        old_start = buffers.path_start[np.array(group)].copy()
+        old_len = buffers.path_len[np.array(group)].copy()
         old_cost = int(costs[group].sum())
-        for agent in group:
-            kernel.remove_path(
-                agent, int(buffers.path_start[agent]), int(buffers.path_len[agent]), buffers.path_cell,
-                buffers.path_time, buffers.off, buffers.cnt, buffers.p_in, buffers.p_out, buffers.p_agent,
-            )  # fmt: skip
-        order = np.array(group, dtype=np.int32)
+        members = np.array(group, dtype=np.int32)
+        kernel.remove_paths(
+            members, buffers.path_start, buffers.path_len, buffers.path_cell, buffers.path_time,
+            buffers.off, buffers.cnt, buffers.p_in, buffers.p_out, buffers.p_agent,
+        )  # fmt: skip
+        order = members.copy()
         rng.shuffle(order)
         position = 0
         while True:
@@ -150,18 +150,20 @@ def improve(
         new_cost = sum(cost(int(a)) for a in order[:position]) if status == grid_kernel.OK else old_cost + 1
         keep = status == grid_kernel.OK and new_cost < old_cost
         if not keep:
-            for agent in order[:position].tolist():
-                kernel.remove_path(
-                    agent, int(buffers.path_start[agent]), int(buffers.path_len[agent]), buffers.path_cell,
-                    buffers.path_time, buffers.off, buffers.cnt, buffers.p_in, buffers.p_out, buffers.p_agent,
+            kernel.remove_paths(
+                order[:position], buffers.path_start, buffers.path_len, buffers.path_cell, buffers.path_time,
+                buffers.off, buffers.cnt, buffers.p_in, buffers.p_out, buffers.p_agent,
+            )  # fmt: skip
+            buffers.path_start[members] = old_start
+            buffers.path_len[members] = old_len
+            rest = members
+            while len(rest):
+                done_count = kernel.insert_paths(
+                    rest, buffers.path_start, buffers.path_len, buffers.path_cell, buffers.path_time,
+                    *buffers.table, buffers.scratch,
                 )  # fmt: skip
-            buffers.path_start[group] = old_start
-            buffers.path_len[group] = old_len
-            for agent in group:
-                while not kernel.insert_path(
-                    agent, int(buffers.path_start[agent]), int(buffers.path_len[agent]), buffers.path_cell,
-                    buffers.path_time, *buffers.table, buffers.scratch,
-                ):  # fmt: skip
+                rest = rest[done_count:]
+                if len(rest):
                     buffers.grow_table()
         else:
             accepted += 1
