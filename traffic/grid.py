@@ -19,6 +19,14 @@ Algorithm (prioritised planning with safe intervals, Silver 2005; Phillips & Lik
    the plans of the agents before that point kept (repair). Any other failure (e.g. it cannot
    leave its start in time): the table is cleared and planning restarts with that agent moved to
    the front of the order; this repeats until all are planned or the time limit passes.
+3. Prioritised planning is incomplete: in dense fleets (one-cell aisles, random grids at 10-20 %)
+   it restarts for ever. With `fallback` (default), it is given up after `max_restarts` restarts,
+   or after `sipp_share` of the budget once it has had to restart, or at `SIPP_CAP` of the budget;
+   then LaCAM (`traffic.lacam`: PIBT inside a search over configurations, complete) solves all
+   agents, and large-neighbourhood search (`traffic.lns`) re-plans groups of agents with SIPP
+   against the others' reservations for `lns_iterations` iterations or the rest of the budget,
+   keeping every improvement. The result says which way it was solved (`method`), the first
+   solution's cost and time, and the agents left unplanned when it was not.
 
 The per-cell reservation lists are the grid's occupancy table in compact form (`_grid_kernel`);
 `GridMapfResult.windows()` gives the same windows as `traffic.occupancy.Reservation`s for the
@@ -403,6 +411,10 @@ def manhattan_order(tasks: Sequence[ScenarioTask]) -> list[int]:
     return sorted(range(len(tasks)), key=lambda i: distance[i])
 
 
+#: With the fallback on, prioritised SIPP never takes more than this share of the time limit.
+SIPP_CAP = 0.6
+
+
 def solve_grid_mapf(
     graph: GridGraph,
     tasks: Sequence[ScenarioTask],
@@ -477,10 +489,24 @@ def solve_grid_mapf(
     unreachable = np.flatnonzero(distances >= kernel.INF)
     if len(unreachable):
         failure = f"agent {int(unreachable[0])}: its goal cannot be reached from its start"
-    sipp_limit_s = time_limit_s * (sipp_share if fallback else 1.0)
     no_bound = np.full(n_agents, kernel.INF, dtype=np.int32)
+
+    def give_up() -> bool:
+        """SIPP alone: at the time limit. With the fallback: after `max_restarts` restarts; after
+        `sipp_share` of the budget once it has had to restart (a first pass still going without a
+        failure keeps going: on open maps it finishes, and better than any fallback); and in any
+        case at SIPP_CAP of the budget, leaving the rest to LaCAM and LNS."""
+        elapsed = clock() - started
+        if not fallback:
+            return elapsed > time_limit_s
+        return (
+            restarts >= max_restarts
+            or (restarts > 0 and elapsed > sipp_share * time_limit_s)
+            or elapsed > SIPP_CAP * time_limit_s
+        )
+
     while position < n_agents and not failure:
-        if clock() - started > sipp_limit_s or (fallback and restarts >= max_restarts):
+        if give_up():
             failure = (
                 f"prioritised SIPP stopped ({restarts} restarts, {clock() - started:.3g} s) "
                 f"with {position} of {n_agents} agents planned"
@@ -689,7 +715,7 @@ def warm_up() -> float:
     graph = GridGraph(np.zeros((2, 2), dtype=np.bool_))
     tasks = [ScenarioTask(start_x=0, start_y=0, goal_x=1, goal_y=1)]
     solve_grid_mapf(graph, tasks, time_limit_s=60.0)
-    solve_grid_mapf(graph, tasks, time_limit_s=60.0, sipp_share=0.0)  # the LaCAM + LNS kernels
+    solve_grid_mapf(graph, tasks, time_limit_s=60.0, max_restarts=0)  # the LaCAM + LNS kernels
     return time.perf_counter() - started
 
 

@@ -219,16 +219,16 @@ def _dense_suite(args: argparse.Namespace, *, counts_open: list[int]) -> int:
             "failure": ours["failure"],
         }
         rows.append(row)
-        if not args.json:
-            first = f"{row['first_solution_s']:.3f} s" if row["solved"] else "-"
-            print(
-                f"{name:<44} {n:>5} agents  budget {budget:4.1f} s  {'ok  ' if row['solved'] else 'FAIL'} "
-                f"{row['method'] or '-':<10} first {first:>8}  SoC/LB first "
-                f"{row['first_soc_over_lb'] if row['first_soc_over_lb'] is not None else '-'} final "
-                f"{row['soc_over_lb'] if row['soc_over_lb'] is not None else '-'}  runtime {row['runtime_s']:.3f} s  "
-                f"conflicts {row['conflicts']}",
-                flush=True,
-            )
+        first = f"{row['first_solution_s']:.3f} s" if row["solved"] else "-"
+        print(
+            f"{name:<44} {n:>5} agents  budget {budget:4.1f} s  {'ok  ' if row['solved'] else 'FAIL'} "
+            f"{row['method'] or '-':<10} first {first:>8}  SoC/LB first "
+            f"{row['first_soc_over_lb'] if row['first_soc_over_lb'] is not None else '-'} final "
+            f"{row['soc_over_lb'] if row['soc_over_lb'] is not None else '-'}  runtime {row['runtime_s']:.3f} s  "
+            f"conflicts {row['conflicts']}",
+            file=sys.stderr if args.json else sys.stdout,
+            flush=True,
+        )
     if args.json:
         print(json.dumps({"rows": rows}))
     return 0 if all(r["solved"] and r["conflicts"] == 0 for r in rows) else 1

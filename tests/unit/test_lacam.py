@@ -74,13 +74,13 @@ def test_fallback_then_lns_keeps_the_solution_valid_and_no_worse() -> None:
     blocked = random_grid(seed=4, width_cells=20, height_cells=20, density=0.15)
     graph = GridGraph(blocked)
     tasks = random_tasks(blocked, graph.n_cells // 3, seed=4)
-    # sipp_share=0: straight to the fallback, so the LNS part is exercised for sure.
-    result = solve_grid_mapf(graph, tasks, time_limit_s=60.0, sipp_share=0.0, lns_iterations=300, seed=4)
+    # max_restarts=0: straight to the fallback, so the LNS part is exercised for sure.
+    result = solve_grid_mapf(graph, tasks, time_limit_s=60.0, max_restarts=0, lns_iterations=300, seed=4)
     assert result.solved and result.method == "lacam+lns" and result.lns_iterations == 300
     assert result.lower_bound <= result.sum_of_costs <= result.initial_cost
     paths = [result.positions(agent) for agent in range(len(tasks))]
     assert validate_grid_paths(paths, blocked=blocked) == []
     for path, task in zip(paths, tasks, strict=True):
         assert path[0].tolist() == [task.start_x, task.start_y] and path[-1].tolist() == [task.goal_x, task.goal_y]
-    again = solve_grid_mapf(graph, tasks, time_limit_s=60.0, sipp_share=0.0, lns_iterations=300, seed=4)
+    again = solve_grid_mapf(graph, tasks, time_limit_s=60.0, max_restarts=0, lns_iterations=300, seed=4)
     assert again.sum_of_costs == result.sum_of_costs  # the iteration budget makes it repeatable
