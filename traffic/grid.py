@@ -21,8 +21,8 @@ Algorithm (prioritised planning with safe intervals, Silver 2005; Phillips & Lik
    the front of the order; this repeats until all are planned or the time limit passes.
 3. Prioritised planning is incomplete: in dense fleets (one-cell aisles, random grids at 10-20 %)
    it restarts for ever. With `fallback` (default), it is given up after `max_restarts` restarts,
-   or after `sipp_share` of the budget once it has had to restart, or at `SIPP_CAP` of the budget;
-   then LaCAM (`traffic.lacam`: PIBT inside a search over configurations, complete) solves all
+   or after `sipp_share` of the budget once it has restarted `RESTARTS_BEFORE_SHARE` times, or at
+   `SIPP_CAP` of the budget; then LaCAM (`traffic.lacam`: PIBT inside a search over configurations, complete) solves all
    agents, and large-neighbourhood search (`traffic.lns`) re-plans groups of agents with SIPP
    against the others' reservations for `lns_iterations` iterations or the rest of the budget,
    keeping every improvement. The result says which way it was solved (`method`), the first
@@ -411,8 +411,10 @@ def manhattan_order(tasks: Sequence[ScenarioTask]) -> list[int]:
     return sorted(range(len(tasks)), key=lambda i: distance[i])
 
 
-#: With the fallback on, prioritised SIPP never takes more than this share of the time limit.
+#: With the fallback on, prioritised SIPP never takes more than this share of the time limit,
+#: and no more than `sipp_share` of it once it has restarted this many times.
 SIPP_CAP = 0.6
+RESTARTS_BEFORE_SHARE = 4
 
 
 def solve_grid_mapf(
@@ -493,15 +495,15 @@ def solve_grid_mapf(
 
     def give_up() -> bool:
         """SIPP alone: at the time limit. With the fallback: after `max_restarts` restarts; after
-        `sipp_share` of the budget once it has had to restart (a first pass still going without a
-        failure keeps going: on open maps it finishes, and better than any fallback); and in any
-        case at SIPP_CAP of the budget, leaving the rest to LaCAM and LNS."""
+        `sipp_share` of the budget once it has restarted RESTARTS_BEFORE_SHARE times (a search
+        that needed a restart or two keeps going: on open maps it finishes, and better than any
+        fallback); in any case at SIPP_CAP of the budget, leaving the rest to LaCAM and LNS."""
         elapsed = clock() - started
         if not fallback:
             return elapsed > time_limit_s
         return (
             restarts >= max_restarts
-            or (restarts > 0 and elapsed > sipp_share * time_limit_s)
+            or (restarts >= RESTARTS_BEFORE_SHARE and elapsed > sipp_share * time_limit_s)
             or elapsed > SIPP_CAP * time_limit_s
         )
 

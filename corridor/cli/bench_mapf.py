@@ -63,23 +63,58 @@ else:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--maps", type=Path, default=DEFAULT_MAPS, help="folder of MovingAI maps (../shared/maps)")
     parser.add_argument(
-        "--agents", default="100,200,500,1000", help="agent counts for the big maps, comma-separated (100,200,500,1000)"
-    )
-    parser.add_argument("--time-limit", type=float, default=30.0, metavar="S", help="our time limit per instance")
-    parser.add_argument("--peer-python", type=Path, help="a Python with pymapf installed (or $CORRIDOR_PEER_PYTHON)")
-    parser.add_argument("--peer-time-limit", type=float, default=90.0, metavar="S", help="peer limit per instance (90)")
-    parser.add_argument("--peer-agents", default="50,100", help="agent counts the peer runs on (50,100)")
-    parser.add_argument(
-        "--peer-maps", default="random-32-32-10,warehouse-10-20", help="maps (name prefixes) the peer runs on"
-    )
-    parser.add_argument("--seed", type=int, default=1, help="seed of the first random scenario (1)")
-    parser.add_argument(
-        "--seeds", type=int, default=2, help="random scenarios per map and agent count (2; the peer runs the first)"
+        "--maps",
+        type=Path,
+        default=DEFAULT_MAPS,
+        help="folder of MovingAI maps (default: ../shared/maps beside the repository)",
     )
     parser.add_argument(
-        "--heuristic-weight", type=float, default=1.1, metavar="W", help="our SIPP weighted-A* factor (1.1)"
+        "--agents",
+        default="100,200,500,1000",
+        help="agent counts for the big maps, comma-separated (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--time-limit",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="our time limit per instance, open suite (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--peer-python", type=Path, help="a Python with pymapf installed (default: $CORRIDOR_PEER_PYTHON or none)"
+    )
+    parser.add_argument(
+        "--peer-time-limit",
+        type=float,
+        default=90.0,
+        metavar="S",
+        help="peer limit per instance (default: %(default)s)",
+    )
+    parser.add_argument("--peer-agents", default="50,100", help="agent counts the peer runs on (default: %(default)s)")
+    parser.add_argument(
+        "--peer-maps",
+        default="random-32-32-10,warehouse-10-20",
+        help="maps (name prefixes) the peer runs on (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=1,
+        help="seed of the first random scenario and of the generated maps (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--seeds",
+        type=int,
+        default=2,
+        help="random scenarios per map and agent count, the peer runs the first (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--heuristic-weight",
+        type=float,
+        default=1.1,
+        metavar="W",
+        help="our SIPP weighted-A* factor (default: %(default)s)",
     )
     parser.add_argument(
         "--suite",
@@ -88,8 +123,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="dense: one-cell-aisle warehouse, random grids at 10-20 %%, random-32-32-10 at 400 (the LaCAM fallback); "
         "open: the game maps at --agents; all: both (default: %(default)s)",
     )
-    parser.add_argument("--skip-lanes", action="store_true", help="leave out the lane-graph latency part")
-    parser.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+    parser.add_argument(
+        "--skip-lanes", action="store_true", help="leave out the lane-graph latency part (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--json", action="store_true", help="stdout is one JSON object, progress on stderr (default: %(default)s)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
