@@ -71,6 +71,9 @@ def improve(
     started = clock()
     n = int(len(starts))
     rng = np.random.default_rng(seed)
+    if buffers.pool != node_cap:  # the same node pool whatever the SIPP phase grew it to: repeatable
+        buffers.pool = node_cap
+        buffers._alloc_nodes()
     lower = buffers.h_rows[h_row_of, starts].astype(np.int64)
 
     def cost(agent: int) -> int:
