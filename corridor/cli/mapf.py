@@ -99,18 +99,9 @@ def run(args: argparse.Namespace) -> int:
     if not (0.0 <= args.sipp_share <= 1.0):
         raise UsageError(f"--sipp-share must be in [0, 1], got {args.sipp_share}")
     if args.out is not None:
-        if args.out.is_dir():
-            raise UsageError(f"--out: {str(args.out)!r} is a directory")
-        if not args.out.parent.is_dir():
-            raise UsageError(f"--out: directory {str(args.out.parent)!r} does not exist")
-        existed = args.out.exists()
-        try:  # a real probe (permission bits do not tell for root or /proc): append nothing
-            with args.out.open("a"):
-                pass
-        except OSError as error:
-            raise UsageError(f"--out: {str(args.out)!r} is not writable ({error.strerror})") from None
-        if not existed:
-            args.out.unlink()
+        from corridor.cli.checks import check_output_file
+
+        check_output_file(args.out, flag="--out")
     try:
         blocked = read_movingai_grid(args.map)
         tasks = read_scen(args.scen)
