@@ -157,7 +157,7 @@ def test_router_cli_bad_config_exits_2(tmp_path: Path) -> None:
         (["--config", str(tmp_path / "missing.json5")], "does not exist"),
         (["--config", str(tmp_path / "broken.json5")], "unknown field `bogus`"),
         (["--config", str(tmp_path / "client.json5")], "needs 'router'"),
-        (["--listen", "nonsense"], "Endpoints must be of the form"),
+        (["--listen", "nonsense"], "is not a Zenoh endpoint"),
         (["--watch", "a/b"], "invalid fleet"),
         # run in tmp_path, where the relative deploy/certs/... do not exist
         (["--config", str(DEPLOY / "tls" / "router.json5")], "root_ca_certificate"),
