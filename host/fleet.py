@@ -278,7 +278,8 @@ class FleetPhase:
             if self.recorder is not None and self.dispatcher is not None and self.layout is not None:
                 self.recorder.log_dispatch(d, now_s=self.now_s())
                 self.recorder.log_reservations(
-                    self.layout.lanes, self.dispatcher.table, d.agent_id, horizon_s=float(d.times_s[-1]) + 10.0
+                    self.layout.lanes, self.dispatcher.table, d.agent_id, horizon_s=float(d.times_s[-1]) + 10.0,
+                    now_s=self.now_s(),
                 )
         if dispatches:
             self._dirty = True

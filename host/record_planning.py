@@ -1,8 +1,9 @@
 """Rerun logging of single-agent planning (DESIGN §4): AN, roadmaps, routes, splines, clearance.
 
 Each function takes a `rr.RecordingStream` and the result objects of `traffic.navarea`,
-`traffic.roadmap` and `traffic.spline`. Geometry is in the world frame, metres, as 3D primitives
-at z = 0 (like `host.recorder`), grids as `rr.GridMap` (row 0 at the origin).
+`traffic.roadmap` and `traffic.spline`. Geometry is in the grid frame, metres, as 3D primitives
+just above z = 0 (like `host.recorder`, which places `world/` in the map frame), grids as
+`rr.GridMap` (`host.recorder.grid_map`).
 
 Entities:
     world/an/<type>              AN boundary rings (static); world/an/<type>/mask the AN cells
@@ -10,13 +11,13 @@ Entities:
     world/roadmap/fast           visibility-graph edges; world/roadmap/fast/nodes its vertices
     world/plan/<mode>/route      the graph-like route; .../nodes its configuration points
     world/plan/<mode>/spline     the timed C² spline; .../agent a point moving on `sim_time`
-    clearance                    distance to the nearest obstacle per cell (static)
+    world/clearance              distance to the nearest obstacle per cell (static; hidden in the
+                                 default blueprint, scale 0 .. its maximum)
     metrics/plan/<mode>/clearance_m, metrics/plan/<mode>/speed_mps   along the spline on `sim_time`
 """
 
 from __future__ import annotations
 
-import uuid
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -28,6 +29,7 @@ from numpy.typing import NDArray
 from corridor.traffic.navarea import AreaOfNavigation
 from corridor.traffic.roadmap import FastRoadmap, Route
 from corridor.traffic.spline import TimedPath
+from corridor.traffic.world import Workspace
 
 MODE_COLOURS = {"safe": (40, 170, 60), "fast": (30, 110, 230)}
 AN_COLOUR = (120, 120, 120)
@@ -40,10 +42,10 @@ def _xyz(points_m: NDArray[np.float64], z_m: float = 0.0) -> NDArray[np.float64]
     return np.column_stack([points, np.full(len(points), z_m)])
 
 
-def _grid(values_u8: NDArray[np.uint8], resolution_m: float, colormap: str) -> rr.GridMap:
+def _grid(values_u8: NDArray[np.uint8], resolution_m: float, colormap: str, *, z_m: float) -> rr.GridMap:
     from corridor.host.recorder import grid_map
 
-    return grid_map(values_u8, resolution_m, colormap=colormap)
+    return grid_map(values_u8, resolution_m, colormap=colormap, z_m=z_m)
 
 
 def _rings(an: AreaOfNavigation) -> Iterable[NDArray[np.float64]]:
@@ -59,7 +61,7 @@ def log_area_of_navigation(rec: rr.RecordingStream, an: AreaOfNavigation) -> Non
     strips = [_xyz(ring, 0.01) for ring in _rings(an)]
     rec.log(entity, rr.LineStrips3D(strips, colors=[AN_COLOUR], radii=[0.03]), static=True)
     mask = np.where(an.mask, 0, 100).astype(np.uint8)
-    rec.log(f"{entity}/mask", _grid(mask, an.resolution_m, "RvizMap"), static=True)
+    rec.log(f"{entity}/mask", _grid(mask, an.resolution_m, "RvizMap", z_m=-0.012), static=True)
 
 
 def log_safe_roadmap(rec: rr.RecordingStream, roadmap: nx.Graph, *, entity: str = "world/roadmap/safe") -> None:
@@ -68,7 +70,7 @@ def log_safe_roadmap(rec: rr.RecordingStream, roadmap: nx.Graph, *, entity: str 
     labels = [f"{u}-{v} {data['length_m']:.1f} m" for u, v, data in roadmap.edges(data=True)]
     rec.log(
         entity,
-        rr.LineStrips3D(strips, colors=[SAFE_ROADMAP_COLOUR], radii=[0.05], labels=labels),
+        rr.LineStrips3D(strips, colors=[SAFE_ROADMAP_COLOUR], radii=[0.05], labels=labels, show_labels=False),
         static=True,
     )
     nodes = list(roadmap.nodes(data=True))
@@ -77,7 +79,9 @@ def log_safe_roadmap(rec: rr.RecordingStream, roadmap: nx.Graph, *, entity: str 
         colours = [(20, 90, 30) if data["kind"] == "junction" else (150, 220, 150) for _, data in nodes]
         rec.log(
             f"{entity}/nodes",
-            rr.Points3D(positions, colors=colours, radii=[0.15], labels=[str(node) for node, _ in nodes]),
+            rr.Points3D(
+                positions, colors=colours, radii=[0.15], labels=[str(node) for node, _ in nodes], show_labels=False
+            ),
             static=True,
         )
 
@@ -139,7 +143,7 @@ def log_clearance(
     rec: rr.RecordingStream,
     an: AreaOfNavigation,
     *,
-    entity: str = "clearance",
+    entity: str = "world/clearance",
     paths: Iterable[TimedPath] = (),
 ) -> None:
     """The clearance field (distance to the nearest obstacle, scaled to its maximum) and, per path,
@@ -147,7 +151,7 @@ def log_clearance(
     field = an.clearance_grid_m
     top = float(field.max()) or 1.0
     scaled = np.clip(field / top * 255.0, 0, 255).astype(np.uint8)
-    rec.log(entity, _grid(scaled, an.resolution_m, "Viridis"), static=True)
+    rec.log(entity, _grid(scaled, an.resolution_m, "Viridis", z_m=-0.015), static=True)
     for path in paths:
         times = np.arange(0.0, path.duration_s + 0.5, 0.5)
         clearance = an.clearance_points(path.sample(times).positions_m)
@@ -187,14 +191,16 @@ def save_planning(
     fast_roadmap: FastRoadmap | None,
     routes: list[Route],
     paths: list[TimedPath],
+    workspace: Workspace | None = None,
 ) -> str:
-    """A recording of one planning run (`corridor plan --record`) written to `path`; returns it."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    rec = rr.RecordingStream("corridor", recording_id=str(uuid.uuid4()))
-    rec.save(str(path))
-    try:
-        log_planning(rec, an, safe_roadmap=safe_roadmap, fast_roadmap=fast_roadmap, routes=routes, paths=paths)
-    finally:
-        rec.flush()
-        rec.disconnect()
+    """A recording of one planning run (`corridor plan --record`) written to `path`, with the map
+    (`world/truth`, when the workspace is given) and the default blueprint; returns the path."""
+    from corridor.host.recorder import Recorder
+
+    with Recorder(path, timeline="sim_time", layout="plan") as recorder:
+        if workspace is not None:
+            recorder.log_truth(workspace)
+        else:
+            recorder.send_blueprint(an.resolution_m * an.mask.shape[1], an.resolution_m * an.mask.shape[0])
+        log_planning(recorder.rec, an, safe_roadmap=safe_roadmap, fast_roadmap=fast_roadmap, routes=routes, paths=paths)
     return str(path)

@@ -73,6 +73,9 @@ class Workspace(GridExtent):
     name: str
     occupied: BoolGrid
     resolution_m: float
+    # The map frame position of the grid's lower-left corner (ROS map_server `origin`); every
+    # coordinate inside corridor is in the grid frame, inputs and outputs in the map frame.
+    origin_m: tuple[float, float] = (0.0, 0.0)
     # Quantities derived from this (immutable) map by pure functions, memoised on the map itself so
     # they live and die with it: e.g. the sonar's surface normals, the true PF of the metrics.
     derived: dict[tuple[Any, ...], Any] = field(default_factory=dict, init=False, repr=False)

@@ -31,6 +31,21 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", type=int, default=7447, help="loopback listen port when no --zenoh (7447)")
     parser.add_argument("--fleet", default="default", help="fleet name in the key space")
     parser.add_argument("--record", metavar="FILE.rrd", default=None, help="write the Rerun recording here")
+    parser.add_argument(
+        "--rerun-serve",
+        metavar="PORT",
+        type=int,
+        default=None,
+        help="serve the recording live over gRPC on 127.0.0.1:PORT (`rerun rerun+http://127.0.0.1:PORT/proxy`; "
+        "default: %(default)s)",
+    )
+    parser.add_argument(
+        "--rerun-connect",
+        metavar="URL",
+        default=None,
+        help="stream the recording live to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy "
+        "(default: %(default)s)",
+    )
     parser.add_argument("--round-timeout", type=float, default=5.0, help="seconds a round waits for scans (5)")
     parser.add_argument("--startup-timeout", type=float, default=30.0, help="seconds to wait for the fleet (30)")
     parser.add_argument("--min-round", type=float, default=0.0, help="pace: seconds a round lasts at least (0)")
@@ -44,6 +59,17 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--state", metavar="DIR", default=None, help="persist host state here; resume if present")
 
 
+def check_live_recording_flags(args: argparse.Namespace) -> None:
+    if args.rerun_serve is not None and not 1 <= args.rerun_serve <= 65535:
+        raise UsageError(f"--rerun-serve must be a port in 1..65535, got {args.rerun_serve}")
+    url = args.rerun_connect
+    schemes = ("rerun://", "rerun+http://", "rerun+https://")
+    if url is not None and not (url.startswith(schemes) and url.endswith("/proxy")):
+        raise UsageError(f"--rerun-connect must look like rerun+http://HOST:PORT/proxy, got {url!r}")
+    if args.record is not None and not str(args.record).endswith(".rrd"):
+        raise UsageError(f"--record expects a .rrd path, got {args.record!r}")
+
+
 def host_config(args: argparse.Namespace) -> Any:
     from corridor.host.config import HostConfig
     from corridor.host.fleet import FleetConfig
@@ -53,6 +79,7 @@ def host_config(args: argparse.Namespace) -> Any:
         raise UsageError("--missions must not be negative")
     if not (args.time_scale > 0 and args.speed > 0 and args.slack > 0):
         raise UsageError("--time-scale, --speed and --slack must be positive")
+    check_live_recording_flags(args)
     exploration = exploration_config(args)
     missions = FleetConfig(
         missions_per_agent=args.missions, time_scale=args.time_scale, speed_mps=args.speed, slack_s=args.slack,
@@ -99,7 +126,14 @@ async def serve_host(args: argparse.Namespace, zenoh_config: Any, *, install_sig
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-    recorder = Recorder(args.record, pf=config.exploration.pf) if args.record else None
+    recorder = None
+    if args.record or args.rerun_serve is not None or args.rerun_connect:
+        recorder = Recorder(
+            args.record or None, pf=config.exploration.pf, timeline="sim_time" if args.missions else "step",
+            serve_port=args.rerun_serve, connect_url=args.rerun_connect,
+        )  # fmt: skip
+        if recorder.serve_uri is not None:
+            print(f"rerun: serving the recording live at {recorder.serve_uri}", file=sys.stderr, flush=True)
     try:
         async with open_bus(zenoh_config) as bus:
             service = HostService(

@@ -141,7 +141,13 @@ def run(args: argparse.Namespace) -> int:
         from corridor.host.record_planning import save_planning
 
         recording = save_planning(
-            args.record, an, safe_roadmap=shown, fast_roadmap=fast_roadmap, routes=routes, paths=paths
+            args.record,
+            an,
+            safe_roadmap=shown,
+            fast_roadmap=fast_roadmap,
+            routes=routes,
+            paths=paths,
+            workspace=workspace,
         )
     _print_table(workspace.name, an, start, goal, summary, limits, recording)
     if args.json:

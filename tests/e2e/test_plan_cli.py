@@ -48,7 +48,7 @@ def test_plan_default_map_json_and_recording(tmp_path: Path) -> None:
         "world/plan/safe/spline",
         "world/plan/fast/route",
         "world/plan/fast/spline",
-        "clearance",
+        "world/clearance",
     ):
         assert entity in paths, sorted(paths)
 
