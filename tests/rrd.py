@@ -40,7 +40,8 @@ def _blueprint_batches(path: str | Path) -> list[tuple[str, dict[str, list[objec
     for store in reader.blueprints():
         for chunk in reader.stream(store=store):
             batch = chunk.to_record_batch()
-            rows.append((str(chunk.entity_path), {n: batch.column(n).to_pylist() for n in batch.schema.names}))
+            columns = {n: batch.column(n).to_pylist() for n in batch.schema.names if ":" in n}
+            rows.append((str(chunk.entity_path), columns))
     return rows
 
 
@@ -88,4 +89,27 @@ def entity_timelines(path: str | Path, entity: str) -> set[str]:
         if str(chunk.entity_path).lstrip("/") == entity and not chunk.is_empty:
             found = set(chunk.timeline_names)
             names.update(found or {"static"})
+    return names
+
+
+def component_values(path: str | Path, entity: str, component: str) -> list[object]:
+    """Every value of one component (e.g. "Points3D:colors") logged on one entity, in file order."""
+    values: list[object] = []
+    for chunk in RrdReader(str(path)).stream():
+        if str(chunk.entity_path).lstrip("/") != entity:
+            continue
+        batch = chunk.to_record_batch()
+        if component in batch.schema.names:
+            for row in batch.column(component).to_pylist():
+                if row:
+                    values.extend(row)
+    return values
+
+
+def archetypes(path: str | Path, entity: str) -> set[str]:
+    """The archetypes logged on one entity ("Points3D", "LineStrips3D", "GridMap", ...)."""
+    names: set[str] = set()
+    for chunk in RrdReader(str(path)).stream():
+        if str(chunk.entity_path).lstrip("/") == entity:
+            names.update(n.split(":", 1)[0] for n in chunk.to_record_batch().schema.names if ":" in n)
     return names

@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 
 from corridor.cli.common import add_exploration_arguments, print_summary
-from corridor.cli.host import add_host_arguments, serve_host, summary_dict
+from corridor.cli.host import add_host_arguments, check_live_recording_flags, serve_host, summary_dict
 
 log = logging.getLogger(__name__)
 
@@ -135,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
     from corridor.cli.common import load_map
 
     load_map(args)  # a missing map is a usage error before any process starts
+    check_live_recording_flags(args)
     # The agents handle SIGINT themselves; the host's handler is installed in serve_host.
     signal.signal(signal.SIGINT, signal.default_int_handler)
     result, ok = asyncio.run(launch(args))
