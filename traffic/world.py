@@ -1,15 +1,20 @@
 """Workspaces: boolean occupancy grids in a metric world frame (DESIGN §3.1).
 
-Frame: the origin is the lower-left corner of the map, x to the right, y up, metres. The grid is
-stored as `occupied[row, col]` with **row 0 at the bottom** (y = 0), so cell (col, row) covers
-[col·res, (col+1)·res) × [row·res, (row+1)·res) and its centre is ((col+½)·res, (row+½)·res).
+Frames. Inside corridor every coordinate is in the **grid frame**: origin at the lower-left corner
+of the map, x to the right, y up, metres. The grid is stored as `occupied[row, col]` with **row 0
+at the bottom** (y = 0), so cell (col, row) covers [col·res, (col+1)·res) × [row·res, (row+1)·res)
+and its centre is ((col+½)·res, (row+½)·res). Every input and output a user sees (CLI points,
+exports, recordings) is in the **map frame** (ROS map_server): grid frame + `origin_m`, the map
+position of the lower-left corner (a map_server YAML's `origin`; (0, 0) for the other sources, so
+for them both frames coincide). `Workspace.to_map` / `from_map` convert.
 Image and MovingAI files are written top row first; the loaders flip them.
 
 This module is pure (no file I/O): `corridor.maps.load_workspace` reads the files. Sources:
 - PNG/BMP (any image Pillow reads): dark (< 50 % grey) is obstacle; give `resolution_m`.
-- ROS map_server PGM + YAML: the YAML's `image`, `resolution`, `negate`, `occupied_thresh`,
-  `free_thresh`; cells between the thresholds (unknown) count as obstacles for the ground truth.
-  The YAML `origin` is not used: corridor's frame always starts at the lower-left corner.
+- ROS map_server PGM + YAML: the YAML's `image`, `resolution`, `origin` ([x, y, yaw]; yaw must
+  be 0), `mode` (trinary, scale, raw), `negate`, `occupied_thresh`, `free_thresh`; only free cells
+  are free in the ground truth (unknown and, in scale mode, partly occupied cells count as
+  obstacles).
 - MovingAI `.map` (`type`, `height`, `width`, `map`; `.`, `G`, `S` passable; `@`, `O`, `T`, `W`
   blocked): 1 cell = 1 m unless `resolution_m` is given.
 - Built-in named maps (`builtin_names()`), the default `hall`: a hall with obstacles of different
@@ -97,6 +102,14 @@ class Workspace(GridExtent):
     def free(self) -> BoolGrid:
         return ~self.occupied
 
+    def to_map(self, x_m: float, y_m: float) -> tuple[float, float]:
+        """Grid frame (corridor's internal frame) → map frame (inputs and outputs)."""
+        return x_m + self.origin_m[0], y_m + self.origin_m[1]
+
+    def from_map(self, x_m: float, y_m: float) -> tuple[float, float]:
+        """Map frame → grid frame."""
+        return x_m - self.origin_m[0], y_m - self.origin_m[1]
+
     def cell_of(self, x_m: float, y_m: float) -> tuple[int, int]:
         """(col, row) of the cell holding a world point (may lie outside the grid)."""
         return int(math.floor(x_m / self.resolution_m)), int(math.floor(y_m / self.resolution_m))
@@ -156,9 +169,14 @@ def parse_movingai_grid(text: str, *, label: str) -> BoolGrid:
     return ~passable
 
 
-def workspace_from_top_first(name: str, occupied_top_first: BoolGrid, *, resolution_m: float) -> Workspace:
+def workspace_from_top_first(
+    name: str, occupied_top_first: BoolGrid, *, resolution_m: float, origin_m: tuple[float, float] = (0.0, 0.0)
+) -> Workspace:
     """A Workspace from a grid written top row first (images, MovingAI files)."""
-    return Workspace(name=name, occupied=np.ascontiguousarray(occupied_top_first[::-1]), resolution_m=resolution_m)
+    return Workspace(
+        name=name, occupied=np.ascontiguousarray(occupied_top_first[::-1]), resolution_m=resolution_m,
+        origin_m=origin_m,
+    )  # fmt: skip
 
 
 def builtin_workspace(name: str, *, resolution_m: float | None = None) -> Workspace | None:
@@ -167,7 +185,9 @@ def builtin_workspace(name: str, *, resolution_m: float | None = None) -> Worksp
         return None
     workspace = BUILTIN_MAPS[name]()
     if resolution_m is not None:
-        workspace = Workspace(name=workspace.name, occupied=workspace.occupied, resolution_m=resolution_m)
+        workspace = Workspace(
+            name=workspace.name, occupied=workspace.occupied, resolution_m=resolution_m, origin_m=workspace.origin_m
+        )
     return workspace
 
 

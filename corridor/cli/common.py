@@ -41,9 +41,23 @@ def load_workspace_or_exit(spec: str, resolution_m: float | None) -> Any:
     if resolution_m is not None and not (math.isfinite(resolution_m) and resolution_m > 0):
         raise UsageError(f"--resolution must be positive, got {resolution_m}")
     try:
-        return load_workspace(spec, resolution_m=resolution_m)
+        workspace = load_workspace(spec, resolution_m=resolution_m)
     except WorkspaceError as error:
         raise UsageError(str(error)) from None
+    note_default_resolution(spec, resolution_m)
+    return workspace
+
+
+def note_default_resolution(spec: str, resolution_m: float | None) -> None:
+    """An image map carries no scale: say on stderr which one it is read at."""
+    from corridor.maps import DEFAULT_IMAGE_RESOLUTION_M, needs_resolution
+
+    if resolution_m is None and needs_resolution(spec):
+        print(
+            f"corridor: map {spec!r} has no resolution; reading it at {DEFAULT_IMAGE_RESOLUTION_M:g} m per pixel "
+            "(give --resolution)",
+            file=sys.stderr,
+        )
 
 
 def load_map(args: argparse.Namespace) -> Any:

@@ -24,6 +24,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_exploration_arguments(parser)
     parser.add_argument("--record", type=Path, default=None, help="write a Rerun recording (.rrd)")
     parser.add_argument("--quiet", action="store_true", help="no per-round progress on stderr")
+    parser.add_argument(
+        "--save-map",
+        type=Path,
+        default=None,
+        metavar="OUT.yaml",
+        help="save the explored map as a ROS map_server YAML + PGM (map frame) (default: %(default)s)",
+    )
 
 
 def record(path: Path, workspace: Any, result: Any) -> str | None:
@@ -44,6 +51,21 @@ def record(path: Path, workspace: Any, result: Any) -> str | None:
     return str(path)
 
 
+def save_map(path: Path, workspace: Any, result: Any) -> str:
+    """The explored map (the 2D projection the host plans on) as a ROS map_server YAML + PGM."""
+    from corridor.cli.main import UsageError
+    from corridor.export import ExportError, write_ros_map
+    from corridor.traffic.pfmap import project_free
+
+    pf = result.config.pf
+    grid = project_free(result.snapshot, threshold=pf.free_threshold, obstacle_share_max=pf.obstacle_share_max)
+    try:
+        yaml_path, _ = write_ros_map(path, grid, resolution_m=workspace.resolution_m, origin_m=workspace.origin_m)
+    except ExportError as error:
+        raise UsageError(str(error)) from None
+    return str(yaml_path)
+
+
 def run(args: argparse.Namespace) -> int:
     from corridor.cli.main import UsageError
     from corridor.traffic.exploration import StepReport, run_exploration
@@ -52,6 +74,8 @@ def run(args: argparse.Namespace) -> int:
     config = exploration_config(args)
     if args.record is not None and args.record.suffix != ".rrd":
         raise UsageError(f"--record expects a .rrd path, got {str(args.record)!r}")
+    if args.save_map is not None and args.save_map.suffix.lower() not in {".yaml", ".yml"}:
+        raise UsageError(f"--save-map expects a .yaml path (the .pgm goes beside it), got {str(args.save_map)!r}")
 
     def progress(report: StepReport) -> None:
         if not args.quiet:
@@ -69,6 +93,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(str(error)) from None
     wall_s = time.perf_counter() - started
     recording = record(args.record, workspace, result) if args.record is not None else None
+    saved_map = save_map(args.save_map, workspace, result) if args.save_map is not None else None
     metrics = result.metrics
     summary = {
         "agents": config.n_agents,
@@ -78,6 +103,7 @@ def run(args: argparse.Namespace) -> int:
         "pf_rms_error": round(metrics.pf_rms_error, 4),
         "free_space_iou": round(metrics.free_space_iou, 4),
         "recording": recording,
+        "saved_map": saved_map,
         "map": workspace.name,
         "strategy": str(config.strategy),
         "seed": config.seed,

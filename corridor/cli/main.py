@@ -28,6 +28,7 @@ SUBCOMMANDS: dict[str, str] = {
     "explore": "in-process exploration (no Zenoh), same flags and JSON as `up`",
     "plan": "single-agent safe/fast paths on a map (area of navigation, roadmaps, splines)",
     "mapf": "multi-agent path finding on a MovingAI map + scenario with the occupancy table",
+    "map": "maps and lanes out: ROS map_server YAML + PGM, Open-RMF nav graph, GeoJSON",
     "bench": "benchmarks: pf, plan, mapf, fleet",
 }
 

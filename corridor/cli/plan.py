@@ -1,12 +1,15 @@
 """`corridor plan`: single-agent safe and fast paths on a known map (paper §3.1-3.2, Tables 2-3).
 
 Loads the map (a built-in name or a map file), builds the area of navigation for one agent type,
-the safe (centreline) and/or fast (visibility) roadmap, plans from --start to --goal (world metres,
-origin at the lower-left corner, y up; default: a far-apart pair in the largest accessible
-component), fits the timed C² splines under the paper's motion limits, and prints one row per path:
+the safe (centreline) and/or fast (visibility) roadmap, plans from --start to --goal (metres in the
+map frame: the map's lower-left corner is at its `origin`, (0, 0) unless a map_server YAML says
+otherwise, y up; default: a far-apart pair in the largest accessible component), fits the timed
+C² splines under the paper's motion limits, and prints one row per path:
 nodes, length, execution time, complexity (Cf), least clearance. `--json` makes the last stdout line
 one JSON object `{"safe": {...}, "fast": {...}}` with the modes asked for. `--record F.rrd` writes
-the AN, roadmaps, routes, splines and clearance to a Rerun file.
+the map, AN, roadmaps, routes, splines and clearance to a Rerun file; `--out F.json` the paths
+(waypoints, the timed spline sampled every --sample-step s, the frame, the limits), `--csv F.csv`
+the samples as rows.
 
 Exit codes: 0 ok; 2 bad input — a map that does not load, a malformed point, a start or goal
 outside the AN or unreachable — with one line on stderr naming what.
@@ -36,6 +39,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--turn-time", type=float, default=1.0, help="seconds per orientation change (1)")
     parser.add_argument("--json", action="store_true", help="print one JSON object as the last stdout line")
     parser.add_argument("--record", type=Path, default=None, help="write a Rerun recording (.rrd)")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="write the paths as JSON: waypoints, the timed spline sampled, the frame (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--csv", type=Path, default=None, help="write the sampled splines as CSV (map frame) (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--sample-step",
+        type=float,
+        default=0.1,
+        help="seconds between spline samples in --out/--csv (default: %(default)s)",
+    )
 
 
 def parse_point(text: str, *, label: str) -> tuple[float, float]:
@@ -83,17 +101,25 @@ def run(args: argparse.Namespace) -> int:
     _positive(args.accel, "--accel")
     _positive(args.decel, "--decel")
     _positive(args.turn_time, "--turn-time", allow_zero=True)
+    _positive(args.sample_step, "--sample-step")
+    for flag, target in (("--out", args.out), ("--csv", args.csv), ("--record", args.record)):
+        if target is not None and target.is_dir():
+            raise UsageError(f"{flag} {str(target)!r} is a directory")
     try:
         workspace = load_workspace(args.map, resolution_m=args.resolution)
     except WorkspaceError as error:
         raise UsageError(str(error)) from None
+    from corridor.cli.common import note_default_resolution
+
+    note_default_resolution(args.map, args.resolution)
     agent_type = AgentType() if args.agent_radius is None else AgentType(radius_m=args.agent_radius)
     try:
         an = area_from_workspace(workspace, agent_type)
     except NavigationAreaError as error:
         raise UsageError(f"map {workspace.name!r}: {error}") from None
-    start = parse_point(args.start, label="start") if args.start is not None else None
-    goal = parse_point(args.goal, label="goal") if args.goal is not None else None
+    # --start/--goal are in the map frame (the map's origin applies); planning runs in the grid frame.
+    start = workspace.from_map(*parse_point(args.start, label="start")) if args.start is not None else None
+    goal = workspace.from_map(*parse_point(args.goal, label="goal")) if args.goal is not None else None
     if start is None or goal is None:
         pair = far_apart_pair(an)
         if start is None and goal is None:
@@ -149,10 +175,53 @@ def run(args: argparse.Namespace) -> int:
             paths=paths,
             workspace=workspace,
         )
-    _print_table(workspace.name, an, start, goal, summary, limits, recording)
+    if args.out is not None or args.csv is not None:
+        _write_paths(args, workspace, start, goal, routes, paths, summary, limits)
+    _print_table(workspace.name, an, workspace.to_map(*start), workspace.to_map(*goal), summary, limits, recording)
     if args.json:
         print(json.dumps(summary))
     return 0
+
+
+def _write_paths(
+    args: argparse.Namespace,
+    workspace: Any,
+    start: tuple[float, float],
+    goal: tuple[float, float],
+    routes: list[Any],
+    paths: list[Any],
+    summary: dict[str, Any],
+    limits: Any,
+) -> None:
+    """--out (JSON) and --csv: every path in the map frame."""
+    import numpy as np
+
+    from corridor.cli.main import UsageError
+    from corridor.export import ExportError, write_csv, write_json
+    from corridor.traffic.formats import plan_csv_rows, plan_document
+
+    entries = []
+    for route, path in zip(routes, paths, strict=True):
+        times = np.append(np.arange(0.0, path.duration_s, args.sample_step), path.duration_s)
+        sample = path.sample(times)
+        entries.append({
+            "mode": route.mode, "report": summary[route.mode], "waypoints_m": route.waypoints_m,
+            "samples": {"t": times, "x": sample.positions_m[:, 0], "y": sample.positions_m[:, 1],
+                        "vx": sample.velocities_mps[:, 0], "vy": sample.velocities_mps[:, 1]},
+        })  # fmt: skip
+    document = plan_document(
+        map_name=workspace.name, resolution_m=workspace.resolution_m, origin_m=workspace.origin_m,
+        start_m=workspace.to_map(*start), goal_m=workspace.to_map(*goal), paths=entries,
+        limits={"v_max_mps": limits.v_max_mps, "accel_mps2": limits.accel_mps2, "decel_mps2": limits.decel_mps2,
+                "turn_time_s": limits.turn_time_s},
+    )  # fmt: skip
+    try:
+        if args.out is not None:
+            write_json(args.out, document)
+        if args.csv is not None:
+            write_csv(args.csv, plan_csv_rows(document))
+    except ExportError as error:
+        raise UsageError(str(error)) from None
 
 
 def _farthest(
