@@ -165,15 +165,18 @@ def lanes_geojson(lanes: LaneGraph, docks: Iterable[str], *, origin_m: tuple[flo
             "length_m": round(float(segment.length_m), 4),
             "successors": [str(s) for s in lanes.successors(segment_id)],
         }  # fmt: skip
-        if segment.kind == "junction":
+        if segment_id in dock_set:  # a dock is a one-point segment beside a lane
             x, y = segment.polyline_m[0]
             geometry: dict[str, Any] = {
+                "type": "Point",
+                "coordinates": [round(float(x) + ox, 4), round(float(y) + oy, 4)],
+            }
+        elif segment.kind == "junction":
+            x, y = segment.polyline_m[0]
+            geometry = {
                 "type": "Polygon",
                 "coordinates": [_ring((float(x) + ox, float(y) + oy), max(float(segment.length_m) / 2, 0.05))],
             }
-        elif segment_id in dock_set:
-            x, y = segment.polyline_m[0]
-            geometry = {"type": "Point", "coordinates": [round(float(x) + ox, 4), round(float(y) + oy, 4)]}
         else:
             points = np.asarray(segment.polyline_m, dtype=np.float64).reshape(-1, 2)
             coords = [[round(float(x) + ox, 4), round(float(y) + oy, 4)] for x, y in points]
