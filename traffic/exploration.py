@@ -84,6 +84,48 @@ class ExplorationConfig:
             raise ValueError(f"robot_radius_m must be positive, got {self.robot_radius_m}")
 
 
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PaperParameters:
+    """Table 1's distances and gains in metres, converted once to cells at a map's resolution
+    (`paper_config`), so a map explores the same at 0.05 m per cell as at 0.5 m: the defaults are
+    Table 1's cell values at 0.5 m per cell (d_m = 8 cells = 4 m, association radius 8 cells = 4 m,
+    η = 1/600 per cell² = 1/150 per m², λ = 1 per cell = 2 per m). η and λ act on distances, so
+    they scale with the resolution too (η·T0² and λ·D stay the same in metres), which keeps the
+    PF values u_j, and with them the projection's free threshold, independent of the grid."""
+
+    d_m_m: float = 4.0
+    association_radius_m: float = 4.0
+    eta_per_m2: float = 1.0 / 150.0
+    lam_per_m: float = 2.0
+
+    def __post_init__(self) -> None:
+        for name in ("d_m_m", "association_radius_m", "eta_per_m2", "lam_per_m"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be positive and finite, got {value}")
+
+
+def paper_config(
+    resolution_m: float,
+    *,
+    paper: PaperParameters | None = None,
+    association: str = "first-order",
+    **options: object,
+) -> ExplorationConfig:
+    """The ExplorationConfig of `paper` (metres) on a map of `resolution_m` metres per cell; the
+    other ExplorationConfig fields (n_agents, steps, strategy, seed, ...) pass through."""
+    if not (math.isfinite(resolution_m) and resolution_m > 0):
+        raise ValueError(f"resolution must be positive, got {resolution_m}")
+    paper = paper if paper is not None else PaperParameters()
+    pf = PFParams(
+        eta=paper.eta_per_m2 * resolution_m**2,
+        lam=paper.lam_per_m * resolution_m,
+        association_radius_cells=max(1.0, paper.association_radius_m / resolution_m),
+        association=association,
+    )
+    return ExplorationConfig(d_m_cells=max(1.0, paper.d_m_m / resolution_m), pf=pf, **options)  # type: ignore[arg-type]
+
+
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
 class ScanRecord:
     agent_id: str
@@ -139,9 +181,7 @@ class _Frontier:
 class ExplorationSession:
     """The host's exploration brain, pure and deterministic: fold rounds, plan moves."""
 
-    def __init__(
-        self, *, width_cells: int, height_cells: int, resolution_m: float, config: ExplorationConfig
-    ) -> None:
+    def __init__(self, *, width_cells: int, height_cells: int, resolution_m: float, config: ExplorationConfig) -> None:
         self._config = config
         self._res = resolution_m
         self._shape = (height_cells, width_cells)
@@ -359,9 +399,7 @@ class ExplorationSession:
             if obstacles.size:
                 ts = np.arange(0.0, length + 1e-9, res / 4)
                 px, py = pose.x_m + ts * ux, pose.y_m + ts * uy
-                gap = np.hypot(px[:, None] - obstacles[None, :, 0], py[:, None] - obstacles[None, :, 1]).min(
-                    axis=1
-                )
+                gap = np.hypot(px[:, None] - obstacles[None, :, 0], py[:, None] - obstacles[None, :, 1]).min(axis=1)
                 near_start = np.hypot(obstacles[:, 0] - pose.x_m, obstacles[:, 1] - pose.y_m).min()
                 bad = (gap < keep_off) & (gap < near_start - 1e-9)  # never worse than standing still
                 if bad.any():
@@ -432,10 +470,7 @@ class ExplorationSession:
             px, py = cc + 0.5 - cx, rr + 0.5 - cy
             bearing = np.round(np.arctan2(py, px) / self._sector_rad).astype(np.int64)
             in_window = (
-                np.abs(
-                    ((bearing - sector + cfg.sonar.n_sensors // 2) % cfg.sonar.n_sensors)
-                    - cfg.sonar.n_sensors // 2
-                )
+                np.abs(((bearing - sector + cfg.sonar.n_sensors // 2) % cfg.sonar.n_sensors) - cfg.sonar.n_sensors // 2)
                 <= 1
             )
             take = (np.hypot(px, py) <= window) & in_window & estimated[rr, cc]

@@ -28,7 +28,20 @@ def add_exploration_arguments(parser: argparse.ArgumentParser) -> None:
         help="PF association: eq (3) or re-cast hit points",
     )
     parser.add_argument(
-        "--association-radius", type=float, default=None, help="association radius in cells (default: d_m = 8)"
+        "--association-radius",
+        type=float,
+        default=4.0,
+        metavar="METRES",
+        help="PF association radius in metres, converted to cells at the map's resolution "
+        "(default: %(default)s = Table 1's 8 cells at 0.5 m)",
+    )
+    parser.add_argument(
+        "--d-m",
+        type=float,
+        default=4.0,
+        metavar="METRES",
+        help="maximum movement step d_m in metres, converted to cells at the map's resolution "
+        "(default: %(default)s = Table 1's 8 cells at 0.5 m)",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON summary as the last stdout line")
 
@@ -64,25 +77,24 @@ def load_map(args: argparse.Namespace) -> Any:
     return load_workspace_or_exit(args.map, args.resolution)
 
 
-def exploration_config(args: argparse.Namespace) -> Any:
-    """The ExplorationConfig of these flags: the same for `up`, `host` and `explore`."""
-    from corridor.traffic.exploration import ExplorationConfig, Strategy
-    from corridor.traffic.pfmap import PFParams
+def exploration_config(args: argparse.Namespace, resolution_m: float) -> Any:
+    """The ExplorationConfig of these flags on a map of `resolution_m` metres per cell (the paper's
+    parameters are given in metres and converted to cells here, once): the same for `up`, `host`
+    and `explore`."""
+    from corridor.traffic.exploration import PaperParameters, Strategy, paper_config
 
     if args.agents < 1:
         raise UsageError(f"--agents must be at least 1, got {args.agents}")
     if args.steps < 0:
         raise UsageError(f"--steps must be >= 0, got {args.steps}")
-    radius = 8.0 if args.association_radius is None else args.association_radius
-    if not (math.isfinite(radius) and radius > 0):
-        raise UsageError(f"--association-radius must be positive, got {radius}")
-    return ExplorationConfig(
-        n_agents=args.agents,
-        steps=args.steps,
-        strategy=Strategy(args.strategy),
-        seed=args.seed,
-        pf=PFParams(association=args.association, association_radius_cells=radius),
-    )
+    for flag, value in (("--association-radius", args.association_radius), ("--d-m", args.d_m)):
+        if not (math.isfinite(value) and value > 0):
+            raise UsageError(f"{flag} must be positive (metres), got {value}")
+    paper = PaperParameters(d_m_m=args.d_m, association_radius_m=args.association_radius)
+    return paper_config(
+        resolution_m, paper=paper, association=args.association, n_agents=args.agents, steps=args.steps,
+        strategy=Strategy(args.strategy), seed=args.seed,
+    )  # fmt: skip
 
 
 def _clean(value: Any) -> Any:

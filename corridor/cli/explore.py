@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     from corridor.traffic.exploration import StepReport, run_exploration
 
     workspace = load_map(args)
-    config = exploration_config(args)
+    config = exploration_config(args, workspace.resolution_m)
     if args.record is not None and args.record.suffix != ".rrd":
         raise UsageError(f"--record expects a .rrd path, got {str(args.record)!r}")
     if args.save_map is not None and args.save_map.suffix.lower() not in {".yaml", ".yml"}:
@@ -109,6 +109,10 @@ def run(args: argparse.Namespace) -> int:
         "seed": config.seed,
         "association": config.pf.association,
         "association_radius_cells": config.pf.association_radius_cells,
+        "association_radius_m": args.association_radius,
+        "d_m_m": args.d_m,
+        "d_m_cells": config.d_m_cells,
+        "resolution_m": workspace.resolution_m,
         "finished_by": result.finished_by,
         "contacts": sum(r.contacts for r in result.reports),
         "coverage_by_step": [round(r.coverage, 4) for r in result.reports],

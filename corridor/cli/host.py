@@ -70,7 +70,7 @@ def check_live_recording_flags(args: argparse.Namespace) -> None:
         raise UsageError(f"--record expects a .rrd path, got {args.record!r}")
 
 
-def host_config(args: argparse.Namespace) -> Any:
+def host_config(args: argparse.Namespace, resolution_m: float) -> Any:
     from corridor.host.config import HostConfig
     from corridor.host.fleet import FleetConfig
     from corridor.protocol.keys import KeyError_, check_id
@@ -80,7 +80,7 @@ def host_config(args: argparse.Namespace) -> Any:
     if not (args.time_scale > 0 and args.speed > 0 and args.slack > 0):
         raise UsageError("--time-scale, --speed and --slack must be positive")
     check_live_recording_flags(args)
-    exploration = exploration_config(args)
+    exploration = exploration_config(args, resolution_m)
     missions = FleetConfig(
         missions_per_agent=args.missions, time_scale=args.time_scale, speed_mps=args.speed, slack_s=args.slack,
         robot_radius_m=exploration.robot_radius_m, timeout_s=args.mission_timeout, seed=args.seed,
@@ -120,7 +120,7 @@ async def serve_host(args: argparse.Namespace, zenoh_config: Any, *, install_sig
     from corridor.protocol.transport import open_bus
 
     workspace = load_map(args)
-    config = host_config(args)
+    config = host_config(args, workspace.resolution_m)
     stop = asyncio.Event()
     if install_signals:
         loop = asyncio.get_running_loop()
