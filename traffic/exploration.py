@@ -48,7 +48,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from corridor.traffic.geometry import wrap_angle
-from corridor.traffic.pfmap import MapMetrics, PFMap, PFParams, PFSnapshot, evaluate_map
+from corridor.traffic.pfmap import Association, MapMetrics, PFMap, PFParams, PFSnapshot, evaluate_map
 from corridor.traffic.robot import MoveOrder, Pose, SimRobot, robot_seed, start_poses
 from corridor.traffic.sonar import SonarConfig
 from corridor.traffic.world import Workspace
@@ -109,7 +109,7 @@ def paper_config(
     resolution_m: float,
     *,
     paper: PaperParameters | None = None,
-    association: str = "first-order",
+    association: Association = "first-order",
     **options: object,
 ) -> ExplorationConfig:
     """The ExplorationConfig of `paper` (metres) on a map of `resolution_m` metres per cell; the

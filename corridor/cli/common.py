@@ -6,9 +6,13 @@ import argparse
 import json
 import math
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from corridor.cli.main import UsageError
+
+if TYPE_CHECKING:  # the heavy modules are imported inside the functions, to keep --help fast
+    from corridor.traffic.exploration import ExplorationConfig
+    from corridor.traffic.world import Workspace
 
 STRATEGIES = ("directional-1", "directional-2", "random")
 
@@ -43,10 +47,10 @@ def add_exploration_arguments(parser: argparse.ArgumentParser) -> None:
         help="maximum movement step d_m in metres, converted to cells at the map's resolution "
         "(default: %(default)s = Table 1's 8 cells at 0.5 m)",
     )
-    parser.add_argument("--json", action="store_true", help="print one JSON summary as the last stdout line")
+    parser.add_argument("--json", action="store_true", help="stdout: one JSON summary only (text goes to stderr)")
 
 
-def load_workspace_or_exit(spec: str, resolution_m: float | None) -> Any:
+def load_workspace_or_exit(spec: str, resolution_m: float | None) -> Workspace:
     """The map, or a UsageError (exit 2) naming what is wrong with it."""
     from corridor.maps import load_workspace
     from corridor.traffic.world import WorkspaceError
@@ -61,11 +65,15 @@ def load_workspace_or_exit(spec: str, resolution_m: float | None) -> Any:
     return workspace
 
 
+_NOTED: set[str] = set()
+
+
 def note_default_resolution(spec: str, resolution_m: float | None) -> None:
     """An image map carries no scale: say on stderr which one it is read at."""
     from corridor.maps import DEFAULT_IMAGE_RESOLUTION_M, needs_resolution
 
-    if resolution_m is None and needs_resolution(spec):
+    if resolution_m is None and needs_resolution(spec) and spec not in _NOTED:
+        _NOTED.add(spec)
         print(
             f"corridor: map {spec!r} has no resolution; reading it at {DEFAULT_IMAGE_RESOLUTION_M:g} m per pixel "
             "(give --resolution)",
@@ -73,11 +81,11 @@ def note_default_resolution(spec: str, resolution_m: float | None) -> None:
         )
 
 
-def load_map(args: argparse.Namespace) -> Any:
+def load_map(args: argparse.Namespace) -> Workspace:
     return load_workspace_or_exit(args.map, args.resolution)
 
 
-def exploration_config(args: argparse.Namespace, resolution_m: float) -> Any:
+def exploration_config(args: argparse.Namespace, resolution_m: float) -> ExplorationConfig:
     """The ExplorationConfig of these flags on a map of `resolution_m` metres per cell (the paper's
     parameters are given in metres and converted to cells here, once): the same for `up`, `host`
     and `explore`."""
@@ -97,9 +105,12 @@ def exploration_config(args: argparse.Namespace, resolution_m: float) -> Any:
     )  # fmt: skip
 
 
+JSON_DECIMALS = 6  # every command's JSON rounds floats the same way
+
+
 def _clean(value: Any) -> Any:
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
+    if isinstance(value, float):
+        return round(value, JSON_DECIMALS) if math.isfinite(value) else None
     if isinstance(value, dict):
         return {k: _clean(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
@@ -107,9 +118,16 @@ def _clean(value: Any) -> Any:
     return value
 
 
+def emit_json(result: dict[str, Any]) -> None:
+    """The one JSON object of a `--json` run, on stdout (floats rounded alike, NaN/inf as null)."""
+    print(json.dumps(_clean(result), sort_keys=False), flush=True)
+
+
 def print_summary(summary: dict[str, Any], *, as_json: bool, title: str) -> None:
-    """A readable block on stdout; with --json, one JSON object as the last line."""
-    print(title)
+    """A readable block (on stderr with --json, stdout otherwise), then with --json one JSON object
+    on stdout."""
+    out = sys.stderr if as_json else sys.stdout
+    print(title, file=out)
     for key, value in summary.items():
         if isinstance(value, float):
             text = f"{value:.4f}"
@@ -119,7 +137,6 @@ def print_summary(summary: dict[str, Any], *, as_json: bool, title: str) -> None
             text = ", ".join(map(str, value)) or "-"
         else:
             text = "-" if value is None else str(value)
-        print(f"  {key:<22} {text}")
+        print(f"  {key:<22} {text}", file=out)
     if as_json:
-        sys.stdout.flush()
-        print(json.dumps(_clean(summary), sort_keys=False))
+        emit_json(summary)

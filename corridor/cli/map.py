@@ -17,7 +17,6 @@ Exit codes: 0 written; 2 bad input (a missing state, a map that does not load, a
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -99,6 +98,7 @@ def _save(args: argparse.Namespace, workspace: Any) -> int:
 def _lanes(args: argparse.Namespace, workspace: Any) -> int:
     import numpy as np
 
+    from corridor.cli.common import emit_json
     from corridor.export import write_geojson, write_nav_graph
     from corridor.host.fleet import FleetConfig, build_layout
 
@@ -130,5 +130,5 @@ def _lanes(args: argparse.Namespace, workspace: Any) -> int:
         file=sys.stderr if args.json else sys.stdout,
     )
     if args.json:
-        print(json.dumps(summary))
+        emit_json(summary)
     return 0

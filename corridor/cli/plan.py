@@ -95,6 +95,10 @@ def run(args: argparse.Namespace) -> int:
     from corridor.traffic.spline import MotionLimits, SplineError, fit_spline
     from corridor.traffic.world import WorkspaceError
 
+    if args.record is not None:
+        from corridor.cli.checks import check_output_file
+
+        check_output_file(args.record, flag="--record", suffix=".rrd")
     _positive(args.resolution, "--resolution")
     _positive(args.agent_radius, "--agent-radius")
     _positive(args.v_max, "--v-max")
@@ -102,9 +106,11 @@ def run(args: argparse.Namespace) -> int:
     _positive(args.decel, "--decel")
     _positive(args.turn_time, "--turn-time", allow_zero=True)
     _positive(args.sample_step, "--sample-step")
-    for flag, target in (("--out", args.out), ("--csv", args.csv), ("--record", args.record)):
-        if target is not None and target.is_dir():
-            raise UsageError(f"{flag} {str(target)!r} is a directory")
+    for flag, target in (("--out", args.out), ("--csv", args.csv)):
+        if target is not None:
+            from corridor.cli.checks import check_output_file
+
+            check_output_file(target, flag=flag)
     try:
         workspace = load_workspace(args.map, resolution_m=args.resolution)
     except WorkspaceError as error:
