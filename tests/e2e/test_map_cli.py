@@ -30,7 +30,7 @@ def test_plan_takes_and_gives_map_frame_points(tmp_path: Path) -> None:
         "plan", "--map", str(office), "--start=-8,-4", "--goal=34,14", "--out", str(out), "--csv", str(rows), "--json"
     )
     assert done.returncode == 0, done.stderr
-    assert "start (-8.00, -4.00) -> goal (34.00, 14.00)" in done.stdout
+    assert "start (-8.00, -4.00) -> goal (34.00, 14.00)" in done.stdout + done.stderr  # the table: stderr with --json
     document = json.loads(out.read_text())
     assert document["frame"]["name"] == "map" and document["frame"]["origin_m"] == list(ORIGIN)
     assert document["start"] == [-8.0, -4.0] and document["goal"] == [34.0, 14.0]
