@@ -52,6 +52,10 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
         help="stream the recording live to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy "
         "(default: %(default)s)",
     )
+    parser.add_argument(
+        "--save-map", metavar="OUT.yaml", default=None,
+        help="at the end, save the explored map as a ROS map_server YAML + PGM (map frame) (default: %(default)s)",
+    )  # fmt: skip
     parser.add_argument("--round-timeout", type=float, default=5.0, help="seconds a round waits for scans (5)")
     parser.add_argument("--startup-timeout", type=float, default=30.0, help="seconds to wait for the fleet (30)")
     parser.add_argument("--min-round", type=float, default=0.0, help="pace: seconds a round lasts at least (0)")
@@ -154,12 +158,33 @@ async def serve_host(
                 on_round=lambda report: progress_line(report, config.exploration.steps),
                 on_progress=lambda text: print(text, file=sys.stderr, flush=True),
             )
-            return await service.run(stop)
+            summary = await service.run(stop)
+            if args.save_map:
+                save_explored_map(args.save_map, service)
+            return summary
     except TransportError as error:
         raise UsageError(str(error)) from None
     finally:
         if recorder is not None:
             recorder.close()
+
+
+def save_explored_map(path: str, service: Any) -> None:
+    """--save-map: the 2D projection of the host's PF map (what it plans on) as YAML + PGM."""
+    from corridor.export import ExportError, write_ros_map
+    from corridor.traffic.pfmap import project_free
+
+    pf = service.config.exploration.pf
+    grid = project_free(
+        service.session.snapshot(), threshold=pf.free_threshold, obstacle_share_max=pf.obstacle_share_max
+    )
+    workspace = service.workspace
+    try:
+        yaml_path, _ = write_ros_map(path, grid, resolution_m=workspace.resolution_m, origin_m=workspace.origin_m)
+    except ExportError as error:
+        log.error("--save-map: %s", error)
+        return
+    print(f"explored map saved: {yaml_path}", file=sys.stderr, flush=True)
 
 
 def summary_dict(summary: HostSummary) -> dict[str, Any]:
@@ -174,6 +199,10 @@ def check_host_arguments(args: argparse.Namespace) -> None:
     host_config(args, workspace.resolution_m)
     if args.record:
         check_output_file(args.record, flag="--record", suffix=".rrd")
+    if args.save_map:
+        if not str(args.save_map).lower().endswith((".yaml", ".yml")):
+            raise UsageError(f"--save-map expects a .yaml path (the .pgm goes beside it), got {args.save_map!r}")
+        check_output_file(args.save_map, flag="--save-map")
 
 
 def run(args: argparse.Namespace) -> int:

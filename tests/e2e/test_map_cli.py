@@ -100,3 +100,19 @@ def test_map_save_needs_a_state(tmp_path: Path) -> None:
     assert not (tmp_path / "nothing").exists()
     wrong = corridor("map", "lanes", "--map", "hall")
     assert wrong.returncode == 2 and "--nav-graph" in wrong.stderr
+
+
+def test_up_and_explore_save_the_same_explored_map(tmp_path: Path) -> None:
+    """`up --save-map` (host + agent processes over Zenoh) and `explore --save-map` (in process)
+    build the same map from the same seed: the saved files are identical, and read back."""
+    up = corridor(
+        "up", "--agents", "3", "--steps", "10", "--missions", "0", "--no-record", "--save-map",
+        str(tmp_path / "up.yaml"), timeout_s=300,
+    )  # fmt: skip
+    assert up.returncode == 0, up.stderr[-3000:]
+    explore = corridor("explore", "--agents", "3", "--steps", "10", "--quiet", "--save-map", str(tmp_path / "ex.yaml"))
+    assert explore.returncode == 0, explore.stderr
+    assert (tmp_path / "up.pgm").read_bytes() == (tmp_path / "ex.pgm").read_bytes()
+    assert yaml.safe_load((tmp_path / "up.yaml").read_text())["image"] == "up.pgm"
+    bad = corridor("up", "--agents", "1", "--missions", "0", "--save-map", str(tmp_path / "map.png"))
+    assert bad.returncode == 2 and "--save-map" in bad.stderr
