@@ -5,6 +5,9 @@ loopback a viewer connects to; `connect_url`: a running viewer). Every recording
 blueprint (`blueprint()`), so it opens readable: a top-down map of `world/` with the layers a user
 toggles in the blueprint panel, the reservations space-time chart, the metrics and the events log.
 
+The map view is a 3D view with its camera straight above the map (`top_down_eye`), not a 2D
+view: in rerun 0.41 a `GridMap` is drawn in 3D views only, and 2D views put y downwards.
+
 Frame: `world/` is the map frame (ROS map_server convention): the entity `world` carries a static
 transform by the map's origin (`Workspace.origin_m`, the map frame position of the grid's
 lower-left corner), and everything below it is logged in grid coordinates, metres, x right, y up,
