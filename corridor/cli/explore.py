@@ -23,6 +23,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_exploration_arguments(parser)
     parser.add_argument("--record", type=Path, default=None, help="write a Rerun recording (.rrd)")
     parser.add_argument("--quiet", action="store_true", help="no per-round progress on stderr")
+    parser.add_argument(
+        "--save-map",
+        type=Path,
+        default=None,
+        metavar="OUT.yaml",
+        help="save the explored map as a ROS map_server YAML + PGM (map frame) (default: %(default)s)",
+    )
 
 
 def record(path: Path, workspace: Any, result: Any) -> str | None:
@@ -43,16 +50,35 @@ def record(path: Path, workspace: Any, result: Any) -> str | None:
     return str(path)
 
 
+def save_map(path: Path, workspace: Any, result: Any) -> str:
+    """The explored map (the 2D projection the host plans on) as a ROS map_server YAML + PGM."""
+    from corridor.cli.main import UsageError
+    from corridor.export import ExportError, write_ros_map
+    from corridor.traffic.pfmap import project_free
+
+    pf = result.config.pf
+    grid = project_free(result.snapshot, threshold=pf.free_threshold, obstacle_share_max=pf.obstacle_share_max)
+    try:
+        yaml_path, _ = write_ros_map(path, grid, resolution_m=workspace.resolution_m, origin_m=workspace.origin_m)
+    except ExportError as error:
+        raise UsageError(str(error)) from None
+    return str(yaml_path)
+
+
 def run(args: argparse.Namespace) -> int:
     from corridor.cli.main import UsageError
     from corridor.traffic.exploration import StepReport, run_exploration
 
     workspace = load_map(args)
-    config = exploration_config(args)
-    if args.record is not None:
-        from corridor.cli.checks import check_output_file
+    config = exploration_config(args, workspace.resolution_m)
+    from corridor.cli.checks import check_output_file
 
+    if args.record is not None:
         check_output_file(args.record, flag="--record", suffix=".rrd")
+    if args.save_map is not None:
+        if args.save_map.suffix.lower() not in {".yaml", ".yml"}:
+            raise UsageError(f"--save-map expects a .yaml path (the .pgm goes beside it), got {str(args.save_map)!r}")
+        check_output_file(args.save_map, flag="--save-map")
 
     def progress(report: StepReport) -> None:
         if not args.quiet:
@@ -70,6 +96,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(str(error)) from None
     wall_s = time.perf_counter() - started
     recording = record(args.record, workspace, result) if args.record is not None else None
+    saved_map = save_map(args.save_map, workspace, result) if args.save_map is not None else None
     metrics = result.metrics
     summary = {
         "agents": config.n_agents,
@@ -79,11 +106,16 @@ def run(args: argparse.Namespace) -> int:
         "pf_rms_error": metrics.pf_rms_error,
         "free_space_iou": metrics.free_space_iou,
         "recording": recording,
+        "saved_map": saved_map,
         "map": workspace.name,
         "strategy": str(config.strategy),
         "seed": config.seed,
         "association": config.pf.association,
         "association_radius_cells": config.pf.association_radius_cells,
+        "association_radius_m": args.association_radius,
+        "d_m_m": args.d_m,
+        "d_m_cells": config.d_m_cells,
+        "resolution_m": workspace.resolution_m,
         "finished_by": result.finished_by,
         "contacts": sum(r.contacts for r in result.reports),
         "coverage_by_step": [r.coverage for r in result.reports],

@@ -37,6 +37,25 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", type=int, default=7447, help="loopback listen port when no --zenoh (0: a free port)")
     parser.add_argument("--fleet", default="default", help="fleet name in the key space")
     parser.add_argument("--record", metavar="FILE.rrd", default=None, help="write the Rerun recording here")
+    parser.add_argument(
+        "--rerun-serve",
+        metavar="PORT",
+        type=int,
+        default=None,
+        help="serve the recording live over gRPC on 127.0.0.1:PORT (`rerun rerun+http://127.0.0.1:PORT/proxy`; "
+        "default: %(default)s)",
+    )
+    parser.add_argument(
+        "--rerun-connect",
+        metavar="URL",
+        default=None,
+        help="stream the recording live to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy "
+        "(default: %(default)s)",
+    )
+    parser.add_argument(
+        "--save-map", metavar="OUT.yaml", default=None,
+        help="at the end, save the explored map as a ROS map_server YAML + PGM (map frame) (default: %(default)s)",
+    )  # fmt: skip
     parser.add_argument("--round-timeout", type=float, default=5.0, help="seconds a round waits for scans (5)")
     parser.add_argument("--startup-timeout", type=float, default=30.0, help="seconds to wait for the fleet (30)")
     parser.add_argument("--min-round", type=float, default=0.0, help="pace: seconds a round lasts at least (0)")
@@ -50,7 +69,16 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--state", metavar="DIR", default=None, help="persist host state here; resume if present")
 
 
-def host_config(args: argparse.Namespace) -> HostConfig:
+def check_live_recording_flags(args: argparse.Namespace) -> None:
+    if args.rerun_serve is not None and not 1 <= args.rerun_serve <= 65535:
+        raise UsageError(f"--rerun-serve must be a port in 1..65535, got {args.rerun_serve}")
+    url = args.rerun_connect
+    schemes = ("rerun://", "rerun+http://", "rerun+https://")
+    if url is not None and not (url.startswith(schemes) and url.endswith("/proxy")):
+        raise UsageError(f"--rerun-connect must look like rerun+http://HOST:PORT/proxy, got {url!r}")
+
+
+def host_config(args: argparse.Namespace, resolution_m: float) -> HostConfig:
     from corridor.cli.checks import check_non_negative, check_port, check_positive
     from corridor.host.config import HostConfig
     from corridor.host.fleet import FleetConfig
@@ -62,7 +90,8 @@ def host_config(args: argparse.Namespace) -> HostConfig:
         check_positive(getattr(args, flag), flag="--" + flag.replace("_", "-"))
     check_non_negative(args.min_round, flag="--min-round")
     check_port(args.port, allow_zero=True)
-    exploration = exploration_config(args)
+    check_live_recording_flags(args)
+    exploration = exploration_config(args, resolution_m)
     missions = FleetConfig(
         missions_per_agent=args.missions, time_scale=args.time_scale, speed_mps=args.speed, slack_s=args.slack,
         robot_radius_m=exploration.robot_radius_m, timeout_s=args.mission_timeout, seed=args.seed,
@@ -105,13 +134,20 @@ async def serve_host(
     from corridor.protocol.transport import open_bus
 
     workspace = load_map(args)
-    config = host_config(args)
+    config = host_config(args, workspace.resolution_m)
     stop = asyncio.Event()
     if install_signals:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-    recorder = Recorder(args.record, pf=config.exploration.pf) if args.record else None
+    recorder = None
+    if args.record or args.rerun_serve is not None or args.rerun_connect:
+        recorder = Recorder(
+            args.record or None, pf=config.exploration.pf, timeline="sim_time" if args.missions else "step",
+            serve_port=args.rerun_serve, connect_url=args.rerun_connect,
+        )  # fmt: skip
+        if recorder.serve_uri is not None:
+            print(f"rerun: serving the recording live at {recorder.serve_uri}", file=sys.stderr, flush=True)
     try:
         async with open_bus(zenoh_config) as bus:
             service = HostService(
@@ -122,12 +158,33 @@ async def serve_host(
                 on_round=lambda report: progress_line(report, config.exploration.steps),
                 on_progress=lambda text: print(text, file=sys.stderr, flush=True),
             )
-            return await service.run(stop)
+            summary = await service.run(stop)
+            if args.save_map:
+                save_explored_map(args.save_map, service)
+            return summary
     except TransportError as error:
         raise UsageError(str(error)) from None
     finally:
         if recorder is not None:
             recorder.close()
+
+
+def save_explored_map(path: str, service: Any) -> None:
+    """--save-map: the 2D projection of the host's PF map (what it plans on) as YAML + PGM."""
+    from corridor.export import ExportError, write_ros_map
+    from corridor.traffic.pfmap import project_free
+
+    pf = service.config.exploration.pf
+    grid = project_free(
+        service.session.snapshot(), threshold=pf.free_threshold, obstacle_share_max=pf.obstacle_share_max
+    )
+    workspace = service.workspace
+    try:
+        yaml_path, _ = write_ros_map(path, grid, resolution_m=workspace.resolution_m, origin_m=workspace.origin_m)
+    except ExportError as error:
+        log.error("--save-map: %s", error)
+        return
+    print(f"explored map saved: {yaml_path}", file=sys.stderr, flush=True)
 
 
 def summary_dict(summary: HostSummary) -> dict[str, Any]:
@@ -138,10 +195,14 @@ def check_host_arguments(args: argparse.Namespace) -> None:
     """Every flag and path of `host` (and `up`), checked before anything starts (UsageError)."""
     from corridor.cli.checks import check_output_file
 
-    load_map(args)
-    host_config(args)
+    workspace = load_map(args)
+    host_config(args, workspace.resolution_m)
     if args.record:
         check_output_file(args.record, flag="--record", suffix=".rrd")
+    if args.save_map:
+        if not str(args.save_map).lower().endswith((".yaml", ".yml")):
+            raise UsageError(f"--save-map expects a .yaml path (the .pgm goes beside it), got {args.save_map!r}")
+        check_output_file(args.save_map, flag="--save-map")
 
 
 def run(args: argparse.Namespace) -> int:
