@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 from corridor.host.fleet import FleetConfig
 from corridor.traffic.exploration import ExplorationConfig
@@ -19,3 +20,4 @@ class HostConfig:
     min_round_s: float = 0.0  # pace: a round lasts at least this long (watching a run live, tests)
     missions: FleetConfig = field(default_factory=FleetConfig)  # missions_per_agent = 0: explore only
     state_dir: str | None = None  # persist (and resume from) here
+    map_source: Literal["explored", "truth"] = "explored"  # truth: skip exploration (benchmarks)

@@ -1,31 +1,44 @@
-"""The mission phase of the host (DESIGN §3.4-3.8): from the explored PF map to missions driven on
-reserved trajectories, monitored, re-planned, persisted.
+"""The mission phase of the host: a thin async shell around the traffic core (DESIGN §3.4-3.8).
 
-    PF map → 2D projection → area of navigation (one agent type) → safe + fast roadmaps
-           → lanes and segments (+ docks) → occupancy table → missions (traffic.missions)
+The traffic state (layout, occupancy table, dispatcher, validator) lives in
+`traffic.controller.TrafficController`, a synchronous sans-I/O state machine. This module moves
+messages between Zenoh and it:
+
+    event loop (asyncio)                          core thread (one, "traffic-core")
+    --------------------                          ---------------------------------
+    states inbox ── batch of raw samples ───────▶ decode + check → StateArrived → handle()
+    tick timer   ── Tick(now) ──────────────────▶ AgentLost for dead tokens, handle(Tick)
+    host/reservations query ────────────────────▶ handle(ReservationsQuery)
+                                                  outputs: persist (SQLite: snapshot + appended
+                                                  history), then send plans (Bus.put, congestion
+                                                  BLOCK: it may block, never on the loop), notes
+                                                  → log, recorder, progress
+
+Nothing that can take more than a few milliseconds runs on the event loop: decoding, the core,
+SIPP re-plan cascades, persistence, recording and the validator all run on the core thread; the
+`host/plan` queryable runs the single-agent planner in `asyncio.to_thread` on the immutable layout.
 
 Mission clock: sim seconds since `epoch_ns`, scaled by `time_scale` (agents follow their plans on
-the same clock: wall-clock ns − epoch, × scale). A plan goes to its agent as a `PlanCommand`
-(reliable delivery, congestion BLOCK); agents report `AgentState` at ≥ 10 Hz.
+the same clock). A state's own time (`AgentState.sim_time_s`) is what lateness is measured at.
 
-Monitor, every state: lateness on the plan (traffic.execution.match_on_plan) beyond the slack →
-`Dispatcher.on_late`; parked on its plan → `on_arrived`; every tick: waiting agents are retried,
-agents whose liveliness ended are `on_lost` (held as obstacles, plans crossing them re-planned).
+Measured as it runs (`FleetMetrics`, for `corridor bench fleet`): the latency of every state from
+its agent's `stamp_ns` to the moment the core has processed it, and the event loop's lag (how
+late a 5 ms sleep wakes up).
 
-Queryables: `host/plan` (PlanRequest → PlanReply, on the host's AN and roadmaps) and
-`host/reservations` (ReservationsRequest → ReservationsReply, the occupancy table).
-
-Persistence (`state_dir`): the projection grid and exploration results once, then the table and
-the dispatcher after every change, in one SQLite (WAL) transaction each (host.store). A host
-started on a state directory holding a mission resumes it: same map, same lanes, same
-reservations, same epoch; agents re-announce themselves through liveliness.
+Persistence (`state_dir`): the projection grid and exploration results once; then on every change
+a snapshot of what changes (table + dispatcher without history: bounded by the fleet) and the
+executed history appended to its own table (host.store), both before the plans of that change go
+out. A host started on a state directory holding a mission resumes it.
 """
 
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import logging
+import threading
 import time
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -45,19 +58,33 @@ from corridor.protocol.messages import (
     ReservationsRequest,
 )
 from corridor.protocol.transport import Bus, Inbox, Received
-from corridor.traffic.execution import min_separation
-from corridor.traffic.lanes import LaneGraph, build_lanes
-from corridor.traffic.missions import Dispatch, Dispatcher, MissionParams, add_docks
-from corridor.traffic.navarea import AgentType, AreaOfNavigation, area_of_navigation
-from corridor.traffic.occupancy import OccupancyTable
+from corridor.traffic.controller import Layout, TrafficController, build_layout
+from corridor.traffic.dispatcher import AgentStatus, Dispatch, MissionParams
+from corridor.traffic.events import (
+    AgentLost,
+    HistoryAppended,
+    Input,
+    MissionStarted,
+    Note,
+    Output,
+    PlanToSend,
+    ReservationsAnswer,
+    ReservationsQuery,
+    StateArrived,
+    StateChanged,
+    Tick,
+)
+from corridor.traffic.occupancy import Reservation
 from corridor.traffic.roadmap import PlanningError
-from corridor.traffic.single_agent import Planner, build_planner
-from corridor.traffic.validate import Trajectory, validate
+
+__all__ = ["MAP_DOC", "MISSION_DOC", "FleetConfig", "FleetMetrics", "FleetPhase", "FleetSummary", "Layout"]
 
 log = logging.getLogger(__name__)
 
 MISSION_DOC = "mission"
 MAP_DOC = "map"
+BATCH_MAX = 2048  # states handed to the core in one call
+LAG_PROBE_S = 0.005
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -71,6 +98,7 @@ class FleetConfig:
     segment_length_m: float = 1.0
     timeout_s: float = 300.0  # wall seconds for the whole mission phase
     tick_s: float = 0.2  # wall seconds between monitor ticks
+    delivery_s: float = 0.2  # wall seconds a new plan is given to reach its agent (start margin)
     seed: int = 0
 
 
@@ -83,50 +111,25 @@ class FleetSummary:
     replans: int
     agents_lost: tuple[str, ...]
     agents_stuck: tuple[str, ...]
+    agents_unfinished: tuple[str, ...]
     sim_time_s: float
     state_msgs: int
     bad_states: int
     docks: int
     segments: int
     resumed: bool
-
-
-@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
-class Layout:
-    """Everything built from one projection grid: deterministic, so a restarted host rebuilds it."""
-
-    an: AreaOfNavigation
-    planner: Planner
-    lanes: LaneGraph
-    docks: tuple[str, ...]
-
-
-def build_layout(grid: np.ndarray[Any, Any], *, resolution_m: float, config: FleetConfig, n_agents: int) -> Layout:
-    """AN → roadmaps → lanes → docks. Raises ValueError when the map cannot carry the fleet."""
-    agent_type = AgentType(
-        name="sim", radius_m=config.robot_radius_m, absolute_error_m=config.navigation_error_m, relative_error=0.0,
-        corner_error_m=config.navigation_error_m,
-    )  # fmt: skip
-    an = area_of_navigation(grid, resolution_m=resolution_m, agent_type=agent_type)
-    planner = build_planner(an)
-    lanes = build_lanes(
-        planner.safe_roadmap,
-        agent_diameter_m=2 * config.robot_radius_m,
-        navigation_error_m=config.navigation_error_m,
-        segment_length_m=config.segment_length_m,
-    )
-    docks = add_docks(lanes, count=2 * n_agents + 2, inside=an.contains)
-    if len(docks) < n_agents + 1:
-        raise ValueError(f"the map has room for {len(docks)} docks, a fleet of {n_agents} needs {n_agents + 1}")
-    return Layout(an=an, planner=planner, lanes=lanes, docks=tuple(docks))
+    timed_out: bool
 
 
 @dataclass(slots=True)
-class _Track:
-    t_s: list[float] = field(default_factory=list)
-    x_m: list[float] = field(default_factory=list)
-    y_m: list[float] = field(default_factory=list)
-    last_seq: int = -1
+class FleetMetrics:
+    """What the shell measures while it runs (bounded: the newest samples only)."""
+
+    state_latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=200_000))
+    loop_lag_ms: deque[float] = field(default_factory=lambda: deque(maxlen=200_000))
+    states_processed: int = 0
+    batches: int = 0
+    inbox_dropped: int = 0
 
 
 class FleetPhase:
@@ -147,80 +150,67 @@ class FleetPhase:
         self.config = config
         self.recorder = recorder
         self.store = store
-        self.is_alive = is_alive  # liveliness, kept current by the host service
+        self.is_alive = is_alive  # liveliness, kept current by the host service (read on the core thread)
         self.next_seq = next_seq
         self.on_progress = on_progress
         self.layout: Layout | None = None
-        self.dispatcher: Dispatcher | None = None
+        self.core: TrafficController | None = None
         self.epoch_ns = 0
-        self.tracks: dict[str, _Track] = {}
         self.bad_states = 0
-        self.state_msgs = 0
         self.resumed = False
-        self._lost_done: set[str] = set()
-        self._dirty = False
-
-    def _progress(self, text: str) -> None:
-        if self.on_progress is not None:
-            self.on_progress(f"[sim {max(self.now_s(), 0.0):7.1f} s] {text}")
+        self.metrics = FleetMetrics()
+        self._last_seq: dict[str, int] = {}
+        self._lost_sent: set[str] = set()
+        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="traffic-core")
+        self._core_thread: threading.Thread | None = None
 
     # -- clock ---------------------------------------------------------------------------------
     def now_s(self) -> float:
         return (time.time_ns() - self.epoch_ns) * 1e-9 * self.config.time_scale
 
+    async def _on_core(self, function: Callable[..., Any], *args: Any) -> Any:
+        return await asyncio.get_running_loop().run_in_executor(self._pool, function, *args)
+
     # -- preparation -----------------------------------------------------------------------------
     async def prepare(self, grid: np.ndarray[Any, Any], *, resolution_m: float, agent_ids: list[str]) -> None:
         started = time.monotonic()
+        c = self.config
         self.layout = await asyncio.to_thread(
-            build_layout, grid, resolution_m=resolution_m, config=self.config, n_agents=len(agent_ids)
-        )
+            build_layout, grid, resolution_m=resolution_m, robot_radius_m=c.robot_radius_m,
+            navigation_error_m=c.navigation_error_m, segment_length_m=c.segment_length_m, n_agents=len(agent_ids),
+        )  # fmt: skip
         layout = self.layout
         log.info(
             "layout: %d roadmap edges, %d segments, %d docks in %.2f s",
             layout.planner.safe_roadmap.number_of_edges(), len(layout.lanes.segments), len(layout.docks),
             time.monotonic() - started,
         )  # fmt: skip
-        self.dispatcher = Dispatcher(
-            lanes=layout.lanes,
-            table=OccupancyTable(),
-            docks=layout.docks,
-            agent_ids=agent_ids,
-            params=MissionParams(
-                missions_per_agent=self.config.missions_per_agent, speed_mps=self.config.speed_mps,
-                slack_s=self.config.slack_s, seed=self.config.seed,
-            ),
+        params = MissionParams(
+            missions_per_agent=c.missions_per_agent, speed_mps=c.speed_mps, slack_s=c.slack_s, seed=c.seed,
+            start_margin_s=max(1.0, c.delivery_s * c.time_scale),
+        )  # fmt: skip
+        self.core = TrafficController(
+            layout=layout, agent_ids=agent_ids, params=params, robot_radius_m=c.robot_radius_m,
+            expire_after_s=max(30.0, 4 * c.slack_s),
         )  # fmt: skip
         # subscribe now: once the host says "executing", states must reach it
-        self.states: Inbox[Received] = self.bus.subscribe(self.keys.all_states, maxsize=16384)
+        self.states: Inbox[Received] = self.bus.subscribe(self.keys.all_states, maxsize=65536)
         self.bus.serve(self.keys.host_plan, self._answer_plan)
         self.bus.serve(self.keys.host_reservations, self._answer_reservations)
         if self.recorder is not None:
-            self.recorder.log_layout(layout)
+            await self._on_core(self.recorder.log_layout, layout)
 
     def restore(self, document: Mapping[str, Any]) -> None:
-        assert self.dispatcher is not None
-        self.dispatcher.table = OccupancyTable.import_(document["table"])
-        self.dispatcher.restore(document["dispatcher"])
+        assert self.core is not None
+        history = self.store.load_history() if self.store is not None else []
+        self.core.restore(dict(document), history)
         self.epoch_ns = int(document["epoch_ns"])
         self.resumed = True
         log.info(
             "resumed the mission at %.1f s sim with %d reservations",
             self.now_s(),
-            len(self.dispatcher.table.reservations()),
+            len(self.core.dispatcher.table.reservations()),
         )
-
-    def persist(self) -> None:
-        if self.store is None or self.dispatcher is None or not self._dirty:
-            return
-        self.store.save(
-            MISSION_DOC,
-            {
-                "epoch_ns": self.epoch_ns,
-                "table": self.dispatcher.table.export(),
-                "dispatcher": self.dispatcher.export(),
-            },
-        )
-        self._dirty = False
 
     # -- queryables -----------------------------------------------------------------------------
     async def _answer_plan(self, payload: bytes | None) -> bytes:
@@ -248,187 +238,191 @@ class FleetPhase:
         return encode(reply)
 
     async def _answer_reservations(self, payload: bytes | None) -> bytes:
-        assert self.dispatcher is not None
+        assert self.core is not None
         request = decode(payload or b"", expect=ReservationsRequest)
-        rows = [
-            r
-            for r in self.dispatcher.table.reservations(agent_id=request.filter_agent_id or None)
-            if r.t_out_s > request.t_from_s
-        ]
+        query = ReservationsQuery(t_from_s=request.t_from_s, agent_id=request.filter_agent_id or None)
+        outputs: list[Output] = await self._on_core(self.core.handle, query)
+        answer = next(o for o in outputs if isinstance(o, ReservationsAnswer))
+        rows = answer.rows
         reply = ReservationsReply(
-            agent_id=HOST_ID, seq=self.next_seq(), stamp_ns=time.time_ns(), version=self.dispatcher.table.version,
+            agent_id=HOST_ID, seq=self.next_seq(), stamp_ns=time.time_ns(), version=answer.version,
             segment_ids=tuple(str(r.segment_id) for r in rows), agent_ids=tuple(r.agent_id for r in rows),
             plan_ids=tuple(r.plan_id for r in rows), t_in_s=tuple(r.t_in_s for r in rows),
             t_out_s=tuple(r.t_out_s for r in rows),
         )  # fmt: skip
         return encode(reply)
 
-    # -- sending ---------------------------------------------------------------------------------
-    def send(self, dispatches: list[Dispatch]) -> None:
-        for d in dispatches:
-            command = PlanCommand(
-                agent_id=d.agent_id, seq=self.next_seq(), stamp_ns=time.time_ns(), plan_id=d.plan_id,
-                mission_index=d.mission_index, epoch_ns=self.epoch_ns, time_scale=self.config.time_scale,
-                times_s=tuple(float(max(t, 0.0)) for t in d.times_s),
-                xs_m=tuple(float(v) for v in d.points_m[:, 0]), ys_m=tuple(float(v) for v in d.points_m[:, 1]),
-                segment_ids=tuple(str(w[0]) for w in d.windows), t_in_s=tuple(float(w[1]) for w in d.windows),
-                t_out_s=tuple(float(w[2]) for w in d.windows),
-            )  # fmt: skip
-            self.bus.put(self.keys.agent_cmd(d.agent_id), encode(command))
-            if self.recorder is not None and self.dispatcher is not None and self.layout is not None:
-                self.recorder.log_dispatch(d, now_s=self.now_s())
-                self.recorder.log_reservations(
-                    self.layout.lanes, self.dispatcher.table, d.agent_id, horizon_s=float(d.times_s[-1]) + 10.0
-                )
-        if dispatches:
-            self._dirty = True
-            self.persist()  # before anything else happens: no reservation is ever only in memory
-
-    def resend_current(self) -> None:
-        """After a restart: every agent gets its current plan again (agents ignore repeats)."""
-        assert self.dispatcher is not None
-        self.send([a.dispatch for a in self.dispatcher.agents.values() if a.dispatch is not None])
-
-    # -- monitor ---------------------------------------------------------------------------------
-    def on_state(self, received: Received) -> None:
-        assert self.dispatcher is not None
+    # -- the core thread -------------------------------------------------------------------------
+    def _decode_state(self, received: Received, now_s: float) -> tuple[StateArrived, int] | None:
+        """The checked input of a state sample and its agent's publish time (`stamp_ns`)."""
+        assert self.core is not None
         try:
             sender = self.keys.agent_id_of(received.key)
             state = decode(received.payload, expect=AgentState)
         except (ProtocolError, KeyError_) as error:
             self.bad_states += 1
             log.warning("dropped a bad state on %s: %s", received.key, error)
-            return
-        if state.agent_id != sender or sender not in self.dispatcher.agents:
+            return None
+        if state.agent_id != sender or sender not in self.core.dispatcher.agents:
             self.bad_states += 1
             log.warning("dropped a state from key %s claiming agent %s", received.key, state.agent_id)
-            return
-        track = self.tracks.setdefault(sender, _Track())
-        if state.seq <= track.last_seq:
-            return
-        track.last_seq = state.seq
-        self.state_msgs += 1
-        if track.t_s and state.sim_time_s <= track.t_s[-1]:
-            return
-        track.t_s.append(state.sim_time_s)
-        track.x_m.append(state.x_m)
-        track.y_m.append(state.y_m)
+            return None
+        if state.seq <= self._last_seq.get(sender, -1):
+            return None
+        self._last_seq[sender] = state.seq
         if self.recorder is not None:
             self.recorder.log_agent_state(state)
-        now = self.now_s()
-        agent = self.dispatcher.agents[sender]
-        if agent.dispatch is None or state.plan_id != agent.dispatch.plan_id:
-            return  # still on an older plan: the new one is on its way
-        if state.mode == "parked":
-            before = self.dispatcher.missions_completed
-            self.send(self.dispatcher.on_arrived(sender, state.plan_id, now))
-            if self.dispatcher.missions_completed > before:
-                total = self.config.missions_per_agent * len(self.dispatcher.agents)
-                self._progress(
-                    f"mission {self.dispatcher.missions_completed}/{total}: {sender} docked at {agent.segment}"
-                )
-            return
-        lateness = self.dispatcher.lateness_s(sender, (state.x_m, state.y_m), now)
-        if lateness > self.config.slack_s:
-            log.warning("%s is %.1f s late: re-planning", sender, lateness)
-            self._progress(f"{sender} is {lateness:.1f} s late: re-planning it and whoever it blocks")
-            replanned = self.dispatcher.on_late(sender, (state.x_m, state.y_m), now)
-            if self.recorder is not None:
-                self.recorder.log_event(f"{sender} late by {lateness:.1f} s: re-planned {len(replanned)} agent(s)",
-                                        level="WARN", sim_time_s=now)  # fmt: skip
-            self.send(replanned)
+        arrived = StateArrived(
+            agent_id=sender, t_s=state.sim_time_s, now_s=now_s, x_m=state.x_m, y_m=state.y_m, mode=state.mode,
+            plan_id=state.plan_id,
+        )  # fmt: skip
+        return arrived, state.stamp_ns
 
-    def tick(self) -> None:
-        assert self.dispatcher is not None
-        now = self.now_s()
-        for agent_id, agent in self.dispatcher.agents.items():
-            if not self.is_alive(agent_id) and agent_id not in self._lost_done and agent.status != "done":
-                self._lost_done.add(agent_id)
-                replanned = self.dispatcher.on_lost(agent_id, now)
-                log.warning(
-                    "%s lost during its mission: held as an obstacle, %d agent(s) re-planned", agent_id, len(replanned)
-                )
-                self._progress(f"{agent_id} lost: held as an obstacle, {len(replanned)} agent(s) re-planned")
-                if self.recorder is not None:
-                    self.recorder.log_event(f"{agent_id} lost: re-planned {len(replanned)} agent(s)", level="ERROR",
-                                            sim_time_s=now)  # fmt: skip
-                self.send(replanned)
-                self._dirty = True
-        self.send(self.dispatcher.retry(now))
-        if self.recorder is not None and self.layout is not None:
-            self.recorder.log_occupancy(self.layout.lanes, self.dispatcher.table, now_s=now)
-        self.persist()
+    def _work(self, batch: list[Received], tick: bool, extra: Input | None = None) -> bool:
+        """One turn of the core thread: the states, then (when due) liveliness and a tick, then
+        the outputs. Returns whether the mission is finished."""
+        core = self.core
+        assert core is not None
+        outputs: list[Output] = []
+        if extra is not None:
+            outputs += core.handle(extra)
+        stamps: list[int] = []
+        for received in batch:
+            decoded = self._decode_state(received, self.now_s())
+            if decoded is None:
+                continue
+            outputs += core.handle(decoded[0])
+            stamps.append(decoded[1])
+        if tick:
+            now = self.now_s()
+            for agent_id, agent in core.dispatcher.agents.items():
+                if agent_id not in self._lost_sent and not self.is_alive(agent_id) and agent.status != AgentStatus.DONE:
+                    self._lost_sent.add(agent_id)
+                    outputs += core.handle(AgentLost(agent_id=agent_id, now_s=now))
+            outputs += core.handle(Tick(now_s=now))
+        self._apply(outputs)
+        done_ns = time.time_ns()
+        latency = self.metrics.state_latency_ms
+        for stamp in stamps:
+            latency.append((done_ns - stamp) * 1e-6)
+        self.metrics.states_processed += len(stamps)
+        self.metrics.batches += 1
+        if tick and self.recorder is not None and self.layout is not None:
+            self.recorder.log_occupancy(self.layout.lanes, core.dispatcher.table, now_s=self.now_s())
+        return core.finished
+
+    def _apply(self, outputs: list[Output]) -> None:
+        """Persist first (so no reservation is only in memory), then send, then tell."""
+        assert self.core is not None
+        history: list[Reservation] = []
+        changed = False
+        for output in outputs:
+            if isinstance(output, HistoryAppended):
+                history.extend(output.rows)
+            elif isinstance(output, StateChanged):
+                changed = True
+        if self.store is not None and (changed or history):
+            document = {"epoch_ns": self.epoch_ns, **self.core.export()} if changed else None
+            self.store.save_mission(MISSION_DOC, document, history)
+        for output in outputs:
+            if isinstance(output, PlanToSend):
+                self._send(output.dispatch)
+            elif isinstance(output, Note):
+                self._note(output)
+
+    def _send(self, d: Dispatch) -> None:
+        command = PlanCommand(
+            agent_id=d.agent_id, seq=self.next_seq(), stamp_ns=time.time_ns(), plan_id=d.plan_id,
+            mission_index=d.mission_index, epoch_ns=self.epoch_ns, time_scale=self.config.time_scale,
+            times_s=tuple(float(t) for t in d.times_s),
+            xs_m=tuple(float(v) for v in d.points_m[:, 0]), ys_m=tuple(float(v) for v in d.points_m[:, 1]),
+            segment_ids=tuple(str(w[0]) for w in d.windows), t_in_s=tuple(float(w[1]) for w in d.windows),
+            t_out_s=tuple(float(w[2]) for w in d.windows),
+        )  # fmt: skip
+        self.bus.put(self.keys.agent_cmd(d.agent_id), encode(command))  # congestion BLOCK: core thread only
+        if self.recorder is not None and self.core is not None and self.layout is not None:
+            self.recorder.log_dispatch(d, now_s=self.now_s())
+            self.recorder.log_reservations(
+                self.layout.lanes, self.core.dispatcher.table, d.agent_id, horizon_s=float(d.times_s[-1]) + 10.0
+            )
+
+    def _note(self, note: Note) -> None:
+        level = {"INFO": logging.INFO, "WARN": logging.WARNING, "ERROR": logging.ERROR}[note.level]
+        log.log(level, "%s", note.text)
+        if note.progress and self.on_progress is not None:
+            self.on_progress(f"[sim {max(note.t_s, 0.0):7.1f} s] {note.text}")
+        if self.recorder is not None and note.level != "INFO":
+            self.recorder.log_event(note.text, level=note.level, sim_time_s=note.t_s)
+
+    # -- the loop --------------------------------------------------------------------------------
+    async def _probe_lag(self, stop: asyncio.Event) -> None:
+        lag = self.metrics.loop_lag_ms
+        while not stop.is_set():
+            before = time.perf_counter()
+            await asyncio.sleep(LAG_PROBE_S)
+            lag.append(max((time.perf_counter() - before - LAG_PROBE_S) * 1e3, 0.0))
 
     async def run(self, positions: Mapping[str, tuple[float, float]], stop: asyncio.Event) -> FleetSummary:
-        assert self.dispatcher is not None and self.layout is not None
+        core, layout = self.core, self.layout
+        assert core is not None and layout is not None
         states = self.states
         if self.resumed:
-            self.resend_current()
+            await self._on_core(self._apply, [PlanToSend(dispatch=d) for d in core.current_plans()])
         else:
             self.epoch_ns = time.time_ns()
-            self._dirty = True
-            self.send(self.dispatcher.start(positions, self.now_s()))
-        layout = self.layout
-        self._progress(
-            f"missions: {len(self.dispatcher.agents)} agents, {self.config.missions_per_agent} each, "
-            f"{len(layout.lanes.segments)} segments, {len(layout.docks)} docks"
-        )
-        self.persist()
+            await self._on_core(self._work, [], False, MissionStarted(positions=dict(positions), now_s=self.now_s()))
+        if self.on_progress is not None:
+            self.on_progress(
+                f"[sim {max(self.now_s(), 0.0):7.1f} s] missions: {len(core.dispatcher.agents)} agents, "
+                f"{self.config.missions_per_agent} each, {len(layout.lanes.segments)} segments, "
+                f"{len(layout.docks)} docks"
+            )
+        probe_stop = asyncio.Event()
+        probe = asyncio.create_task(self._probe_lag(probe_stop))
         deadline = time.monotonic() + self.config.timeout_s
         next_tick = time.monotonic()
-        while not self.dispatcher.finished and not stop.is_set():
-            if time.monotonic() > deadline:
-                log.error("mission phase timed out after %.0f s", self.config.timeout_s)
-                break
-            timeout = max(next_tick - time.monotonic(), 0.0)
-            try:
-                async with asyncio.timeout(timeout):
-                    received = await states.get()
-                self.on_state(received)
-                while (more := states.get_nowait()) is not None:
-                    self.on_state(more)
-            except TimeoutError:
-                pass
-            if time.monotonic() >= next_tick:
-                self.tick()
-                next_tick = time.monotonic() + self.config.tick_s
-        self._dirty = True
-        self.persist()
-        return self.summary()
+        timed_out = False
+        finished = core.finished
+        try:
+            while not finished and not stop.is_set():
+                if time.monotonic() > deadline:
+                    log.error("mission phase timed out after %.0f s", self.config.timeout_s)
+                    timed_out = True
+                    break
+                batch: list[Received] = []
+                try:
+                    async with asyncio.timeout(max(next_tick - time.monotonic(), 0.0)):
+                        batch.append(await states.get())
+                except TimeoutError:
+                    pass
+                while len(batch) < BATCH_MAX and (more := states.get_nowait()) is not None:
+                    batch.append(more)
+                tick = time.monotonic() >= next_tick
+                if tick:
+                    next_tick = time.monotonic() + self.config.tick_s
+                finished = await self._on_core(self._work, batch, tick)
+        finally:
+            probe_stop.set()
+            await probe
+        self.metrics.inbox_dropped = states.dropped
+        summary: FleetSummary = await self._on_core(self._summary, timed_out)
+        return summary
 
-    def summary(self) -> FleetSummary:
-        assert self.dispatcher is not None and self.layout is not None
-        d = self.dispatcher
+    def _summary(self, timed_out: bool) -> FleetSummary:
+        assert self.core is not None
         now = self.now_s()
-        radii = {a: self.config.robot_radius_m for a in d.agents}
-        # the real trajectories: what the agents reported (10 Hz, linear in between), not the plans
-        actual = {
-            a: (np.asarray(t.t_s), np.asarray(t.x_m), np.asarray(t.y_m))
-            for a, t in self.tracks.items()
-            if len(t.t_s) >= 2
-        }
-        real = {
-            a: Trajectory(t_s=t, xy_m=np.column_stack([x, y]), parked=False, waiting_before=False)
-            for a, (t, x, y) in actual.items()
-        }
-        conflicts = validate(
-            d.executed_windows(now), conflicting=self.layout.lanes.conflicting, trajectories=real, radii_m=radii
-        )
-        for conflict in conflicts[:10]:
+        if self.store is not None:
+            self.store.save_mission(MISSION_DOC, {"epoch_ns": self.epoch_ns, **self.core.export()}, [])
+        s = self.core.summary(now)
+        for conflict in s.first_conflicts:
             log.error("validator: %s", conflict)
-        separation = min_separation(actual, radii)
         return FleetSummary(
-            missions=self.config.missions_per_agent * len(d.agents),
-            missions_completed=d.missions_completed,
-            conflicts=len(conflicts),
-            min_separation_margin_m=separation.margin_m,
-            replans=d.replans,
-            agents_lost=tuple(sorted(a for a, agent in d.agents.items() if agent.status == "lost")),
-            agents_stuck=tuple(d.stuck),
-            sim_time_s=now,
-            state_msgs=self.state_msgs,
-            bad_states=self.bad_states,
-            docks=len(self.layout.docks),
-            segments=len(self.layout.lanes.segments),
-            resumed=self.resumed,
-        )
+            missions=s.missions, missions_completed=s.missions_completed, conflicts=s.conflicts,
+            min_separation_margin_m=s.min_separation_margin_m, replans=s.replans, agents_lost=s.agents_lost,
+            agents_stuck=s.agents_stuck, agents_unfinished=s.agents_unfinished, sim_time_s=now,
+            state_msgs=s.state_msgs, bad_states=self.bad_states, docks=s.docks, segments=s.segments,
+            resumed=self.resumed, timed_out=timed_out,
+        )  # fmt: skip
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True)

@@ -47,7 +47,6 @@ from corridor.traffic.world import Workspace
 log = logging.getLogger(__name__)
 
 
-
 @dataclass(frozen=True, slots=True, kw_only=True)
 class RoundReport:
     step: int
@@ -106,6 +105,25 @@ class HostState:
 
     def live_ids(self) -> list[str]:
         return sorted(a.agent_id for a in self.agents.values() if a.alive)
+
+
+def mission_failure(summary: FleetSummary) -> str | None:
+    """What makes a mission phase a failed run (None: it succeeded): conflicts, a negative
+    separation margin, missions left undone, agents lost or stuck, the timeout."""
+    problems = []
+    if summary.conflicts > 0:
+        problems.append(f"{summary.conflicts} conflict(s)")
+    if summary.min_separation_margin_m < 0:
+        problems.append(f"separation margin {summary.min_separation_margin_m:.3f} m < 0")
+    if summary.missions_completed < summary.missions:
+        problems.append(f"{summary.missions - summary.missions_completed} mission(s) undone")
+    if summary.agents_lost:
+        problems.append(f"agents lost: {', '.join(summary.agents_lost)}")
+    if summary.agents_stuck:
+        problems.append(f"agents stuck: {', '.join(summary.agents_stuck)}")
+    if summary.timed_out:
+        problems.append("mission timed out")
+    return "; ".join(problems) if problems else None
 
 
 class HostService:
@@ -436,6 +454,9 @@ class HostService:
             grid, agent_ids = grid_saved, list(meta["agent_ids"])
             self._exploration_steps = int(meta.get("steps", 0))
             self.state.scans_total = int(meta.get("scans", 0))
+        elif self.config.map_source == "truth":  # exploration skipped (benchmarks): the true map
+            grid = np.where(self.workspace.free, 1, -1).astype(np.int8)
+            agent_ids = self.state.live_ids()
         else:
             pf = self.config.exploration.pf
             snapshot = self.session.snapshot()
@@ -468,7 +489,14 @@ class HostService:
         }
         self.state.phase = "executing"
         self.publish_status(f"{self.config.missions.missions_per_agent} mission(s) per agent")
-        self.fleet_summary = await fleet.run(positions, stop)
+        try:
+            self.fleet_summary = await fleet.run(positions, stop)
+        finally:
+            fleet.close()
+        verdict = mission_failure(self.fleet_summary)
+        if verdict is not None and self.failure is None:
+            self.failure = verdict
+            log.error("mission failed: %s", verdict)
 
     def _resumable(self) -> bool:
         return self.store is not None and self.store.load(MISSION_DOC) is not None
@@ -481,7 +509,11 @@ class HostService:
                 await self._missions(self._stop)
             else:
                 await self.wait_for_fleet()
-                await self.explore()
+                if self.config.map_source == "truth" and self.config.missions.missions_per_agent > 0:
+                    self.state.phase = "exploring"
+                    await self.run_round({a: (0.0, 0.0) for a in self.state.live_ids()})  # poses only
+                else:
+                    await self.explore()
                 if self.config.missions.missions_per_agent > 0:
                     await self._missions(self._stop)
             self.state.phase = "done"

@@ -15,7 +15,7 @@ bodies overlapped.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -110,3 +110,51 @@ def min_separation(
             if gap[k] < best.margin_m:
                 best = Separation(margin_m=float(gap[k]), agents=(ids[i], ids[j]), t_s=float(clock[k]))
     return best
+
+
+def executed_motion(
+    t_s: FloatArray,
+    xy_m: FloatArray,
+    plan_t_s: FloatArray,
+    plan_ids: Sequence[str],
+    plans: Mapping[str, tuple[FloatArray, FloatArray]],
+) -> tuple[FloatArray, FloatArray]:
+    """An agent's executed motion from its state reports (t, xy), each matched to time `plan_t_s`
+    of the plan `plan_ids` it was executing (NaN: not matched).
+
+    Between two reports on one plan the agent followed that plan from the first matched time to
+    the second, so the plan's own samples are inserted in between (their times mapped linearly
+    onto the reports' times, their positions shifted by the reports' deviation from the plan,
+    interpolated): at a report every 2 s of mission time the motion around a corner is the plan's
+    corner, not a chord across it. Every report is kept as it was; between reports on different
+    plans, or unmatched ones, the motion is the straight line. Times are strictly increasing."""
+    out_t: list[float] = []
+    out_p: list[tuple[float, float]] = []
+    n = len(t_s)
+    for i in range(n):
+        out_t.append(float(t_s[i]))
+        out_p.append((float(xy_m[i, 0]), float(xy_m[i, 1])))
+        if i + 1 >= n or plan_ids[i] != plan_ids[i + 1] or plan_ids[i] not in plans:
+            continue
+        tau0, tau1 = float(plan_t_s[i]), float(plan_t_s[i + 1])
+        if not (math.isfinite(tau0) and math.isfinite(tau1) and tau1 > tau0):
+            continue
+        times, points = plans[plan_ids[i]]
+        inside = (times > tau0) & (times < tau1)
+        if not inside.any():
+            continue
+        tau = times[inside]
+        dev0 = xy_m[i] - _at(times, points, tau0)
+        dev1 = xy_m[i + 1] - _at(times, points, tau1)
+        share = (tau - tau0) / (tau1 - tau0)
+        t_new = t_s[i] + share * (t_s[i + 1] - t_s[i])
+        p_new = points[inside] + dev0 + share[:, None] * (dev1 - dev0)
+        for t, p in zip(t_new, p_new, strict=True):
+            if out_t[-1] < t < t_s[i + 1]:
+                out_t.append(float(t))
+                out_p.append((float(p[0]), float(p[1])))
+    return np.asarray(out_t, dtype=np.float64), np.asarray(out_p, dtype=np.float64).reshape(-1, 2)
+
+
+def _at(times: FloatArray, points: FloatArray, t: float) -> FloatArray:
+    return np.array([np.interp(t, times, points[:, 0]), np.interp(t, times, points[:, 1])])

@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Hashable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import networkx as nx
@@ -432,8 +432,30 @@ def build_lanes(
                         roomy = min(graph.segments[x.segment_ids[i]].length_m, beside.length_m) >= 2 * w
                         if roomy and float(np.hypot(*(leave - enter))) <= 1.2 * w:
                             link(x.segment_ids[i], y.segment_ids[j])
+    _size_junctions_by_their_crossings(graph)
     graph._conflicts = _geometric_conflicts(graph, clearance_m=agent_diameter_m)
     return graph
+
+
+def _size_junctions_by_their_crossings(graph: LaneGraph) -> None:
+    """A junction's length is at least its longest crossing (lane end → node → lane start), so
+    the traversal time the planner gives it is enough at the agents' speed: lane ends sit beside
+    the corridor's centreline, further than r_j from the node (up to 1.4 r_j: crossed at r_j's
+    pace, that was 1.4× the planned speed)."""
+    legs: dict[str, float] = {}
+    for source, targets in graph._successors.items():
+        for target in targets:
+            a, b = graph.segments[source], graph.segments[target]
+            if a.kind == b.kind:
+                continue
+            lane, junction = (a, b) if a.kind == "lane" else (b, a)
+            node = junction.polyline_m[0]
+            near = min(float(np.hypot(*(lane.polyline_m[0] - node))), float(np.hypot(*(lane.polyline_m[-1] - node))))
+            legs[junction.segment_id] = max(legs.get(junction.segment_id, 0.0), near)
+    for junction_id, leg in legs.items():
+        junction = graph.segments[junction_id]
+        if 2.0 * leg > junction.length_m:
+            graph.segments[junction_id] = replace(junction, length_m=2.0 * leg)
 
 
 def _geometric_conflicts(graph: LaneGraph, *, clearance_m: float) -> dict[str, tuple[str, ...]]:

@@ -1,0 +1,331 @@
+"""The traffic core, pure and synchronous (DESIGN §3.4-3.8): one object owns the traffic state.
+
+    PF map → 2D projection → area of navigation → safe + fast roadmaps → lanes and segments
+           → docks → occupancy table → dispatcher (missions, re-planning) → validator
+
+`TrafficController` holds the layout (AN, single-agent planner, lanes, docks), the occupancy table
+and the dispatcher, and is driven sans-I/O (h11's shape): `handle(input) -> list[output]`, with the
+inputs and outputs of `traffic.events`. It reads no clock (every input carries its time), opens no
+socket, starts no thread and writes no file, so it is tested without processes and can be replayed
+from a log of its inputs. The host (`host.fleet`) is the shell: it decodes messages into inputs,
+runs `handle` on one worker thread, sends the plans, logs and records the notes and persists.
+
+Rules of the state machine (every transition of the traffic state happens in here or in the
+modules it calls: `traffic.dispatcher` for the plan lifecycle, `traffic.occupancy` for the table):
+
+- **State arrived** (agent id and seq already checked by the shell): appended to the agent's
+  reported track. On the agent's current plan, its lateness is measured at the state's own time
+  `t_s` (`Dispatcher.lateness_s`), never at the time the host processed it, so a backlog in the
+  host is not taken for late robots; beyond the slack the agent is re-planned with whoever it
+  blocks (`Dispatcher.on_late`, at the processing time `now_s`, since plans start in the future).
+  A state in mode "parked" on the current plan completes the mission (`on_arrived`).
+- **Agent lost**: it becomes an obstacle on its segment and the plans through it are re-planned.
+- **Tick**: waiting agents are retried; windows that ended more than `expire_after_s` ago leave
+  the table (the dispatcher keeps them as executed history), and the table's change log is cut to
+  what a mirror could still ask for.
+- **Outputs**: plans to send, notes, executed history to append (`HistoryAppended`, rows once
+  each) and `StateChanged` whenever a snapshot is due (the shell persists it before it sends the
+  plans of the same call, so no reservation is ever only in memory).
+
+The run's verdict (`summary`): the independent validator (`traffic.validate`) on the executed
+windows and on the executed motion of every agent (`traffic.execution.executed_motion`: its
+reported states, followed along the plan it was executing in between, so a report every 2 s of
+mission time at a high time scale is not read as a straight chord across a corner).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from corridor.traffic.dispatcher import AgentStatus, Dispatch, Dispatcher, MissionParams
+from corridor.traffic.docks import add_docks
+from corridor.traffic.events import (
+    AgentLost,
+    HistoryAppended,
+    Input,
+    MissionFinished,
+    MissionStarted,
+    Note,
+    Output,
+    PlanToSend,
+    ReservationsAnswer,
+    ReservationsQuery,
+    StateArrived,
+    StateChanged,
+    Tick,
+)
+from corridor.traffic.execution import executed_motion, min_separation
+from corridor.traffic.lanes import LaneGraph, build_lanes
+from corridor.traffic.navarea import AgentType, AreaOfNavigation, area_of_navigation
+from corridor.traffic.occupancy import OccupancyTable
+from corridor.traffic.single_agent import Planner, build_planner
+from corridor.traffic.validate import Conflict, Trajectory, validate
+
+Points = NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class Layout:
+    """Everything built from one projection grid: deterministic, so a restarted host rebuilds it."""
+
+    an: AreaOfNavigation
+    planner: Planner
+    lanes: LaneGraph
+    docks: tuple[str, ...]
+
+
+def build_layout(
+    grid: NDArray[Any],
+    *,
+    resolution_m: float,
+    robot_radius_m: float,
+    navigation_error_m: float,
+    segment_length_m: float,
+    n_agents: int,
+) -> Layout:
+    """AN → roadmaps → lanes → docks. Raises ValueError when the map cannot carry the fleet."""
+    agent_type = AgentType(
+        name="sim", radius_m=robot_radius_m, absolute_error_m=navigation_error_m, relative_error=0.0,
+        corner_error_m=navigation_error_m,
+    )  # fmt: skip
+    an = area_of_navigation(grid, resolution_m=resolution_m, agent_type=agent_type)
+    planner = build_planner(an)
+    lanes = build_lanes(
+        planner.safe_roadmap,
+        agent_diameter_m=2 * robot_radius_m,
+        navigation_error_m=navigation_error_m,
+        segment_length_m=segment_length_m,
+    )
+    docks = add_docks(lanes, count=2 * n_agents + 2, inside=an.contains)
+    if len(docks) < n_agents + 1:
+        raise ValueError(f"the map has room for {len(docks)} docks, a fleet of {n_agents} needs {n_agents + 1}")
+    return Layout(an=an, planner=planner, lanes=lanes, docks=tuple(docks))
+
+
+@dataclass(slots=True)
+class ReportedTrack:
+    """An agent's state reports: mission time, position, the plan it was on and the plan time it
+    matched (NaN when it was not on its current plan)."""
+
+    t_s: list[float] = field(default_factory=list)
+    x_m: list[float] = field(default_factory=list)
+    y_m: list[float] = field(default_factory=list)
+    plan_id: list[str] = field(default_factory=list)
+    plan_t_s: list[float] = field(default_factory=list)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TrafficSummary:
+    missions: int
+    missions_completed: int
+    conflicts: int
+    min_separation_margin_m: float
+    replans: int
+    agents_lost: tuple[str, ...]
+    agents_stuck: tuple[str, ...]
+    agents_unfinished: tuple[str, ...]
+    state_msgs: int
+    docks: int
+    segments: int
+    first_conflicts: tuple[Conflict, ...]
+
+
+class TrafficController:
+    """The traffic core (module docstring). Not thread-safe: one thread calls `handle`."""
+
+    def __init__(
+        self,
+        *,
+        layout: Layout,
+        agent_ids: Sequence[str],
+        params: MissionParams,
+        robot_radius_m: float,
+        expire_after_s: float = 30.0,
+    ) -> None:
+        self.layout = layout
+        self.params = params
+        self.robot_radius_m = robot_radius_m
+        self.expire_after_s = expire_after_s
+        self.dispatcher = Dispatcher(
+            lanes=layout.lanes, table=OccupancyTable(), docks=layout.docks, agent_ids=agent_ids, params=params
+        )
+        self.reported: dict[str, ReportedTrack] = {}
+        self.plans: dict[str, tuple[Points, Points]] = {}  # every plan sent, for the executed motion
+        self.state_msgs = 0
+        self.started = False
+        self._history_sent = 0
+        self._events_seen = 0
+        self._finished_said = False
+
+    @property
+    def finished(self) -> bool:
+        return self.started and self.dispatcher.finished
+
+    # -- the one entry point -------------------------------------------------------------------
+    def handle(self, event: Input) -> list[Output]:
+        out: list[Output] = []
+        if isinstance(event, StateArrived):
+            self._on_state(event, out)
+        elif isinstance(event, Tick):
+            self._on_tick(event.now_s, out)
+        elif isinstance(event, AgentLost):
+            self._on_lost(event, out)
+        elif isinstance(event, MissionStarted):
+            self.started = True
+            self._send(self.dispatcher.start(event.positions, event.now_s), out)
+            out.append(StateChanged())
+        elif isinstance(event, ReservationsQuery):
+            rows = tuple(
+                r for r in self.dispatcher.table.reservations(agent_id=event.agent_id) if r.t_out_s > event.t_from_s
+            )
+            out.append(ReservationsAnswer(version=self.dispatcher.table.version, rows=rows))
+            return out
+        self._drain(out, getattr(event, "now_s", 0.0))
+        return out
+
+    # -- transitions ---------------------------------------------------------------------------
+    def _on_state(self, state: StateArrived, out: list[Output]) -> None:
+        d = self.dispatcher
+        agent = d.agents.get(state.agent_id)
+        if agent is None:
+            return
+        self.state_msgs += 1
+        track = self.reported.setdefault(state.agent_id, ReportedTrack())
+        if track.t_s and state.t_s <= track.t_s[-1]:
+            return
+        on_plan = agent.dispatch is not None and state.plan_id == agent.dispatch.plan_id
+        plan_t = math.nan
+        lateness = 0.0
+        if on_plan and state.mode != "parked":
+            lateness = d.lateness_s(state.agent_id, (state.x_m, state.y_m), state.t_s)
+            plan_t = state.t_s - lateness
+        track.t_s.append(state.t_s)
+        track.x_m.append(state.x_m)
+        track.y_m.append(state.y_m)
+        track.plan_id.append(state.plan_id)
+        track.plan_t_s.append(plan_t)
+        if not on_plan:
+            return  # still on an older plan: the new one is on its way
+        if state.mode == "parked":
+            before = d.missions_completed
+            self._send(d.on_arrived(state.agent_id, state.plan_id, state.now_s), out)
+            out.append(StateChanged())
+            if d.missions_completed > before:
+                total = self.params.missions_per_agent * len(d.agents)
+                text = f"mission {d.missions_completed}/{total}: {state.agent_id} docked at {agent.segment}"
+                out.append(Note(text=text, level="INFO", t_s=state.now_s, progress=True))
+            return
+        if lateness > self.params.slack_s:
+            replanned = d.on_late(state.agent_id, (state.x_m, state.y_m), state.now_s)
+            text = f"{state.agent_id} is {lateness:.1f} s late: re-planned it and {max(len(replanned) - 1, 0)} other(s)"
+            out.append(Note(text=text, level="WARN", t_s=state.now_s, progress=True))
+            self._send(replanned, out)
+            out.append(StateChanged())
+
+    def _on_lost(self, event: AgentLost, out: list[Output]) -> None:
+        agent = self.dispatcher.agents.get(event.agent_id)
+        if agent is None or agent.status in (AgentStatus.LOST, AgentStatus.DONE):
+            return
+        replanned = self.dispatcher.on_lost(event.agent_id, event.now_s)
+        text = f"{event.agent_id} lost: held as an obstacle, {len(replanned)} agent(s) re-planned"
+        out.append(Note(text=text, level="ERROR", t_s=event.now_s, progress=True))
+        self._send(replanned, out)
+        out.append(StateChanged())
+
+    def _on_tick(self, now_s: float, out: list[Output]) -> None:
+        if not self.started:
+            return
+        sent = self.dispatcher.retry(now_s)
+        self._send(sent, out)
+        table = self.dispatcher.table
+        before = table.version
+        table.expire(now_s - self.expire_after_s)
+        table.trim_log(table.version)
+        if sent or table.version != before:
+            out.append(StateChanged())
+
+    def _send(self, dispatches: list[Dispatch], out: list[Output]) -> None:
+        for dispatch in dispatches:
+            self.plans[dispatch.plan_id] = (dispatch.times_s, dispatch.points_m)
+            out.append(PlanToSend(dispatch=dispatch))
+
+    def _drain(self, out: list[Output], now_s: float) -> None:
+        """New executed history and dispatcher events become outputs; the end is announced once."""
+        d = self.dispatcher
+        if len(d.history) > self._history_sent:
+            out.append(HistoryAppended(rows=tuple(d.history[self._history_sent :])))
+            self._history_sent = len(d.history)
+        for text in d.events[self._events_seen :]:
+            out.append(Note(text=text, level="INFO", t_s=now_s))
+        self._events_seen = len(d.events)
+        if self.finished and not self._finished_said:
+            self._finished_said = True
+            out.append(MissionFinished(now_s=now_s))
+
+    # -- verdict -------------------------------------------------------------------------------
+    def executed_trajectories(self) -> dict[str, tuple[Points, Points]]:
+        """Every agent's executed motion: its reports, along its plans in between (module docstring)."""
+        found: dict[str, tuple[Points, Points]] = {}
+        for agent_id, track in self.reported.items():
+            if len(track.t_s) < 2:
+                continue
+            found[agent_id] = executed_motion(
+                np.asarray(track.t_s),
+                np.column_stack([track.x_m, track.y_m]),
+                np.asarray(track.plan_t_s),
+                track.plan_id,
+                self.plans,
+            )
+        return found
+
+    def summary(self, now_s: float) -> TrafficSummary:
+        d = self.dispatcher
+        motion = self.executed_trajectories()
+        radii = {a: self.robot_radius_m for a in d.agents}
+        real = {a: Trajectory(t_s=t, xy_m=p, parked=False, waiting_before=False) for a, (t, p) in motion.items()}
+        conflicts = validate(
+            d.executed_windows(now_s), conflicting=self.layout.lanes.conflicting, trajectories=real, radii_m=radii
+        )
+        separation = min_separation({a: (t, p[:, 0], p[:, 1]) for a, (t, p) in motion.items()}, radii)
+        unfinished = tuple(
+            sorted(a for a, agent in d.agents.items() if agent.completed < self.params.missions_per_agent)
+        )
+        return TrafficSummary(
+            missions=self.params.missions_per_agent * len(d.agents),
+            missions_completed=d.missions_completed,
+            conflicts=len(conflicts),
+            min_separation_margin_m=separation.margin_m,
+            replans=d.replans,
+            agents_lost=tuple(sorted(a for a, agent in d.agents.items() if agent.status == AgentStatus.LOST)),
+            agents_stuck=tuple(d.stuck),
+            agents_unfinished=unfinished,
+            state_msgs=self.state_msgs,
+            docks=len(self.layout.docks),
+            segments=len(self.layout.lanes.segments),
+            first_conflicts=tuple(conflicts[:10]),
+        )
+
+    # -- persistence ---------------------------------------------------------------------------
+    def export(self) -> dict[str, Any]:
+        """A snapshot of what changes (table and dispatcher, without the executed history, which
+        the shell appends as it comes in `HistoryAppended`)."""
+        return {"table": self.dispatcher.table.export(), "dispatcher": self.dispatcher.export(with_history=False)}
+
+    def restore(self, document: dict[str, Any], history: Sequence[Any] = ()) -> None:
+        self.dispatcher.table = OccupancyTable.import_(document["table"])
+        self.dispatcher.restore(document["dispatcher"])
+        self.dispatcher.history = list(history)
+        self._history_sent = len(self.dispatcher.history)
+        for agent in self.dispatcher.agents.values():
+            if agent.dispatch is not None:
+                self.plans[agent.dispatch.plan_id] = (agent.dispatch.times_s, agent.dispatch.points_m)
+        self.started = True
+
+    def current_plans(self) -> list[Dispatch]:
+        return [a.dispatch for a in self.dispatcher.agents.values() if a.dispatch is not None]

@@ -1,0 +1,607 @@
+"""The dispatcher state machine, pure (DESIGN §3.7-3.8): missions handed out, reserved, re-planned.
+
+**Dispatch.** Every agent first holds the lane segment nearest to where exploration left it
+(window to ∞). Missions are handed out one at a time per agent: the goal is a dock no other agent
+holds or is heading to (seeded choice); the plan is a SIPP search (`traffic.planner.plan_sipp`) on
+the lane graph against the occupancy table from the agent's current segment, reserved atomically,
+and timed by `traffic.motion.trajectory_of`. An agent that cannot be planned now (its way is held)
+keeps holding its segment and is retried.
+
+**Re-planning** (DESIGN §3.8), all in the table, so the result stays conflict-free by construction:
+- *Late* agent L (behind its schedule by more than the slack, measured at the time of its own
+  state report, not when the host got round to it) is physically on segment S. Agents due to
+  *enter* S (or a segment in conflict with it) after now are its victims: each keeps its plan up
+  to the segment before (the pivot, current or ahead of it, never one it has left), and is
+  re-planned from it with the same entry time, so its motion is continuous; one that cannot be
+  re-planned stops on its pivot. L's plan is released and L is re-planned from S starting now.
+- *Lost* agent (liveliness gone): its future windows are released, its current segment is held
+  to ∞ as an obstacle, and every agent whose future windows touch that segment is re-planned the
+  same way.
+
+**Executed history.** Every window an agent actually held (plans truncated where they were
+replaced) is kept, so an independent validator can check what really happened.
+
+Statuses (`AgentStatus`): WAITING (holds a segment, retried), MOVING (on a reserved plan), PARKED
+(at a dock between missions), DONE, LOST, STUCK (no free dock reachable, or a deadlock).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from corridor.traffic.execution import match_on_plan
+from corridor.traffic.lanes import LaneGraph
+from corridor.traffic.motion import starting_now, trajectory_of
+from corridor.traffic.occupancy import OccupancyTable, Reservation, ReservationConflict, Window
+from corridor.traffic.planner import HeuristicCache, plan_sipp
+
+Points = NDArray[np.float64]
+
+
+class AgentStatus(enum.StrEnum):
+    WAITING = "waiting"
+    MOVING = "moving"
+    PARKED = "parked"
+    DONE = "done"
+    LOST = "lost"
+    STUCK = "stuck"
+
+
+FINAL = frozenset({AgentStatus.DONE, AgentStatus.LOST, AgentStatus.STUCK})
+ACTIVE = frozenset({AgentStatus.MOVING, AgentStatus.WAITING})
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class MissionParams:
+    missions_per_agent: int = 3
+    speed_mps: float = 1.0
+    slack_s: float = 3.0  # late beyond this → re-plan
+    start_margin_s: float = 1.0  # a new plan starts this long after it is made (delivery time)
+    seed: int = 0
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class Dispatch:
+    """A plan to send to an agent: its segment windows and its timed trajectory."""
+
+    agent_id: str
+    plan_id: str
+    mission_index: int
+    goal: str
+    windows: tuple[Window, ...]
+    times_s: Points
+    points_m: Points
+
+
+@dataclass(slots=True)
+class _Agent:
+    agent_id: str
+    status: AgentStatus = AgentStatus.WAITING
+    segment: str = ""  # where it is (held) when not moving
+    completed: int = 0
+    goal: str = ""
+    dispatch: Dispatch | None = None
+    plan_counter: int = 0
+    matched_index: int = 0
+    ready_s: float = 0.0  # a waiting agent is retried once it stands on its held segment
+    failed_version: int = -1  # table version of its last failed attempt (no change: no retry)
+
+
+class Dispatcher:
+    """Mission state of a fleet on one lane graph and one occupancy table (module docstring)."""
+
+    def __init__(
+        self,
+        *,
+        lanes: LaneGraph,
+        table: OccupancyTable,
+        docks: Sequence[str],
+        agent_ids: Sequence[str],
+        params: MissionParams,
+    ) -> None:
+        if len(docks) < 1:
+            raise ValueError("missions need at least one dock")
+        self.lanes = lanes
+        self.table = table
+        self.docks = list(docks)
+        self.params = params
+        self.agents = {agent_id: _Agent(agent_id) for agent_id in sorted(agent_ids)}
+        self.rng = np.random.default_rng(params.seed)
+        self.heuristics = HeuristicCache(lanes)
+        self.history: list[Reservation] = []
+        self.tracks: dict[str, list[tuple[Points, Points]]] = {a: [] for a in self.agents}
+        self.replans = 0
+        self.events: list[str] = []
+
+    # -- bookkeeping ---------------------------------------------------------------------------
+    @property
+    def missions_completed(self) -> int:
+        return sum(a.completed for a in self.agents.values())
+
+    @property
+    def finished(self) -> bool:
+        return all(a.status in FINAL for a in self.agents.values())
+
+    @property
+    def stuck(self) -> list[str]:
+        """Agents that can reach no free dock any more (walled in by agents held forever)."""
+        return sorted(a.agent_id for a in self.agents.values() if a.status == AgentStatus.STUCK)
+
+    def _reachable(self, agent: _Agent, start: str) -> set[str]:
+        """Segments reachable from `start` avoiding those held forever (by lost, finished or stuck
+        agents, and the zones in conflict with them); waiting agents' holds are temporary."""
+        permanent = {a.agent_id for a in self.agents.values() if a.status in FINAL}
+        held = {
+            str(r.segment_id)
+            for r in self.table.reservations()
+            if math.isinf(r.t_out_s) and r.agent_id != agent.agent_id and r.agent_id in permanent
+        }
+        blocked = held | {str(c) for segment in held for c in self.lanes.conflicting(segment)}
+        if start in blocked:
+            return {start}  # it stands in a zone that conflicts with a wreck: it cannot leave
+        seen, frontier = {start}, [start]
+        while frontier:
+            current = frontier.pop()
+            for nxt in self.lanes.successors(current):
+                nxt = str(nxt)
+                if nxt not in seen and nxt not in blocked:
+                    seen.add(nxt)
+                    frontier.append(nxt)
+        return seen
+
+    def _hold(self, agent: _Agent, segment: str, t_from_s: float) -> None:
+        agent.plan_counter += 1
+        plan_id = f"{agent.agent_id}.h{agent.plan_counter}"
+        self.table.release_agent(agent.agent_id)
+        try:
+            self.table.reserve_plan(agent.agent_id, plan_id, [(segment, t_from_s, math.inf)])
+        except ReservationConflict as conflict:
+            self.events.append(f"{agent.agent_id}: cannot hold {segment}: {conflict}")
+        agent.segment = segment
+        agent.dispatch = None
+
+    def _truncate_history(self, agent: _Agent, now_s: float) -> None:
+        """Record the part of the agent's current plan that happened before now (windows and
+        trajectory)."""
+        if agent.dispatch is None:
+            return
+        d = agent.dispatch
+        before = d.times_s < now_s
+        if before.any():
+            self.tracks.setdefault(agent.agent_id, []).append((d.times_s[before], d.points_m[before]))
+        for segment, t_in, t_out in agent.dispatch.windows:
+            if t_in < now_s:
+                self.history.append(
+                    Reservation(
+                        segment_id=segment,
+                        agent_id=agent.agent_id,
+                        plan_id=agent.dispatch.plan_id,
+                        t_in_s=t_in,
+                        t_out_s=min(t_out, now_s),
+                    )
+                )
+
+    def _free_docks(self, agent: _Agent) -> list[str]:
+        taken = {a.goal for a in self.agents.values() if a is not agent and a.status in ACTIVE}
+        taken |= {a.segment for a in self.agents.values() if a is not agent and a.status != AgentStatus.MOVING}
+        return [d for d in self.docks if d not in taken and d != agent.segment]
+
+    def _plan(self, agent: _Agent, start: str, t_start_s: float, prefix: Sequence[Window] = ()) -> Dispatch | None:
+        """Plan `agent` from `start` at `t_start_s` to its goal; on success its reservations are
+        replaced by prefix + plan atomically, on failure the table is left as it was."""
+        plan = plan_sipp(
+            self.lanes,
+            self.table,
+            agent_id=agent.agent_id,
+            start=start,
+            goal=agent.goal,
+            t_start_s=t_start_s,
+            speed=self.params.speed_mps,
+            heuristics=self.heuristics,
+            max_expansions=200_000,
+        )
+        if plan is None:
+            return None
+        windows = tuple(prefix) + tuple(plan.windows)
+        agent.plan_counter += 1
+        plan_id = f"{agent.agent_id}.m{agent.completed}.p{agent.plan_counter}"
+        previous = self.table.reservations(agent_id=agent.agent_id)
+        self.table.release_agent(agent.agent_id)
+        try:
+            self.table.reserve_plan(agent.agent_id, plan_id, windows)
+        except ReservationConflict:  # cannot happen with a correct search: put things back
+            by_plan: dict[str, list[Window]] = {}
+            for r in previous:
+                by_plan.setdefault(r.plan_id, []).append((r.segment_id, r.t_in_s, r.t_out_s))
+            for old_id, rows in by_plan.items():
+                self.table.reserve_plan(agent.agent_id, old_id, rows)
+            return None
+        times, points = trajectory_of(self.lanes, windows, self.params.speed_mps)
+        dispatch = Dispatch(
+            agent_id=agent.agent_id,
+            plan_id=plan_id,
+            mission_index=agent.completed,
+            goal=agent.goal,
+            windows=windows,
+            times_s=times,
+            points_m=points,
+        )
+        agent.dispatch = dispatch
+        agent.status = AgentStatus.MOVING
+        agent.matched_index = 0
+        return dispatch
+
+    def _next_mission(self, agent: _Agent, now_s: float) -> Dispatch | None:
+        if agent.completed >= self.params.missions_per_agent:
+            agent.status = AgentStatus.DONE
+            return None
+        start = agent.segment
+        reachable = self._reachable(agent, start)
+        if agent.status != AgentStatus.WAITING or not agent.goal or agent.goal not in reachable:
+            free = self._free_docks(agent)
+            if not free:
+                agent.status = AgentStatus.WAITING
+                return None
+            choices = [d for d in free if d in reachable]
+            if not choices:
+                agent.status = AgentStatus.STUCK
+                self.events.append(f"{agent.agent_id}: no free dock is reachable from {start}; it stays there")
+                self._hold(agent, start, now_s)
+                return None
+            agent.goal = choices[int(self.rng.integers(len(choices)))]
+        dispatch = self._plan(agent, start, now_s + self.params.start_margin_s)
+        if dispatch is None:
+            agent.status = AgentStatus.WAITING
+            if not self._holds_forever(agent, start):
+                self._hold(agent, start, now_s)
+            agent.failed_version = self.table.version
+        return dispatch
+
+    def _holds_forever(self, agent: _Agent, segment: str) -> bool:
+        return any(
+            str(r.segment_id) == segment and math.isinf(r.t_out_s)
+            for r in self.table.reservations(agent_id=agent.agent_id)
+        )
+
+    # -- events ----------------------------------------------------------------------------------
+    def start(self, positions: Mapping[str, tuple[float, float]], now_s: float) -> list[Dispatch]:
+        """Hold every agent's nearest free segment, then hand out the first missions."""
+        claimed: set[str] = set()
+        for agent_id, agent in self.agents.items():
+            x, y = positions[agent_id]
+            order = sorted(
+                (s for s, seg in self.lanes.segments.items() if seg.kind == "lane" and s not in claimed),
+                key=lambda s: math.dist(self.lanes.midpoint(s), (x, y)),
+            )
+            agent.segment = order[0]
+            claimed.add(order[0])
+            self._hold(agent, order[0], now_s)
+        return self.retry(now_s)
+
+    def retry(self, now_s: float) -> list[Dispatch]:
+        """Give waiting agents a mission if their way is free now."""
+        sent = []
+        for agent in self.agents.values():
+            if (
+                agent.status == AgentStatus.WAITING
+                and now_s >= agent.ready_s
+                and agent.failed_version != self.table.version
+            ):
+                if agent.dispatch is not None:  # a stop-before plan: it is on its way to the pivot
+                    self._truncate_history(agent, now_s)
+                dispatch = self._next_mission(agent, now_s)
+                if dispatch is not None:
+                    sent.append(dispatch)
+        active = [a for a in self.agents.values() if a.status not in FINAL]
+        if (
+            active
+            and not sent
+            and all(
+                a.status == AgentStatus.WAITING and a.failed_version == self.table.version and now_s >= a.ready_s
+                for a in active
+            )
+        ):
+            # nobody moves and nothing can change: every one of them waits for another (deadlock)
+            for agent in active:
+                agent.status = AgentStatus.STUCK
+                self.events.append(f"{agent.agent_id}: deadlocked with {len(active) - 1} other waiting agent(s)")
+        return sent
+
+    def on_arrived(self, agent_id: str, plan_id: str, now_s: float) -> list[Dispatch]:
+        """The agent reports it finished `plan_id` (parked at its goal)."""
+        agent = self.agents[agent_id]
+        if agent.status != AgentStatus.MOVING or agent.dispatch is None or agent.dispatch.plan_id != plan_id:
+            return []
+        agent.completed += 1
+        agent.segment = agent.goal
+        agent.status = AgentStatus.PARKED
+        self.events.append(f"{agent_id}: mission {agent.completed} complete at {agent.goal}")
+        if agent.completed >= self.params.missions_per_agent:
+            agent.status = AgentStatus.DONE  # its last window holds the dock to ∞
+            return []
+        self._truncate_history(agent, now_s)
+        dispatch = self._next_mission(agent, now_s)
+        return [] if dispatch is None else [dispatch]
+
+    def lateness_s(self, agent_id: str, position: tuple[float, float], t_s: float) -> float:
+        """How late the agent is on its plan at `t_s`, the mission time of its state report (not
+        the time the host processes it: a backlog in the host is not the agent's lateness)."""
+        now_s = t_s
+        agent = self.agents[agent_id]
+        if agent.status != AgentStatus.MOVING or agent.dispatch is None:
+            return 0.0
+        d = agent.dispatch
+        match = match_on_plan(d.times_s, d.points_m, position, now_s, from_index=agent.matched_index)
+        agent.matched_index = match.index
+        return match.lateness_s
+
+    def _current_segment(self, agent: _Agent, now_s: float) -> str:
+        if agent.dispatch is None:
+            return agent.segment
+        scheduled_s = float(agent.dispatch.times_s[min(agent.matched_index, len(agent.dispatch.times_s) - 1)])
+        for segment, t_in, t_out in agent.dispatch.windows:
+            if t_in <= scheduled_s < t_out:
+                return str(segment)
+        return str(agent.dispatch.windows[-1][0])
+
+    def _zone(self, segment: str) -> set[str]:
+        """A segment and those it conflicts with: who holds one of them keeps the others clear."""
+        return {segment, *(str(c) for c in self.lanes.conflicting(segment))}
+
+    def _victims(self, segment: str, now_s: float, exclude: str) -> list[_Agent]:
+        found = {
+            r.agent_id
+            for zone_segment in self._zone(segment)
+            for r in self.table.reservations(zone_segment)
+            if r.agent_id != exclude and r.t_out_s > now_s
+        }
+        return [self.agents[a] for a in sorted(found) if self.agents[a].status in ACTIVE]
+
+    def _cut(
+        self, victim: _Agent, segment: str, now_s: float, windows: Sequence[Window] | None = None
+    ) -> tuple[list[Window], Window] | None:
+        """Cut the victim's plan (its dispatch, or `windows` when it was cut already) before its
+        first entry after now into `segment` or a segment in conflict with it: it keeps the prefix
+        and its window on the segment before (the pivot, which it is on or has still to reach),
+        reserved as they were. Returns (prefix, pivot window), or None when it cannot be cut."""
+        if windows is None:
+            if victim.dispatch is None:
+                return None
+            windows = victim.dispatch.windows
+        windows = list(windows)
+        zone = self._zone(segment)
+        # the first entry into the zone after now; one it is in already cannot be undone
+        k = next((i for i, (s, t_in, _) in enumerate(windows) if str(s) in zone and t_in > now_s), None)
+        if k is None or k == 0 or any(str(s) in zone and t_in <= now_s < t_out for s, t_in, t_out in windows):
+            return None
+        prefix, pivot = windows[: k - 1], windows[k - 1]
+        self._truncate_history(victim, now_s)
+        self.table.release_agent(victim.agent_id)
+        victim.plan_counter += 1
+        self.table.reserve_plan(victim.agent_id, f"{victim.agent_id}.c{victim.plan_counter}", (*prefix, pivot))
+        victim.dispatch = None
+        victim.status = AgentStatus.WAITING
+        victim.segment = str(pivot[0])
+        return prefix, pivot
+
+    def _stop_at_pivot(
+        self, victim: _Agent, prefix: list[Window], pivot: Window, until_s: float = math.inf
+    ) -> Dispatch:
+        """The victim keeps its prefix and stays on the pivot until further notice (or `until_s`)."""
+        segment, t_in, _ = pivot
+        self.table.release_agent(victim.agent_id)
+        hold: tuple[Window, ...] = (*prefix, (segment, t_in, until_s))
+        victim.plan_counter += 1
+        plan_id = f"{victim.agent_id}.w{victim.plan_counter}"
+        self.table.reserve_plan(victim.agent_id, plan_id, hold)
+        times, points = trajectory_of(self.lanes, hold, self.params.speed_mps)
+        victim.dispatch = Dispatch(
+            agent_id=victim.agent_id, plan_id=plan_id, mission_index=victim.completed, goal=victim.goal,
+            windows=hold, times_s=times, points_m=points,
+        )  # fmt: skip
+        victim.status = AgentStatus.WAITING
+        victim.matched_index = 0
+        victim.ready_s = t_in + self.lanes.traversal_time_s(segment, self.params.speed_mps)
+        return victim.dispatch
+
+    def _next_holder_s(self, agent_id: str, segment: str, after_s: float) -> float:
+        """When the next other agent enters `segment` or its zone after `after_s` (∞: nobody)."""
+        starts = [
+            r.t_in_s
+            for zone_segment in self._zone(segment)
+            for r in self.table.reservations(zone_segment)
+            if r.agent_id != agent_id and r.t_in_s >= after_s
+        ]
+        return min(starts, default=math.inf)
+
+    def _blocked(self, blocker: _Agent, segment: str, now_s: float) -> list[Dispatch]:
+        """`blocker` now physically holds `segment` (to ∞ for now). Every agent due to enter it is
+        cut before it and re-planned from there; one that cannot be re-planned stops on its pivot,
+        which in turn makes the agents due on the pivot victims (bounded cascade; an agent already
+        cut is cut again further back). One that cannot even stop there (somebody is due on its
+        pivot and cannot be cut) stops until that one comes and is retried before."""
+        cuts: dict[str, tuple[list[Window], Window]] = {}
+        queue: list[_Agent] = []
+        current: list[str] = []
+        sent: dict[str, Dispatch] = {}
+
+        def cut_all(on: str, exclude: str) -> None:
+            for victim in self._victims(on, now_s, exclude):
+                if victim is blocker or victim.agent_id in current:
+                    continue
+                earlier = cuts.get(victim.agent_id)
+                windows = None if victim.dispatch is not None or earlier is None else [*earlier[0], earlier[1]]
+                cut = self._cut(victim, on, now_s, windows)
+                if cut is not None:
+                    cuts[victim.agent_id] = cut
+                    sent.pop(victim.agent_id, None)  # a plan of this cascade it no longer has
+                    if victim not in queue:
+                        queue.append(victim)
+
+        cut_all(segment, blocker.agent_id)
+        self._hold(blocker, segment, now_s)
+        rounds = 0
+        while queue and rounds < 4 * len(self.agents):
+            rounds += 1
+            victim = queue.pop(0)
+            current[:] = [victim.agent_id]
+            prefix, pivot = cuts[victim.agent_id]
+            dispatch = self._plan(victim, str(pivot[0]), pivot[1], prefix)
+            if dispatch is None:  # its cut plan (prefix + pivot window) is still reserved
+                cut_all(str(pivot[0]), victim.agent_id)
+                try:
+                    dispatch = self._stop_at_pivot(victim, prefix, pivot)
+                except ReservationConflict as conflict:  # someone starts on the pivot: stop until then
+                    until = self._next_holder_s(victim.agent_id, str(pivot[0]), pivot[1])
+                    self.events.append(f"{victim.agent_id}: can hold {pivot[0]} only until {until:.1f} s: {conflict}")
+                    try:
+                        dispatch = self._stop_at_pivot(victim, prefix, pivot, until_s=until)
+                    except (ReservationConflict, ValueError) as again:
+                        self.events.append(f"{victim.agent_id}: cannot stop on {pivot[0]}: {again}")
+                        continue
+            self.replans += 1
+            sent[victim.agent_id] = dispatch
+        current.clear()
+        return list(sent.values())
+
+    def on_late(self, agent_id: str, position: tuple[float, float], now_s: float) -> list[Dispatch]:
+        """Re-plan a late agent and the agents its presence now blocks (module docstring)."""
+        agent = self.agents[agent_id]
+        if agent.status != AgentStatus.MOVING or agent.dispatch is None:
+            return []
+        segment = self._current_segment(agent, now_s)
+        self.events.append(f"{agent_id}: late on {segment}, re-planning")
+        self._truncate_history(agent, now_s)
+        sent = self._blocked(agent, segment, now_s)
+        dispatch = self._plan(agent, segment, now_s + self.params.start_margin_s)
+        self.replans += 1
+        if dispatch is None:  # it keeps holding its segment (see _blocked) and is retried
+            agent.status = AgentStatus.WAITING
+            agent.ready_s = now_s
+            agent.failed_version = self.table.version
+            return sent
+        # start from where the agent really is, not from the segment's entry
+        if len(dispatch.times_s) > 1:
+            times, points = starting_now(dispatch.times_s, dispatch.points_m, now_s, position)
+            dispatch = Dispatch(
+                agent_id=dispatch.agent_id, plan_id=dispatch.plan_id, mission_index=dispatch.mission_index,
+                goal=dispatch.goal, windows=dispatch.windows, times_s=times, points_m=points,
+            )  # fmt: skip
+            agent.dispatch = dispatch
+        return [dispatch, *sent]
+
+    def on_lost(self, agent_id: str, now_s: float) -> list[Dispatch]:
+        """A lost agent is an obstacle on its current segment forever; re-plan around it."""
+        agent = self.agents[agent_id]
+        if agent.status == AgentStatus.LOST:
+            return []
+        segment = self._current_segment(agent, now_s)
+        self._truncate_history(agent, now_s)
+        self.events.append(f"{agent_id}: lost on {segment}; held as an obstacle")
+        sent = self._blocked(agent, segment, now_s)
+        agent.status = AgentStatus.LOST
+        return sent
+
+    def executed_tracks(self, now_s: float) -> dict[str, tuple[Points, Points]]:
+        """Every agent's planned motion as executed so far: (t_s, xy_m), times increasing."""
+        found: dict[str, tuple[Points, Points]] = {}
+        for agent_id, agent in self.agents.items():
+            parts = list(self.tracks.get(agent_id, []))
+            if agent.dispatch is not None:
+                d = agent.dispatch
+                parts.append((d.times_s[d.times_s < now_s], d.points_m[d.times_s < now_s]))
+            times_kept: list[Points] = []
+            points_kept: list[Points] = []
+            last = -math.inf
+            for t, p in parts:  # a re-planned plan repeats its kept prefix: take only what is new
+                new = t > last
+                if new.any():
+                    times_kept.append(t[new])
+                    points_kept.append(p[new])
+                    last = float(t[new][-1])
+            if times_kept:
+                found[agent_id] = (np.concatenate(times_kept), np.vstack(points_kept))
+        return found
+
+    def executed_windows(self, now_s: float) -> list[Reservation]:
+        """Every window held so far: the history plus the current plans up to now."""
+        rows = list(self.history)
+        for agent in self.agents.values():
+            if agent.dispatch is not None:
+                for segment, t_in, t_out in agent.dispatch.windows:
+                    if t_in < now_s:
+                        rows.append(
+                            Reservation(
+                                segment_id=segment, agent_id=agent.agent_id, plan_id=agent.dispatch.plan_id,
+                                t_in_s=t_in, t_out_s=min(t_out, now_s),
+                            )
+                        )  # fmt: skip
+        return rows
+
+    # -- persistence -----------------------------------------------------------------------------
+    def export(self, *, with_history: bool = True) -> dict[str, Any]:
+        """The dispatcher's state as JSON-able values; `with_history=False` leaves out the executed
+        history and tracks (a shell that appends them elsewhere: the snapshot stays bounded)."""
+
+        def dispatch_doc(d: Dispatch | None) -> dict[str, Any] | None:
+            if d is None:
+                return None
+            return {
+                "plan_id": d.plan_id, "mission_index": d.mission_index, "goal": d.goal,
+                "windows": [[s, a, None if math.isinf(b) else b] for s, a, b in d.windows],
+                "times_s": d.times_s.tolist(), "points_m": d.points_m.tolist(),
+            }  # fmt: skip
+
+        return {
+            "agents": {
+                a.agent_id: {
+                    "status": str(a.status), "segment": a.segment, "completed": a.completed, "goal": a.goal,
+                    "plan_counter": a.plan_counter, "dispatch": dispatch_doc(a.dispatch),
+                }
+                for a in self.agents.values()
+            },
+            "history": [[r.segment_id, r.agent_id, r.plan_id, r.t_in_s, r.t_out_s] for r in self.history]
+            if with_history
+            else [],
+            "tracks": {a: [[t.tolist(), p.tolist()] for t, p in parts] for a, parts in self.tracks.items()}
+            if with_history
+            else {},
+            "replans": self.replans,
+            "rng": self.rng.bit_generator.state,
+        }  # fmt: skip
+
+    def restore(self, document: Mapping[str, Any]) -> None:
+        """Load the state written by `export` (the table is restored separately)."""
+        for agent_id, doc in document["agents"].items():
+            agent = self.agents.setdefault(agent_id, _Agent(agent_id))
+            agent.status, agent.segment = AgentStatus(doc["status"]), doc["segment"]
+            agent.completed = int(doc["completed"])
+            agent.goal, agent.plan_counter = doc["goal"], int(doc["plan_counter"])
+            d = doc["dispatch"]
+            agent.dispatch = (
+                None
+                if d is None
+                else Dispatch(
+                    agent_id=agent_id, plan_id=d["plan_id"], mission_index=int(d["mission_index"]), goal=d["goal"],
+                    windows=tuple((s, float(a), math.inf if b is None else float(b)) for s, a, b in d["windows"]),
+                    times_s=np.array(d["times_s"], dtype=np.float64),
+                    points_m=np.array(d["points_m"], dtype=np.float64).reshape(-1, 2),
+                )
+            )  # fmt: skip
+        self.history = [
+            Reservation(segment_id=s, agent_id=a, plan_id=p, t_in_s=float(t0), t_out_s=float(t1))
+            for s, a, p, t0, t1 in document["history"]
+        ]
+        self.tracks = {
+            a: [(np.array(t, dtype=np.float64), np.array(p, dtype=np.float64).reshape(-1, 2)) for t, p in parts]
+            for a, parts in document.get("tracks", {}).items()
+        }
+        self.replans = int(document["replans"])
+        self.rng.bit_generator.state = document["rng"]
