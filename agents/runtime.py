@@ -69,6 +69,7 @@ class AgentRuntime:
         max_range_m: float,
         state_rate_hz: float = 10.0,
         fault: Fault | None = None,
+        state_when_idle: bool = False,
     ) -> None:
         self.bus = bus
         self.keys = keys
@@ -77,6 +78,7 @@ class AgentRuntime:
         self.max_range_m = max_range_m
         self.state_period_s = 1.0 / state_rate_hz
         self.fault = fault
+        self.state_when_idle = state_when_idle  # publish (mode "idle") before the first plan too
         self.counters = AgentCounters()
         self._seq = 0
         self._last_step = -1
@@ -240,7 +242,8 @@ class AgentRuntime:
         log.info("%s: ready at %s", self.agent_id, self.robot.pose)
         next_state = time.monotonic()
         while not stop.is_set():
-            timeout = max(next_state - time.monotonic(), 0.0) if self._plan is not None else 0.5
+            publishing = self._plan is not None or self.state_when_idle
+            timeout = max(next_state - time.monotonic(), 0.0) if publishing else 0.5
             try:
                 async with asyncio.timeout(timeout):
                     received = await commands.get()
@@ -248,7 +251,7 @@ class AgentRuntime:
                 received = None
             if received is not None and not self._handle(received):
                 break
-            if self._plan is not None and time.monotonic() >= next_state:
+            if publishing and time.monotonic() >= next_state:
                 self._state_tick()
                 next_state = max(next_state + self.state_period_s, time.monotonic() - self.state_period_s)
         return self.counters

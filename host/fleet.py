@@ -99,6 +99,7 @@ class FleetConfig:
     timeout_s: float = 300.0  # wall seconds for the whole mission phase
     tick_s: float = 0.2  # wall seconds between monitor ticks
     delivery_s: float = 0.2  # wall seconds a new plan is given to reach its agent (start margin)
+    docks_required: bool = True  # False: a fleet larger than the map's docks (waiting agents; benchmarks)
     seed: int = 0
 
 
@@ -127,7 +128,8 @@ class FleetMetrics:
 
     state_latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=200_000))
     loop_lag_ms: deque[float] = field(default_factory=lambda: deque(maxlen=200_000))
-    states_processed: int = 0
+    states_processed: int = 0  # = samples ever appended to state_latency_ms
+    lag_samples: int = 0  # = samples ever appended to loop_lag_ms
     batches: int = 0
     inbox_dropped: int = 0
 
@@ -178,6 +180,7 @@ class FleetPhase:
         self.layout = await asyncio.to_thread(
             build_layout, grid, resolution_m=resolution_m, robot_radius_m=c.robot_radius_m,
             navigation_error_m=c.navigation_error_m, segment_length_m=c.segment_length_m, n_agents=len(agent_ids),
+            docks_required=c.docks_required,
         )  # fmt: skip
         layout = self.layout
         log.info(
@@ -361,6 +364,7 @@ class FleetPhase:
             before = time.perf_counter()
             await asyncio.sleep(LAG_PROBE_S)
             lag.append(max((time.perf_counter() - before - LAG_PROBE_S) * 1e3, 0.0))
+            self.metrics.lag_samples += 1
 
     async def run(self, positions: Mapping[str, tuple[float, float]], stop: asyncio.Event) -> FleetSummary:
         core, layout = self.core, self.layout

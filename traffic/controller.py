@@ -88,8 +88,11 @@ def build_layout(
     navigation_error_m: float,
     segment_length_m: float,
     n_agents: int,
+    docks_required: bool = True,
 ) -> Layout:
-    """AN → roadmaps → lanes → docks. Raises ValueError when the map cannot carry the fleet."""
+    """AN → roadmaps → lanes → docks. Raises ValueError when the map cannot carry the fleet (one
+    dock per agent and a spare), unless `docks_required` is False: then agents without a free
+    dock wait (benchmarks of a fleet larger than the map's docks)."""
     agent_type = AgentType(
         name="sim", radius_m=robot_radius_m, absolute_error_m=navigation_error_m, relative_error=0.0,
         corner_error_m=navigation_error_m,
@@ -103,7 +106,7 @@ def build_layout(
         segment_length_m=segment_length_m,
     )
     docks = add_docks(lanes, count=2 * n_agents + 2, inside=an.contains)
-    if len(docks) < n_agents + 1:
+    if len(docks) < (n_agents + 1 if docks_required else 1):
         raise ValueError(f"the map has room for {len(docks)} docks, a fleet of {n_agents} needs {n_agents + 1}")
     return Layout(an=an, planner=planner, lanes=lanes, docks=tuple(docks))
 

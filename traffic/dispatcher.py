@@ -243,12 +243,19 @@ class Dispatcher:
             agent.status = AgentStatus.DONE
             return None
         start = agent.segment
-        reachable = self._reachable(agent, start)
-        if agent.status != AgentStatus.WAITING or not agent.goal or agent.goal not in reachable:
+        reachable: set[str] | None = None
+        needs_goal = agent.status != AgentStatus.WAITING or not agent.goal
+        if not needs_goal:
+            reachable = self._reachable(agent, start)
+            needs_goal = agent.goal not in reachable
+        if needs_goal:
             free = self._free_docks(agent)
-            if not free:
+            if not free:  # every dock is taken: wait until the table changes
                 agent.status = AgentStatus.WAITING
+                agent.failed_version = self.table.version
                 return None
+            if reachable is None:
+                reachable = self._reachable(agent, start)
             choices = [d for d in free if d in reachable]
             if not choices:
                 agent.status = AgentStatus.STUCK

@@ -31,7 +31,13 @@ log = logging.getLogger(__name__)
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--id", dest="agent_id", required=True, help="agent id (a prefix with --count)")
     parser.add_argument("--count", type=int, default=1, help="simulated robots in this process (default 1)")
-    parser.add_argument("--first", type=int, default=1, help="first number appended to the prefix with --count")
+    parser.add_argument(
+        "--first",
+        type=int,
+        default=None,
+        help="first number appended to the prefix (--id b --first 2 runs b2; with --count K: b2..b{K+1}) "
+        "(default: %(default)s: 1 with --count > 1, the id as given otherwise)",
+    )
     parser.add_argument("--index", type=int, default=None, help="0-based start-pose index (default: from the id)")
     parser.add_argument("--fleet-size", type=int, default=None, help="robots in the fleet (for start poses)")
     parser.add_argument("--zenoh", metavar="CONFIG", default=None, help="Zenoh JSON5 config (default: loopback peer)")
@@ -43,6 +49,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--state-rate-hz", type=float, default=10.0, help="state rate while executing (10)")
     parser.add_argument("--fault", default=None, help="inject a fault: delay:AT_S:DURATION_S (mission time)")
     parser.add_argument("--exit-with-parent", action="store_true", help="stop when the parent process dies")
+    parser.add_argument(
+        "--state-when-idle", action="store_true", help="publish state before the first plan too (benchmarks)"
+    )
 
 
 def index_from_id(agent_id: str) -> int | None:
@@ -58,7 +67,13 @@ def run(args: argparse.Namespace) -> int:
 
     if args.count < 1:
         raise UsageError("--count must be at least 1")
-    ids = [args.agent_id] if args.count == 1 else [f"{args.agent_id}{args.first + i}" for i in range(args.count)]
+    if args.first is not None and args.first < 0:
+        raise UsageError("--first must not be negative")
+    if args.count == 1 and args.first is None:
+        ids = [args.agent_id]
+    else:
+        first = 1 if args.first is None else args.first
+        ids = [f"{args.agent_id}{first + i}" for i in range(args.count)]
     try:
         keys = Keys(args.fleet)
         for agent_id in ids:
@@ -138,6 +153,7 @@ async def _serve(
                 max_range_m=defaults.sonar.max_range_m,
                 state_rate_hz=args.state_rate_hz,
                 fault=fault,
+                state_when_idle=args.state_when_idle,
             )
             for agent_id, index in zip(ids, indices, strict=True)
         ]

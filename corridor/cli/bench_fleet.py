@@ -1,19 +1,24 @@
-"""`corridor bench fleet`: N simulated agents executing plans over Zenoh, state at 10 Hz each, and
-the host-side monitor keeping up with them.
+"""`corridor bench fleet`: the real host with K agents in a few processes, state ingest measured.
 
-Setup: this process is the host (a Zenoh peer listening on a free loopback port). The agents run
-as `corridor agent --count K` processes (one per core by default), each robot with its own id, key
-space and liveliness token. Every agent gets a `PlanCommand` (reliable) with a trajectory that
-outlasts the measurement; it follows it and publishes `AgentState` at `--rate-hz`.
+Setup: this process runs the host (`host.service.HostService`, the same service `corridor host`
+runs) as a Zenoh peer on a free loopback port, with exploration skipped (`map_source="truth"`:
+round 0 for the start poses, then the layout is built from the true map). The agents run as
+`corridor agent --count C` processes (`--processes`, default 2), publishing `AgentState` at
+`--rate-hz` from the start (`--state-when-idle`), on plans or waiting for one. The host runs its
+mission phase: the traffic core on its worker thread dispatches missions (many per agent, so they
+keep moving), re-plans, answers queries. A fleet larger than the map's docks is allowed here:
+agents without a free dock wait (and keep reporting).
 
-The monitor does per state what the host's mission monitor does: decode and validate the payload,
-check the sender and `seq`, append to the agent's track and match the position on its plan
-(lateness). Latency is measured from the agent's `stamp_ns` to the end of that processing (same
-machine, one clock). "Kept up" means: no state dropped by the bounded inbox, and the inbox backlog
-at the end no larger than one round of states.
+Measured after `--warmup` seconds, for `--duration` seconds:
+- `states_per_s`: states the core processed per second (`offered_per_s`: what reached the host);
+- `p50/p99/max_state_latency_ms`: agent publish (`stamp_ns`) → processed by the core (one clock);
+- `loop_lag_p99/max_ms`: how late a 5 ms sleep on the host's event loop wakes up;
+- `plan_request_p50/p99_ms`: `host/plan` queries (single-agent safe path between two random free
+  points) sent by this process while the fleet runs, one after the other;
+- `dropped`: states the host's bounded inbox dropped; `kept_up`: nothing dropped, at least 98 % of
+  what reached the host processed, and the backlog at the end below one round of states.
 
-Output: agents, state_msgs_per_s (processed), expected_msgs_per_s, p50/p99/max latency in ms,
-max and final backlog, dropped, kept_up. `--json` prints one JSON object as the last line.
+`--json` prints one JSON object as the last line. Exit code 1 when it did not keep up.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import argparse
 import asyncio
 import json
 import math
+import socket
 import sys
 import time
 from typing import Any
@@ -30,155 +36,180 @@ from corridor.cli.main import UsageError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--agents", type=int, default=50, help="simulated agents (50)")
-    parser.add_argument("--processes", type=int, default=2, help="agent processes to spread them over (2)")
-    parser.add_argument("--rate-hz", type=float, default=10.0, help="state rate per agent (10)")
-    parser.add_argument("--duration", type=float, default=10.0, help="seconds measured after warm-up (10)")
-    parser.add_argument("--warmup", type=float, default=2.0, help="seconds before measuring (2)")
+    parser.add_argument("--agents", type=int, default=50, help="simulated agents (default: %(default)s)")
+    parser.add_argument("--processes", type=int, default=2, help="agent processes (default: %(default)s)")
+    parser.add_argument("--rate-hz", type=float, default=10.0, help="state rate per agent (default: %(default)s)")
+    parser.add_argument("--duration", type=float, default=10.0, help="seconds measured (default: %(default)s)")
+    parser.add_argument("--warmup", type=float, default=3.0, help="seconds before measuring (default: %(default)s)")
+    parser.add_argument("--map", default="hall", help="built-in map or map file (default: %(default)s)")
+    parser.add_argument("--resolution", type=float, default=None, help="metres per cell (default: %(default)s)")
+    parser.add_argument("--time-scale", type=float, default=5.0, help="mission clock scale (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="start poses and missions (default: %(default)s)")
     parser.add_argument("--json", action="store_true", help="print one JSON object as the last line")
 
 
-def _free_port() -> int:
-    import socket
-
+def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.bind(("127.0.0.1", 0))
         return int(sock.getsockname()[1])
 
 
-async def _bench(args: argparse.Namespace) -> dict[str, Any]:
+def _percentile(values: list[float], q: float) -> float:
+    import numpy as np
+
+    return float(np.percentile(np.asarray(values), q)) if values else math.nan
+
+
+def _tail(values: Any, since_count: int, total_count: int) -> list[float]:
+    """The samples appended after the counter read `since_count` (the deque keeps the newest)."""
+    new = max(total_count - since_count, 0)
+    items = list(values)
+    return items[len(items) - min(new, len(items)) :] if new else []
+
+
+async def _plan_requests(bus: Any, keys: Any, workspace: Any, stop: asyncio.Event, seed: int) -> list[float]:
     import numpy as np
 
     from corridor.protocol.codec import decode, encode
-    from corridor.protocol.errors import ProtocolError
-    from corridor.protocol.keys import KeyError_, Keys
-    from corridor.protocol.messages import AgentState, PlanCommand
-    from corridor.protocol.transport import loopback_host_config, open_bus
-    from corridor.traffic.execution import match_on_plan
+    from corridor.protocol.messages import PlanReply, PlanRequest
 
-    keys = Keys("bench")
-    port = _free_port()
-    ids = [f"b{i + 1}" for i in range(args.agents)]
+    rng = np.random.default_rng(seed)
+    rows, cols = np.nonzero(workspace.free)
+    latencies: list[float] = []
+    seq = 0
+    while not stop.is_set():
+        a, b = rng.integers(len(rows), size=2)
+        (x0, y0), (x1, y1) = (
+            workspace.centre_of(int(cols[a]), int(rows[a])),
+            workspace.centre_of(int(cols[b]), int(rows[b])),
+        )
+        seq += 1
+        request = PlanRequest(
+            agent_id="bench", seq=seq, stamp_ns=time.time_ns(), start_x_m=x0, start_y_m=y0, goal_x_m=x1, goal_y_m=y1,
+            mode="safe",
+        )  # fmt: skip
+        started = time.perf_counter()
+        replies = await bus.query(keys.host_plan, encode(request), timeout_s=10.0)
+        if replies:
+            decode(replies[0], expect=PlanReply)
+            latencies.append((time.perf_counter() - started) * 1e3)
+        await asyncio.sleep(0.05)
+    return latencies
+
+
+async def _bench(args: argparse.Namespace) -> dict[str, Any]:
+    from corridor.cli.common import load_workspace_or_exit
+    from corridor.cli.up import stop_processes
+    from corridor.host.config import HostConfig
+    from corridor.host.fleet import FleetConfig
+    from corridor.host.service import HostService
+    from corridor.protocol.transport import loopback_host_config, open_bus
+    from corridor.traffic.exploration import ExplorationConfig
+
+    workspace = load_workspace_or_exit(args.map, args.resolution)
+    port = free_port()
+    span_s = args.warmup + args.duration
+    config = HostConfig(
+        fleet="bench", expected_agents=args.agents,
+        exploration=ExplorationConfig(n_agents=args.agents, steps=0, seed=args.seed),
+        round_timeout_s=60.0, startup_timeout_s=120.0,
+        missions=FleetConfig(
+            missions_per_agent=1000, time_scale=args.time_scale, timeout_s=span_s + 120.0, seed=args.seed,
+            docks_required=False,
+        ),
+        map_source="truth",
+    )  # fmt: skip
     per = math.ceil(args.agents / args.processes)
-    groups = [ids[i : i + per] for i in range(0, len(ids), per)]
-    processes: list[asyncio.subprocess.Process] = []
+    processes: dict[str, asyncio.subprocess.Process] = {}
+    stop = asyncio.Event()
     async with open_bus(loopback_host_config(port)) as bus:
-        inbox = bus.subscribe(keys.all_states, maxsize=100_000)
-        alive = bus.watch_liveliness(keys.alive_agents)
-        first = 1
-        for group in groups:
-            command = [
-                sys.executable, "-m", "corridor.cli.main", "agent", "--id", "b", "--count", str(len(group)),
-                "--first", str(first), "--fleet", "bench", "--port", str(port), "--fleet-size", str(args.agents),
-                "--index", str(first - 1), "--state-rate-hz", str(args.rate_hz), "--exit-with-parent",
-            ]  # fmt: skip
-            processes.append(await asyncio.create_subprocess_exec(*command, stdin=asyncio.subprocess.DEVNULL))
-            first += len(group)
+        service = HostService(bus=bus, workspace=workspace, config=config)
+        host = asyncio.create_task(service.run(stop))
         try:
-            seen: set[str] = set()
-            async with asyncio.timeout(60):
-                while len(seen) < args.agents:
-                    event = await alive.get()
-                    if event.alive:
-                        seen.add(keys.agent_id_of(event.key))
-            # a back-and-forth trajectory per agent that outlasts the run (mission time = wall time)
-            epoch_ns = time.time_ns()
-            span_s = args.warmup + args.duration + 30.0
-            times = np.arange(0.0, span_s, 0.5)
-            plans: dict[str, tuple[Any, Any]] = {}
-            for k, agent_id in enumerate(ids):
-                x0, y0 = 2.0 + (k % 20) * 2.0, 2.0 + (k // 20) * 2.0
-                xs = x0 + 0.5 * np.abs(np.sin(times / 4.0))
-                ys = np.full_like(times, y0)
-                plans[agent_id] = (times, np.column_stack([xs, ys]))
-                plan = PlanCommand(
-                    agent_id=agent_id, seq=k + 1, stamp_ns=time.time_ns(), plan_id=f"{agent_id}.bench", mission_index=0,
-                    epoch_ns=epoch_ns, time_scale=1.0, times_s=tuple(times.tolist()), xs_m=tuple(xs.tolist()),
-                    ys_m=tuple(ys.tolist()), segment_ids=("bench",), t_in_s=(0.0,), t_out_s=(span_s,),
-                )  # fmt: skip
-                bus.put(keys.agent_cmd(agent_id), encode(plan))
-            last_seq: dict[str, int] = {}
-            matched: dict[str, int] = {}
-            latencies_ms: list[float] = []
-            processed = bad = 0
-            max_backlog = 0
-            start = time.monotonic() + args.warmup
-            stop = start + args.duration
-            dropped_at_start = 0
-            measuring = False
-            while time.monotonic() < stop:
-                try:
-                    async with asyncio.timeout(0.5):
-                        received = await inbox.get()
-                except TimeoutError:
-                    continue
-                now = time.monotonic()
-                if not measuring and now >= start:
-                    measuring, dropped_at_start = True, inbox.dropped
-                try:
-                    sender = keys.agent_id_of(received.key)
-                    state = decode(received.payload, expect=AgentState)
-                except (ProtocolError, KeyError_):
-                    bad += 1
-                    continue
-                if state.agent_id != sender or state.seq <= last_seq.get(sender, -1):
-                    bad += 1
-                    continue
-                last_seq[sender] = state.seq
-                plan_times, plan_points = plans[sender]
-                match = match_on_plan(
-                    plan_times, plan_points, (state.x_m, state.y_m), state.sim_time_s, from_index=matched.get(sender, 0)
+            for first in range(1, args.agents + 1, per):
+                count = min(per, args.agents - first + 1)
+                command = [
+                    sys.executable, "-m", "corridor.cli.main", "agent", "--id", "b", "--first", str(first),
+                    "--count", str(count), "--fleet", "bench", "--port", str(port), "--map", args.map,
+                    "--seed", str(args.seed), "--fleet-size", str(args.agents), "--state-rate-hz", str(args.rate_hz),
+                    "--state-when-idle", "--exit-with-parent",
+                ]  # fmt: skip
+                if args.resolution is not None:
+                    command += ["--resolution", str(args.resolution)]
+                processes[f"b{first}"] = await asyncio.create_subprocess_exec(
+                    *command, stdin=asyncio.subprocess.DEVNULL
                 )
-                matched[sender] = match.index
-                if measuring:
-                    processed += 1
-                    latencies_ms.append((time.time_ns() - state.stamp_ns) / 1e6)
-                    max_backlog = max(max_backlog, inbox.qsize())
+            async with asyncio.timeout(300.0):
+                while service.state.phase != "executing" or service.fleet is None or service.fleet.core is None:
+                    if host.done():
+                        raise RuntimeError(f"the host ended before its missions: {service.failure}")
+                    await asyncio.sleep(0.1)
+            fleet = service.fleet
+            await asyncio.sleep(args.warmup)
+            m = fleet.metrics
+            inbox = fleet.states
+            done0, lag0 = m.states_processed, m.lag_samples
+            received0, dropped0 = inbox.received, inbox.dropped
+            plan_stop = asyncio.Event()
+            plans = asyncio.create_task(_plan_requests(bus, service.keys, workspace, plan_stop, args.seed))
+            started = time.monotonic()
+            await asyncio.sleep(args.duration)
+            elapsed = time.monotonic() - started
+            plan_stop.set()
+            plan_ms = await plans
+            done1, received1, dropped1 = m.states_processed, inbox.received, inbox.dropped
             backlog = inbox.qsize()
-            dropped = inbox.dropped - dropped_at_start
+            latency_ms = _tail(m.state_latency_ms, done0, done1)
+            lag_ms = _tail(m.loop_lag_ms, lag0, m.lag_samples)
         finally:
-            for process in processes:
-                if process.returncode is None:
-                    process.terminate()
-            for process in processes:
-                try:
-                    async with asyncio.timeout(10):
-                        await process.wait()
-                except TimeoutError:
-                    process.kill()
-                    await process.wait()
-    lat = np.array(latencies_ms) if latencies_ms else np.array([math.nan])
-    round_size = args.agents
+            stop.set()
+            summary = await host
+            await stop_processes(processes, 5.0)
+    processed = done1 - done0
+    offered = received1 - received0
+    dropped = dropped1 - dropped0
     return {
         "agents": args.agents,
-        "processes": len(groups),
+        "processes": len(processes),
+        "map": args.map,
         "rate_hz": args.rate_hz,
-        "duration_s": args.duration,
-        "state_msgs_per_s": processed / args.duration,
-        "expected_msgs_per_s": args.agents * args.rate_hz,
-        "p50_state_latency_ms": float(np.percentile(lat, 50)),
-        "p99_state_latency_ms": float(np.percentile(lat, 99)),
-        "max_state_latency_ms": float(np.max(lat)),
-        "max_backlog": max_backlog,
-        "final_backlog": backlog,
+        "duration_s": elapsed,
+        "states_per_s": processed / elapsed,
+        "offered_per_s": offered / elapsed,
+        "expected_per_s": args.agents * args.rate_hz,
+        "p50_state_latency_ms": _percentile(latency_ms, 50),
+        "p99_state_latency_ms": _percentile(latency_ms, 99),
+        "max_state_latency_ms": max(latency_ms, default=math.nan),
+        "loop_lag_p99_ms": _percentile(lag_ms, 99),
+        "loop_lag_max_ms": max(lag_ms, default=math.nan),
+        "plan_requests": len(plan_ms),
+        "plan_request_p50_ms": _percentile(plan_ms, 50),
+        "plan_request_p99_ms": _percentile(plan_ms, 99),
         "dropped": dropped,
-        "bad": bad,
-        "kept_up": dropped == 0 and backlog <= round_size,
+        "final_backlog": backlog,
+        "missions_completed": summary.missions_completed,
+        "replans": summary.replans,
+        "kept_up": dropped == 0 and processed >= 0.98 * offered and backlog <= args.agents,
     }
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.agents < 1 or args.processes < 1 or args.rate_hz <= 0 or args.duration <= 0:
-        raise UsageError("--agents, --processes, --rate-hz and --duration must be positive")
+    if args.agents < 1 or args.processes < 1 or args.rate_hz <= 0 or args.duration <= 0 or args.warmup < 0:
+        raise UsageError("--agents, --processes, --rate-hz and --duration must be positive, --warmup >= 0")
+    if not args.time_scale > 0:
+        raise UsageError("--time-scale must be positive")
     print(
-        f"bench fleet: {args.agents} agents in {args.processes} process(es) at {args.rate_hz:g} Hz, "
-        f"{args.warmup:g} s warm-up + {args.duration:g} s",
+        f"bench fleet: real host, {args.agents} agents in {min(args.processes, args.agents)} process(es) at "
+        f"{args.rate_hz:g} Hz on {args.map}, {args.warmup:g} s warm-up + {args.duration:g} s",
         file=sys.stderr,
         flush=True,
     )
     result = asyncio.run(_bench(args))
     for key, value in result.items():
-        print(f"  {key:<22} {value:.3f}" if isinstance(value, float) else f"  {key:<22} {value}")
+        text = f"{value:.3f}" if isinstance(value, float) else str(value)
+        print(f"  {key:<22} {text}", file=sys.stderr if args.json else sys.stdout)
     if args.json:
-        print(json.dumps(result))
+        from corridor.cli.common import _clean
+
+        print(json.dumps(_clean(result)))
     return 0 if result["kept_up"] else 1

@@ -27,6 +27,7 @@ from pathlib import Path
 
 from corridor.cli.common import add_exploration_arguments, print_summary
 from corridor.cli.host import add_host_arguments, serve_host, summary_dict
+from corridor.cli.main import UsageError
 
 log = logging.getLogger(__name__)
 
@@ -38,6 +39,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_host_arguments(parser)
     parser.set_defaults(port=0, missions=1)
     parser.add_argument("--no-record", action="store_true", help="do not write a Rerun recording")
+    parser.add_argument(
+        "--agents-per-process",
+        type=int,
+        default=None,
+        help="simulated agents per `corridor agent` process (default: %(default)s: 1 up to 8 agents, else 50; "
+        "an agent with --agent-fault always gets its own)",
+    )
     parser.add_argument(
         "--agent-fault",
         action="append",
@@ -53,7 +61,27 @@ def free_port() -> int:
         return int(sock.getsockname()[1])
 
 
-def agent_command(args: argparse.Namespace, agent_id: str, port: int) -> list[str]:
+def agent_groups(args: argparse.Namespace) -> list[tuple[int, int]]:
+    """(first number, count) of every agent process: agents r1..rN packed `--agents-per-process`
+    to a process (an agent with an injected fault alone in its own)."""
+    per = args.agents_per_process or (1 if args.agents <= 8 else 50)
+    faulty = {int(f.partition("=")[0][1:]) for f in args.agent_fault if f.partition("=")[0][1:].isdigit()}
+    groups: list[tuple[int, int]] = []
+    number = 1
+    while number <= args.agents:
+        if number in faulty:
+            groups.append((number, 1))
+            number += 1
+            continue
+        count = 0
+        while count < per and number + count <= args.agents and number + count not in faulty:
+            count += 1
+        groups.append((number, count))
+        number += count
+    return groups
+
+
+def agent_command(args: argparse.Namespace, agent_id: str, port: int, *, first: int, count: int) -> list[str]:
     command = [
         sys.executable,
         "-m",
@@ -61,6 +89,10 @@ def agent_command(args: argparse.Namespace, agent_id: str, port: int) -> list[st
         "agent",
         "--id",
         agent_id,
+        "--first",
+        str(first),
+        "--count",
+        str(count),
         "--port",
         str(port),
         "--fleet",
@@ -77,7 +109,7 @@ def agent_command(args: argparse.Namespace, agent_id: str, port: int) -> list[st
         command += ["--resolution", str(args.resolution)]
     for fault in args.agent_fault:
         target, _, spec = fault.partition("=")
-        if target == agent_id:
+        if count == 1 and target == f"{agent_id}{first}":
             command += ["--fault", spec]
     return command
 
@@ -109,14 +141,19 @@ async def launch(args: argparse.Namespace) -> tuple[dict[str, object], bool]:
     from corridor.protocol.transport import loopback_host_config
 
     port = args.port or free_port()
-    ids = [f"r{i + 1}" for i in range(args.agents)]
+    groups = agent_groups(args)
     processes: dict[str, asyncio.subprocess.Process] = {}
     started = time.monotonic()
-    print(f"corridor up: host on tcp/127.0.0.1:{port}, starting {len(ids)} agents", file=sys.stderr, flush=True)
+    print(
+        f"corridor up: host on tcp/127.0.0.1:{port}, starting {args.agents} agents in {len(groups)} process(es)",
+        file=sys.stderr,
+        flush=True,
+    )
     try:
-        for agent_id in ids:
-            processes[agent_id] = await asyncio.create_subprocess_exec(
-                *agent_command(args, agent_id, port), stdin=asyncio.subprocess.DEVNULL
+        for first, count in groups:
+            name = f"r{first}" if count == 1 else f"r{first}-r{first + count - 1}"
+            processes[name] = await asyncio.create_subprocess_exec(
+                *agent_command(args, "r", port, first=first, count=count), stdin=asyncio.subprocess.DEVNULL
             )
         summary = await serve_host(args, loopback_host_config(port))
     finally:
@@ -135,6 +172,12 @@ def run(args: argparse.Namespace) -> int:
     from corridor.cli.common import load_map
 
     load_map(args)  # a missing map is a usage error before any process starts
+    if args.agents_per_process is not None and args.agents_per_process < 1:
+        raise UsageError("--agents-per-process must be at least 1")
+    for fault in args.agent_fault:
+        target, _, spec = fault.partition("=")
+        if not (target.startswith("r") and target[1:].isdigit() and 1 <= int(target[1:]) <= args.agents) or not spec:
+            raise UsageError(f"--agent-fault {fault!r}: expected rN=delay:AT:DUR with 1 <= N <= --agents")
     # The agents handle SIGINT themselves; the host's handler is installed in serve_host.
     signal.signal(signal.SIGINT, signal.default_int_handler)
     result, ok = asyncio.run(launch(args))
