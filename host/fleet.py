@@ -100,6 +100,7 @@ class FleetConfig:
     tick_s: float = 0.2  # wall seconds between monitor ticks
     delivery_s: float = 0.2  # wall seconds a new plan is given to reach its agent (start margin)
     docks_required: bool = True  # False: a fleet larger than the map's docks (waiting agents; benchmarks)
+    until_stopped: bool = False  # keep serving after the missions are over, until stopped (benchmarks)
     seed: int = 0
 
 
@@ -370,6 +371,8 @@ class FleetPhase:
         core, layout = self.core, self.layout
         assert core is not None and layout is not None
         states = self.states
+        probe_stop = asyncio.Event()
+        probe = asyncio.create_task(self._probe_lag(probe_stop))
         if self.resumed:
             await self._on_core(self._apply, [PlanToSend(dispatch=d) for d in core.current_plans()])
         else:
@@ -381,14 +384,12 @@ class FleetPhase:
                 f"{self.config.missions_per_agent} each, {len(layout.lanes.segments)} segments, "
                 f"{len(layout.docks)} docks"
             )
-        probe_stop = asyncio.Event()
-        probe = asyncio.create_task(self._probe_lag(probe_stop))
         deadline = time.monotonic() + self.config.timeout_s
         next_tick = time.monotonic()
         timed_out = False
         finished = core.finished
         try:
-            while not finished and not stop.is_set():
+            while (not finished or self.config.until_stopped) and not stop.is_set():
                 if time.monotonic() > deadline:
                     log.error("mission phase timed out after %.0f s", self.config.timeout_s)
                     timed_out = True

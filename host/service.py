@@ -78,6 +78,8 @@ class HostSummary:
     resumed: bool = False
     bad_states: int = 0
     agents_stuck: tuple[str, ...] = ()
+    agents_unfinished: tuple[str, ...] = ()
+    mission_sim_s: float = 0.0  # mission clock at the end of the mission phase
 
 
 @dataclass(slots=True)
@@ -431,6 +433,8 @@ class HostService:
             resumed=fleet.resumed if fleet else False,
             bad_states=fleet.bad_states if fleet else 0,
             agents_stuck=fleet.agents_stuck if fleet else (),
+            agents_unfinished=fleet.agents_unfinished if fleet else (),
+            mission_sim_s=fleet.sim_time_s if fleet else 0.0,
         )
 
     def _is_alive(self, agent_id: str) -> bool:

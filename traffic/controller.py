@@ -189,7 +189,7 @@ class TrafficController:
             )
             out.append(ReservationsAnswer(version=self.dispatcher.table.version, rows=rows))
             return out
-        self._drain(out, getattr(event, "now_s", 0.0))
+        self._drain(out, getattr(event, "now_s", 0.0), check_end=not isinstance(event, StateArrived) or bool(out))
         return out
 
     # -- transitions ---------------------------------------------------------------------------
@@ -258,7 +258,7 @@ class TrafficController:
             self.plans[dispatch.plan_id] = (dispatch.times_s, dispatch.points_m)
             out.append(PlanToSend(dispatch=dispatch))
 
-    def _drain(self, out: list[Output], now_s: float) -> None:
+    def _drain(self, out: list[Output], now_s: float, *, check_end: bool) -> None:
         """New executed history and dispatcher events become outputs; the end is announced once."""
         d = self.dispatcher
         if len(d.history) > self._history_sent:
@@ -267,7 +267,7 @@ class TrafficController:
         for text in d.events[self._events_seen :]:
             out.append(Note(text=text, level="INFO", t_s=now_s))
         self._events_seen = len(d.events)
-        if self.finished and not self._finished_said:
+        if check_end and not self._finished_said and self.finished:
             self._finished_said = True
             out.append(MissionFinished(now_s=now_s))
 

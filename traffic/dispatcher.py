@@ -119,6 +119,7 @@ class Dispatcher:
         self.tracks: dict[str, list[tuple[Points, Points]]] = {a: [] for a in self.agents}
         self.replans = 0
         self.events: list[str] = []
+        self._reach_cache: dict[frozenset[str], dict[str, set[str]]] = {}
 
     # -- bookkeeping ---------------------------------------------------------------------------
     @property
@@ -136,25 +137,37 @@ class Dispatcher:
 
     def _reachable(self, agent: _Agent, start: str) -> set[str]:
         """Segments reachable from `start` avoiding those held forever (by lost, finished or stuck
-        agents, and the zones in conflict with them); waiting agents' holds are temporary."""
-        permanent = {a.agent_id for a in self.agents.values() if a.status in FINAL}
-        held = {
-            str(r.segment_id)
-            for r in self.table.reservations()
-            if math.isinf(r.t_out_s) and r.agent_id != agent.agent_id and r.agent_id in permanent
-        }
+        agents, and the zones in conflict with them); waiting agents' holds are temporary.
+        Cached per set of such holds (it changes only when an agent is lost, done or stuck)."""
+        permanent = [a for a in self.agents.values() if a.status in FINAL and a is not agent]
+        held: set[str] = set()
+        for other in permanent:
+            held.update(
+                str(r.segment_id) for r in self.table.reservations(agent_id=other.agent_id) if math.isinf(r.t_out_s)
+            )
+        key = frozenset(held)
+        cache = self._reach_cache.get(key)
+        if cache is None:
+            if len(self._reach_cache) > 64:
+                self._reach_cache.clear()
+            cache = self._reach_cache[key] = {}
+        found = cache.get(start)
+        if found is not None:
+            return found
         blocked = held | {str(c) for segment in held for c in self.lanes.conflicting(segment)}
         if start in blocked:
-            return {start}  # it stands in a zone that conflicts with a wreck: it cannot leave
-        seen, frontier = {start}, [start]
-        while frontier:
-            current = frontier.pop()
-            for nxt in self.lanes.successors(current):
-                nxt = str(nxt)
-                if nxt not in seen and nxt not in blocked:
-                    seen.add(nxt)
-                    frontier.append(nxt)
-        return seen
+            found = {start}  # it stands in a zone that conflicts with a wreck: it cannot leave
+        else:
+            seen, frontier = {start}, [start]
+            successors = self.lanes.successor_ids
+            while frontier:
+                for nxt in successors(frontier.pop()):
+                    if nxt not in seen and nxt not in blocked:
+                        seen.add(nxt)
+                        frontier.append(nxt)
+            found = seen
+        cache[start] = found
+        return found
 
     def _hold(self, agent: _Agent, segment: str, t_from_s: float) -> None:
         agent.plan_counter += 1
@@ -280,16 +293,16 @@ class Dispatcher:
     # -- events ----------------------------------------------------------------------------------
     def start(self, positions: Mapping[str, tuple[float, float]], now_s: float) -> list[Dispatch]:
         """Hold every agent's nearest free segment, then hand out the first missions."""
-        claimed: set[str] = set()
+        lane_ids = [s for s, seg in self.lanes.segments.items() if seg.kind == "lane"]
+        middles = np.array([self.lanes.midpoint(s) for s in lane_ids], dtype=np.float64).reshape(-1, 2)
+        free = np.ones(len(lane_ids), dtype=np.bool_)
         for agent_id, agent in self.agents.items():
             x, y = positions[agent_id]
-            order = sorted(
-                (s for s, seg in self.lanes.segments.items() if seg.kind == "lane" and s not in claimed),
-                key=lambda s: math.dist(self.lanes.midpoint(s), (x, y)),
-            )
-            agent.segment = order[0]
-            claimed.add(order[0])
-            self._hold(agent, order[0], now_s)
+            distance = np.where(free, np.hypot(middles[:, 0] - x, middles[:, 1] - y), np.inf)
+            nearest = int(np.argmin(distance))
+            free[nearest] = False
+            agent.segment = lane_ids[nearest]
+            self._hold(agent, lane_ids[nearest], now_s)
         return self.retry(now_s)
 
     def retry(self, now_s: float) -> list[Dispatch]:

@@ -92,6 +92,7 @@ class LaneGraph:
     _successors: dict[str, list[str]] = field(default_factory=dict)
     _distance_cache: dict[str, dict[SegmentId, float]] = field(default_factory=dict)
     _conflicts: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    _midpoints: dict[str, tuple[float, float]] = field(default_factory=dict)
 
     # SegmentGraph -----------------------------------------------------------------------------
     def segment_ids(self) -> list[SegmentId]:
@@ -99,6 +100,10 @@ class LaneGraph:
 
     def successors(self, segment_id: SegmentId) -> list[SegmentId]:
         return list(self._successors.get(str(segment_id), ()))
+
+    def successor_ids(self, segment_id: str) -> Sequence[str]:
+        """The successors without a copy (read-only; for hot loops)."""
+        return self._successors.get(segment_id, ())
 
     def traversal_time_s(self, segment_id: SegmentId, speed: float) -> float:
         return self.segments[str(segment_id)].length_m / speed
@@ -176,9 +181,11 @@ class LaneGraph:
         return found
 
     def midpoint(self, segment_id: SegmentId) -> tuple[float, float]:
-        points = self.segments[str(segment_id)].polyline_m
-        x, y = point_at_arc(points, polyline_length(points) / 2.0)
-        return x, y
+        found = self._midpoints.get(str(segment_id))
+        if found is None:
+            points = self.segments[str(segment_id)].polyline_m
+            found = self._midpoints[str(segment_id)] = point_at_arc(points, polyline_length(points) / 2.0)
+        return found
 
     def nearest_segment(self, x_m: float, y_m: float) -> str:
         best, best_d = "", math.inf

@@ -1,4 +1,4 @@
-"""`corridor bench pf|plan|mapf|fleet`: benchmarks that print figures (`--json` for one object).
+"""`corridor bench pf|plan|mapf|fleet|missions`: benchmarks that print figures (`--json` for one object).
 
 Each benchmark lives in `cli/bench_<name>.py` with `add_arguments(parser)` and `run(args) -> int`.
 """
@@ -12,7 +12,8 @@ BENCHMARKS: dict[str, str] = {
     "pf": "PF-map ingestion: scans folded per second at Table 1 parameters",
     "plan": "area of navigation + roadmaps build time and query latency on a 1000x1000 map",
     "mapf": "multi-agent planning scaling series on MovingAI and warehouse maps",
-    "fleet": "N simulated agents running missions over Zenoh: state throughput and latency",
+    "fleet": "the real host with N agents over Zenoh: state throughput, latency, loop lag, plan queries",
+    "missions": "seeded whole missions with the real host and agents: conflicts, margin, re-plans per row",
 }
 
 

@@ -1,5 +1,8 @@
 """`corridor bench fleet`: the real host with K agents in a few processes, state ingest measured.
 
+Map: by default a seeded generated warehouse (`gen-warehouse`, 52 × 45 m, 3 m aisles: two-lane
+one-way corridors with docks), big enough that hundreds of agents can stand on their segments.
+
 Setup: this process runs the host (`host.service.HostService`, the same service `corridor host`
 runs) as a Zenoh peer on a free loopback port, with exploration skipped (`map_source="truth"`:
 round 0 for the start poses, then the layout is built from the true map). The agents run as
@@ -34,6 +37,8 @@ from typing import Any
 
 from corridor.cli.main import UsageError
 
+GENERATED = "gen-warehouse"
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--agents", type=int, default=50, help="simulated agents (default: %(default)s)")
@@ -41,11 +46,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate-hz", type=float, default=10.0, help="state rate per agent (default: %(default)s)")
     parser.add_argument("--duration", type=float, default=10.0, help="seconds measured (default: %(default)s)")
     parser.add_argument("--warmup", type=float, default=3.0, help="seconds before measuring (default: %(default)s)")
-    parser.add_argument("--map", default="hall", help="built-in map or map file (default: %(default)s)")
+    parser.add_argument(
+        "--map",
+        default=GENERATED,
+        help=f"built-in map, map file, or {GENERATED!r}: a seeded 52 x 45 m warehouse with 3 m aisles "
+        "(default: %(default)s)",
+    )
     parser.add_argument("--resolution", type=float, default=None, help="metres per cell (default: %(default)s)")
-    parser.add_argument("--time-scale", type=float, default=5.0, help="mission clock scale (default: %(default)s)")
+    parser.add_argument("--time-scale", type=float, default=1.0, help="mission clock scale (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="start poses and missions (default: %(default)s)")
     parser.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+
+
+def _write_generated_warehouse(seed: int) -> str:
+    """A seeded warehouse (traffic.mapgen: 5 × 8 shelf blocks, 3 m aisles, 1 m cells, 52 × 45 m)
+    written as a MovingAI map into a temporary directory (the agent processes read it too)."""
+    import tempfile
+    from pathlib import Path
+
+    from corridor.traffic.mapgen import aisle_warehouse
+
+    blocked = aisle_warehouse(
+        seed=seed, shelf_columns=5, shelf_rows=8, shelf_length=6, shelf_depth=2, aisle_cells=3, margin_cells=4
+    )
+    rows = ["".join("@" if cell else "." for cell in row) for row in blocked]
+    text = f"type octile\nheight {blocked.shape[0]}\nwidth {blocked.shape[1]}\nmap\n" + "\n".join(rows) + "\n"
+    path = Path(tempfile.mkdtemp(prefix="corridor-bench-")) / f"warehouse-{seed}.map"
+    path.write_text(text)
+    return str(path)
 
 
 def free_port() -> int:
@@ -106,7 +134,11 @@ async def _bench(args: argparse.Namespace) -> dict[str, Any]:
     from corridor.protocol.transport import loopback_host_config, open_bus
     from corridor.traffic.exploration import ExplorationConfig
 
-    workspace = load_workspace_or_exit(args.map, args.resolution)
+    map_spec, resolution = args.map, args.resolution
+    if args.map == GENERATED:
+        map_spec, resolution = _write_generated_warehouse(args.seed), 1.0
+    args.map, args.resolution = map_spec, resolution
+    workspace = load_workspace_or_exit(map_spec, resolution)
     port = free_port()
     span_s = args.warmup + args.duration
     config = HostConfig(
@@ -115,7 +147,7 @@ async def _bench(args: argparse.Namespace) -> dict[str, Any]:
         round_timeout_s=60.0, startup_timeout_s=120.0,
         missions=FleetConfig(
             missions_per_agent=1000, time_scale=args.time_scale, timeout_s=span_s + 120.0, seed=args.seed,
-            docks_required=False,
+            docks_required=False, until_stopped=True,
         ),
         map_source="truth",
     )  # fmt: skip

@@ -42,6 +42,13 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--slack", type=float, default=3.0, help="lateness (sim s) that triggers a re-plan (3)")
     parser.add_argument("--mission-timeout", type=float, default=300.0, help="wall seconds for the missions (300)")
     parser.add_argument("--state", metavar="DIR", default=None, help="persist host state here; resume if present")
+    parser.add_argument(
+        "--map-source",
+        choices=("explored", "truth"),
+        default="explored",
+        help="lay out the missions on the explored PF map, or on the true map with exploration skipped "
+        "(round 0 only, for the start poses; benchmarks) (default: %(default)s)",
+    )
 
 
 def host_config(args: argparse.Namespace) -> Any:
@@ -71,6 +78,7 @@ def host_config(args: argparse.Namespace) -> Any:
         min_round_s=args.min_round,
         missions=missions,
         state_dir=args.state,
+        map_source=args.map_source,
     )
 
 
