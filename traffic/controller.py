@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import shapely
 from numpy.typing import NDArray
 
 from corridor.traffic.dispatcher import AgentStatus, Dispatch, Dispatcher, MissionParams
@@ -61,6 +62,7 @@ from corridor.traffic.events import (
     Tick,
 )
 from corridor.traffic.execution import executed_motion, min_separation
+from corridor.traffic.geometry import densify
 from corridor.traffic.lanes import LaneGraph, build_lanes
 from corridor.traffic.navarea import AgentType, AreaOfNavigation, area_of_navigation
 from corridor.traffic.occupancy import OccupancyTable
@@ -104,11 +106,21 @@ def build_layout(
         agent_diameter_m=2 * robot_radius_m,
         navigation_error_m=navigation_error_m,
         segment_length_m=segment_length_m,
+        lane_fits=lambda points: _within(an, points, LANE_TOLERANCE_M),
     )
     docks = add_docks(lanes, count=2 * n_agents + 2, inside=an.contains)
     if len(docks) < (n_agents + 1 if docks_required else 1):
         raise ValueError(f"the map has room for {len(docks)} docks, a fleet of {n_agents} needs {n_agents + 1}")
     return Layout(an=an, planner=planner, lanes=lanes, docks=tuple(docks))
+
+
+LANE_TOLERANCE_M = 1e-3  # outermost lanes run on the AN's boundary
+
+
+def _within(an: AreaOfNavigation, points: Points, tolerance_m: float) -> bool:
+    """Whether every point of the polyline (densified to 0.25 m) is in the AN or within the tolerance."""
+    dense = densify(points, step_m=0.25)
+    return float(np.max(shapely.distance(an.geometry, shapely.points(dense)))) <= tolerance_m
 
 
 @dataclass(slots=True)

@@ -3,8 +3,14 @@
 A dock is a spur beside the outermost lane of a corridor, one lane width further out, reachable only
 from the lane segment before it and left only into the segment after it (in the lane's direction).
 No transition passes through a dock, so a parked agent (which holds its dock to t = ∞) never blocks
-through traffic. A dock's length is the way in plus the way out (two lane widths), so the
-traversal time the planner gives it covers the motion (traffic.motion).
+through traffic.
+
+A dock is two segments: the **gate** (`gate:N`, between the lane and the bay, one lane width long,
+in conflict with the lane segments before and after it: the way in and out passes within a body's
+length of their shared boundary, so nobody may be there meanwhile) and the **bay** (`dock:N`, where
+the agent parks, in conflict with nothing). In: before → gate → bay; out: bay → gate → after.
+Measured before the gate existed: an agent leaving its dock came 0.476 m (< one diameter) from one
+passing on the lane, in windows the table saw as disjoint.
 """
 
 from __future__ import annotations
@@ -38,6 +44,15 @@ def _distance_to_polyline(points: Points, x: float, y: float) -> float:
     t = np.clip(((np.array([x, y]) - a) * d).sum(axis=1) / length2, 0.0, 1.0)
     nearest = a + t[:, None] * d
     return float(np.min(np.hypot(nearest[:, 0] - x, nearest[:, 1] - y)))
+
+
+def _exit_end(lanes: LaneGraph, before: str, after: str) -> int:
+    """Which end of `before`'s polyline (0 or 1) it shares with `after`."""
+    a = lanes.segments[before].polyline_m
+    b = lanes.segments[after].polyline_m
+    ends = [a[0], a[-1]]
+    gaps = [min(math.dist(e, b[0]), math.dist(e, b[-1])) for e in ends]
+    return 0 if gaps[0] < gaps[1] else 1
 
 
 def add_docks(lanes: LaneGraph, *, count: int, inside: Any, spacing_m: float | None = None) -> list[str]:
@@ -85,13 +100,17 @@ def add_docks(lanes: LaneGraph, *, count: int, inside: Any, spacing_m: float | N
         if any(_distance_to_polyline(pts, x, y) < DOCK_CLEARANCE_SHARE * width for pts in lane_points.values()):
             continue
         dock_id = f"dock:{len(docks)}"
-        lanes.add_segment(
-            Segment(
-                segment_id=dock_id, kind="junction", length_m=2.0 * width, polyline_m=np.array([[x, y]]), node=dock_id
-            ),
-            successors=[after],
-            predecessors=[before],
+        gate_id = f"gate:{len(docks)}"
+        bx, by = lanes.segments[before].polyline_m[[0, -1]][_exit_end(lanes, before, after)]
+        gate = Segment(
+            segment_id=gate_id, kind="junction", length_m=width,
+            polyline_m=np.array([[(bx + x) / 2.0, (by + y) / 2.0]]), node=gate_id,
+        )  # fmt: skip
+        lanes.add_segment(gate, successors=[after], predecessors=[before], conflicting=[before, after])
+        bay = Segment(
+            segment_id=dock_id, kind="junction", length_m=width / 2.0, polyline_m=np.array([[x, y]]), node=dock_id
         )
+        lanes.add_segment(bay, successors=[gate_id], predecessors=[gate_id])
         docks.append(dock_id)
         placed.append((x, y))
     return docks

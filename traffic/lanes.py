@@ -39,7 +39,7 @@ eq (19)).
 from __future__ import annotations
 
 import math
-from collections.abc import Hashable, Mapping, Sequence
+from collections.abc import Callable, Hashable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -321,8 +321,13 @@ def build_lanes(
     navigation_error_m: float,
     segment_length_m: float,
     strategy: int = 2,
+    lane_fits: Callable[[Points], bool] | None = None,
 ) -> LaneGraph:
     """Lanes, segments, junction zones and transitions of a safe roadmap (module docstring).
+
+    `lane_fits(points) -> bool`, when given, says whether a lane line lies in the area of
+    navigation; a corridor gets fewer lanes until its outermost ones do (the roadmap's clearance is
+    sampled on a grid and can be 0.15 m more generous than the AN polygon).
 
     Error handling: raises LaneError for non-positive sizes, an unknown strategy, or a roadmap
     node/edge without the attributes named in the module docstring.
@@ -338,7 +343,20 @@ def build_lanes(
         clearance = data.get("min_clearance_m")
         if clearance is None or "polyline" not in data:
             raise LaneError(f"roadmap edge ({a}, {b}) lacks 'polyline' or 'min_clearance_m'")
-        n_lanes[(a, b)] = max(1, int(math.floor(2.0 * float(clearance) / w + 1e-9)))
+        n = max(1, int(math.floor(2.0 * float(clearance) / w + 1e-9)))
+        if lane_fits is not None:  # the clearance is sampled; the area of navigation has the last word
+            polyline = np.asarray(data["polyline"], dtype=np.float64).reshape(-1, 2)
+            length = polyline_length(polyline)
+            while n > 1:
+                trim = max(w, n * w / 2.0)
+                if length - 2 * trim <= 1e-6:
+                    break
+                middle = sub_polyline(polyline, trim, length - trim)
+                outer = (n - 1) / 2.0 * w
+                if all(lane_fits(_offset_line(middle, side * outer)) for side in (-1.0, 1.0)):
+                    break
+                n -= 1
+        n_lanes[(a, b)] = n
     radius: dict[Hashable, float] = {}
     for node, data in roadmap.nodes(data=True):
         if "xy" not in data:

@@ -18,9 +18,9 @@ positions (t_k, p_k), linear in between, that keep this contract by construction
   `length_m / speed` and `length_m` is at least the longest path through it (lanes.build_lanes
   sizes junctions by their longest crossing, docks by the way in and out). A window shorter than
   its path (which a correct plan never has) is crossed faster, and `max_speed` shows it.
-- **Times strictly increasing.** Consecutive knots closer than `MERGE_TOL_S` in time are merged
-  (same place: one knot; a move: impossible by the speed limit, so the later knot is dropped only
-  when it is also within `MERGE_TOL_M`), instead of nudging ties by tiny offsets.
+- **Times strictly increasing.** A knot closer than `MERGE_TOL_S` in time to the previous one is
+  merged into it (the first is kept; by the speed limit it is at most speed × 1 ms away), instead
+  of nudging ties by tiny offsets: consecutive times differ by at least `MERGE_TOL_S`.
 """
 
 from __future__ import annotations
@@ -40,7 +40,6 @@ Points = NDArray[np.float64]
 KNOT_SPACING_M = 0.5  # knots at most this far apart along a path (the agent interpolates linearly)
 HOLD_BACK_SHARE = 0.6  # a lane segment's waiting point lies this share of its length before its exit
 MERGE_TOL_S = 1e-3  # knots closer in time than this are one knot
-MERGE_TOL_M = 1e-6
 
 
 def _anchor(lanes: LaneGraph, segment_id: str) -> tuple[float, float]:
@@ -109,8 +108,7 @@ def trajectory_of(lanes: LaneGraph, windows: Sequence[Window], speed_mps: float)
 
     def add(t: float, xy: tuple[float, float]) -> None:
         if times and t - times[-1] < MERGE_TOL_S:
-            if math.dist(xy, points[-1]) <= MERGE_TOL_M or t <= times[-1]:
-                return  # the same knot (or a tie): keep the first
+            return  # one knot with the previous (at most speed × 1 ms away): keep the first
         times.append(t)
         points.append(xy)
 

@@ -64,7 +64,7 @@ def test_delayed_agent_triggers_a_replan() -> None:
     check_clean_run(summary, missions=3)
     assert summary["missions_completed"] == 3
     assert summary["replans"] >= 1  # type: ignore[operator]
-    assert "r2 is" in err and "late: re-planning" in err
+    assert "r2 is" in err and "late: re-planned" in err
 
 
 async def wait_for_phase(status: Inbox[Received], phase: str, timeout_s: float = 120) -> HostStatus:

@@ -88,12 +88,16 @@ def test_docks_are_spurs_off_the_through_lanes() -> None:
     for dock in docks:
         ((x, y),) = lanes.segments[dock].polyline_m
         assert an.contains(float(x), float(y))
-        exits = lanes.successors(dock)
-        assert len(exits) == 1 and lanes.segments[exits[0]].kind == "lane"
-        entries = [s for s in lanes.segment_ids() if dock in lanes.successors(s)]
-        assert len(entries) == 1
-        # no transition passes through a dock: its only way in and out are its two lane neighbours
-        assert entries[0] != exits[0] and dock not in lanes.successors(exits[0])
+        # the bay is reached only through its gate, the gate only from the lane before, and the
+        # gate leads on only to the lane after: no through transition passes a bay
+        (gate,) = lanes.successors(dock)
+        assert str(gate).startswith("gate:")
+        assert [s for s in lanes.segment_ids() if dock in lanes.successors(s)] == [gate]
+        after = [s for s in lanes.successors(gate) if s != dock]
+        before = [s for s in lanes.segment_ids() if gate in lanes.successors(s) and s != dock]
+        assert len(after) == 1 and len(before) == 1 and lanes.segments[str(after[0])].kind == "lane"
+        assert set(lanes.conflicting(gate)) == {before[0], after[0]}  # the way in and out is near both
+        assert lanes.conflicting(dock) == ()  # a parked agent blocks nobody
     points = [lanes.segments[d].polyline_m[0] for d in docks]
     gaps = [math.dist(a, b) for i, a in enumerate(points) for b in points[i + 1 :]]
     assert min(gaps) >= 2 * lanes.lane_width_m - 1e-9
