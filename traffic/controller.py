@@ -260,7 +260,7 @@ class TrafficController:
         self._send(sent, out)
         table = self.dispatcher.table
         before = table.version
-        table.expire(now_s - self.expire_after_s)
+        self.dispatcher.expire(now_s - self.expire_after_s)
         table.trim_log(table.version)
         if sent or table.version != before:
             out.append(StateChanged())

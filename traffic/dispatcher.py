@@ -65,6 +65,8 @@ class MissionParams:
     slack_s: float = 3.0  # late beyond this → re-plan
     start_margin_s: float = 1.0  # a new plan starts this long after it is made (delivery time)
     seed: int = 0
+    attempts_per_retry: int = 16  # planning attempts per retry call (round robin)
+    max_expansions: int = 50_000  # SIPP states expanded per attempt before it counts as failed
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -120,6 +122,7 @@ class Dispatcher:
         self.replans = 0
         self.events: list[str] = []
         self._reach_cache: dict[frozenset[str], dict[str, set[str]]] = {}
+        self._retry_cursor = 0
 
     # -- bookkeeping ---------------------------------------------------------------------------
     @property
@@ -218,7 +221,7 @@ class Dispatcher:
             t_start_s=t_start_s,
             speed=self.params.speed_mps,
             heuristics=self.heuristics,
-            max_expansions=200_000,
+            max_expansions=self.params.max_expansions,
         )
         if plan is None:
             return None
@@ -305,15 +308,34 @@ class Dispatcher:
             self._hold(agent, lane_ids[nearest], now_s)
         return self.retry(now_s)
 
+    def expire(self, now_s: float) -> None:
+        """Windows that ended before `now_s` leave the table. That frees nobody's way, so agents
+        whose last attempt failed on the table before are not retried because of it."""
+        before = self.table.version
+        self.table.expire(now_s)
+        if self.table.version != before:
+            for agent in self.agents.values():
+                if agent.failed_version == before:
+                    agent.failed_version = self.table.version
+
     def retry(self, now_s: float) -> list[Dispatch]:
-        """Give waiting agents a mission if their way is free now."""
+        """Give waiting agents a mission if their way is free now: at most
+        `params.attempts_per_retry` planning attempts per call, round robin over the fleet (a
+        large fleet's attempts are spread over calls instead of stalling one)."""
         sent = []
-        for agent in self.agents.values():
+        order = list(self.agents.values())
+        start = self._retry_cursor % max(len(order), 1)
+        attempts = 0
+        for agent in order[start:] + order[:start]:
+            if attempts >= self.params.attempts_per_retry:
+                break
             if (
                 agent.status == AgentStatus.WAITING
                 and now_s >= agent.ready_s
                 and agent.failed_version != self.table.version
             ):
+                attempts += 1
+                self._retry_cursor = (order.index(agent) + 1) % len(order)
                 if agent.dispatch is not None:  # a stop-before plan: it is on its way to the pivot
                     self._truncate_history(agent, now_s)
                 dispatch = self._next_mission(agent, now_s)

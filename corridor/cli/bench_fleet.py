@@ -58,16 +58,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object as the last line")
 
 
-def _write_generated_warehouse(seed: int) -> str:
-    """A seeded warehouse (traffic.mapgen: 5 × 8 shelf blocks, 3 m aisles, 1 m cells, 52 × 45 m)
-    written as a MovingAI map into a temporary directory (the agent processes read it too)."""
+def _write_generated_warehouse(seed: int, agents: int) -> str:
+    """A seeded warehouse (traffic.mapgen: 5 × R shelf blocks, R = max(8, ⌈agents / 25⌉), 3 m
+    aisles, 1 m cells: 52 × 45 m for up to 200 agents) written as a MovingAI map into a temporary
+    directory (the agent processes read it too)."""
     import tempfile
     from pathlib import Path
 
     from corridor.traffic.mapgen import aisle_warehouse
 
     blocked = aisle_warehouse(
-        seed=seed, shelf_columns=5, shelf_rows=8, shelf_length=6, shelf_depth=2, aisle_cells=3, margin_cells=4
+        seed=seed,
+        shelf_columns=5,
+        shelf_rows=max(8, math.ceil(agents / 25)),
+        shelf_length=6,
+        shelf_depth=2,
+        aisle_cells=3,
+        margin_cells=4,
     )
     rows = ["".join("@" if cell else "." for cell in row) for row in blocked]
     text = f"type octile\nheight {blocked.shape[0]}\nwidth {blocked.shape[1]}\nmap\n" + "\n".join(rows) + "\n"
@@ -136,9 +143,15 @@ async def _bench(args: argparse.Namespace) -> dict[str, Any]:
 
     map_spec, resolution = args.map, args.resolution
     if args.map == GENERATED:
-        map_spec, resolution = _write_generated_warehouse(args.seed), 1.0
+        map_spec, resolution = _write_generated_warehouse(args.seed, args.agents), 1.0
     args.map, args.resolution = map_spec, resolution
     workspace = load_workspace_or_exit(map_spec, resolution)
+    from corridor.traffic.robot import start_poses
+
+    try:
+        start_poses(workspace, n_agents=args.agents, seed=args.seed, radius_m=0.25)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
     port = free_port()
     span_s = args.warmup + args.duration
     config = HostConfig(
