@@ -4,11 +4,10 @@ The traffic state (layout, occupancy table, dispatcher, validator) lives in
 `traffic.controller.TrafficController`, a synchronous sans-I/O state machine. This module moves
 messages between Zenoh and it:
 
-    event loop (asyncio)                          core thread (one, "traffic-core")
-    --------------------                          ---------------------------------
-    states inbox ── batch of raw samples ───────▶ decode + check → StateArrived → handle()
-    tick timer   ── Tick(now) ──────────────────▶ AgentLost for dead tokens, handle(Tick)
-    host/reservations query ────────────────────▶ handle(ReservationsQuery)
+    Zenoh threads ── state samples ─▶ ThreadInbox ─▶ core thread (one, "traffic-core"):
+                                                  decode + check → StateArrived → handle()
+                                                  every tick_s: AgentLost for dead tokens, Tick
+    event loop (asyncio) ── calls (start, host/reservations query, summary) ─▶ same thread
                                                   outputs: persist (SQLite: snapshot + appended
                                                   history), then send plans (Bus.put, congestion
                                                   BLOCK: it may block, never on the loop), notes
@@ -36,6 +35,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import logging
+import queue
 import threading
 import time
 from collections import deque
@@ -57,7 +57,7 @@ from corridor.protocol.messages import (
     ReservationsReply,
     ReservationsRequest,
 )
-from corridor.protocol.transport import Bus, Inbox, Received
+from corridor.protocol.transport import Bus, Received, ThreadInbox
 from corridor.traffic.controller import Layout, TrafficController, build_layout
 from corridor.traffic.dispatcher import AgentStatus, Dispatch, MissionParams
 from corridor.traffic.events import (
@@ -164,15 +164,18 @@ class FleetPhase:
         self.metrics = FleetMetrics()
         self._last_seq: dict[str, int] = {}
         self._lost_sent: set[str] = set()
-        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="traffic-core")
+        self.states: ThreadInbox[Received] = ThreadInbox(maxsize=1)  # replaced in prepare()
+        self._calls: queue.SimpleQueue[tuple[Callable[..., Any], tuple[Any, ...], concurrent.futures.Future[Any]]] = (
+            queue.SimpleQueue()
+        )
+        self._running = threading.Event()
+        self._core_stop = threading.Event()
+        self._on_finished: Callable[[], object] | None = None
         self._core_thread: threading.Thread | None = None
 
     # -- clock ---------------------------------------------------------------------------------
     def now_s(self) -> float:
         return (time.time_ns() - self.epoch_ns) * 1e-9 * self.config.time_scale
-
-    async def _on_core(self, function: Callable[..., Any], *args: Any) -> Any:
-        return await asyncio.get_running_loop().run_in_executor(self._pool, function, *args)
 
     # -- preparation -----------------------------------------------------------------------------
     async def prepare(self, grid: np.ndarray[Any, Any], *, resolution_m: float, agent_ids: list[str]) -> None:
@@ -198,7 +201,9 @@ class FleetPhase:
             expire_after_s=max(30.0, 4 * c.slack_s),
         )  # fmt: skip
         # subscribe now: once the host says "executing", states must reach it
-        self.states: Inbox[Received] = self.bus.subscribe(self.keys.all_states, maxsize=65536)
+        self.states = self.bus.subscribe_thread(self.keys.all_states, maxsize=65536)
+        self._core_thread = threading.Thread(target=self._core_loop, name="traffic-core", daemon=True)
+        self._core_thread.start()
         self.bus.serve(self.keys.host_plan, self._answer_plan)
         self.bus.serve(self.keys.host_reservations, self._answer_reservations)
         if self.recorder is not None:
@@ -370,7 +375,6 @@ class FleetPhase:
     async def run(self, positions: Mapping[str, tuple[float, float]], stop: asyncio.Event) -> FleetSummary:
         core, layout = self.core, self.layout
         assert core is not None and layout is not None
-        states = self.states
         probe_stop = asyncio.Event()
         probe = asyncio.create_task(self._probe_lag(probe_stop))
         if self.resumed:
@@ -384,34 +388,71 @@ class FleetPhase:
                 f"{self.config.missions_per_agent} each, {len(layout.lanes.segments)} segments, "
                 f"{len(layout.docks)} docks"
             )
-        deadline = time.monotonic() + self.config.timeout_s
-        next_tick = time.monotonic()
+        loop = asyncio.get_running_loop()
+        finished = asyncio.Event()
+        self._on_finished = lambda: loop.call_soon_threadsafe(finished.set)
+        self._running.set()
+        self.states.wake()
         timed_out = False
-        finished = core.finished
         try:
-            while (not finished or self.config.until_stopped) and not stop.is_set():
-                if time.monotonic() > deadline:
-                    log.error("mission phase timed out after %.0f s", self.config.timeout_s)
-                    timed_out = True
-                    break
-                batch: list[Received] = []
-                try:
-                    async with asyncio.timeout(max(next_tick - time.monotonic(), 0.0)):
-                        batch.append(await states.get())
-                except TimeoutError:
-                    pass
-                while len(batch) < BATCH_MAX and (more := states.get_nowait()) is not None:
-                    batch.append(more)
-                tick = time.monotonic() >= next_tick
-                if tick:
-                    next_tick = time.monotonic() + self.config.tick_s
-                finished = await self._on_core(self._work, batch, tick)
+            waiters = [asyncio.create_task(finished.wait()), asyncio.create_task(stop.wait())]
+            done, _ = await asyncio.wait(waiters, timeout=self.config.timeout_s, return_when=asyncio.FIRST_COMPLETED)
+            for waiter in waiters:
+                waiter.cancel()
+            if not done:
+                log.error("mission phase timed out after %.0f s", self.config.timeout_s)
+                timed_out = True
         finally:
+            self._running.clear()
             probe_stop.set()
             await probe
-        self.metrics.inbox_dropped = states.dropped
+        self.metrics.inbox_dropped = self.states.dropped
         summary: FleetSummary = await self._on_core(self._summary, timed_out)
         return summary
+
+    # -- the core thread's loop ---------------------------------------------------------------
+    def _core_loop(self) -> None:
+        """The one thread that touches the core: calls from the event loop, and while the mission
+        runs, batches of states from the thread inbox and a tick every `tick_s`."""
+        next_tick = time.monotonic()
+        said_finished = False
+        while not self._core_stop.is_set():
+            running = self._running.is_set()
+            wait = max(next_tick - time.monotonic(), 0.0) if running else 0.5
+            batch = self.states.get_batch(max_items=BATCH_MAX, timeout_s=wait)
+            while True:
+                try:
+                    function, args, future = self._calls.get_nowait()
+                except queue.Empty:
+                    break
+                if future.set_running_or_notify_cancel():
+                    try:
+                        future.set_result(function(*args))
+                    except BaseException as error:  # handed to the awaiting coroutine
+                        future.set_exception(error)
+            if not self._running.is_set():
+                continue  # states before the mission runs (or after it) are not the core's yet
+            tick = time.monotonic() >= next_tick
+            if tick:
+                next_tick = time.monotonic() + self.config.tick_s
+            try:
+                ended = self._work(batch, tick)
+            except Exception:
+                log.exception("the traffic core failed")
+                self._running.clear()
+                if self._on_finished is not None:
+                    self._on_finished()
+                raise
+            if ended and not said_finished and not self.config.until_stopped and self._on_finished is not None:
+                said_finished = True
+                self._on_finished()
+
+    async def _on_core(self, function: Callable[..., Any], *args: Any) -> Any:
+        """Run `function(*args)` on the core thread and await its result."""
+        future: concurrent.futures.Future[Any] = concurrent.futures.Future()
+        self._calls.put((function, args, future))
+        self.states.wake()
+        return await asyncio.wrap_future(future)
 
     def _summary(self, timed_out: bool) -> FleetSummary:
         assert self.core is not None
@@ -430,4 +471,8 @@ class FleetPhase:
         )  # fmt: skip
 
     def close(self) -> None:
-        self._pool.shutdown(wait=True)
+        """End the core thread (after the summary)."""
+        self._core_stop.set()
+        self.states.wake()
+        if self._core_thread is not None:
+            self._core_thread.join(timeout=10.0)

@@ -481,22 +481,22 @@ class HostService:
         fleet = self._new_fleet_phase()
         self.fleet = fleet
         try:
-            await fleet.prepare(grid, resolution_m=self.workspace.resolution_m, agent_ids=agent_ids)
-        except ValueError as error:
-            raise RuntimeError(f"cannot lay out missions on this map: {error}") from None
-        if saved is not None:
-            fleet.restore(saved)
-        positions = {
-            a: (view.pose.x_m, view.pose.y_m)
-            for a, view in self.state.agents.items()
-            if a in agent_ids and view.pose is not None
-        }
-        self.state.phase = "executing"
-        self.publish_status(f"{self.config.missions.missions_per_agent} mission(s) per agent")
-        try:
+            try:
+                await fleet.prepare(grid, resolution_m=self.workspace.resolution_m, agent_ids=agent_ids)
+            except ValueError as error:
+                raise RuntimeError(f"cannot lay out missions on this map: {error}") from None
+            if saved is not None:
+                fleet.restore(saved)
+            positions = {
+                a: (view.pose.x_m, view.pose.y_m)
+                for a, view in self.state.agents.items()
+                if a in agent_ids and view.pose is not None
+            }
+            self.state.phase = "executing"
+            self.publish_status(f"{self.config.missions.missions_per_agent} mission(s) per agent")
             self.fleet_summary = await fleet.run(positions, stop)
         finally:
-            fleet.close()
+            await asyncio.to_thread(fleet.close)
         verdict = mission_failure(self.fleet_summary)
         if verdict is not None and self.failure is None:
             self.failure = verdict

@@ -8,7 +8,9 @@ liveliness token goes within ~2 s (a killed one's within milliseconds).
 Bridge: Zenoh calls our callbacks on its own threads. Each callback hands the sample to the event
 loop with `loop.call_soon_threadsafe` into an `Inbox`, a bounded queue. Overflow policy: **drop the
 oldest** item and count it in `Inbox.dropped` (a consumer that falls behind sees fresh data; the
-counter makes the loss visible in status and benchmarks).
+counter makes the loss visible in status and benchmarks). A high-rate stream consumed by a worker
+thread (the host's agent states) goes into a `ThreadInbox` instead (`Bus.subscribe_thread`): same
+policy, no event-loop hop per sample.
 
 Lifetime: `async with open_bus(config) as bus:` closes every subscriber, queryable, token and the
 session on every exit path (a callback subscriber left open keeps the process from exiting).
@@ -25,6 +27,7 @@ import logging
 import re
 import threading
 import time
+from collections import deque
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
@@ -145,6 +148,45 @@ class Inbox(Generic[T]):
             yield await self._queue.get()
 
 
+class ThreadInbox(Generic[T]):
+    """A bounded queue fed from Zenoh threads and read by one worker thread, never by the event
+    loop (high-rate streams a worker consumes: no per-sample `call_soon_threadsafe`). Overflow:
+    drop the oldest, count it in `dropped`. `get_batch` waits up to a timeout; `wake` ends a wait."""
+
+    def __init__(self, *, maxsize: int) -> None:
+        self._items: deque[T] = deque()
+        self._ready = threading.Condition()
+        self._maxsize = maxsize
+        self._woken = False
+        self.dropped = 0
+        self.received = 0
+
+    def push(self, item: T) -> None:
+        with self._ready:
+            if len(self._items) >= self._maxsize:
+                self._items.popleft()
+                self.dropped += 1
+            self._items.append(item)
+            self.received += 1
+            self._ready.notify()
+
+    def wake(self) -> None:
+        with self._ready:
+            self._woken = True
+            self._ready.notify()
+
+    def get_batch(self, *, max_items: int, timeout_s: float) -> list[T]:
+        with self._ready:
+            if not self._items and not self._woken:
+                self._ready.wait(max(timeout_s, 0.0))
+            self._woken = False
+            count = min(max_items, len(self._items))
+            return [self._items.popleft() for _ in range(count)]
+
+    def qsize(self) -> int:
+        return len(self._items)
+
+
 QueryHandler = Callable[[bytes | None], Awaitable[bytes]]
 
 
@@ -180,6 +222,16 @@ class Bus:
         return inbox
 
     # -- liveliness --------------------------------------------------------------------------
+    def subscribe_thread(self, key_expr: str, *, maxsize: int = 65536) -> ThreadInbox[Received]:
+        """Like `subscribe`, for a consumer on a worker thread (`ThreadInbox`)."""
+        inbox: ThreadInbox[Received] = ThreadInbox(maxsize=maxsize)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            inbox.push(Received(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+
+        self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
+        return inbox
+
     def declare_token(self, key: str) -> None:
         self._declared.append(self.session.liveliness().declare_token(key))
 

@@ -104,15 +104,16 @@ async def test_killed_agent_is_an_obstacle_and_the_others_finish(free_port: int)
             await asyncio.sleep(0.5)  # 10 s of mission time: r2 is on its way to its first dock
             fleet[1].send_signal(signal.SIGKILL)
             out, err = host.communicate(timeout=240)
-    assert host.returncode == 0, err[-3000:]
+    assert host.returncode == 1, err[-3000:]  # a lost agent makes the run a failed one, saying why
     summary = json_summary(out)
-    check_clean_run(summary, missions=6)
+    assert "agents lost: r2" in str(summary["failure"])
+    assert summary["conflicts"] == 0 and summary["min_separation_margin_m"] >= 0.0  # type: ignore[operator]
     assert summary["agents_lost"] == ["r2"]
     # r1 and r3 finish their two missions, unless the wreck walls one of them in (then it says so)
     stuck = summary["agents_stuck"]
     assert isinstance(stuck, list) and set(stuck) <= {"r1", "r3"}
     assert summary["missions_completed"] >= 4 - 2 * len(stuck)
-    assert "r2 lost during its mission" in err
+    assert "r2 lost: held as an obstacle" in err
 
 
 async def test_host_killed_mid_run_resumes_with_the_same_reservations(free_port: int, tmp_path: Path) -> None:
@@ -142,8 +143,9 @@ async def test_host_killed_mid_run_resumes_with_the_same_reservations(free_port:
             with reaped(restarted):
                 await wait_for_phase(status, "executing")
                 after = await reservations(bus)
-                # nothing is lost: a row is still there, or its agent has moved on to a newer plan
-                lost = {r for r in before if r not in after and not _superseded(r, after)}
+                # nothing is lost: a row is still there, or its agent has moved on to a newer plan, or
+                # it is over (it ended before every window its agent still holds: expired)
+                lost = {r for r in before if r not in after and not _superseded(r, after) and not _expired(r, after)}
                 assert lost == set()
                 out, err = restarted.communicate(timeout=240)
     assert restarted.returncode == 0, err[-3000:]
@@ -157,6 +159,11 @@ async def test_host_killed_mid_run_resumes_with_the_same_reservations(free_port:
 
 def _plan_number(plan_id: str) -> int:
     return int(re.sub(r"^.*\.[a-z](\d+)$", r"\1", plan_id))
+
+
+def _expired(row: tuple[str, str, str, float, float], after: set[tuple[str, str, str, float, float]]) -> bool:
+    held = [r[3] for r in after if r[1] == row[1]]
+    return bool(held) and row[4] <= min(held)
 
 
 def _superseded(row: tuple[str, str, str, float, float], after: set[tuple[str, str, str, float, float]]) -> bool:
