@@ -20,6 +20,9 @@ modules it calls: `traffic.dispatcher` for the plan lifecycle, `traffic.occupanc
   blocks (`Dispatcher.on_late`, at the processing time `now_s`, since plans start in the future).
   A state in mode "parked" on the current plan completes the mission (`on_arrived`).
 - **Agent lost**: it becomes an obstacle on its segment and the plans through it are re-planned.
+- **Headway**: the table keeps `MissionParams.headway_s` (0.5 s) between two agents' windows on a
+  segment or on two segments in conflict: at an exact hand-over, lane ends of one junction can be
+  0.495 m apart (measured on the warehouse, one diameter is 0.5 m).
 - **Tick**: waiting agents are retried; windows that ended more than `expire_after_s` ago leave
   the table (the dispatcher keeps them as executed history), and the table's change log is cut to
   what a mirror could still ask for.
@@ -41,7 +44,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import shapely
 from numpy.typing import NDArray
 
 from corridor.traffic.dispatcher import AgentStatus, Dispatch, Dispatcher, MissionParams
@@ -106,7 +108,7 @@ def build_layout(
         agent_diameter_m=2 * robot_radius_m,
         navigation_error_m=navigation_error_m,
         segment_length_m=segment_length_m,
-        lane_fits=lambda points: _within(an, points, LANE_TOLERANCE_M),
+        lane_fits=lambda points: _clear(an, points, robot_radius_m + navigation_error_m),
     )
     docks = add_docks(lanes, count=2 * n_agents + 2, inside=an.contains)
     if len(docks) < (n_agents + 1 if docks_required else 1):
@@ -117,10 +119,12 @@ def build_layout(
 LANE_TOLERANCE_M = 1e-3  # outermost lanes run on the AN's boundary
 
 
-def _within(an: AreaOfNavigation, points: Points, tolerance_m: float) -> bool:
-    """Whether every point of the polyline (densified to 0.25 m) is in the AN or within the tolerance."""
+def _clear(an: AreaOfNavigation, points: Points, clearance_m: float) -> bool:
+    """Whether every point of the polyline (densified to 0.25 m) keeps `clearance_m` from the
+    obstacles (the AN's clearance field; its polygon is drawn on cells and is up to half a cell
+    more conservative), within LANE_TOLERANCE_M."""
     dense = densify(points, step_m=0.25)
-    return float(np.max(shapely.distance(an.geometry, shapely.points(dense)))) <= tolerance_m
+    return float(np.min(an.clearance_points(dense))) >= clearance_m - LANE_TOLERANCE_M
 
 
 @dataclass(slots=True)
@@ -168,7 +172,11 @@ class TrafficController:
         self.robot_radius_m = robot_radius_m
         self.expire_after_s = expire_after_s
         self.dispatcher = Dispatcher(
-            lanes=layout.lanes, table=OccupancyTable(), docks=layout.docks, agent_ids=agent_ids, params=params
+            lanes=layout.lanes,
+            table=OccupancyTable(headway_s=params.headway_s),
+            docks=layout.docks,
+            agent_ids=agent_ids,
+            params=params,
         )
         self.reported: dict[str, ReportedTrack] = {}
         self.plans: dict[str, tuple[Points, Points]] = {}  # every plan sent, for the executed motion

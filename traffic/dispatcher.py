@@ -66,7 +66,8 @@ class MissionParams:
     start_margin_s: float = 1.0  # a new plan starts this long after it is made (delivery time)
     seed: int = 0
     attempts_per_retry: int = 16  # planning attempts per retry call (round robin)
-    max_expansions: int = 50_000  # SIPP states expanded per attempt before it counts as failed
+    headway_s: float = 0.5  # between two agents' windows on one segment or two conflicting ones
+    max_expansions: int = 200_000  # SIPP states expanded per attempt before it counts as failed
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)

@@ -325,9 +325,9 @@ def build_lanes(
 ) -> LaneGraph:
     """Lanes, segments, junction zones and transitions of a safe roadmap (module docstring).
 
-    `lane_fits(points) -> bool`, when given, says whether a lane line lies in the area of
-    navigation; a corridor gets fewer lanes until its outermost ones do (the roadmap's clearance is
-    sampled on a grid and can be 0.15 m more generous than the AN polygon).
+    `lane_fits(points) -> bool`, when given, says whether a lane line keeps the agents' clearance
+    (radius + navigation error) from the obstacles; a corridor gets fewer lanes until its outermost
+    ones do (the roadmap's `min_clearance_m` is the least over sampled points of the centreline).
 
     Error handling: raises LaneError for non-positive sizes, an unknown strategy, or a roadmap
     node/edge without the attributes named in the module docstring.

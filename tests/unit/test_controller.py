@@ -8,7 +8,6 @@ from functools import cache
 
 import numpy as np
 import pytest
-import shapely
 
 from corridor.maps import load_workspace
 from corridor.traffic.controller import Layout, TrafficController, build_layout
@@ -182,7 +181,7 @@ def test_states_of_unknown_agents_and_old_states_change_nothing() -> None:
 @pytest.mark.parametrize("name", ["hall", "warehouse"])
 def test_mission_motion_keeps_its_contract(name: str) -> None:
     """Every plan of a run: times strictly increasing (by at least the merge tolerance), never
-    faster than the plan speed, every sample inside the area of navigation."""
+    faster than the plan speed, every sample inside the area of navigation (clearance)."""
     controller, positions = core(name, 6, 2, seed=5)
     outputs = drive(controller, positions, report_every_s=0.5, until_s=3000.0)
     dispatches = plans_in(outputs)
@@ -195,9 +194,10 @@ def test_mission_motion_keeps_its_contract(name: str) -> None:
             d.plan_id,
             max_speed(t, d.points_m),
         )
-        # inside or on the boundary (outermost lanes run on it): at most 1 mm off the AN
-        off = shapely.distance(an.geometry, shapely.points(d.points_m))
-        assert float(np.max(off)) <= 1e-3, (d.plan_id, float(np.max(off)))
+        # in the area of navigation: every sample keeps radius + navigation error from the
+        # obstacles (outermost lanes run on that boundary; the AN polygon itself is drawn on cells)
+        clearance = an.clearance_points(d.points_m)
+        assert float(np.min(clearance)) >= RADIUS_M + 0.1 - 1e-3, (d.plan_id, float(np.min(clearance)))
     assert controller.summary(3000.0).conflicts == 0
 
 
