@@ -26,10 +26,11 @@ distance from the centreline to the nearest obstacle).
    one diameter although the table sees different segments (lanes of corridors meeting at an
    acute angle, a junction crossing passing a lane end's waiting point) are held exclusively
    together by the planner and checked together by the validator.
-6. `LaneGraph.trajectory` turns a plan into timed positions (start and park mid-segment, wait a
-   lane width before the exit, lane change as a sideways step): on seeded random instances (12
-   agents, mixed speeds) on the hall, rooms and warehouse roadmaps and a 4-lane corridor, both
-   strategies, the validator found no separation below the sum of radii.
+6. `LaneGraph.trajectory` turns a plan into timed positions with the one trajectory model,
+   `traffic.motion.trajectory_of` (start mid-segment, wait before the exit, junctions through
+   their node, lane change as a sideways step): on seeded random instances (12 agents, mixed
+   speeds) on the hall, rooms and warehouse roadmaps and a 4-lane corridor, both strategies, the
+   validator found no separation below the sum of radii.
 
 The lane graph is a `traffic.planner.SegmentGraph`: traversal time = segment length / speed.
 `corridor_densities` feeds the occupancy table's density back into the roadmap edges ("TrD" of
@@ -196,113 +197,13 @@ class LaneGraph:
                 best, best_d = s, d
         return best
 
-    def trajectory(
-        self, windows: Sequence[Window], speed: float, *, hold_back_m: float | None = None
-    ) -> tuple[Points, Points]:
-        """Timed positions of a plan: (t_s (K,), xy_m (K, 2)), continuous and piecewise linear.
+    def trajectory(self, windows: Sequence[Window], speed: float) -> tuple[Points, Points]:
+        """Timed positions of a plan: (t_s (K,), xy_m (K, 2)), the one trajectory model of
+        corridor, `traffic.motion.trajectory_of` (lane centre lines, junctions through their node,
+        lane changes as a sideways step, at most `speed`, times strictly increasing)."""
+        from corridor.traffic.motion import trajectory_of
 
-        The agent starts and parks at the middle of its first and last segment. In every other
-        window it enters where it left the previous segment, runs at `speed` to a hold point
-        `hold_back_m` (default: the lane width, so a waiting agent keeps a body's length from
-        whoever is entering the next segment) before the exit, waits there if the window is
-        longer than needed, and reaches the exit when the window ends. A lane change is a sideways
-        step of one lane width at the end of the segment it leaves (not a diagonal through the
-        next segment of its old lane); a junction is crossed through its node point.
-        """
-        hold = self.lane_width_m if hold_back_m is None else hold_back_m
-        oriented: list[Points] = []
-        for k, (segment_id, _, _) in enumerate(windows):
-            segment = self.segments[str(segment_id)]
-            previous = str(windows[k - 1][0]) if k > 0 else None
-            following = str(windows[k + 1][0]) if k + 1 < len(windows) else None
-            if segment.kind == "junction" or self._travels_forward(segment, previous, following):
-                oriented.append(segment.polyline_m)
-            else:
-                oriented.append(segment.polyline_m[::-1])
-        times: list[float] = []
-        points: list[NDArray[np.float64]] = []
-        last = len(windows) - 1
-        for k, (segment_id, t_in, t_out) in enumerate(windows):
-            segment = self.segments[str(segment_id)]
-            path = oriented[k]
-            if segment.kind == "junction":
-                # previous exit -> node -> entry of the next lane segment, all inside the zone
-                parts = [points[-1][None, :]] if points else []
-                parts.append(path[:1])
-                if k < last and self.segments[str(windows[k + 1][0])].kind == "lane":
-                    parts.append(oriented[k + 1][:1])
-                path = np.vstack(parts)
-            else:
-                length = polyline_length(path)
-                if k == 0 and len(path) > 1:
-                    path = sub_polyline(path, length / 2.0, length)  # starts in the middle
-                elif points and self.segments[str(windows[k - 1][0])].kind == "lane":
-                    path = np.vstack([points[-1][None, :], path[1:]])  # along the lane, or a lane change
-                if k == last and k > 0:
-                    path = sub_polyline(path, 0.0, max(polyline_length(path) - length / 2.0, 0.0))  # parks mid-way
-                elif k < last:
-                    ahead = self.segments[str(windows[k + 1][0])]
-                    if ahead.kind == "lane" and ahead.lane != segment.lane:
-                        # lane change: the sideways step is made at the end of this segment
-                        path = np.vstack([path, oriented[k + 1][:1]])
-            knots = _timed_path(path, t_in, t_out if k < last else math.inf, speed, hold)
-            for t_knot, xy in knots:
-                if times and t_knot <= times[-1] and np.allclose(xy, points[-1]):
-                    continue
-                times.append(t_knot)
-                points.append(xy)
-        return np.maximum.accumulate(np.array(times)), np.array(points)
-
-    def _travels_forward(self, segment: Segment, previous: str | None, following: str | None) -> bool:
-        """Whether the agent runs along the segment's polyline order (u → v) in this plan."""
-        if segment.direction != "both":
-            return segment.direction == "forward"
-        assert segment.edge is not None
-        u, v = segment.edge
-        for other_id, ahead in ((following, True), (previous, False)):
-            if other_id is None:
-                continue
-            other = self.segments[other_id]
-            if other.kind == "lane" and other.edge == segment.edge:
-                return (other.index > segment.index) == ahead
-            if other.kind == "junction" and u != v:
-                return (other.node == v) == ahead
-        return True
-
-
-def _timed_path(
-    path: Points, t_in: float, t_out: float, speed: float, hold_m: float
-) -> list[tuple[float, NDArray[np.float64]]]:
-    """Knots along `path` entered at t_in: run at `speed` to the hold point, wait, reach the end at
-    t_out (or stop at the end when t_out is ∞). A window too short for `speed` is run faster."""
-    cumulative = (
-        np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))]) if len(path) > 1 else np.zeros(1)
-    )
-    length = float(cumulative[-1])
-    if length == 0.0:
-        return [(t_in, path[0].astype(np.float64))]
-    if not math.isfinite(t_out):
-        return [(t_in + s / speed, xy.astype(np.float64)) for s, xy in zip(cumulative, path, strict=True)]
-    run_speed = max(speed, length / max(t_out - t_in, 1e-9))
-    # The hold point is the last point of the path at least `hold_m` from its end as the crow
-    # flies (a jagged centreline makes the distance along the path longer), not before its middle.
-    samples = np.linspace(length / 2.0, length, 64)
-    xs = np.interp(samples, cumulative, path[:, 0])
-    ys = np.interp(samples, cumulative, path[:, 1])
-    far = np.flatnonzero(np.hypot(xs - path[-1, 0], ys - path[-1, 1]) >= hold_m)
-    hold_s = float(samples[far[-1]]) if len(far) else length / 2.0
-    wait_until = t_out - (length - hold_s) / run_speed
-    knots: list[tuple[float, NDArray[np.float64]]] = []
-    for s, xy in zip(cumulative, path, strict=True):
-        if s <= hold_s:
-            knots.append((t_in + s / run_speed, xy.astype(np.float64)))
-    hold_xy = np.array(point_at_arc(path, hold_s))
-    knots.append((t_in + hold_s / run_speed, hold_xy))
-    knots.append((max(wait_until, t_in + hold_s / run_speed), hold_xy))
-    for s, xy in zip(cumulative, path, strict=True):
-        if s > hold_s:
-            knots.append((wait_until + (s - hold_s) / run_speed, xy.astype(np.float64)))
-    return knots
+        return trajectory_of(self, windows, speed)
 
 
 def _junction_id(node: Hashable) -> str:

@@ -4,7 +4,8 @@ A plan is a chain of segment windows [(segment, t_in, t_out), ...] from the occu
 agent must be inside segment k exactly during its window. `trajectory_of` turns it into timed
 positions (t_k, p_k), linear in between, that keep this contract by construction:
 
-- **Geometry.** The path runs on the lane centre lines (which lie inside the area of navigation),
+- **Geometry.** A plan starting on a lane starts in the middle of that segment. The path runs on
+  the lane centre lines (which keep radius + navigation error from the obstacles),
   through a junction's node point (from where it came in to the entry of the next lane), into a
   dock's node and back out; a lane change is a sideways step of one lane width at the end of the
   segment it leaves. Nothing is smoothed off the lanes, so no sample leaves the lanes' corridor.
@@ -31,7 +32,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from corridor.traffic.geometry import densify, point_at_arc
+from corridor.traffic.geometry import densify, point_at_arc, polyline_length, sub_polyline
 from corridor.traffic.lanes import LaneGraph
 from corridor.traffic.occupancy import Window
 
@@ -76,6 +77,9 @@ def window_paths(lanes: LaneGraph, windows: Sequence[Window]) -> list[Points]:
         last = paths[-1][-1] if paths else None
         if k in lane_paths:
             path = lane_paths[k]
+            if k == 0 and len(path) > 1:  # it starts in the middle, not on a boundary
+                length = polyline_length(path)
+                path = sub_polyline(path, length / 2.0, length)
             if last is not None:
                 path = np.vstack([last[None, :], path[1:]]) if len(path) > 1 else last[None, :]
             following = lane_paths.get(k + 1)
