@@ -45,3 +45,22 @@ def test_foreign_schema_is_refused(tmp_path: Path) -> None:
     db.close()
     with pytest.raises(StoreError, match="schema 99"):
         Store(tmp_path)
+
+
+def test_mission_history_is_appended_not_rewritten(tmp_path: Path) -> None:
+    import math
+
+    from corridor.traffic.occupancy import Reservation
+
+    rows = [
+        Reservation(segment_id="a/0", agent_id="r1", plan_id="r1.p1", t_in_s=0.0, t_out_s=1.5),
+        Reservation(segment_id="dock:1", agent_id="r1", plan_id="r1.p1", t_in_s=1.5, t_out_s=math.inf),
+    ]
+    with Store(tmp_path / "s") as store:
+        store.save_mission("mission", {"v": 1}, rows[:1])
+        store.save_mission("mission", None, rows[1:])  # history only: the snapshot stays as it was
+        assert store.load("mission") == {"v": 1} and store.version("mission") == 1
+    with Store(tmp_path / "s") as store:
+        assert store.load_history() == rows
+        count = store._db.execute("SELECT COUNT(*) FROM history").fetchone()[0]
+        assert count == 2
