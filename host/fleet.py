@@ -121,6 +121,7 @@ class FleetSummary:
     segments: int
     resumed: bool
     timed_out: bool
+    core_error: str | None = None
 
 
 @dataclass(slots=True)
@@ -172,6 +173,7 @@ class FleetPhase:
         self._core_stop = threading.Event()
         self._on_finished: Callable[[], object] | None = None
         self._core_thread: threading.Thread | None = None
+        self.core_error: str | None = None
 
     # -- clock ---------------------------------------------------------------------------------
     def now_s(self) -> float:
@@ -437,12 +439,13 @@ class FleetPhase:
                 next_tick = time.monotonic() + self.config.tick_s
             try:
                 ended = self._work(batch, tick)
-            except Exception:
+            except Exception as error:  # the run fails and says why; the thread keeps serving calls
                 log.exception("the traffic core failed")
+                self.core_error = f"traffic core failed: {type(error).__name__}: {error}"
                 self._running.clear()
                 if self._on_finished is not None:
                     self._on_finished()
-                raise
+                continue
             if ended and not said_finished and not self.config.until_stopped and self._on_finished is not None:
                 said_finished = True
                 self._on_finished()
@@ -467,7 +470,7 @@ class FleetPhase:
             min_separation_margin_m=s.min_separation_margin_m, replans=s.replans, agents_lost=s.agents_lost,
             agents_stuck=s.agents_stuck, agents_unfinished=s.agents_unfinished, sim_time_s=now,
             state_msgs=s.state_msgs, bad_states=self.bad_states, docks=s.docks, segments=s.segments,
-            resumed=self.resumed, timed_out=timed_out,
+            resumed=self.resumed, timed_out=timed_out, core_error=self.core_error,
         )  # fmt: skip
 
     def close(self) -> None:

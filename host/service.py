@@ -113,6 +113,8 @@ def mission_failure(summary: FleetSummary) -> str | None:
     """What makes a mission phase a failed run (None: it succeeded): conflicts, a negative
     separation margin, missions left undone, agents lost or stuck, the timeout."""
     problems = []
+    if summary.core_error is not None:
+        problems.append(summary.core_error)
     if summary.conflicts > 0:
         problems.append(f"{summary.conflicts} conflict(s)")
     if summary.min_separation_margin_m < 0:
