@@ -433,7 +433,9 @@ class FleetPhase:
                     except BaseException as error:  # handed to the awaiting coroutine
                         future.set_exception(error)
             if not self._running.is_set():
-                continue  # states before the mission runs (or after it) are not the core's yet
+                for received in batch:  # before the mission runs (or after it): checked and counted only
+                    self._decode_state(received, self.now_s())
+                continue
             tick = time.monotonic() >= next_tick
             if tick:
                 next_tick = time.monotonic() + self.config.tick_s
