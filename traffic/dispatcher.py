@@ -213,6 +213,8 @@ class Dispatcher:
     def _plan(self, agent: _Agent, start: str, t_start_s: float, prefix: Sequence[Window] = ()) -> Dispatch | None:
         """Plan `agent` from `start` at `t_start_s` to its goal; on success its reservations are
         replaced by prefix + plan atomically, on failure the table is left as it was."""
+        if not self._may_reach(agent, start, t_start_s):
+            return None  # walled in by holds to ∞ that began already: SIPP would search in vain
         plan = plan_sipp(
             self.lanes,
             self.table,
@@ -287,6 +289,32 @@ class Dispatcher:
                 self._hold(agent, start, now_s)
             agent.failed_version = self.table.version
         return dispatch
+
+    def _may_reach(self, agent: _Agent, start: str, t_start_s: float) -> bool:
+        """A quick necessary condition for a plan: the goal is reachable from `start` avoiding the
+        segments other agents hold to ∞ from `t_start_s` or earlier (and the zones in conflict
+        with them), which nobody can pass any more. A failing SIPP search costs up to
+        `max_expansions` states; this costs one graph search."""
+        held = {
+            str(r.segment_id)
+            for r in self.table.reservations()
+            if math.isinf(r.t_out_s) and r.t_in_s <= t_start_s and r.agent_id != agent.agent_id
+        }
+        blocked = held | {str(c) for segment in held for c in self.lanes.conflicting(segment)}
+        if start in blocked:
+            return False
+        goal = agent.goal
+        seen, frontier = {start}, [start]
+        successors = self.lanes.successor_ids
+        while frontier:
+            current = frontier.pop()
+            if current == goal:
+                return True
+            for nxt in successors(current):
+                if nxt not in seen and nxt not in blocked:
+                    seen.add(nxt)
+                    frontier.append(nxt)
+        return False
 
     def _holds_forever(self, agent: _Agent, segment: str) -> bool:
         return any(
