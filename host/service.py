@@ -47,7 +47,6 @@ from corridor.traffic.world import Workspace
 log = logging.getLogger(__name__)
 
 
-
 @dataclass(frozen=True, slots=True, kw_only=True)
 class RoundReport:
     step: int
@@ -79,6 +78,8 @@ class HostSummary:
     resumed: bool = False
     bad_states: int = 0
     agents_stuck: tuple[str, ...] = ()
+    agents_unfinished: tuple[str, ...] = ()
+    mission_sim_s: float = 0.0  # mission clock at the end of the mission phase
 
 
 @dataclass(slots=True)
@@ -106,6 +107,27 @@ class HostState:
 
     def live_ids(self) -> list[str]:
         return sorted(a.agent_id for a in self.agents.values() if a.alive)
+
+
+def mission_failure(summary: FleetSummary) -> str | None:
+    """What makes a mission phase a failed run (None: it succeeded): conflicts, a negative
+    separation margin, missions left undone, agents lost or stuck, the timeout."""
+    problems = []
+    if summary.core_error is not None:
+        problems.append(summary.core_error)
+    if summary.conflicts > 0:
+        problems.append(f"{summary.conflicts} conflict(s)")
+    if summary.min_separation_margin_m < 0:
+        problems.append(f"separation margin {summary.min_separation_margin_m:.3f} m < 0")
+    if summary.missions_completed < summary.missions:
+        problems.append(f"{summary.missions - summary.missions_completed} mission(s) undone")
+    if summary.agents_lost:
+        problems.append(f"agents lost: {', '.join(summary.agents_lost)}")
+    if summary.agents_stuck:
+        problems.append(f"agents stuck: {', '.join(summary.agents_stuck)}")
+    if summary.timed_out:
+        problems.append("mission timed out")
+    return "; ".join(problems) if problems else None
 
 
 class HostService:
@@ -413,6 +435,8 @@ class HostService:
             resumed=fleet.resumed if fleet else False,
             bad_states=fleet.bad_states if fleet else 0,
             agents_stuck=fleet.agents_stuck if fleet else (),
+            agents_unfinished=fleet.agents_unfinished if fleet else (),
+            mission_sim_s=fleet.sim_time_s if fleet else 0.0,
         )
 
     def _is_alive(self, agent_id: str) -> bool:
@@ -436,6 +460,9 @@ class HostService:
             grid, agent_ids = grid_saved, list(meta["agent_ids"])
             self._exploration_steps = int(meta.get("steps", 0))
             self.state.scans_total = int(meta.get("scans", 0))
+        elif self.config.map_source == "truth":  # exploration skipped (benchmarks): the true map
+            grid = np.where(self.workspace.free, 1, -1).astype(np.int8)
+            agent_ids = self.state.live_ids()
         else:
             pf = self.config.exploration.pf
             snapshot = self.session.snapshot()
@@ -456,19 +483,26 @@ class HostService:
         fleet = self._new_fleet_phase()
         self.fleet = fleet
         try:
-            await fleet.prepare(grid, resolution_m=self.workspace.resolution_m, agent_ids=agent_ids)
-        except ValueError as error:
-            raise RuntimeError(f"cannot lay out missions on this map: {error}") from None
-        if saved is not None:
-            fleet.restore(saved)
-        positions = {
-            a: (view.pose.x_m, view.pose.y_m)
-            for a, view in self.state.agents.items()
-            if a in agent_ids and view.pose is not None
-        }
-        self.state.phase = "executing"
-        self.publish_status(f"{self.config.missions.missions_per_agent} mission(s) per agent")
-        self.fleet_summary = await fleet.run(positions, stop)
+            try:
+                await fleet.prepare(grid, resolution_m=self.workspace.resolution_m, agent_ids=agent_ids)
+            except ValueError as error:
+                raise RuntimeError(f"cannot lay out missions on this map: {error}") from None
+            if saved is not None:
+                fleet.restore(saved)
+            positions = {
+                a: (view.pose.x_m, view.pose.y_m)
+                for a, view in self.state.agents.items()
+                if a in agent_ids and view.pose is not None
+            }
+            self.state.phase = "executing"
+            self.publish_status(f"{self.config.missions.missions_per_agent} mission(s) per agent")
+            self.fleet_summary = await fleet.run(positions, stop)
+        finally:
+            await asyncio.to_thread(fleet.close)
+        verdict = mission_failure(self.fleet_summary)
+        if verdict is not None and self.failure is None:
+            self.failure = verdict
+            log.error("mission failed: %s", verdict)
 
     def _resumable(self) -> bool:
         return self.store is not None and self.store.load(MISSION_DOC) is not None
@@ -481,7 +515,11 @@ class HostService:
                 await self._missions(self._stop)
             else:
                 await self.wait_for_fleet()
-                await self.explore()
+                if self.config.map_source == "truth" and self.config.missions.missions_per_agent > 0:
+                    self.state.phase = "exploring"
+                    await self.run_round({a: (0.0, 0.0) for a in self.state.live_ids()})  # poses only
+                else:
+                    await self.explore()
                 if self.config.missions.missions_per_agent > 0:
                     await self._missions(self._stop)
             self.state.phase = "done"

@@ -100,7 +100,8 @@ def _lanes(args: argparse.Namespace, workspace: Any) -> int:
 
     from corridor.cli.common import emit_json
     from corridor.export import write_geojson, write_nav_graph
-    from corridor.host.fleet import FleetConfig, build_layout
+    from corridor.host.fleet import FleetConfig
+    from corridor.traffic.controller import build_layout
 
     if args.nav_graph is None and args.geojson is None:
         raise UsageError("give --nav-graph F.yaml and/or --geojson F.geojson")
@@ -108,7 +109,11 @@ def _lanes(args: argparse.Namespace, workspace: Any) -> int:
         raise UsageError(f"--agents must be at least 1, got {args.agents}")
     grid = explored_grid(args.state) if args.state else np.where(workspace.occupied, -1, 1).astype(np.int8)
     try:
-        layout = build_layout(grid, resolution_m=workspace.resolution_m, config=FleetConfig(), n_agents=args.agents)
+        fleet = FleetConfig()
+        layout = build_layout(
+            grid, resolution_m=workspace.resolution_m, robot_radius_m=fleet.robot_radius_m,
+            navigation_error_m=fleet.navigation_error_m, segment_length_m=fleet.segment_length_m, n_agents=args.agents,
+        )  # fmt: skip
     except ValueError as error:
         raise UsageError(f"map {workspace.name!r}: {error}") from None
     written: dict[str, Any] = {}
