@@ -7,24 +7,30 @@ unknown cells exactly as from obstacles, and the outside of the map counts as an
 
 Navigation-error model (one `AgentType` per kind of robot; a fleet of one type has one AN):
 
-    c(x)   clearance: distance from x to the nearest non-free cell (metres)
-    e(x) = absolute_error_m + relative_error · c(x)
-           the positioning error of a range-based localiser (sonar) that measures its distance to the
-           nearest wall: an absolute part plus a part proportional to the measured range, i.e.
-           `relative_error` is metres of error per metre of distance to the nearest wall/landmark
+    c(x)   clearance: distance from x to the nearest non-free cell (obstacle or unknown, metres)
+    L(x)   landmark distance: distance from x to the nearest *obstacle* (a known obstacle cell or
+           the map's border) — what a range sensor can range on; unknown cells return no echo
+    z(x)   corner weight: clip(1 − (d_corner(x) − L(x)) / corner_zone_m, 0, 1). The nearest range
+           hits at least d_corner − L from a corner (triangle inequality), so z > 0 where it may
+           hit within `corner_zone_m` of one (the corner error zone), 1 at the corner itself, and
+           tapering to 0 at the zone's edge (the share of the zone's echoes still near the corner)
+    e(x) = absolute_error_m + relative_error · L(x)
+           + z(x) · (corner_error_m + corner_relative_error · L(x))
     x ∈ AN  ⇔  c(x) ≥ r + e(x)                                   (robot disc plus error disc free)
-           and d_corner(x) ≥ r + e(x) + corner_error_m           (error zones at corners)
 
-where `d_corner` is the distance to the nearest corner of the free space. Corners are where sonar
-is worst (false echoes, non-perpendicular incidence, §3.1), so each corner gets an extra error zone:
-"the original WS reduced by the error zones at the corners". With `relative_error` < 1 the first
-condition is `c(x) ≥ (r + absolute_error_m) / (1 − relative_error)`.
+e(x) is the positioning error of a range-based localiser (sonar): an absolute part plus a part
+proportional to the measured range (`relative_error`: metres of error per metre of range), widened
+where the ranges come from near a corner, where sonar is worst (false echoes, non-perpendicular
+incidence, §3.1): "the original WS reduced by the error zones at the corners". On a plain free
+mask L = c. `traffic.agent_types` derives these parameters from a sensor model (for the simulated
+agents: the sonar's own noise, cone and corner-echo parameters, `SonarConfig`).
 
-Algorithm (all per cell, vectorised): Euclidean distance transform of the free mask (padded with a
-blocked border) gives c at every cell centre (minus half a cell, so it measures to the blocked
-cell's edge); corners are the vertices of the simplified free-space boundary whose turning angle
-exceeds `corner_angle_deg`, and a second distance transform from those points gives d_corner. The
-AN mask is the set of cells meeting both conditions. Its polygon (`geometry`, world metres) is the
+Algorithm (all per cell, vectorised): Euclidean distance transforms of the free mask and of the
+obstacle mask (padded with a blocked border) give c and L at every cell centre (minus half a cell,
+so they measure to the blocked cell's edge); corners are the vertices of the simplified free-space
+boundary whose turning angle exceeds `corner_angle_deg`, and a third distance transform from those
+points gives d_corner. e(x) is kept per cell (`error_grid_m`). The AN mask is the set of cells
+meeting the condition. Its polygon (`geometry`, world metres) is the
 marching-squares contour of the mask at 0.5 (cell centres of the mask lie ≥ 0.35 cells inside),
 simplified by 0.3 cells so every mask cell centre stays inside it. `contains` uses the polygon.
 
@@ -69,8 +75,10 @@ class AgentType:
     """An agent type: its size and the error model of its navigation (see the module docstring).
 
     `relative_error` is metres of positioning error per metre of distance to the nearest wall or
-    landmark (the range the localiser measures); `corner_error_m` is the extra error zone radius at
-    the corners of the free space; `corner_angle_deg` the turning angle that makes a corner.
+    landmark (the range the localiser measures); in a corner error zone (the nearest range may hit
+    within `corner_zone_m` of a corner) the error grows by `corner_error_m` plus
+    `corner_relative_error` per metre of range; `corner_angle_deg` is the turning angle that makes
+    a corner.
     """
 
     name: str = "default"
@@ -78,6 +86,8 @@ class AgentType:
     absolute_error_m: float = 0.1
     relative_error: float = 0.02
     corner_error_m: float = 0.2
+    corner_relative_error: float = 0.0
+    corner_zone_m: float = 0.5
     corner_angle_deg: float = 40.0
 
     def __post_init__(self) -> None:
@@ -86,14 +96,17 @@ class AgentType:
             ("absolute_error_m", self.absolute_error_m),
             ("relative_error", self.relative_error),
             ("corner_error_m", self.corner_error_m),
+            ("corner_relative_error", self.corner_relative_error),
+            ("corner_zone_m", self.corner_zone_m),
         ):
             if not (math.isfinite(value) and value >= 0):
                 raise NavigationAreaError(f"agent type {self.name!r}: {label} must be finite and >= 0, got {value}")
         if self.radius_m <= 0:
             raise NavigationAreaError(f"agent type {self.name!r}: radius_m must be positive, got {self.radius_m}")
-        if self.relative_error >= 1:
+        if self.relative_error + self.corner_relative_error >= 1:
             raise NavigationAreaError(
-                f"agent type {self.name!r}: relative_error must be < 1, got {self.relative_error}"
+                f"agent type {self.name!r}: relative_error (+ corner_relative_error) must be < 1, "
+                f"got {self.relative_error} + {self.corner_relative_error}"
             )
         if not (0 < self.corner_angle_deg < 180):
             raise NavigationAreaError(f"agent type {self.name!r}: corner_angle_deg must be in (0, 180)")
@@ -103,9 +116,29 @@ class AgentType:
         """The clearance the AN keeps from walls: (r + absolute) / (1 − relative)."""
         return (self.radius_m + self.absolute_error_m) / (1.0 - self.relative_error)
 
-    def navigation_error_m(self, clearance_m: float) -> float:
-        """e(x) at a point whose distance to the nearest wall is `clearance_m` (away from corners)."""
-        return self.absolute_error_m + self.relative_error * clearance_m
+    @property
+    def corner_margin_m(self) -> float:
+        """The clearance the AN keeps from walls inside a corner error zone."""
+        relative = self.relative_error + self.corner_relative_error
+        return (self.radius_m + self.absolute_error_m + self.corner_error_m) / (1.0 - relative)
+
+    def navigation_error_m(self, landmark_m: float, *, corner_weight: float = 0.0) -> float:
+        """e(x) at a point whose nearest landmark is `landmark_m` away, with corner weight z(x)."""
+        error = self.absolute_error_m + self.relative_error * landmark_m
+        return error + corner_weight * (self.corner_error_m + self.corner_relative_error * landmark_m)
+
+    def corner_weight_grid(self, corner_distance_m: FloatGrid, landmark_m: FloatGrid) -> FloatGrid:
+        """z(x) per cell: 1 at a corner, tapering to 0 where the nearest range hits `corner_zone_m` from it."""
+        excess = corner_distance_m - landmark_m
+        if self.corner_zone_m <= 0:
+            return np.asarray(excess <= 0, dtype=np.float64)
+        return np.asarray(np.clip(1.0 - excess / self.corner_zone_m, 0.0, 1.0), dtype=np.float64)
+
+    def navigation_error_grid(self, landmark_m: FloatGrid, corner_weight: FloatGrid) -> FloatGrid:
+        """e(x) per cell from the landmark-distance grid and the corner weights."""
+        error = self.absolute_error_m + self.relative_error * landmark_m
+        corner = self.corner_error_m + self.corner_relative_error * landmark_m
+        return np.asarray(error + corner_weight * corner, dtype=np.float64)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -125,6 +158,9 @@ class AreaOfNavigation(GridExtent):
     geometry: Polygon | MultiPolygon
     components: tuple[Polygon, ...]
     clearance_grid_m: FloatGrid
+    landmark_grid_m: FloatGrid
+    error_grid_m: FloatGrid
+    corner_weight_grid: FloatGrid
     inner_distance_grid_m: FloatGrid
     corners_m: NDArray[np.float64]
 
@@ -165,6 +201,21 @@ class AreaOfNavigation(GridExtent):
         outside = (pts[:, 0] < 0) | (pts[:, 1] < 0) | (pts[:, 0] >= self.width_m) | (pts[:, 1] >= self.height_m)
         values[outside] = 0.0
         return np.maximum(values, 0.0)
+
+    def error_points(self, points_m: NDArray[np.float64]) -> NDArray[np.float64]:
+        """e(x) at world points (the value of the cell holding each point; outside: the map's max)."""
+        pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 2)
+        cols = np.floor(pts[:, 0] / self.resolution_m).astype(np.int64)
+        rows = np.floor(pts[:, 1] / self.resolution_m).astype(np.int64)
+        inside = (cols >= 0) & (rows >= 0) & (cols < self.width_cells) & (rows < self.height_cells)
+        values = np.full(pts.shape[0], float(self.error_grid_m.max()), dtype=np.float64)
+        values[inside] = self.error_grid_m[rows[inside], cols[inside]]
+        return values
+
+    @property
+    def max_error_m(self) -> float:
+        """The largest e(x) over the AN's cells."""
+        return float(self.error_grid_m[self.mask].max())
 
     def component_of(self, x_m: float, y_m: float) -> int | None:
         """Index into `components` of the part holding the point, or None outside the AN."""
@@ -210,31 +261,77 @@ class Accessibility:
 # Building the AN
 
 
-def area_of_navigation(
-    grid: NDArray[np.bool_] | NDArray[np.int8], *, resolution_m: float, agent_type: AgentType
-) -> AreaOfNavigation:
-    """The AN of `agent_type` on a free mask (bool) or a tri-state grid (int: 1 free, 0 unknown, -1 obstacle).
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class FreeSpaceField:
+    """The type-independent part of the AN computation on one grid: free and obstacle masks,
+    clearance c, landmark distance L, the free space's corners and the distance to them."""
 
-    Error handling: raises NavigationAreaError on a grid that is not 2-D, a bad resolution, or a
-    map where no cell is free enough for this agent type.
-    """
+    resolution_m: float
+    free: BoolGrid
+    clearance_grid_m: FloatGrid
+    landmark_grid_m: FloatGrid
+    corners_m: NDArray[np.float64]
+    corner_distance_grid_m: FloatGrid
+    corner_angle_deg: float
+
+    def navigation_mask(self, agent_type: AgentType) -> tuple[BoolGrid, FloatGrid, FloatGrid]:
+        """(AN mask, e(x), z(x)) of one agent type: cells with c(x) ≥ r + e(x)."""
+        if len(self.corners_m):
+            weight = np.where(
+                self.free, agent_type.corner_weight_grid(self.corner_distance_grid_m, self.landmark_grid_m), 0.0
+            )
+        else:
+            weight = np.zeros(self.free.shape, dtype=np.float64)
+        error = agent_type.navigation_error_grid(self.landmark_grid_m, weight)
+        mask = self.free & (self.clearance_grid_m >= agent_type.radius_m + error)
+        return np.asarray(mask, dtype=np.bool_), error, np.asarray(weight, dtype=np.float64)
+
+
+def free_space_field(
+    grid: NDArray[np.bool_] | NDArray[np.int8], *, resolution_m: float, corner_angle_deg: float = 40.0
+) -> FreeSpaceField:
+    """c, L and the corners of a free mask (bool) or tri-state grid; see the module docstring."""
     free = _free_mask(grid)
+    obstacle = _obstacle_mask(grid)
     if not (math.isfinite(resolution_m) and resolution_m > 0):
         raise NavigationAreaError(f"resolution must be positive, got {resolution_m}")
     res = float(resolution_m)
-    padded = np.pad(free, 1, constant_values=False)
-    centre_distance = ndimage.distance_transform_edt(padded)[1:-1, 1:-1] * res
-    clearance = np.where(free, np.maximum(centre_distance - 0.5 * res, 0.0), 0.0)
-    error = agent_type.absolute_error_m + agent_type.relative_error * clearance
-    mask = clearance >= agent_type.radius_m + error
-    corners = free_space_corners(free, resolution_m=res, corner_angle_deg=agent_type.corner_angle_deg)
-    if agent_type.corner_error_m > 0 and len(corners):
+    clearance = np.where(free, _distance_to_blocked(free, res), 0.0)
+    landmark = np.where(free, _distance_to_blocked(~obstacle, res), 0.0)
+    corners = free_space_corners(free, resolution_m=res, corner_angle_deg=corner_angle_deg)
+    corner_distance = np.full(free.shape, np.inf)
+    if len(corners):
         corner_cells = np.ones(free.shape, dtype=np.bool_)
         cols = np.clip((corners[:, 0] / res).astype(np.int64), 0, free.shape[1] - 1)
         rows = np.clip((corners[:, 1] / res).astype(np.int64), 0, free.shape[0] - 1)
         corner_cells[rows, cols] = False
         corner_distance = ndimage.distance_transform_edt(corner_cells) * res
-        mask &= corner_distance >= agent_type.radius_m + error + agent_type.corner_error_m
+    for array in (free, clearance, landmark, corners, corner_distance):
+        array.flags.writeable = False
+    return FreeSpaceField(
+        resolution_m=res, free=free, clearance_grid_m=clearance, landmark_grid_m=landmark, corners_m=corners,
+        corner_distance_grid_m=corner_distance, corner_angle_deg=corner_angle_deg,
+    )  # fmt: skip
+
+
+def area_of_navigation(
+    grid: NDArray[np.bool_] | NDArray[np.int8],
+    *,
+    resolution_m: float,
+    agent_type: AgentType,
+    field: FreeSpaceField | None = None,
+) -> AreaOfNavigation:
+    """The AN of `agent_type` on a free mask (bool) or a tri-state grid (int: 1 free, 0 unknown, -1 obstacle).
+
+    `field` (the grid's `free_space_field`, computed once for several types) saves the distance
+    transforms. Error handling: raises NavigationAreaError on a grid that is not 2-D, a bad
+    resolution, or a map where no cell is free enough for this agent type.
+    """
+    if field is None or field.corner_angle_deg != agent_type.corner_angle_deg:
+        field = free_space_field(grid, resolution_m=resolution_m, corner_angle_deg=agent_type.corner_angle_deg)
+    res = field.resolution_m
+    free, clearance, landmark, corners = field.free, field.clearance_grid_m, field.landmark_grid_m, field.corners_m
+    mask, error, corner_weight = field.navigation_mask(agent_type)
     if not mask.any():
         raise NavigationAreaError(
             f"no cell is free enough for agent type {agent_type.name!r} "
@@ -247,7 +344,7 @@ def area_of_navigation(
     shapely.prepare(geometry)
     for part in parts:
         shapely.prepare(part)
-    for array in (free, mask, clearance, inner, corners):
+    for array in (mask, error, corner_weight, inner):
         array.flags.writeable = False
     return AreaOfNavigation(
         agent_type=agent_type,
@@ -257,6 +354,9 @@ def area_of_navigation(
         geometry=geometry,
         components=tuple(parts),
         clearance_grid_m=clearance,
+        landmark_grid_m=landmark,
+        error_grid_m=error,
+        corner_weight_grid=corner_weight,
         inner_distance_grid_m=inner,
         corners_m=corners,
     )
@@ -274,8 +374,22 @@ def area_from_workspace(workspace: Workspace, agent_type: AgentType | None = Non
 def areas_per_type(
     grid: NDArray[np.bool_] | NDArray[np.int8], *, resolution_m: float, agent_types: tuple[AgentType, ...]
 ) -> dict[str, AreaOfNavigation]:
-    """One AN per agent type (§3.1: inhomogeneous fleets need one each), keyed by type name."""
-    return {kind.name: area_of_navigation(grid, resolution_m=resolution_m, agent_type=kind) for kind in agent_types}
+    """One AN per agent type (§3.1: inhomogeneous fleets need one each), keyed by type name.
+
+    Error handling: raises NavigationAreaError on two types of one name, or as `area_of_navigation`."""
+    names = [kind.name for kind in agent_types]
+    if len(set(names)) != len(names):
+        raise NavigationAreaError(f"agent type names must be unique, got {names}")
+    fields_by_angle: dict[float, FreeSpaceField] = {}
+    out: dict[str, AreaOfNavigation] = {}
+    for kind in agent_types:
+        angle = kind.corner_angle_deg
+        if angle not in fields_by_angle:
+            fields_by_angle[angle] = free_space_field(grid, resolution_m=resolution_m, corner_angle_deg=angle)
+        out[kind.name] = area_of_navigation(
+            grid, resolution_m=resolution_m, agent_type=kind, field=fields_by_angle[angle]
+        )
+    return out
 
 
 def accessibility(an: AreaOfNavigation) -> Accessibility:
@@ -293,7 +407,7 @@ def accessibility(an: AreaOfNavigation) -> Accessibility:
             row = min(max(row, 0), an.height_cells - 1)
             region_of.append(int(free_labels[row, col]))
         tree = shapely.STRtree(list(components))
-        reach = 2.0 * (an.agent_type.wall_margin_m + an.agent_type.corner_error_m) + 2.0 * res
+        reach = 2.0 * max(an.agent_type.corner_margin_m, an.max_error_m + an.agent_type.radius_m) + 2.0 * res
         left, right = tree.query(list(components), predicate="dwithin", distance=reach)
         for i, j in zip(left.tolist(), right.tolist(), strict=True):
             if i >= j or region_of[i] != region_of[j] or region_of[i] == 0:
@@ -301,7 +415,8 @@ def accessibility(an: AreaOfNavigation) -> Accessibility:
             (ax, ay), (bx, by) = shapely.get_coordinates(shapely.shortest_line(components[i], components[j]))
             mid = ((float(ax) + float(bx)) / 2.0, (float(ay) + float(by)) / 2.0)
             width = 2.0 * an.clearance_m(*mid)
-            required = 2.0 * (an.agent_type.radius_m + an.agent_type.navigation_error_m(width / 2.0))
+            error = float(an.error_points(np.array([mid]))[0])
+            required = 2.0 * (an.agent_type.radius_m + error)
             gaps.append(NarrowGap(between=(i, j), location_m=mid, width_m=width, required_m=required))
     return Accessibility(
         components=components,
@@ -327,6 +442,23 @@ def _free_mask(grid: NDArray[np.bool_] | NDArray[np.int8]) -> BoolGrid:
     if array.min() < OBSTACLE or array.max() > FREE:
         raise NavigationAreaError("a tri-state map holds only 1 (free), 0 (unknown) and -1 (obstacle)")
     return np.asarray(array == FREE, dtype=np.bool_)
+
+
+def _obstacle_mask(grid: NDArray[np.bool_] | NDArray[np.int8]) -> BoolGrid:
+    """Cells a range sensor can range on: every non-free cell of a bool mask, the obstacle (−1)
+    cells of a tri-state grid (unknown cells give no echo)."""
+    array = np.asarray(grid)
+    if array.dtype == np.bool_:
+        return np.logical_not(array)
+    return np.asarray(array == OBSTACLE, dtype=np.bool_)
+
+
+def _distance_to_blocked(open_cells: BoolGrid, resolution_m: float) -> FloatGrid:
+    """Distance (metres) from each cell centre to the nearest face of a cell not in `open_cells`
+    (the map's outside counts as blocked)."""
+    padded = np.pad(open_cells, 1, constant_values=False)
+    centre_distance = ndimage.distance_transform_edt(padded)[1:-1, 1:-1] * resolution_m
+    return np.asarray(np.maximum(centre_distance - 0.5 * resolution_m, 0.0), dtype=np.float64)
 
 
 def mask_to_geometry(mask: BoolGrid, *, resolution_m: float, tolerance_cells: float) -> Polygon | MultiPolygon:

@@ -84,7 +84,8 @@ def test_corner_error_zone() -> None:
     corner_probe = (7.0 + 0.65 / math.sqrt(2), 7.0 + 0.65 / math.sqrt(2))
     assert plain.contains(*corner_probe)
     assert not zoned.contains(*corner_probe)
-    # ... while 0.65 m off the middle of the block's face is fine for both.
+    # ... while 0.65 m off the middle of the block's face (1 m from both corners: the nearest range
+    # hits 0.46 m from a corner, at the edge of the 0.5 m zone) is fine for both.
     assert plain.contains(7.65, 6.0)
     assert zoned.contains(7.65, 6.0)
     assert any(np.hypot(*(zoned.corners_m - [7.0, 7.0]).T) < 0.2)
