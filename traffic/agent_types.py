@@ -12,20 +12,20 @@ then each type of agents should have their own navigation area." An `AgentSpec` 
 The error of navigation is *derived* from the sensor model, not assumed (`navigation_type`):
 
     absolute_error_m      = k · range_noise_m                     (σ of the range at zero range)
-    relative_error        = k · range_noise_per_m + (1 − cos β)    (σ grows per metre of range; a
-                            cone of half width β returns its nearest echo, up to d·(1 − cos β)
-                            short of the perpendicular range: the "non-perpendicular measuring
-                            angle" error of §3.1)
+    relative_error        = k · range_noise_per_m                 (σ grows per metre of range)
     corner_zone_m         = corner_radius_m                       (where the sonar's false corner
                             echoes happen)
-    corner_relative_error = k · σ_phantom / d                     (a reading in the zone is, with
+    corner_error_m        = k · σ_s · corner_radius_m              (a reading in the zone is, with
                             probability p = corner_echo_prob, a phantom at d·U(0.5, 1): its
-                            shortfall s·d with s ~ p·U(0, 0.5) has σ_s² = p/12 − p²/16)
-    corner_error_m        = 0
+                            shortfall s·d, s = 0 w.p. 1 − p and U(0, ½) w.p. p, has
+                            σ_s² = p/12 − p²/16; a fix taken in the zone ranges on the corner from
+                            at most the zone's radius)
+    corner_relative_error = 0
 
-Gross errors (specular misses returning max range, outer noise) are outliers a localiser rejects;
-they do not enter e(x). With the default sonar and k = 3: absolute 0.03 m, relative 0.049 m/m,
-corner zone 0.5 m with +0.263 m/m.
+Gross errors (specular misses at non-perpendicular incidence returning max range or a multipath
+echo, outer noise) are outliers a localiser with 16 ranges rejects, and the cone's nearest-echo
+geometry is what a localiser against the map predicts too; they do not enter e(x). With the
+default sonar and k = 3: absolute 0.03 m, relative 0.03 m/m, corner zone 0.5 m with +0.132 m.
 
 Built-in types (`BUILTIN_TYPES`): `sim` (the simulated agents of `corridor up`: radius 0.25 m,
 1 m/s), `small` (0.2 m, 1.2 m/s) and `large` (0.4 m, 0.8 m/s, slower to accelerate and turn), all
@@ -104,9 +104,9 @@ def navigation_type_from_sensor(
         name=name,
         radius_m=radius_m,
         absolute_error_m=k_sigma * sensor.range_noise_m,
-        relative_error=k_sigma * sensor.range_noise_per_m + (1.0 - math.cos(sensor.beam_half_angle_rad)),
-        corner_error_m=0.0,
-        corner_relative_error=k_sigma * phantom_sigma_per_m(sensor.corner_echo_prob),
+        relative_error=k_sigma * sensor.range_noise_per_m,
+        corner_error_m=k_sigma * phantom_sigma_per_m(sensor.corner_echo_prob) * sensor.corner_radius_m,
+        corner_relative_error=0.0,
         corner_zone_m=sensor.corner_radius_m,
         corner_angle_deg=corner_angle_deg,
     )

@@ -12,11 +12,19 @@ also what the state directory keeps):
     disagreement(x) the share of association weight that put x in a sensed obstacle's shadow
                     (condition 5 failed) although the projection calls it free: scans disagree.
 
-A projected-free cell with views < `min_views` or disagreement > `max_disagreement` is *uncertain*:
-the AN treats it as unknown (never free), so the AN keeps r + e(x) from it as from any unknown
-cell. The eq-18 error |u − ū| needs the true PF, so only a simulation can estimate it: `bench
-navigation` reports it on the AN's cells (and the truly occupied cells the projection called free)
-beside the model's choice, so the thresholds are measured, not assumed.
+A projected-free cell with views < `min_views` or disagreement ≥ `disagreement_limit` is
+*uncertain*: the AN treats it as unknown (never free), so the AN keeps r + e(x) from it as from any
+unknown cell. The eq-18 error |u − ū| needs the true PF, so only a simulation can estimate it:
+`bench navigation` reports it on the uncertain and the surely-free cells, and counts the truly
+occupied cells the projection called free ("false free") and how many the model caught.
+
+Measured (`corridor explore`-equivalent runs, 6 agents, seed 0, after 12 / 20 / 40 steps; hall,
+rooms, warehouse and `mapgen.floor_plan(seed=1)`): false-free cells are thin walls and obstacle
+edges, 0-1 on hall and rooms, 2-3 on the warehouse, 14-30 on the floor plan; 51 of the 54 had
+disagreement ≥ 0.5 while their views were 0.98-8.6 (views alone catch almost none). Cells with
+disagreement ≥ 0.5 had a mean |u − ū| of 0.84-1.10 against 0.26-0.43 for the rest. Hence the
+defaults: disagreement ≥ 0.5 anywhere (a thin wall projected free can lie in the middle of free
+space), views < 1 (seen from less than one full-weight scan position).
 
 Shrink report per type (areas from the AN masks, cells × res²), in this order:
 
@@ -53,14 +61,14 @@ FloatGrid = NDArray[np.float64]
 class MapErrorModel:
     """When a projected-free cell counts as surely free (module docstring)."""
 
-    min_views: float = 1.5
-    max_disagreement: float = 0.5
+    min_views: float = 1.0
+    disagreement_limit: float = 0.5
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.min_views) and self.min_views >= 0):
             raise ValueError(f"min_views must be finite and >= 0, got {self.min_views}")
-        if not 0.0 <= self.max_disagreement <= 1.0:
-            raise ValueError(f"max_disagreement must lie in [0, 1], got {self.max_disagreement}")
+        if not 0.0 < self.disagreement_limit <= 1.0:
+            raise ValueError(f"disagreement_limit must lie in (0, 1], got {self.disagreement_limit}")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -72,7 +80,7 @@ class MapQuality:
 
     def uncertain(self, grid: NDArray[np.int8], model: MapErrorModel) -> NDArray[np.bool_]:
         """Projected-free cells the map knows poorly."""
-        poor = (self.views < model.min_views) | (self.disagreement > model.max_disagreement)
+        poor = (self.views < model.min_views) | (self.disagreement >= model.disagreement_limit)
         return np.asarray((grid == FREE) & poor, dtype=np.bool_)
 
 

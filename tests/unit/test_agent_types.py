@@ -40,14 +40,15 @@ def test_error_model_comes_from_the_sonar() -> None:
     sonar = SonarConfig(range_noise_m=0.02, range_noise_per_m=0.01, corner_radius_m=0.7, corner_echo_prob=0.2)
     kind = AgentSpec(name="t", radius_m=0.3, sensor=sonar, k_sigma=2.0).navigation_type()
     assert kind.absolute_error_m == pytest.approx(0.04)
-    assert kind.relative_error == pytest.approx(0.02 + 1.0 - math.cos(sonar.beam_half_angle_rad))
+    assert kind.relative_error == pytest.approx(0.02)
     assert kind.corner_zone_m == pytest.approx(0.7)
-    assert kind.corner_relative_error == pytest.approx(2.0 * math.sqrt(0.2 / 12 - 0.04 / 16))
-    # A perfect sonar with a needle beam: no error of navigation at all.
-    perfect = SonarConfig(beam_half_angle_rad=1e-9).noiseless()
+    assert kind.corner_error_m == pytest.approx(2.0 * math.sqrt(0.2 / 12 - 0.04 / 16) * 0.7)
+    assert kind.corner_relative_error == 0
+    # A perfect sonar: no error of navigation at all.
+    perfect = SonarConfig().noiseless()
     ideal = AgentSpec(name="ideal", radius_m=0.3, sensor=perfect).navigation_type()
-    assert ideal.absolute_error_m == 0 and ideal.relative_error == pytest.approx(0, abs=1e-12)
-    assert ideal.corner_relative_error == 0
+    assert ideal.absolute_error_m == 0 and ideal.relative_error == 0
+    assert ideal.corner_error_m == 0
     assert phantom_sigma_per_m(0.0) == 0.0
 
 
@@ -78,9 +79,9 @@ def test_error_widens_in_the_corner_zones() -> None:
     mid_face = an.error_points(np.array([[10.0 + offset, 6.0]]))[0]
     plain = kind.absolute_error_m + kind.relative_error * offset
     assert mid_face == pytest.approx(plain, abs=0.01)  # 1 m from both corners: outside the zone
-    assert at_corner > mid_face + 0.5 * kind.corner_relative_error * offset
+    assert at_corner > mid_face + 0.5 * kind.corner_error_m
     # So the AN keeps more room at the block's corner than at its face.
-    probe = 0.35  # beyond the wall margin (0.29 m), inside the corner margin (0.41 m)
+    probe = 0.35  # beyond the wall margin (0.29 m), inside the corner margin (0.42 m)
     assert an.contains(10.0 + probe, 6.0)
     assert not an.contains(10.0 + probe / math.sqrt(2), 7.0 + probe / math.sqrt(2))
     assert (an.corner_weight_grid > 0).any()

@@ -68,7 +68,7 @@ def test_poorly_known_cells_are_not_surely_free_and_the_shrink_is_split() -> Non
     evidence = np.zeros(grid.shape)
     evidence[10:14, 10:14] = 0.8  # a patch the scans disagree on
     quality = map_quality(visited=visited, obstacle_evidence=evidence, eta=1 / 600, radius_cells=8)
-    model = MapErrorModel(min_views=1.5, max_disagreement=0.5)
+    model = MapErrorModel(min_views=1.5, disagreement_limit=0.5)
     sure = surely_free(grid, quality, model)
     assert (sure[10:14, 10:14] == 0).all()
     assert (sure[20, 50:59] == 0).all()  # seen from no scan position

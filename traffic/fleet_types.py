@@ -1,0 +1,132 @@
+"""The layout of a fleet of several agent types on one map (paper §3.1 and §3.3).
+
+    grid (+ map quality) ──► one AN per type (traffic.map_error.navigation_areas)
+                         ──► one planner per type (both roadmaps, the type's motion limits)
+                         ──► the shared AN of the envelope type (biggest radius, largest errors)
+                         ──► lanes on its safe roadmap, width = biggest diameter + 2·e_lane
+                         ──► docks beside the outermost lanes, inside the shared AN
+
+e_lane is the navigation error e(x) of the envelope type along its safe roadmap, where the lanes
+run: its `LANE_ERROR_QUANTILE` quantile over the roadmap's points (the paper's static lane width,
+with the error determined, not assumed). The quantile, not the maximum: e grows with the distance
+to the nearest wall, so the largest values lie in the widest open spaces, and a width sized for
+them leaves no room for docks on the built-in `rooms` map (measured: 2 docks for 6 agents with
+the maximum, 14 with the 0.9 quantile). Agents keep r + e(x) from the walls whatever the lane
+width: lane centres lie in the shared AN. Every type can drive every
+lane and use every dock: the envelope's AN lies inside every type's AN. Each type's own AN and
+planner answer single-agent queries (`host/plan` per type); the shared lanes and one occupancy
+table carry the missions of all types.
+
+Error handling: `build_typed_layout` raises NavigationAreaError (no AN for a type, or none
+shared) or ValueError (too few docks for the fleet), naming what is missing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from corridor.traffic.agent_types import AgentSpec
+from corridor.traffic.lanes import LaneGraph, build_lanes
+from corridor.traffic.map_error import MapErrorModel, MapQuality, ShrinkReport, envelope_type, navigation_areas
+from corridor.traffic.missions import add_docks
+from corridor.traffic.navarea import AreaOfNavigation, area_of_navigation
+from corridor.traffic.single_agent import Planner, build_planner
+
+#: The quantile of e(x) along the safe roadmap that sizes the lanes (module docstring).
+LANE_ERROR_QUANTILE = 0.9
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class TypedLayout:
+    """Everything a multi-type fleet runs on, built from one projection grid (deterministic)."""
+
+    specs: dict[str, AgentSpec]
+    areas: dict[str, AreaOfNavigation]
+    shrink: dict[str, ShrinkReport]
+    planners: dict[str, Planner]
+    shared_an: AreaOfNavigation
+    lanes: LaneGraph
+    lane_error_m: float
+    docks: tuple[str, ...]
+    grid: NDArray[np.int8]  # the surely-free grid
+
+    @property
+    def max_radius_m(self) -> float:
+        return max(spec.radius_m for spec in self.specs.values())
+
+    def docks_for(self, type_name: str) -> tuple[str, ...]:
+        """Docks whose position lies in this type's own AN (all of them, by construction)."""
+        an = self.areas[type_name]
+        out = []
+        for dock in self.docks:
+            ((x, y),) = self.lanes.segments[dock].polyline_m
+            if an.contains(float(x), float(y)):
+                out.append(dock)
+        return tuple(out)
+
+
+def roadmap_points(planner: Planner) -> NDArray[np.float64]:
+    """The safe roadmap's node positions and edge polylines, as one (N, 2) array."""
+    graph = planner.safe_roadmap
+    parts = [np.asarray([graph.nodes[n]["xy"] for n in graph.nodes], dtype=np.float64).reshape(-1, 2)]
+    for _, _, data in graph.edges(data=True):
+        polyline = data.get("polyline")
+        if polyline is not None:
+            parts.append(np.asarray(polyline, dtype=np.float64).reshape(-1, 2))
+    return np.concatenate(parts)
+
+
+def build_typed_layout(
+    grid: NDArray[np.int8] | NDArray[np.bool_],
+    *,
+    resolution_m: float,
+    specs: Sequence[AgentSpec],
+    n_agents: int,
+    segment_length_m: float = 1.0,
+    quality: MapQuality | None = None,
+    model: MapErrorModel | None = None,
+    planners: bool = True,
+) -> TypedLayout:
+    """The multi-type layout (module docstring); `planners=False` skips the per-type roadmaps."""
+    by_name = {spec.name: spec for spec in specs}
+    kinds = [spec.navigation_type() for spec in by_name.values()]
+    typed = navigation_areas(grid, resolution_m=resolution_m, agent_types=kinds, quality=quality, model=model)
+    envelope = envelope_type(kinds)
+    shared = typed.areas[envelope.name] if len(kinds) == 1 else area_of_navigation(
+        typed.grid, resolution_m=resolution_m, agent_type=envelope
+    )  # fmt: skip
+    shared_planner = build_planner(shared)
+    lane_error = float(np.quantile(shared.error_points(roadmap_points(shared_planner)), LANE_ERROR_QUANTILE))
+    lanes = build_lanes(
+        shared_planner.safe_roadmap,
+        agent_diameter_m=2.0 * max(spec.radius_m for spec in by_name.values()),
+        navigation_error_m=lane_error,
+        segment_length_m=segment_length_m,
+    )
+    docks = add_docks(lanes, count=2 * n_agents + 2, inside=shared.contains)
+    if len(docks) < n_agents + 1:
+        raise ValueError(f"the map has room for {len(docks)} docks, a fleet of {n_agents} needs {n_agents + 1}")
+    per_type: dict[str, Planner] = {}
+    if planners:
+        for name, an in typed.areas.items():
+            per_type[name] = shared_planner if an is shared else build_planner(an, limits=by_name[name].motion)
+    return TypedLayout(
+        specs=by_name,
+        areas=typed.areas,
+        shrink=typed.reports,
+        planners=per_type,
+        shared_an=shared,
+        lanes=lanes,
+        lane_error_m=lane_error,
+        docks=tuple(docks),
+        grid=typed.grid,
+    )
+
+
+def radii_of(type_of: Mapping[str, str], specs: Mapping[str, AgentSpec]) -> dict[str, float]:
+    """agent id → radius from agent id → type name."""
+    return {agent_id: specs[name].radius_m for agent_id, name in type_of.items()}
