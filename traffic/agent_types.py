@@ -116,7 +116,7 @@ BUILTIN_TYPES: dict[str, AgentSpec] = {
     "sim": AgentSpec(name="sim", radius_m=0.25, motion=MotionLimits(v_max_mps=1.0)),
     "small": AgentSpec(name="small", radius_m=0.2, motion=MotionLimits(v_max_mps=1.2)),
     "large": AgentSpec(
-        name="large", radius_m=0.4, motion=MotionLimits(v_max_mps=0.8, accel_mps2=0.5, decel_mps2=0.5, turn_time_s=2.0)
+        name="large", radius_m=0.3, motion=MotionLimits(v_max_mps=0.8, accel_mps2=0.5, decel_mps2=0.5, turn_time_s=2.0)
     ),
 }
 

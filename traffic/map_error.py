@@ -24,7 +24,13 @@ edges, 0-1 on hall and rooms, 2-3 on the warehouse, 14-30 on the floor plan; 51 
 disagreement ≥ 0.5 while their views were 0.98-8.6 (views alone catch almost none). Cells with
 disagreement ≥ 0.5 had a mean |u − ū| of 0.84-1.10 against 0.26-0.43 for the rest. Hence the
 defaults: disagreement ≥ 0.5 anywhere (a thin wall projected free can lie in the middle of free
-space), views < 1 (seen from less than one full-weight scan position).
+space), views < 1 (seen from less than one full-weight scan position), anywhere in the free space
+(`boundary_cells=None`; `k` restricts the rule to cells within k cells of a non-free cell). On the
+explored floor plan (300-step budget, 250 rounds, coverage 0.73) the rule catches 30/30 false-free
+cells at a cost of 774 m² of 2232 m² AN and splits the AN into 34 parts (6 without it); within 1
+cell of the boundary it catches 23/30 for 537 m² and 28 parts, so the boundary restriction buys
+little and misses walls projected free in the open. On hall and warehouse it costs 99-174 m² and
+keeps the AN in one or two parts.
 
 Shrink report per type (areas from the AN masks, cells × res²), in this order:
 
@@ -41,7 +47,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import signal
+from scipy import ndimage, signal
 
 from corridor.traffic.navarea import (
     FREE,
@@ -63,12 +69,15 @@ class MapErrorModel:
 
     min_views: float = 1.0
     disagreement_limit: float = 0.5
+    boundary_cells: int | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.min_views) and self.min_views >= 0):
             raise ValueError(f"min_views must be finite and >= 0, got {self.min_views}")
         if not 0.0 < self.disagreement_limit <= 1.0:
             raise ValueError(f"disagreement_limit must lie in (0, 1], got {self.disagreement_limit}")
+        if self.boundary_cells is not None and self.boundary_cells < 1:
+            raise ValueError(f"boundary_cells must be >= 1 or None, got {self.boundary_cells}")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -81,7 +90,13 @@ class MapQuality:
     def uncertain(self, grid: NDArray[np.int8], model: MapErrorModel) -> NDArray[np.bool_]:
         """Projected-free cells the map knows poorly."""
         poor = (self.views < model.min_views) | (self.disagreement >= model.disagreement_limit)
-        return np.asarray((grid == FREE) & poor, dtype=np.bool_)
+        free = grid == FREE
+        if model.boundary_cells is not None:
+            near = ndimage.binary_dilation(
+                ~free, structure=np.ones((3, 3), dtype=np.bool_), iterations=model.boundary_cells
+            )
+            poor &= near
+        return np.asarray(free & poor, dtype=np.bool_)
 
 
 def map_quality(
