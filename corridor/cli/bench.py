@@ -1,4 +1,4 @@
-"""`corridor bench pf|plan|mapf|fleet`: benchmarks that print figures (`--json` for one object).
+"""`corridor bench pf|plan|mapf|fleet|navigation`: benchmarks that print figures (`--json` for one object).
 
 Each benchmark lives in `cli/bench_<name>.py` with `add_arguments(parser)` and `run(args) -> int`.
 """
@@ -14,6 +14,7 @@ BENCHMARKS: dict[str, str] = {
     "plan": "area of navigation + roadmaps build time and query latency on a 1000x1000 map",
     "mapf": "multi-agent planning scaling series on MovingAI and warehouse maps",
     "fleet": "N simulated agents running missions over Zenoh: state throughput and latency",
+    "navigation": "error of navigation on explored maps: AN per type, missions, obstacle margin vs truth",
 }
 
 

@@ -1,0 +1,66 @@
+"""A mixed fleet on one shared lane graph, in-process: missions done, no conflict, margins >= 0."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from corridor.maps import load_workspace
+from corridor.traffic.agent_types import BUILTIN_TYPES, parse_mix
+from corridor.traffic.exploration import ExplorationConfig, run_exploration
+from corridor.traffic.fleet_run import run_fleet
+from corridor.traffic.fleet_types import build_typed_layout
+from corridor.traffic.map_error import map_quality
+from corridor.traffic.pfmap import project_free
+from corridor.traffic.robot import start_poses
+
+
+def test_mixed_fleet_on_the_true_map() -> None:
+    workspace = load_workspace("rooms")
+    mix = parse_mix("small:3,large:2")
+    ids = [f"r{i + 1}" for i in range(mix.n_agents)]
+    type_of = mix.assign(ids)
+    layout = build_typed_layout(
+        ~workspace.occupied, resolution_m=workspace.resolution_m,
+        specs=[BUILTIN_TYPES[name] for name in mix.type_names], n_agents=mix.n_agents, planners=False,
+    )  # fmt: skip
+    assert set(layout.areas) == {"small", "large"}
+    assert layout.lanes.lane_width_m >= 2 * BUILTIN_TYPES["large"].radius_m + 2 * layout.lane_error_m - 1e-9
+    assert all(len(layout.docks_for(name)) == len(layout.docks) for name in layout.areas)
+    poses = start_poses(workspace, n_agents=mix.n_agents, seed=2, radius_m=0.3)
+    run = run_fleet(
+        layout, type_of=type_of, positions={a: (p.x_m, p.y_m) for a, p in zip(ids, poses, strict=True)},
+        missions_per_agent=2, truth=workspace,
+    )  # fmt: skip
+    assert run.failure is None, run.failure
+    assert run.missions_completed == 10 and run.conflicts == 0
+    assert run.obstacle is not None and set(run.obstacle.per_type_m) == {"small", "large"}
+    assert run.obstacle.min_margin_m >= 0.0
+    assert run.min_separation_margin_m >= 0.0
+
+
+def test_explored_map_layout_keeps_the_true_obstacles_away() -> None:
+    workspace = load_workspace("hall")
+    config = ExplorationConfig(steps=20)
+    result = run_exploration(workspace, config)
+    snapshot = result.snapshot
+    grid = project_free(snapshot, threshold=config.pf.free_threshold, obstacle_share_max=config.pf.obstacle_share_max)
+    quality = map_quality(
+        visited=snapshot.visited, obstacle_evidence=snapshot.obstacle_evidence, eta=config.pf.eta,
+        radius_cells=config.pf.association_radius_cells,
+    )  # fmt: skip
+    mix = parse_mix("small:4,large:2")
+    ids = [f"r{i + 1}" for i in range(6)]
+    layout = build_typed_layout(
+        grid, resolution_m=workspace.resolution_m, specs=[BUILTIN_TYPES[n] for n in mix.type_names], n_agents=6,
+        quality=quality, planners=False,
+    )  # fmt: skip
+    report = layout.shrink["large"]
+    assert report.shrink_sensing_m2 > 0 and report.shrink_map_m2 > 0
+    # The AN built on the explored map lies in the true free space, its margin kept.
+    an = layout.areas["large"]
+    rows, cols = np.nonzero(an.mask)
+    assert not workspace.occupied[rows, cols].any()
+    positions = {a: (result.trajectories[a][-1].x_m, result.trajectories[a][-1].y_m) for a in ids}
+    run = run_fleet(layout, type_of=mix.assign(ids), positions=positions, missions_per_agent=1, truth=workspace)
+    assert run.failure is None, run.failure
+    assert run.obstacle is not None and run.obstacle.min_margin_m >= 0.0
