@@ -154,8 +154,8 @@ def _row(
             grid, resolution_m=workspace.resolution_m, specs=type_specs, n_agents=mix.n_agents, quality=quality,
             planners=False,
         )  # fmt: skip
-    except (ValueError, NavigationAreaError) as error:
-        row.update(failure=f"layout: {error}", wall_s=round(time.perf_counter() - started, 2))
+    except (ValueError, NavigationAreaError) as layout_error:
+        row.update(failure=f"layout: {layout_error}", wall_s=round(time.perf_counter() - started, 2))
         return row
     uncertain = free & (layout.grid != 1)
     row["false_free_caught"] = int((false_free & uncertain).sum())
