@@ -4,9 +4,7 @@
                          ──► one planner per type (both roadmaps, the type's motion limits)
                          ──► the shared AN of the envelope type (biggest radius, largest errors)
                          ──► lanes on its safe roadmap, width = biggest diameter + 2·e_lane
-                         ──► docks beside the outermost lanes, inside the shared AN, and
-                             `DOCKS_PER_COMPONENT` more in each part of the lane graph left
-                             without one (a room behind a door the AN closes)
+                         ──► docks beside the outermost lanes, inside the shared AN
 
 e_lane is the navigation error e(x) of the envelope type along its safe roadmap, where the lanes
 run: its `LANE_ERROR_QUANTILE` quantile over the roadmap's points (the paper's static lane width,
@@ -35,13 +33,11 @@ from corridor.traffic.agent_types import AgentSpec
 from corridor.traffic.lanes import LaneGraph, build_lanes
 from corridor.traffic.map_error import MapErrorModel, MapQuality, ShrinkReport, envelope_type, navigation_areas
 from corridor.traffic.missions import add_docks
-from corridor.traffic.navarea import AreaOfNavigation, area_of_navigation
+from corridor.traffic.navarea import AreaOfNavigation
 from corridor.traffic.single_agent import Planner, build_planner
 
 #: The quantile of e(x) along the safe roadmap that sizes the lanes (module docstring).
 LANE_ERROR_QUANTILE = 0.9
-#: Docks added in each part of the lane graph the first placement left without one.
-DOCKS_PER_COMPONENT = 2
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -98,11 +94,12 @@ def build_typed_layout(
     """The multi-type layout (module docstring); `planners=False` skips the per-type roadmaps."""
     by_name = {spec.name: spec for spec in specs}
     kinds = [spec.navigation_type() for spec in by_name.values()]
-    typed = navigation_areas(grid, resolution_m=resolution_m, agent_types=kinds, quality=quality, model=model)
     envelope = envelope_type(kinds)
-    shared = typed.areas[envelope.name] if len(kinds) == 1 else area_of_navigation(
-        typed.grid, resolution_m=resolution_m, agent_type=envelope
-    )  # fmt: skip
+    with_envelope = kinds if len(kinds) == 1 else [*kinds, envelope]
+    typed = navigation_areas(grid, resolution_m=resolution_m, agent_types=with_envelope, quality=quality, model=model)
+    shared = typed.areas[envelope.name]
+    areas = {kind.name: typed.areas[kind.name] for kind in kinds}
+    shrink = {kind.name: typed.reports[kind.name] for kind in kinds}
     shared_planner = build_planner(shared)
     lane_error = float(np.quantile(shared.error_points(roadmap_points(shared_planner)), LANE_ERROR_QUANTILE))
     lanes = build_lanes(
@@ -112,17 +109,16 @@ def build_typed_layout(
         segment_length_m=segment_length_m,
     )
     docks = add_docks(lanes, count=2 * n_agents + 2, inside=shared.contains)
-    docks += _docks_in_every_component(lanes, shared, docks, per_component=DOCKS_PER_COMPONENT)
     if len(docks) < n_agents + 1:
         raise ValueError(f"the map has room for {len(docks)} docks, a fleet of {n_agents} needs {n_agents + 1}")
     per_type: dict[str, Planner] = {}
     if planners:
-        for name, an in typed.areas.items():
+        for name, an in areas.items():
             per_type[name] = shared_planner if an is shared else build_planner(an, limits=by_name[name].motion)
     return TypedLayout(
         specs=by_name,
-        areas=typed.areas,
-        shrink=typed.reports,
+        areas=areas,
+        shrink=shrink,
         planners=per_type,
         shared_an=shared,
         lanes=lanes,
@@ -130,38 +126,6 @@ def build_typed_layout(
         docks=tuple(docks),
         grid=typed.grid,
     )
-
-
-def _docks_in_every_component(
-    lanes: LaneGraph, shared: AreaOfNavigation, docks: Sequence[str], *, per_component: int
-) -> list[str]:
-    """Docks for the parts of the lane graph that got none: an agent that ends its exploration in
-    a room whose door the AN closes (or the map does not know well) still has somewhere to go."""
-    import networkx as nx
-    import shapely
-
-    graph = nx.Graph()
-    for segment_id in lanes.segment_ids():
-        graph.add_node(segment_id)
-        for successor in lanes.successors(segment_id):
-            graph.add_edge(segment_id, successor)
-    added: list[str] = []
-    for component in nx.connected_components(graph):
-        if any(dock in component for dock in docks):
-            continue
-        lane_ids = [s for s in component if lanes.segments[s].kind == "lane"]
-        if not lane_ids:
-            continue
-        mid = lanes.midpoint(lane_ids[0])
-        part = next((p for p in shared.components if shapely.contains_xy(p, mid[0], mid[1])), None)
-        if part is None:
-            continue
-
-        def inside(x: float, y: float, part: object = part) -> bool:
-            return bool(shapely.contains_xy(part, x, y))
-
-        added += add_docks(lanes, count=per_component, inside=inside)
-    return added
 
 
 def radii_of(type_of: Mapping[str, str], specs: Mapping[str, AgentSpec]) -> dict[str, float]:

@@ -63,6 +63,15 @@ from corridor.traffic.navarea import (
 FloatGrid = NDArray[np.float64]
 
 
+#: How the AN keeps off uncertain cells: "error" treats them as unknown (r + e(x) from them, and
+#: they are no landmarks), "footprint" only keeps the agent's disc off them (r). Measured with
+#: `corridor bench navigation` (seed 0): "footprint" keeps more AN (hall full: 1078 against 989 m²
+#: for `sim`) and fits the two-type warehouse after 20 steps, but one `sim` agent on the fully
+#: explored hall came 0.061 m into a true obstacle; with "error" every hall, rooms and warehouse
+#: row kept its margin. Hence "error" by default.
+MARGINS = ("error", "footprint")
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class MapErrorModel:
     """When a projected-free cell counts as surely free (module docstring)."""
@@ -70,12 +79,15 @@ class MapErrorModel:
     min_views: float = 1.0
     disagreement_limit: float = 0.5
     boundary_cells: int | None = None
+    margin: str = "error"
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.min_views) and self.min_views >= 0):
             raise ValueError(f"min_views must be finite and >= 0, got {self.min_views}")
         if not 0.0 < self.disagreement_limit <= 1.0:
             raise ValueError(f"disagreement_limit must lie in (0, 1], got {self.disagreement_limit}")
+        if self.margin not in MARGINS:
+            raise ValueError(f"margin must be one of {MARGINS}, got {self.margin!r}")
         if self.boundary_cells is not None and self.boundary_cells < 1:
             raise ValueError(f"boundary_cells must be >= 1 or None, got {self.boundary_cells}")
 
@@ -217,7 +229,16 @@ def navigation_areas(
         field_all, field_sure = fields[key_all], fields[key_sure]
         disc, _, _ = field_all.navigation_mask(_bare(kind))
         sensing, _, _ = field_all.navigation_mask(kind)
-        an = area_of_navigation(sure, resolution_m=resolution_m, agent_type=kind, field=field_sure)
+        if model.margin == "error":
+            an = area_of_navigation(sure, resolution_m=resolution_m, agent_type=kind, field=field_sure)
+        else:
+            an = area_of_navigation(
+                tri,
+                resolution_m=resolution_m,
+                agent_type=kind,
+                field=field_all,
+                keep_clear=(tri == FREE) & (sure != FREE),
+            )
         areas[kind.name] = an
         reports[kind.name] = ShrinkReport(
             type_name=kind.name,

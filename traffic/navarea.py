@@ -320,11 +320,14 @@ def area_of_navigation(
     resolution_m: float,
     agent_type: AgentType,
     field: FreeSpaceField | None = None,
+    keep_clear: BoolGrid | None = None,
 ) -> AreaOfNavigation:
     """The AN of `agent_type` on a free mask (bool) or a tri-state grid (int: 1 free, 0 unknown, -1 obstacle).
 
     `field` (the grid's `free_space_field`, computed once for several types) saves the distance
-    transforms. Error handling: raises NavigationAreaError on a grid that is not 2-D, a bad
+    transforms. `keep_clear` marks free cells the agent's footprint must not touch although they
+    need no error margin (cells the map knows poorly, traffic.map_error): the AN keeps r from them.
+    Error handling: raises NavigationAreaError on a grid that is not 2-D, a bad
     resolution, or a map where no cell is free enough for this agent type.
     """
     if field is None or field.corner_angle_deg != agent_type.corner_angle_deg:
@@ -332,6 +335,9 @@ def area_of_navigation(
     res = field.resolution_m
     free, clearance, landmark, corners = field.free, field.clearance_grid_m, field.landmark_grid_m, field.corners_m
     mask, error, corner_weight = field.navigation_mask(agent_type)
+    if keep_clear is not None and keep_clear.any():
+        clear_of = _distance_to_blocked(np.logical_not(keep_clear), res)
+        mask = mask & ~keep_clear & (clear_of >= agent_type.radius_m)
     if not mask.any():
         raise NavigationAreaError(
             f"no cell is free enough for agent type {agent_type.name!r} "

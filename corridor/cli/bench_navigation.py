@@ -54,6 +54,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of exploration, missions and the floor plan")
     parser.add_argument("--agent-types", default=None, help="agent-type file (.yaml/.json) beside the built-ins")
     parser.add_argument("--no-map-error", action="store_true", help="take the projected free space as surely free")
+    parser.add_argument(
+        "--map-margin", choices=("error", "footprint"), default="error",
+        help="keep r + e(x) (error) or only r (footprint) from cells the map knows poorly",
+    )  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print one JSON object as the last stdout line")
 
 
@@ -122,7 +126,7 @@ def _row(
     from corridor.traffic.exploration import ExplorationConfig, run_exploration
     from corridor.traffic.fleet_run import run_fleet
     from corridor.traffic.fleet_types import build_typed_layout
-    from corridor.traffic.map_error import map_quality
+    from corridor.traffic.map_error import MapErrorModel, map_quality
     from corridor.traffic.navarea import NavigationAreaError, areas_per_type
     from corridor.traffic.pfmap import project_free, true_pf
 
@@ -152,7 +156,7 @@ def _row(
     try:
         layout = build_typed_layout(
             grid, resolution_m=workspace.resolution_m, specs=type_specs, n_agents=mix.n_agents, quality=quality,
-            planners=False,
+            model=MapErrorModel(margin=args.map_margin), planners=False,
         )  # fmt: skip
     except (ValueError, NavigationAreaError) as layout_error:
         row.update(failure=f"layout: {layout_error}", wall_s=round(time.perf_counter() - started, 2))
