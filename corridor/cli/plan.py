@@ -36,6 +36,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--turn-time", type=float, default=1.0, help="seconds per orientation change (1)")
     parser.add_argument("--json", action="store_true", help="print one JSON object as the last stdout line")
     parser.add_argument("--record", type=Path, default=None, help="write a Rerun recording (.rrd)")
+    parser.add_argument(
+        "--state", type=Path, default=None,
+        help="a host state directory: plan on the AN of the map the host explored, beside the true --map",
+    )  # fmt: skip
+    parser.add_argument("--type", default=None, help="agent type (built-in or from --agent-types): its radius and e(x)")
+    parser.add_argument("--agent-types", type=Path, default=None, help="agent-type file (.yaml/.json)")
 
 
 def parse_point(text: str, *, label: str) -> tuple[float, float]:
@@ -91,7 +97,21 @@ def run(args: argparse.Namespace) -> int:
         workspace = load_workspace(args.map, resolution_m=args.resolution)
     except WorkspaceError as error:
         raise UsageError(str(error)) from None
-    agent_type = AgentType() if args.agent_radius is None else AgentType(radius_m=args.agent_radius)
+    spec = _agent_spec(args)
+    if args.state is not None:
+        from corridor.cli.plan_explored import run_explored
+
+        return run_explored(
+            args, workspace=workspace, spec=spec, modes=("safe", "fast") if args.mode == "both" else (args.mode,),
+            limits=MotionLimits(v_max_mps=args.v_max, accel_mps2=args.accel, decel_mps2=args.decel,
+                                turn_time_s=args.turn_time),
+            start=parse_point(args.start, label="start") if args.start is not None else None,
+            goal=parse_point(args.goal, label="goal") if args.goal is not None else None,
+        )  # fmt: skip
+    if args.type is not None:
+        agent_type = spec.navigation_type()
+    else:
+        agent_type = AgentType() if args.agent_radius is None else AgentType(radius_m=args.agent_radius)
     try:
         an = area_from_workspace(workspace, agent_type)
     except NavigationAreaError as error:
@@ -151,6 +171,30 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary))
     return 0
+
+
+def _agent_spec(args: argparse.Namespace) -> Any:
+    """The --type (default `sim`) from the built-in types and --agent-types; UsageError if unknown."""
+    from dataclasses import replace
+
+    from corridor.agent_types_io import load_agent_types
+    from corridor.cli.main import UsageError
+    from corridor.traffic.agent_types import AgentTypeError
+
+    try:
+        specs = load_agent_types(args.agent_types)
+    except AgentTypeError as error:
+        raise UsageError(str(error)) from None
+    name = "sim" if args.type is None else args.type
+    if name not in specs:
+        raise UsageError(f"--type {name!r} is not a known agent type ({', '.join(sorted(specs))})")
+    spec = specs[name]
+    if args.agent_radius is not None:
+        try:
+            spec = replace(spec, radius_m=args.agent_radius)
+        except AgentTypeError as error:
+            raise UsageError(str(error)) from None
+    return spec
 
 
 def _farthest(
