@@ -70,6 +70,7 @@ class AgentRuntime:
         state_rate_hz: float = 10.0,
         fault: Fault | None = None,
         state_when_idle: bool = False,
+        agent_type: str = "",
     ) -> None:
         self.bus = bus
         self.keys = keys
@@ -79,6 +80,7 @@ class AgentRuntime:
         self.state_period_s = 1.0 / state_rate_hz
         self.fault = fault
         self.state_when_idle = state_when_idle  # publish (mode "idle") before the first plan too
+        self.agent_type = agent_type  # announced in every scan (the host builds one AN per type)
         self.counters = AgentCounters()
         self._seq = 0
         self._last_step = -1
@@ -126,6 +128,7 @@ class AgentRuntime:
             ranges_m=tuple(float(r) for r in ranges),
             contact=contact,
             travelled_m=travelled_m,
+            agent_type=self.agent_type,
         )
         self._last_step = command.step
         self._last_scan = encode(scan)

@@ -58,7 +58,8 @@ from corridor.protocol.messages import (
     ReservationsRequest,
 )
 from corridor.protocol.transport import Bus, Inbox, Received
-from corridor.traffic.controller import Layout, TrafficController, build_layout
+from corridor.traffic.agent_types import BUILTIN_TYPES, AgentSpec
+from corridor.traffic.controller import Layout, TrafficController
 from corridor.traffic.dispatcher import AgentStatus, Dispatch, MissionParams
 from corridor.traffic.events import (
     AgentLost,
@@ -74,8 +75,12 @@ from corridor.traffic.events import (
     StateChanged,
     Tick,
 )
+from corridor.traffic.fleet_types import TypedLayout, build_typed_layout, controller_layout
+from corridor.traffic.map_error import MapQuality
+from corridor.traffic.obstacle_margin import obstacle_margins
 from corridor.traffic.occupancy import Reservation
 from corridor.traffic.roadmap import PlanningError
+from corridor.traffic.world import Workspace
 
 __all__ = ["MAP_DOC", "MISSION_DOC", "FleetConfig", "FleetMetrics", "FleetPhase", "FleetSummary", "Layout"]
 
@@ -93,8 +98,10 @@ class FleetConfig:
     time_scale: float = 10.0  # simulated seconds per wall second
     speed_mps: float = 1.0
     slack_s: float = 3.0
-    robot_radius_m: float = 0.25
-    navigation_error_m: float = 0.1
+    # the agent types the host knows (built-ins + --agent-types); an agent announcing none is `default_type`.
+    # Their AN, lanes and docks come from each type's radius and sonar error model (traffic.fleet_types).
+    agent_types: Mapping[str, AgentSpec] = field(default_factory=lambda: dict(BUILTIN_TYPES))
+    default_type: str = "sim"
     segment_length_m: float = 1.0
     timeout_s: float = 300.0  # wall seconds for the whole mission phase
     tick_s: float = 0.2  # wall seconds between monitor ticks
@@ -120,6 +127,10 @@ class FleetSummary:
     segments: int
     resumed: bool
     timed_out: bool
+    agent_types: dict[str, str] = field(default_factory=dict)  # agent id → type
+    an_m2: dict[str, float] = field(default_factory=dict)  # per type
+    lane_width_m: float = 0.0
+    min_obstacle_margin_m: dict[str, float] | None = None  # per type, vs the true map (simulation)
 
 
 @dataclass(slots=True)
@@ -156,6 +167,9 @@ class FleetPhase:
         self.next_seq = next_seq
         self.on_progress = on_progress
         self.layout: Layout | None = None
+        self.typed: TypedLayout | None = None
+        self.type_of: dict[str, str] = {}
+        self.truth: Workspace | None = None
         self.core: TrafficController | None = None
         self.epoch_ns = 0
         self.bad_states = 0
@@ -174,14 +188,32 @@ class FleetPhase:
         return await asyncio.get_running_loop().run_in_executor(self._pool, function, *args)
 
     # -- preparation -----------------------------------------------------------------------------
-    async def prepare(self, grid: np.ndarray[Any, Any], *, resolution_m: float, agent_ids: list[str]) -> None:
+    async def prepare(
+        self,
+        grid: np.ndarray[Any, Any],
+        *,
+        resolution_m: float,
+        agent_ids: list[str],
+        type_of: Mapping[str, str] | None = None,
+        quality: MapQuality | None = None,
+        truth: Workspace | None = None,
+    ) -> None:
+        """The layout of the fleet's types on the explored map (`quality`: the PF map's own error);
+        `truth` (simulation) lets the summary check every reported pose against the real obstacles.
+        Raises ValueError on an agent of an unknown type or a map without room for the fleet."""
         started = time.monotonic()
         c = self.config
-        self.layout = await asyncio.to_thread(
-            build_layout, grid, resolution_m=resolution_m, robot_radius_m=c.robot_radius_m,
-            navigation_error_m=c.navigation_error_m, segment_length_m=c.segment_length_m, n_agents=len(agent_ids),
-            docks_required=c.docks_required,
+        self.type_of = {a: (type_of or {}).get(a) or c.default_type for a in agent_ids}
+        unknown = sorted({t for t in self.type_of.values() if t not in c.agent_types})
+        if unknown:
+            raise ValueError(f"agent type(s) {', '.join(unknown)} unknown to the host (known: {sorted(c.agent_types)})")
+        specs = [c.agent_types[name] for name in sorted(set(self.type_of.values()))]
+        self.truth = truth
+        self.typed = await asyncio.to_thread(
+            build_typed_layout, grid, resolution_m=resolution_m, specs=specs, n_agents=len(agent_ids),
+            segment_length_m=c.segment_length_m, quality=quality, docks_required=c.docks_required,
         )  # fmt: skip
+        self.layout = controller_layout(self.typed)
         layout = self.layout
         log.info(
             "layout: %d roadmap edges, %d segments, %d docks in %.2f s",
@@ -192,10 +224,13 @@ class FleetPhase:
             missions_per_agent=c.missions_per_agent, speed_mps=c.speed_mps, slack_s=c.slack_s, seed=c.seed,
             start_margin_s=max(1.0, c.delivery_s * c.time_scale),
         )  # fmt: skip
+        radii = {a: c.agent_types[t].radius_m for a, t in self.type_of.items()}
         self.core = TrafficController(
-            layout=layout, agent_ids=agent_ids, params=params, robot_radius_m=c.robot_radius_m,
-            expire_after_s=max(30.0, 4 * c.slack_s),
+            layout=layout, agent_ids=agent_ids, params=params, robot_radius_m=max(radii.values()),
+            expire_after_s=max(30.0, 4 * c.slack_s), radii_m=radii,
         )  # fmt: skip
+        for name, an in self.typed.areas.items():
+            log.info("agent type %s: AN %.1f m², e(x) up to %.3f m", name, an.area_m2, an.max_error_m)
         # subscribe now: once the host says "executing", states must reach it
         self.states: Inbox[Received] = self.bus.subscribe(self.keys.all_states, maxsize=65536)
         self.bus.serve(self.keys.host_plan, self._answer_plan)
@@ -217,12 +252,19 @@ class FleetPhase:
 
     # -- queryables -----------------------------------------------------------------------------
     async def _answer_plan(self, payload: bytes | None) -> bytes:
-        assert self.layout is not None
+        assert self.layout is not None and self.typed is not None
         request = decode(payload or b"", expect=PlanRequest)
         base: dict[str, Any] = dict(agent_id=HOST_ID, seq=self.next_seq(), stamp_ns=time.time_ns())
+        type_name = request.agent_type or self.config.default_type
+        planner = self.typed.planners.get(type_name)
+        if planner is None:  # per type (issue 14): each type plans on its own AN
+            known = ", ".join(sorted(self.typed.planners))
+            reply = PlanReply(**base, error=f"unknown agent type {type_name!r} (this fleet: {known})", nodes=0,
+                              length_m=0.0, execution_time_s=0.0, complexity=0.0, xs_m=(), ys_m=())  # fmt: skip
+            return encode(reply)
         try:
             planned = await asyncio.to_thread(
-                self.layout.planner.plan,
+                planner.plan,
                 (request.start_x_m, request.start_y_m),
                 (request.goal_x_m, request.goal_y_m),
                 mode=request.mode,
@@ -420,12 +462,26 @@ class FleetPhase:
         s = self.core.summary(now)
         for conflict in s.first_conflicts:
             log.error("validator: %s", conflict)
+        margins = None
+        if self.truth is not None and self.typed is not None:  # every reported pose vs the real obstacles
+            reported = {a: np.column_stack([t.x_m, t.y_m]) for a, t in self.core.reported.items() if t.t_s}
+            radii = {a: self.typed.specs[t].radius_m for a, t in self.type_of.items()}
+            report = obstacle_margins(self.truth, reported, radius_of=radii, type_of=self.type_of)
+            margins = report.per_type_m
+            for agent in report.violations():
+                log.error(
+                    "%s (%s) came %.3f m into a true obstacle at (%.2f, %.2f)", agent.agent_id, agent.type_name,
+                    -agent.margin_m, *agent.location_m,
+                )  # fmt: skip
         return FleetSummary(
             missions=s.missions, missions_completed=s.missions_completed, conflicts=s.conflicts,
             min_separation_margin_m=s.min_separation_margin_m, replans=s.replans, agents_lost=s.agents_lost,
             agents_stuck=s.agents_stuck, agents_unfinished=s.agents_unfinished, sim_time_s=now,
             state_msgs=s.state_msgs, bad_states=self.bad_states, docks=s.docks, segments=s.segments,
-            resumed=self.resumed, timed_out=timed_out,
+            resumed=self.resumed, timed_out=timed_out, agent_types=dict(self.type_of),
+            an_m2={} if self.typed is None else {n: round(an.area_m2, 2) for n, an in self.typed.areas.items()},
+            lane_width_m=self.layout.lanes.lane_width_m if self.layout is not None else 0.0,
+            min_obstacle_margin_m=margins,
         )  # fmt: skip
 
     def close(self) -> None:

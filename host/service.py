@@ -27,6 +27,7 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -40,6 +41,7 @@ from corridor.protocol.keys import HOST_ID, KeyError_, Keys
 from corridor.protocol.messages import HostStatus, MoveCommand, Scan, StopCommand
 from corridor.protocol.transport import Bus, Inbox, LivelinessEvent, Received
 from corridor.traffic.exploration import ExplorationSession, ScanRecord
+from corridor.traffic.map_error import MapQuality, map_quality
 from corridor.traffic.pfmap import MapMetrics, evaluate_map, project_free
 from corridor.traffic.robot import Pose
 from corridor.traffic.world import Workspace
@@ -78,6 +80,10 @@ class HostSummary:
     resumed: bool = False
     bad_states: int = 0
     agents_stuck: tuple[str, ...] = ()
+    agent_types: dict[str, int] = field(default_factory=dict)  # type → agents of it
+    an_m2: dict[str, float] = field(default_factory=dict)  # area of navigation per type
+    lane_width_m: float | None = None
+    min_obstacle_margin_m: dict[str, float] | None = None  # per type: reported poses vs the true map
 
 
 @dataclass(slots=True)
@@ -86,6 +92,7 @@ class _AgentView:
     last_seq: int = -1
     pose: Pose | None = None
     alive: bool = True
+    agent_type: str = ""  # announced in its scans
 
 
 @dataclass(slots=True)
@@ -123,6 +130,9 @@ def mission_failure(summary: FleetSummary) -> str | None:
         problems.append(f"agents stuck: {', '.join(summary.agents_stuck)}")
     if summary.timed_out:
         problems.append("mission timed out")
+    for type_name, margin in sorted((summary.min_obstacle_margin_m or {}).items()):
+        if margin < 0:
+            problems.append(f"type {type_name} came {-margin:.3f} m into a true obstacle")
     return "; ".join(problems) if problems else None
 
 
@@ -192,6 +202,7 @@ class HostService:
             return
         view.last_seq = scan.seq
         view.pose = Pose(x_m=scan.x_m, y_m=scan.y_m, heading_rad=scan.heading_rad)
+        view.agent_type = scan.agent_type
         state.pending[sender] = scan
         self._changed.set()
 
@@ -431,6 +442,10 @@ class HostService:
             resumed=fleet.resumed if fleet else False,
             bad_states=fleet.bad_states if fleet else 0,
             agents_stuck=fleet.agents_stuck if fleet else (),
+            agent_types=dict(Counter(fleet.agent_types.values())) if fleet else {},
+            an_m2=dict(fleet.an_m2) if fleet else {},
+            lane_width_m=fleet.lane_width_m if fleet else None,
+            min_obstacle_margin_m=fleet.min_obstacle_margin_m if fleet else None,
         )
 
     def _is_alive(self, agent_id: str) -> bool:
@@ -452,20 +467,27 @@ class HostService:
         if saved is not None and grid_saved is not None and self.store is not None:
             meta = self.store.load(MAP_DOC) or {}
             grid, agent_ids = grid_saved, list(meta["agent_ids"])
+            type_of = dict(meta.get("agent_types", {}))
+            store = self.store
+            quality = self._map_quality(store.load_array("pf/visited"), store.load_array("pf/obstacle_evidence"))
             self._exploration_steps = int(meta.get("steps", 0))
             self.state.scans_total = int(meta.get("scans", 0))
         elif self.config.map_source == "truth":  # exploration skipped (benchmarks): the true map
             grid = np.where(self.workspace.free, 1, -1).astype(np.int8)
             agent_ids = self.state.live_ids()
+            type_of, quality = self._announced_types(agent_ids), None
         else:
             pf = self.config.exploration.pf
             snapshot = self.session.snapshot()
             grid = project_free(snapshot, threshold=pf.free_threshold, obstacle_share_max=pf.obstacle_share_max)
             agent_ids = self.state.live_ids()
+            type_of = self._announced_types(agent_ids)
+            quality = self._map_quality(snapshot.visited, snapshot.obstacle_evidence)
             if self.store is not None:  # the PF map itself, its projection, and who the fleet is
                 self.store.save(
                     MAP_DOC,
-                    {"agent_ids": agent_ids, "steps": self.session.move_rounds, "scans": self.state.scans_total},
+                    {"agent_ids": agent_ids, "steps": self.session.move_rounds, "scans": self.state.scans_total,
+                     "agent_types": type_of},  # fmt: skip
                     arrays={
                         "map/grid": grid,
                         "pf/u": snapshot.u,
@@ -477,7 +499,10 @@ class HostService:
         fleet = self._new_fleet_phase()
         self.fleet = fleet
         try:
-            await fleet.prepare(grid, resolution_m=self.workspace.resolution_m, agent_ids=agent_ids)
+            await fleet.prepare(
+                grid, resolution_m=self.workspace.resolution_m, agent_ids=agent_ids, type_of=type_of, quality=quality,
+                truth=self.workspace,
+            )  # fmt: skip
         except ValueError as error:
             raise RuntimeError(f"cannot lay out missions on this map: {error}") from None
         if saved is not None:
@@ -497,6 +522,20 @@ class HostService:
         if verdict is not None and self.failure is None:
             self.failure = verdict
             log.error("mission failed: %s", verdict)
+
+    def _announced_types(self, agent_ids: list[str]) -> dict[str, str]:
+        """agent id → the type it announced in its scans ("" when it announced none)."""
+        return {a: self.state.agents[a].agent_type for a in agent_ids if a in self.state.agents}
+
+    def _map_quality(self, visited: Any, evidence: Any) -> MapQuality | None:
+        """The PF map's own error (traffic.map_error) from its visited cells and shadow evidence."""
+        if visited is None or evidence is None:
+            return None
+        pf = self.config.exploration.pf
+        return map_quality(
+            visited=np.asarray(visited, dtype=np.bool_), obstacle_evidence=np.asarray(evidence), eta=pf.eta,
+            radius_cells=pf.association_radius_cells,
+        )  # fmt: skip
 
     def _resumable(self) -> bool:
         return self.store is not None and self.store.load(MISSION_DOC) is not None

@@ -48,6 +48,11 @@ def text(*, max_len: int = MAX_STRING, choices: frozenset[str] | None = None, id
     return _spec("str", max_len=max_len, choices=choices, identifier=identifier)
 
 
+def optional_id(*, default: str = "") -> Any:
+    """An id field that may be empty (absent from older peers): its default, or a valid id."""
+    return field(default=default, metadata={"kind": "str", "max_len": 64, "choices": None, "optional_id": True})
+
+
 def flag() -> Any:
     return _spec("bool")
 
@@ -74,7 +79,7 @@ def _check_text(name: str, field_name: str, value: Any, meta: dict[str, Any]) ->
         raise FieldError(name, field_name, f"expected a string, got {type(value).__name__}")
     if len(value) > meta["max_len"]:
         raise FieldError(name, field_name, f"string longer than {meta['max_len']} characters")
-    if meta.get("identifier") and not ID_PATTERN.fullmatch(value):
+    if (meta.get("identifier") or (meta.get("optional_id") and value)) and not ID_PATTERN.fullmatch(value):
         raise FieldError(name, field_name, f"{value!r} is not a valid id (1-64 of A-Z a-z 0-9 _ . -)")
     choices = meta.get("choices")
     if choices is not None and value not in choices:
@@ -143,6 +148,7 @@ class Scan(Message):
     ranges_m: tuple[float, ...] = reals(max_len=MAX_SENSORS, lo=0.0)
     contact: bool = flag()
     travelled_m: float = real(lo=0.0, hi=1e6)
+    agent_type: str = optional_id()  # the agent announces its type (issue 14); "" = the host's default
 
     def _check(self) -> None:
         if len(self.ranges_m) != self.n_sensors:
@@ -252,6 +258,7 @@ class PlanRequest(Message):
     goal_x_m: float = real()
     goal_y_m: float = real()
     mode: str = text(choices=frozenset({"safe", "fast"}))
+    agent_type: str = optional_id()  # plan on this type's area of navigation; "" = the host's default
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

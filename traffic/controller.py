@@ -36,7 +36,7 @@ mission time at a high time scale is not read as a straight chord across a corne
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -150,10 +150,12 @@ class TrafficController:
         params: MissionParams,
         robot_radius_m: float,
         expire_after_s: float = 30.0,
+        radii_m: Mapping[str, float] | None = None,
     ) -> None:
         self.layout = layout
         self.params = params
         self.robot_radius_m = robot_radius_m
+        self.radii_m = dict(radii_m or {})  # per agent (a fleet of several types); default robot_radius_m
         self.expire_after_s = expire_after_s
         self.dispatcher = Dispatcher(
             lanes=layout.lanes, table=OccupancyTable(), docks=layout.docks, agent_ids=agent_ids, params=params
@@ -290,7 +292,7 @@ class TrafficController:
     def summary(self, now_s: float) -> TrafficSummary:
         d = self.dispatcher
         motion = self.executed_trajectories()
-        radii = {a: self.robot_radius_m for a in d.agents}
+        radii = {a: self.radii_m.get(a, self.robot_radius_m) for a in d.agents}
         real = {a: Trajectory(t_s=t, xy_m=p, parked=False, waiting_before=False) for a, (t, p) in motion.items()}
         conflicts = validate(
             d.executed_windows(now_s), conflicting=self.layout.lanes.conflicting, trajectories=real, radii_m=radii

@@ -30,6 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from corridor.traffic.agent_types import AgentSpec
+from corridor.traffic.controller import Layout
 from corridor.traffic.lanes import LaneGraph, build_lanes
 from corridor.traffic.map_error import MapErrorModel, MapQuality, ShrinkReport, envelope_type, navigation_areas
 from corridor.traffic.missions import add_docks
@@ -49,6 +50,7 @@ class TypedLayout:
     shrink: dict[str, ShrinkReport]
     planners: dict[str, Planner]
     shared_an: AreaOfNavigation
+    shared_planner: Planner
     lanes: LaneGraph
     lane_error_m: float
     docks: tuple[str, ...]
@@ -90,8 +92,10 @@ def build_typed_layout(
     quality: MapQuality | None = None,
     model: MapErrorModel | None = None,
     planners: bool = True,
+    docks_required: bool = True,
 ) -> TypedLayout:
-    """The multi-type layout (module docstring); `planners=False` skips the per-type roadmaps."""
+    """The multi-type layout (module docstring); `planners=False` skips the per-type roadmaps;
+    `docks_required=False` accepts fewer docks than agents + 1 (at least one)."""
     by_name = {spec.name: spec for spec in specs}
     kinds = [spec.navigation_type() for spec in by_name.values()]
     envelope = envelope_type(kinds)
@@ -109,7 +113,7 @@ def build_typed_layout(
         segment_length_m=segment_length_m,
     )
     docks = add_docks(lanes, count=2 * n_agents + 2, inside=shared.contains)
-    if len(docks) < n_agents + 1:
+    if len(docks) < (n_agents + 1 if docks_required else 1):
         raise ValueError(f"the map has room for {len(docks)} docks, a fleet of {n_agents} needs {n_agents + 1}")
     per_type: dict[str, Planner] = {}
     if planners:
@@ -121,6 +125,7 @@ def build_typed_layout(
         shrink=shrink,
         planners=per_type,
         shared_an=shared,
+        shared_planner=shared_planner,
         lanes=lanes,
         lane_error_m=lane_error,
         docks=tuple(docks),
@@ -131,3 +136,9 @@ def build_typed_layout(
 def radii_of(type_of: Mapping[str, str], specs: Mapping[str, AgentSpec]) -> dict[str, float]:
     """agent id → radius from agent id → type name."""
     return {agent_id: specs[name].radius_m for agent_id, name in type_of.items()}
+
+
+def controller_layout(typed: TypedLayout) -> Layout:
+    """The traffic core's `Layout` of a multi-type layout: the shared AN, its planner, the lanes and
+    docks every type uses (the per-type ANs and planners stay on the TypedLayout)."""
+    return Layout(an=typed.shared_an, planner=typed.shared_planner, lanes=typed.lanes, docks=typed.docks)

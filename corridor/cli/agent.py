@@ -48,6 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--state-rate-hz", type=float, default=10.0, help="state rate while executing (10)")
     parser.add_argument("--fault", default=None, help="inject a fault: delay:AT_S:DURATION_S (mission time)")
+    parser.add_argument("--type", dest="agent_type", default="sim", help="agent type, announced to the host")
+    parser.add_argument("--agent-types", default=None, help="agent-type file (.yaml/.json) beside the built-ins")
     parser.add_argument("--exit-with-parent", action="store_true", help="stop when the parent process dies")
     parser.add_argument(
         "--state-when-idle", action="store_true", help="publish state before the first plan too (benchmarks)"
@@ -84,6 +86,16 @@ def run(args: argparse.Namespace) -> int:
         workspace = load_workspace(args.map, resolution_m=args.resolution)
     except WorkspaceError as error:
         raise UsageError(str(error)) from None
+    from corridor.agent_types_io import load_agent_types
+    from corridor.traffic.agent_types import AgentTypeError
+
+    try:
+        spec = load_agent_types(args.agent_types).get(args.agent_type)
+    except AgentTypeError as error:
+        raise UsageError(str(error)) from None
+    if spec is None:
+        raise UsageError(f"--type {args.agent_type!r} is not a known agent type")
+    args.agent_spec = spec
     fault = None
     if args.fault:
         from corridor.cli.checks import parse_fault
@@ -143,14 +155,15 @@ async def _serve(
                 robot=SimRobot(
                     workspace=workspace,
                     pose=poses[index],
-                    sonar=defaults.sonar,
-                    radius_m=defaults.robot_radius_m,
+                    sonar=args.agent_spec.sensor,  # the type's sonar: the model its e(x) comes from
+                    radius_m=args.agent_spec.radius_m,
                     seed=robot_seed(args.seed, index),
                 ),
-                max_range_m=defaults.sonar.max_range_m,
+                max_range_m=args.agent_spec.sensor.max_range_m,
                 state_rate_hz=args.state_rate_hz,
                 fault=fault,
                 state_when_idle=args.state_when_idle,
+                agent_type=args.agent_spec.name,
             )
             for agent_id, index in zip(ids, indices, strict=True)
         ]

@@ -48,6 +48,10 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--slack", type=float, default=3.0, help="lateness (sim s) that triggers a re-plan (3)")
     parser.add_argument("--mission-timeout", type=float, default=300.0, help="wall seconds for the missions (300)")
     parser.add_argument("--state", metavar="DIR", default=None, help="persist host state here; resume if present")
+    parser.add_argument(
+        "--agent-types", metavar="FILE", default=None,
+        help="agent-type file (.yaml/.json) beside the built-ins sim, small, large (agents announce their type)",
+    )  # fmt: skip
 
 
 def host_config(args: argparse.Namespace) -> HostConfig:
@@ -63,9 +67,16 @@ def host_config(args: argparse.Namespace) -> HostConfig:
     check_non_negative(args.min_round, flag="--min-round")
     check_port(args.port, allow_zero=True)
     exploration = exploration_config(args)
+    from corridor.agent_types_io import load_agent_types
+    from corridor.traffic.agent_types import AgentTypeError
+
+    try:
+        agent_types = load_agent_types(args.agent_types)
+    except AgentTypeError as error:
+        raise UsageError(str(error)) from None
     missions = FleetConfig(
         missions_per_agent=args.missions, time_scale=args.time_scale, speed_mps=args.speed, slack_s=args.slack,
-        robot_radius_m=exploration.robot_radius_m, timeout_s=args.mission_timeout, seed=args.seed,
+        agent_types=agent_types, timeout_s=args.mission_timeout, seed=args.seed,
     )  # fmt: skip
     try:
         check_id("fleet", args.fleet)

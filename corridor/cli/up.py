@@ -46,6 +46,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "an agent with --agent-fault always gets its own)",
     )
     parser.add_argument(
+        "--mix", default=None, metavar="TYPE:N,...",
+        help="fleet of several agent types, e.g. small:4,large:2 (sets --agents; default: --agents of type sim)",
+    )  # fmt: skip
+    parser.add_argument(
         "--agent-fault",
         action="append",
         default=[],
@@ -60,9 +64,18 @@ def free_port() -> int:
         return int(sock.getsockname()[1])
 
 
+def agent_type_of(args: argparse.Namespace, number: int) -> str:
+    """The type of agent r<number> under --mix (r1.. get the mix's first type, and so on)."""
+    for name, count in getattr(args, "mix_counts", ()):
+        if number <= count:
+            return str(name)
+        number -= count
+    return "sim"
+
+
 def agent_groups(args: argparse.Namespace) -> list[tuple[int, int]]:
     """(first number, count) of every agent process: agents r1..rN packed `--agents-per-process`
-    to a process (an agent with an injected fault alone in its own)."""
+    to a process (an agent with an injected fault alone in its own; one type per process)."""
     per = args.agents_per_process or (1 if args.agents <= 8 else 50)
     faulty = {int(f.partition("=")[0][1:]) for f in args.agent_fault if f.partition("=")[0][1:].isdigit()}
     groups: list[tuple[int, int]] = []
@@ -73,7 +86,11 @@ def agent_groups(args: argparse.Namespace) -> list[tuple[int, int]]:
             number += 1
             continue
         count = 0
-        while count < per and number + count <= args.agents and number + count not in faulty:
+        kind = agent_type_of(args, number)
+        while (
+            count < per and number + count <= args.agents and number + count not in faulty
+            and agent_type_of(args, number + count) == kind
+        ):  # fmt: skip
             count += 1
         groups.append((number, count))
         number += count
@@ -106,6 +123,9 @@ def agent_command(args: argparse.Namespace, agent_id: str, port: int, *, first: 
     ]
     if args.resolution is not None:
         command += ["--resolution", str(args.resolution)]
+    command += ["--type", agent_type_of(args, first)]
+    if args.agent_types is not None:
+        command += ["--agent-types", str(args.agent_types)]
     for fault in args.agent_fault:
         target, _, spec = fault.partition("=")
         if count == 1 and target == f"{agent_id}{first}":
@@ -171,6 +191,15 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--zenoh: `up` runs host and agents on loopback; use `corridor host --zenoh` for a router")
     if args.record and args.no_record:
         raise UsageError("--record and --no-record exclude each other")
+    if args.mix is not None:
+        from corridor.agent_types_io import load_agent_types
+        from corridor.traffic.agent_types import AgentTypeError, parse_mix
+
+        try:
+            mix = parse_mix(args.mix, known=load_agent_types(args.agent_types))
+        except AgentTypeError as error:
+            raise UsageError(f"--mix: {error}") from None
+        args.agents, args.mix_counts = mix.n_agents, mix.counts
     if not args.record and not args.no_record:
         Path("runs").mkdir(exist_ok=True)  # the default place, and the only directory `up` creates
         args.record = str(Path("runs") / f"up-{time.strftime('%Y%m%d-%H%M%S')}.rrd")
