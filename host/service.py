@@ -84,6 +84,8 @@ class HostSummary:
     an_m2: dict[str, float] = field(default_factory=dict)  # area of navigation per type
     lane_width_m: float | None = None
     min_obstacle_margin_m: dict[str, float] | None = None  # per type: reported poses vs the true map
+    agents_unfinished: tuple[str, ...] = ()
+    mission_sim_s: float = 0.0  # mission clock at the end of the mission phase
 
 
 @dataclass(slots=True)
@@ -446,6 +448,8 @@ class HostService:
             an_m2=dict(fleet.an_m2) if fleet else {},
             lane_width_m=fleet.lane_width_m if fleet else None,
             min_obstacle_margin_m=fleet.min_obstacle_margin_m if fleet else None,
+            agents_unfinished=fleet.agents_unfinished if fleet else (),
+            mission_sim_s=fleet.sim_time_s if fleet else 0.0,
         )
 
     def _is_alive(self, agent_id: str) -> bool:

@@ -39,7 +39,7 @@ eq (19)).
 from __future__ import annotations
 
 import math
-from collections.abc import Hashable, Mapping, Sequence
+from collections.abc import Callable, Hashable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -92,6 +92,7 @@ class LaneGraph:
     _successors: dict[str, list[str]] = field(default_factory=dict)
     _distance_cache: dict[str, dict[SegmentId, float]] = field(default_factory=dict)
     _conflicts: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    _midpoints: dict[str, tuple[float, float]] = field(default_factory=dict)
 
     # SegmentGraph -----------------------------------------------------------------------------
     def segment_ids(self) -> list[SegmentId]:
@@ -99,6 +100,10 @@ class LaneGraph:
 
     def successors(self, segment_id: SegmentId) -> list[SegmentId]:
         return list(self._successors.get(str(segment_id), ()))
+
+    def successor_ids(self, segment_id: str) -> Sequence[str]:
+        """The successors without a copy (read-only; for hot loops)."""
+        return self._successors.get(segment_id, ())
 
     def traversal_time_s(self, segment_id: SegmentId, speed: float) -> float:
         return self.segments[str(segment_id)].length_m / speed
@@ -176,9 +181,11 @@ class LaneGraph:
         return found
 
     def midpoint(self, segment_id: SegmentId) -> tuple[float, float]:
-        points = self.segments[str(segment_id)].polyline_m
-        x, y = point_at_arc(points, polyline_length(points) / 2.0)
-        return x, y
+        found = self._midpoints.get(str(segment_id))
+        if found is None:
+            points = self.segments[str(segment_id)].polyline_m
+            found = self._midpoints[str(segment_id)] = point_at_arc(points, polyline_length(points) / 2.0)
+        return found
 
     def nearest_segment(self, x_m: float, y_m: float) -> str:
         best, best_d = "", math.inf
@@ -314,8 +321,13 @@ def build_lanes(
     navigation_error_m: float,
     segment_length_m: float,
     strategy: int = 2,
+    lane_fits: Callable[[Points], bool] | None = None,
 ) -> LaneGraph:
     """Lanes, segments, junction zones and transitions of a safe roadmap (module docstring).
+
+    `lane_fits(points) -> bool`, when given, says whether a lane line lies in the area of
+    navigation; a corridor gets fewer lanes until its outermost ones do (the roadmap's clearance is
+    sampled on a grid and can be 0.15 m more generous than the AN polygon).
 
     Error handling: raises LaneError for non-positive sizes, an unknown strategy, or a roadmap
     node/edge without the attributes named in the module docstring.
@@ -331,7 +343,20 @@ def build_lanes(
         clearance = data.get("min_clearance_m")
         if clearance is None or "polyline" not in data:
             raise LaneError(f"roadmap edge ({a}, {b}) lacks 'polyline' or 'min_clearance_m'")
-        n_lanes[(a, b)] = max(1, int(math.floor(2.0 * float(clearance) / w + 1e-9)))
+        n = max(1, int(math.floor(2.0 * float(clearance) / w + 1e-9)))
+        if lane_fits is not None:  # the clearance is sampled; the area of navigation has the last word
+            polyline = np.asarray(data["polyline"], dtype=np.float64).reshape(-1, 2)
+            length = polyline_length(polyline)
+            while n > 1:
+                trim = max(w, n * w / 2.0)
+                if length - 2 * trim <= 1e-6:
+                    break
+                middle = sub_polyline(polyline, trim, length - trim)
+                outer = (n - 1) / 2.0 * w
+                if all(lane_fits(_offset_line(middle, side * outer)) for side in (-1.0, 1.0)):
+                    break
+                n -= 1
+        n_lanes[(a, b)] = n
     radius: dict[Hashable, float] = {}
     for node, data in roadmap.nodes(data=True):
         if "xy" not in data:

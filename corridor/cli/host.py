@@ -52,6 +52,13 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
         "--agent-types", metavar="FILE", default=None,
         help="agent-type file (.yaml/.json) beside the built-ins sim, small, large (agents announce their type)",
     )  # fmt: skip
+    parser.add_argument(
+        "--map-source",
+        choices=("explored", "truth"),
+        default="explored",
+        help="lay out the missions on the explored PF map, or on the true map with exploration skipped "
+        "(round 0 only, for the start poses; benchmarks) (default: %(default)s)",
+    )
 
 
 def host_config(args: argparse.Namespace) -> HostConfig:
@@ -91,6 +98,7 @@ def host_config(args: argparse.Namespace) -> HostConfig:
         min_round_s=args.min_round,
         missions=missions,
         state_dir=args.state,
+        map_source=args.map_source,
     )
 
 
