@@ -7,10 +7,11 @@ exploration is skipped (round 0 for the start poses, lanes on the true map); `ex
 exploration first, as `corridor up` does by default.
 
 Per row: map, agents, missions, time_scale, seed, missions_completed, conflicts,
-min_separation_margin_m, replans, wall_s, sim_s, missions_per_sim_hour, failure. A row fails
-when its run failed (`failure` not null: conflicts, negative margin, missions undone, lost or stuck
-agents). Progress on stderr; `--json` prints one JSON object (`rows`, `failed_rows`) as the last
-line. Exit code 1 when any row failed.
+min_separation_margin_m, min_obstacle_margin_m (per agent type: reported poses against the true
+obstacles, minus the type's radius; negative fails the run), replans, wall_s, sim_s,
+missions_per_sim_hour, failure. A row fails when its run failed (`failure` not null: conflicts,
+negative margin, missions undone, lost or stuck agents). Progress on stderr; `--json` prints one
+JSON object (`rows`, `failed_rows`) as the last line. Exit code 1 when any row failed.
 """
 
 from __future__ import annotations
@@ -67,7 +68,8 @@ def _row(args: argparse.Namespace, agents: int, seed: int, scale: float) -> dict
     lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
     if not lines:
         tail = done.stderr.strip().splitlines()[-1:] or ["no output"]
-        row.update(missions_completed=0, conflicts=None, min_separation_margin_m=None, replans=None, wall_s=wall,
+        row.update(missions_completed=0, conflicts=None, min_separation_margin_m=None, min_obstacle_margin_m=None,
+                   replans=None, wall_s=wall,
                    sim_s=None, missions_per_sim_hour=None, failure=f"exit {done.returncode}: {tail[0]}")  # fmt: skip
         return row
     summary = json.loads(lines[-1])
@@ -75,7 +77,8 @@ def _row(args: argparse.Namespace, agents: int, seed: int, scale: float) -> dict
     completed = int(summary["missions_completed"])
     row.update(
         missions_completed=completed, conflicts=summary["conflicts"],
-        min_separation_margin_m=summary["min_separation_margin_m"], replans=summary["replans"], wall_s=wall,
+        min_separation_margin_m=summary["min_separation_margin_m"],
+        min_obstacle_margin_m=summary.get("min_obstacle_margin_m"), replans=summary["replans"], wall_s=wall,
         sim_s=sim_s, missions_per_sim_hour=completed / sim_s * 3600.0 if sim_s > 0 else None,
         failure=summary["failure"],
     )  # fmt: skip
@@ -103,7 +106,8 @@ def run(args: argparse.Namespace) -> int:
                 print(
                     f"{row['map']} agents {agents:>3} scale {scale:>4g} seed {seed:>2}: "
                     f"{row['missions_completed']}/{row['missions']} missions, conflicts {row['conflicts']}, "
-                    f"margin {'-' if margin is None else f'{margin:.3f}'} m, replans {row['replans']}, "
+                    f"margin {'-' if margin is None else f'{margin:.3f}'} m, "
+                    f"obstacle margin {row['min_obstacle_margin_m'] or '-'}, replans {row['replans']}, "
                     f"{row['wall_s']:.1f} s" + (f"  FAILED: {row['failure']}" if row["failure"] else ""),
                     file=sys.stderr,
                     flush=True,
