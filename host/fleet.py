@@ -238,6 +238,8 @@ class FleetPhase:
         self.bus.serve(self.keys.host_reservations, self._answer_reservations)
         if self.recorder is not None:
             await self._on_core(self.recorder.log_layout, layout)
+            if len(self.typed.areas) > 1:  # world/an/<type> of every type (the shared one is logged above)
+                await self._on_core(self.recorder.log_type_areas, self.typed.areas)
 
     def restore(self, document: Mapping[str, Any]) -> None:
         assert self.core is not None

@@ -37,6 +37,7 @@ from corridor.protocol.messages import AgentState
 from corridor.traffic.exploration import ExplorationResult, ScanRecord
 from corridor.traffic.lanes import LaneGraph
 from corridor.traffic.missions import Dispatch
+from corridor.traffic.navarea import AreaOfNavigation
 from corridor.traffic.occupancy import OccupancyTable
 from corridor.traffic.pfmap import MapMetrics, PFParams, PFSnapshot, project_free
 from corridor.traffic.robot import Pose
@@ -164,6 +165,13 @@ class Recorder:
         self.rec.log(f"{entity}/rays", rr.LineStrips3D(strips, colors=[colour], radii=[0.02]))
 
     # -- mission phase -----------------------------------------------------------------------
+    def log_type_areas(self, areas: Mapping[str, AreaOfNavigation]) -> None:
+        """world/an/<type>: the area of navigation of every agent type of the fleet (static)."""
+        from corridor.host.record_planning import log_area_of_navigation
+
+        for an in areas.values():
+            log_area_of_navigation(self.rec, an)
+
     def log_layout(self, layout: Layout) -> None:
         """The AN, both roadmaps, a sample safe and fast path, lanes, segments and docks (static)."""
         from corridor.host.record_planning import log_planning
