@@ -254,13 +254,17 @@ def navigation_areas(
 
 def envelope_type(agent_types: Sequence[AgentType]) -> AgentType:
     """The type whose AN lies inside every given type's AN: the biggest radius and, parameter by
-    parameter, the largest error (e(x) grows with each of them). Lanes and docks that every type
+    parameter, the largest error (e(x) grows with each of them); named `shared`. Lanes and docks that every type
     uses are laid out on its AN (paper §3.3: the lane width is the biggest agent's). One type: itself."""
     kinds = list(agent_types)
     if len(kinds) == 1:
         return kinds[0]
+    names = {kind.name for kind in kinds}
+    name = "shared"
+    while name in names:
+        name += "_"
     return AgentType(
-        name="+".join(kind.name for kind in kinds),
+        name=name,
         radius_m=max(kind.radius_m for kind in kinds),
         absolute_error_m=max(kind.absolute_error_m for kind in kinds),
         relative_error=max(kind.relative_error for kind in kinds),
