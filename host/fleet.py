@@ -130,6 +130,7 @@ class FleetSummary:
     timed_out: bool
     agent_types: dict[str, str] = field(default_factory=dict)  # agent id → type
     an_m2: dict[str, float] = field(default_factory=dict)  # per type
+    an_shrink_m2: dict[str, dict[str, float]] = field(default_factory=dict)  # per type: sensing, map error
     lane_width_m: float = 0.0
     min_obstacle_margin_m: dict[str, float] | None = None  # per type, vs the true map (simulation)
 
@@ -483,6 +484,10 @@ class FleetPhase:
             state_msgs=s.state_msgs, bad_states=self.bad_states, docks=s.docks, segments=s.segments,
             resumed=self.resumed, timed_out=timed_out, agent_types=dict(self.type_of),
             an_m2={} if self.typed is None else {n: round(an.area_m2, 2) for n, an in self.typed.areas.items()},
+            an_shrink_m2={} if self.typed is None else {
+                n: {"sensing": round(r.shrink_sensing_m2, 2), "map_error": round(r.shrink_map_m2, 2)}
+                for n, r in self.typed.shrink.items()
+            },
             lane_width_m=self.layout.lanes.lane_width_m if self.layout is not None else 0.0,
             min_obstacle_margin_m=margins,
         )  # fmt: skip

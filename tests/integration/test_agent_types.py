@@ -52,5 +52,7 @@ async def test_host_plan_answers_per_type_and_the_summary_has_margins_per_type(f
     assert summary["agent_types"] == {"small": 2, "large": 1}
     assert summary["an_m2"]["large"] < summary["an_m2"]["small"]
     assert summary["conflicts"] == 0 and summary["missions_completed"] == 3
+    for shrink in summary["an_shrink_m2"].values():  # the true map (--map-source truth): no map error
+        assert shrink["map_error"] == 0.0 and shrink["sensing"] > 0.0
     margins = summary["min_obstacle_margin_m"]
     assert set(margins) == {"small", "large"} and min(margins.values()) >= 0.0
