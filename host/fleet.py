@@ -131,6 +131,7 @@ class FleetSummary:
     agent_types: dict[str, str] = field(default_factory=dict)  # agent id → type
     an_m2: dict[str, float] = field(default_factory=dict)  # per type
     an_shrink_m2: dict[str, dict[str, float]] = field(default_factory=dict)  # per type: sensing, map error
+    an_parts: dict[str, int] = field(default_factory=dict)  # per type: connected parts of its AN (1: accessible)
     lane_width_m: float = 0.0
     min_obstacle_margin_m: dict[str, float] | None = None  # per type, vs the true map (simulation)
 
@@ -232,7 +233,11 @@ class FleetPhase:
             expire_after_s=max(30.0, 4 * c.slack_s), radii_m=radii,
         )  # fmt: skip
         for name, an in self.typed.areas.items():
-            log.info("agent type %s: AN %.1f m², e(x) up to %.3f m", name, an.area_m2, an.max_error_m)
+            access = self.typed.accessibility[name]
+            log.info(
+                "agent type %s: AN %.1f m² in %d part(s), %d narrow gap(s), e(x) up to %.3f m", name, an.area_m2,
+                len(access.components), len(access.narrow_gaps), an.max_error_m,
+            )  # fmt: skip
         # subscribe now: once the host says "executing", states must reach it
         self.states: Inbox[Received] = self.bus.subscribe(self.keys.all_states, maxsize=65536)
         self.bus.serve(self.keys.host_plan, self._answer_plan)
@@ -488,6 +493,7 @@ class FleetPhase:
                 n: {"sensing": round(r.shrink_sensing_m2, 2), "map_error": round(r.shrink_map_m2, 2)}
                 for n, r in self.typed.shrink.items()
             },
+            an_parts={} if self.typed is None else {n: len(a.components) for n, a in self.typed.accessibility.items()},
             lane_width_m=self.layout.lanes.lane_width_m if self.layout is not None else 0.0,
             min_obstacle_margin_m=margins,
         )  # fmt: skip

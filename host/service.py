@@ -83,6 +83,7 @@ class HostSummary:
     agent_types: dict[str, int] = field(default_factory=dict)  # type → agents of it
     an_m2: dict[str, float] = field(default_factory=dict)  # area of navigation per type
     an_shrink_m2: dict[str, dict[str, float]] = field(default_factory=dict)  # beyond the footprint: sensing, map
+    an_parts: dict[str, int] = field(default_factory=dict)  # connected parts of each type's AN (1: accessible)
     lane_width_m: float | None = None
     min_obstacle_margin_m: dict[str, float] | None = None  # per type: reported poses vs the true map
     agents_unfinished: tuple[str, ...] = ()
@@ -448,6 +449,7 @@ class HostService:
             agent_types=dict(Counter(fleet.agent_types.values())) if fleet else {},
             an_m2=dict(fleet.an_m2) if fleet else {},
             an_shrink_m2=dict(fleet.an_shrink_m2) if fleet else {},
+            an_parts=dict(fleet.an_parts) if fleet else {},
             lane_width_m=fleet.lane_width_m if fleet else None,
             min_obstacle_margin_m=fleet.min_obstacle_margin_m if fleet else None,
             agents_unfinished=fleet.agents_unfinished if fleet else (),

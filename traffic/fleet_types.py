@@ -15,7 +15,9 @@ the maximum, 14 with the 0.9 quantile). Agents keep r + e(x) from the walls what
 width: lane centres lie in the shared AN. Every type can drive every
 lane and use every dock: the envelope's AN lies inside every type's AN. Each type's own AN and
 planner answer single-agent queries (`host/plan` per type); the shared lanes and one occupancy
-table carry the missions of all types.
+table carry the missions of all types. Each type's AN is checked for accessibility (§3.2:
+`navarea.accessibility`, its parts and the narrow gaps where free space continues but the AN
+does not), reported beside it.
 
 Error handling: `build_typed_layout` raises NavigationAreaError (no AN for a type, or none
 shared) or ValueError (too few docks for the fleet), naming what is missing.
@@ -34,7 +36,7 @@ from corridor.traffic.controller import Layout
 from corridor.traffic.lanes import LaneGraph, build_lanes
 from corridor.traffic.map_error import MapErrorModel, MapQuality, ShrinkReport, envelope_type, navigation_areas
 from corridor.traffic.missions import add_docks
-from corridor.traffic.navarea import AreaOfNavigation
+from corridor.traffic.navarea import Accessibility, AreaOfNavigation, accessibility
 from corridor.traffic.single_agent import Planner, build_planner
 
 #: The quantile of e(x) along the safe roadmap that sizes the lanes (module docstring).
@@ -55,6 +57,7 @@ class TypedLayout:
     lane_error_m: float
     docks: tuple[str, ...]
     grid: NDArray[np.int8]  # the surely-free grid
+    accessibility: dict[str, Accessibility]  # per type: the AN's parts and the narrow gaps between them
 
     @property
     def max_radius_m(self) -> float:
@@ -130,6 +133,7 @@ def build_typed_layout(
         lane_error_m=lane_error,
         docks=tuple(docks),
         grid=typed.grid,
+        accessibility={name: accessibility(an) for name, an in areas.items()},
     )
 
 

@@ -172,6 +172,8 @@ def _row(
         values = error[cells & np.isfinite(error)]
         row[f"eq18_abs_error_{label}"] = round(float(values.mean()), 3) if values.size else None
     row["an_m2"] = {name: round(an.area_m2, 1) for name, an in layout.areas.items()}
+    row["an_parts"] = {name: len(a.components) for name, a in layout.accessibility.items()}
+    row["narrow_gaps"] = {name: len(a.narrow_gaps) for name, a in layout.accessibility.items()}
     row["shrink"] = {name: report.as_dict() for name, report in layout.shrink.items()}
     row["lane_width_m"] = round(layout.lanes.lane_width_m, 3)
     row["lane_error_m"] = round(layout.lane_error_m, 3)

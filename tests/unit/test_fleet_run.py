@@ -26,6 +26,7 @@ def test_mixed_fleet_on_the_true_map() -> None:
     assert set(layout.areas) == {"small", "large"}
     assert layout.lanes.lane_width_m >= 2 * BUILTIN_TYPES["large"].radius_m + 2 * layout.lane_error_m - 1e-9
     assert all(len(layout.docks_for(name)) == len(layout.docks) for name in layout.areas)
+    assert all(access.is_accessible and not access.narrow_gaps for access in layout.accessibility.values())
     poses = start_poses(workspace, n_agents=mix.n_agents, seed=2, radius_m=0.3)
     run = run_fleet(
         layout, type_of=type_of, positions={a: (p.x_m, p.y_m) for a, p in zip(ids, poses, strict=True)},
