@@ -122,6 +122,8 @@ def mission_failure(summary: FleetSummary) -> str | None:
     """What makes a mission phase a failed run (None: it succeeded): conflicts, a negative
     separation margin, missions left undone, agents lost or stuck, the timeout."""
     problems = []
+    if summary.core_error is not None:
+        problems.append(summary.core_error)
     if summary.conflicts > 0:
         problems.append(f"{summary.conflicts} conflict(s)")
     if summary.min_separation_margin_m < 0:
@@ -507,25 +509,25 @@ class HostService:
         fleet = self._new_fleet_phase()
         self.fleet = fleet
         try:
-            await fleet.prepare(
-                grid, resolution_m=self.workspace.resolution_m, agent_ids=agent_ids, type_of=type_of, quality=quality,
-                truth=self.workspace,
-            )  # fmt: skip
-        except ValueError as error:
-            raise RuntimeError(f"cannot lay out missions on this map: {error}") from None
-        if saved is not None:
-            fleet.restore(saved)
-        positions = {
-            a: (view.pose.x_m, view.pose.y_m)
-            for a, view in self.state.agents.items()
-            if a in agent_ids and view.pose is not None
-        }
-        self.state.phase = "executing"
-        self.publish_status(f"{self.config.missions.missions_per_agent} mission(s) per agent")
-        try:
+            try:
+                await fleet.prepare(
+                    grid, resolution_m=self.workspace.resolution_m, agent_ids=agent_ids, type_of=type_of,
+                    quality=quality, truth=self.workspace,
+                )  # fmt: skip
+            except ValueError as error:
+                raise RuntimeError(f"cannot lay out missions on this map: {error}") from None
+            if saved is not None:
+                fleet.restore(saved)
+            positions = {
+                a: (view.pose.x_m, view.pose.y_m)
+                for a, view in self.state.agents.items()
+                if a in agent_ids and view.pose is not None
+            }
+            self.state.phase = "executing"
+            self.publish_status(f"{self.config.missions.missions_per_agent} mission(s) per agent")
             self.fleet_summary = await fleet.run(positions, stop)
         finally:
-            fleet.close()
+            await asyncio.to_thread(fleet.close)
         verdict = mission_failure(self.fleet_summary)
         if verdict is not None and self.failure is None:
             self.failure = verdict

@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 
 from corridor.traffic.agent_types import AgentSpec
 from corridor.traffic.controller import Layout
+from corridor.traffic.geometry import densify
 from corridor.traffic.lanes import LaneGraph, build_lanes
 from corridor.traffic.map_error import MapErrorModel, MapQuality, ShrinkReport, envelope_type, navigation_areas
 from corridor.traffic.missions import add_docks
@@ -74,6 +75,18 @@ class TypedLayout:
         return tuple(out)
 
 
+#: Outermost lanes run on the AN's boundary: the clearance check allows this much (as the core's).
+LANE_TOLERANCE_M = 1e-3
+
+
+def lane_keeps_margin(an: AreaOfNavigation, points: NDArray[np.float64], radius_m: float) -> bool:
+    """Whether every point of a lane line (densified to 0.25 m) keeps r + e(x) from the obstacles,
+    on the AN's clearance field (its polygon is drawn on cells, up to half a cell more cautious)."""
+    dense = densify(np.asarray(points, dtype=np.float64), step_m=0.25)
+    need = radius_m + an.error_points(dense) - LANE_TOLERANCE_M
+    return bool(np.all(an.clearance_points(dense) >= need))
+
+
 def roadmap_points(planner: Planner) -> NDArray[np.float64]:
     """The safe roadmap's node positions and edge polylines, as one (N, 2) array."""
     graph = planner.safe_roadmap
@@ -109,11 +122,13 @@ def build_typed_layout(
     shrink = {kind.name: typed.reports[kind.name] for kind in kinds}
     shared_planner = build_planner(shared)
     lane_error = float(np.quantile(shared.error_points(roadmap_points(shared_planner)), LANE_ERROR_QUANTILE))
+    radius = max(spec.radius_m for spec in by_name.values())
     lanes = build_lanes(
         shared_planner.safe_roadmap,
-        agent_diameter_m=2.0 * max(spec.radius_m for spec in by_name.values()),
+        agent_diameter_m=2.0 * radius,
         navigation_error_m=lane_error,
         segment_length_m=segment_length_m,
+        lane_fits=lambda points: lane_keeps_margin(shared, points, radius),
     )
     docks = add_docks(lanes, count=2 * n_agents + 2, inside=shared.contains)
     if len(docks) < (n_agents + 1 if docks_required else 1):

@@ -124,7 +124,7 @@ def agent_command(args: argparse.Namespace, agent_id: str, port: int, *, first: 
     if args.resolution is not None:
         command += ["--resolution", str(args.resolution)]
     command += ["--type", agent_type_of(args, first)]
-    if args.agent_types is not None:
+    if getattr(args, "agent_types", None) is not None:
         command += ["--agent-types", str(args.agent_types)]
     for fault in args.agent_fault:
         target, _, spec = fault.partition("=")
