@@ -28,7 +28,7 @@ geometry is what a localiser against the map predicts too; they do not enter e(x
 default sonar and k = 3: absolute 0.03 m, relative 0.03 m/m, corner zone 0.5 m with +0.132 m.
 
 Built-in types (`BUILTIN_TYPES`): `sim` (the simulated agents of `corridor up`: radius 0.25 m,
-1 m/s), `small` (0.2 m, 1.2 m/s) and `large` (0.4 m, 0.8 m/s, slower to accelerate and turn), all
+1 m/s), `small` (0.2 m, 1.2 m/s) and `large` (0.3 m, 0.8 m/s, slower to accelerate and turn), all
 with the default sonar. Files of agent types are read by `corridor.agent_types_io`; this module
 turns the parsed mapping into specs and validates it (`specs_from_mapping`).
 

@@ -23,7 +23,8 @@ proportional to the measured range (`relative_error`: metres of error per metre 
 where the ranges come from near a corner, where sonar is worst (false echoes, non-perpendicular
 incidence, §3.1): "the original WS reduced by the error zones at the corners". On a plain free
 mask L = c. `traffic.agent_types` derives these parameters from a sensor model (for the simulated
-agents: the sonar's own noise, cone and corner-echo parameters, `SonarConfig`).
+agents: the sonar's own range noise and corner-echo parameters, `SonarConfig`). `keep_clear`
+cells (poorly known free cells, `traffic.map_error`) are kept r away from, without the error.
 
 Algorithm (all per cell, vectorised): Euclidean distance transforms of the free mask and of the
 obstacle mask (padded with a blocked border) give c and L at every cell centre (minus half a cell,
