@@ -8,7 +8,7 @@ from corridor.maps import load_workspace
 from corridor.traffic.agent_types import BUILTIN_TYPES, parse_mix
 from corridor.traffic.exploration import ExplorationConfig, run_exploration
 from corridor.traffic.fleet_run import run_fleet
-from corridor.traffic.fleet_types import build_typed_layout
+from corridor.traffic.fleet_types import build_typed_layout, lane_keeps_margin
 from corridor.traffic.map_error import map_quality
 from corridor.traffic.pfmap import project_free
 from corridor.traffic.robot import start_poses
@@ -27,6 +27,12 @@ def test_mixed_fleet_on_the_true_map() -> None:
     assert layout.lanes.lane_width_m >= 2 * BUILTIN_TYPES["large"].radius_m + 2 * layout.lane_error_m - 1e-9
     assert all(len(layout.docks_for(name)) == len(layout.docks) for name in layout.areas)
     assert all(access.is_accessible and not access.narrow_gaps for access in layout.accessibility.values())
+    # every lane keeps the biggest radius plus e(x) from the walls, and a line through a wall does not
+    radius = BUILTIN_TYPES["large"].radius_m
+    for segment in layout.lanes.segments.values():
+        if segment.kind == "lane":
+            assert lane_keeps_margin(layout.shared_an, segment.polyline_m, radius)
+    assert not lane_keeps_margin(layout.shared_an, np.array([[0.1, 0.1], [workspace.width_m - 0.1, 0.1]]), radius)
     poses = start_poses(workspace, n_agents=mix.n_agents, seed=2, radius_m=0.3)
     run = run_fleet(
         layout, type_of=type_of, positions={a: (p.x_m, p.y_m) for a, p in zip(ids, poses, strict=True)},
