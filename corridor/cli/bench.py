@@ -1,4 +1,5 @@
-"""`corridor bench pf|plan|mapf|fleet|missions`: benchmarks that print figures (`--json` for one object).
+"""`corridor bench pf|plan|mapf|fleet|missions|navigation`: benchmarks that print figures (`--json` for one
+object).
 
 Each benchmark lives in `cli/bench_<name>.py` with `add_arguments(parser)` and `run(args) -> int`.
 """
@@ -15,6 +16,7 @@ BENCHMARKS: dict[str, str] = {
     "mapf": "multi-agent planning scaling series on MovingAI and warehouse maps",
     "fleet": "the real host with N agents over Zenoh: state throughput, latency, loop lag, plan queries",
     "missions": "seeded whole missions with the real host and agents: conflicts, margin, re-plans per row",
+    "navigation": "error of navigation on explored maps: AN per type, missions, obstacle margin vs truth",
 }
 
 

@@ -68,6 +68,10 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mission-timeout", type=float, default=300.0, help="wall seconds for the missions (300)")
     parser.add_argument("--state", metavar="DIR", default=None, help="persist host state here; resume if present")
     parser.add_argument(
+        "--agent-types", metavar="FILE", default=None,
+        help="agent-type file (.yaml/.json) beside the built-ins sim, small, large (agents announce their type)",
+    )  # fmt: skip
+    parser.add_argument(
         "--map-source",
         choices=("explored", "truth"),
         default="explored",
@@ -99,9 +103,16 @@ def host_config(args: argparse.Namespace, resolution_m: float) -> HostConfig:
     check_port(args.port, allow_zero=True)
     check_live_recording_flags(args)
     exploration = exploration_config(args, resolution_m)
+    from corridor.agent_types_io import load_agent_types
+    from corridor.traffic.agent_types import AgentTypeError
+
+    try:
+        agent_types = load_agent_types(args.agent_types)
+    except AgentTypeError as error:
+        raise UsageError(str(error)) from None
     missions = FleetConfig(
         missions_per_agent=args.missions, time_scale=args.time_scale, speed_mps=args.speed, slack_s=args.slack,
-        robot_radius_m=exploration.robot_radius_m, timeout_s=args.mission_timeout, seed=args.seed,
+        agent_types=agent_types, timeout_s=args.mission_timeout, seed=args.seed,
     )  # fmt: skip
     try:
         check_id("fleet", args.fleet)

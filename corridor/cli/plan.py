@@ -56,6 +56,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=0.1,
         help="seconds between spline samples in --out/--csv (default: %(default)s)",
     )
+    parser.add_argument(
+        "--state", type=Path, default=None,
+        help="a host state directory: plan on the AN of the map the host explored, beside the true --map",
+    )  # fmt: skip
+    parser.add_argument("--type", default=None, help="agent type (built-in or from --agent-types): its radius and e(x)")
+    parser.add_argument("--agent-types", type=Path, default=None, help="agent-type file (.yaml/.json)")
 
 
 def parse_point(text: str, *, label: str) -> tuple[float, float]:
@@ -120,7 +126,21 @@ def run(args: argparse.Namespace) -> int:
     from corridor.cli.common import note_default_resolution
 
     note_default_resolution(args.map, args.resolution)
-    agent_type = AgentType() if args.agent_radius is None else AgentType(radius_m=args.agent_radius)
+    spec = _agent_spec(args)
+    if args.state is not None:
+        from corridor.cli.plan_explored import run_explored
+
+        return run_explored(
+            args, workspace=workspace, spec=spec, modes=("safe", "fast") if args.mode == "both" else (args.mode,),
+            limits=MotionLimits(v_max_mps=args.v_max, accel_mps2=args.accel, decel_mps2=args.decel,
+                                turn_time_s=args.turn_time),
+            start=parse_point(args.start, label="start") if args.start is not None else None,
+            goal=parse_point(args.goal, label="goal") if args.goal is not None else None,
+        )  # fmt: skip
+    if args.type is not None:
+        agent_type = spec.navigation_type()
+    else:
+        agent_type = AgentType() if args.agent_radius is None else AgentType(radius_m=args.agent_radius)
     try:
         an = area_from_workspace(workspace, agent_type)
     except NavigationAreaError as error:
@@ -234,6 +254,30 @@ def _write_paths(
             write_csv(args.csv, plan_csv_rows(document))
     except ExportError as error:
         raise UsageError(str(error)) from None
+
+
+def _agent_spec(args: argparse.Namespace) -> Any:
+    """The --type (default `sim`) from the built-in types and --agent-types; UsageError if unknown."""
+    from dataclasses import replace
+
+    from corridor.agent_types_io import load_agent_types
+    from corridor.cli.main import UsageError
+    from corridor.traffic.agent_types import AgentTypeError
+
+    try:
+        specs = load_agent_types(args.agent_types)
+    except AgentTypeError as error:
+        raise UsageError(str(error)) from None
+    name = "sim" if args.type is None else args.type
+    if name not in specs:
+        raise UsageError(f"--type {name!r} is not a known agent type ({', '.join(sorted(specs))})")
+    spec = specs[name]
+    if args.agent_radius is not None:
+        try:
+            spec = replace(spec, radius_m=args.agent_radius)
+        except AgentTypeError as error:
+            raise UsageError(str(error)) from None
+    return spec
 
 
 def _farthest(

@@ -1,0 +1,163 @@
+"""The layout of a fleet of several agent types on one map (paper §3.1 and §3.3).
+
+    grid (+ map quality) ──► one AN per type (traffic.map_error.navigation_areas)
+                         ──► one planner per type (both roadmaps, the type's motion limits)
+                         ──► the shared AN of the envelope type (biggest radius, largest errors)
+                         ──► lanes on its safe roadmap, width = biggest diameter + 2·e_lane
+                         ──► docks beside the outermost lanes, inside the shared AN
+
+e_lane is the navigation error e(x) of the envelope type along its safe roadmap, where the lanes
+run: its `LANE_ERROR_QUANTILE` quantile over the roadmap's points (the paper's static lane width,
+with the error determined, not assumed). The quantile, not the maximum: e grows with the distance
+to the nearest wall, so the largest values lie in the widest open spaces, and a width sized for
+them leaves no room for docks on the built-in `rooms` map (measured: 2 docks for 6 agents with
+the maximum, 14 with the 0.9 quantile). Agents keep r + e(x) from the walls whatever the lane
+width: lane centres lie in the shared AN. Every type can drive every
+lane and use every dock: the envelope's AN lies inside every type's AN. Each type's own AN and
+planner answer single-agent queries (`host/plan` per type); the shared lanes and one occupancy
+table carry the missions of all types. Each type's AN is checked for accessibility (§3.2:
+`navarea.accessibility`, its parts and the narrow gaps where free space continues but the AN
+does not), reported beside it.
+
+Error handling: `build_typed_layout` raises NavigationAreaError (no AN for a type, or none
+shared) or ValueError (too few docks for the fleet), naming what is missing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from corridor.traffic.agent_types import AgentSpec
+from corridor.traffic.controller import Layout
+from corridor.traffic.geometry import densify
+from corridor.traffic.lanes import LaneGraph, build_lanes
+from corridor.traffic.map_error import MapErrorModel, MapQuality, ShrinkReport, envelope_type, navigation_areas
+from corridor.traffic.missions import add_docks
+from corridor.traffic.navarea import Accessibility, AreaOfNavigation, accessibility
+from corridor.traffic.single_agent import Planner, build_planner
+
+#: The quantile of e(x) along the safe roadmap that sizes the lanes (module docstring).
+LANE_ERROR_QUANTILE = 0.9
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class TypedLayout:
+    """Everything a multi-type fleet runs on, built from one projection grid (deterministic)."""
+
+    specs: dict[str, AgentSpec]
+    areas: dict[str, AreaOfNavigation]
+    shrink: dict[str, ShrinkReport]
+    planners: dict[str, Planner]
+    shared_an: AreaOfNavigation
+    shared_planner: Planner
+    lanes: LaneGraph
+    lane_error_m: float
+    docks: tuple[str, ...]
+    grid: NDArray[np.int8]  # the surely-free grid
+    accessibility: dict[str, Accessibility]  # per type: the AN's parts and the narrow gaps between them
+
+    @property
+    def max_radius_m(self) -> float:
+        return max(spec.radius_m for spec in self.specs.values())
+
+    def docks_for(self, type_name: str) -> tuple[str, ...]:
+        """Docks whose position lies in this type's own AN (all of them, by construction)."""
+        an = self.areas[type_name]
+        out = []
+        for dock in self.docks:
+            ((x, y),) = self.lanes.segments[dock].polyline_m
+            if an.contains(float(x), float(y)):
+                out.append(dock)
+        return tuple(out)
+
+
+#: Outermost lanes run on the AN's boundary: the clearance check allows this much (as the core's).
+LANE_TOLERANCE_M = 1e-3
+
+
+def lane_keeps_margin(an: AreaOfNavigation, points: NDArray[np.float64], radius_m: float) -> bool:
+    """Whether every point of a lane line (densified to 0.25 m) keeps r + e(x) from the obstacles,
+    on the AN's clearance field (its polygon is drawn on cells, up to half a cell more cautious)."""
+    dense = densify(np.asarray(points, dtype=np.float64), step_m=0.25)
+    need = radius_m + an.error_points(dense) - LANE_TOLERANCE_M
+    return bool(np.all(an.clearance_points(dense) >= need))
+
+
+def roadmap_points(planner: Planner) -> NDArray[np.float64]:
+    """The safe roadmap's node positions and edge polylines, as one (N, 2) array."""
+    graph = planner.safe_roadmap
+    parts = [np.asarray([graph.nodes[n]["xy"] for n in graph.nodes], dtype=np.float64).reshape(-1, 2)]
+    for _, _, data in graph.edges(data=True):
+        polyline = data.get("polyline")
+        if polyline is not None:
+            parts.append(np.asarray(polyline, dtype=np.float64).reshape(-1, 2))
+    return np.concatenate(parts)
+
+
+def build_typed_layout(
+    grid: NDArray[np.int8] | NDArray[np.bool_],
+    *,
+    resolution_m: float,
+    specs: Sequence[AgentSpec],
+    n_agents: int,
+    segment_length_m: float = 1.0,
+    quality: MapQuality | None = None,
+    model: MapErrorModel | None = None,
+    planners: bool = True,
+    docks_required: bool = True,
+) -> TypedLayout:
+    """The multi-type layout (module docstring); `planners=False` skips the per-type roadmaps;
+    `docks_required=False` accepts fewer docks than agents + 1 (at least one)."""
+    by_name = {spec.name: spec for spec in specs}
+    kinds = [spec.navigation_type() for spec in by_name.values()]
+    envelope = envelope_type(kinds)
+    with_envelope = kinds if len(kinds) == 1 else [*kinds, envelope]
+    typed = navigation_areas(grid, resolution_m=resolution_m, agent_types=with_envelope, quality=quality, model=model)
+    shared = typed.areas[envelope.name]
+    areas = {kind.name: typed.areas[kind.name] for kind in kinds}
+    shrink = {kind.name: typed.reports[kind.name] for kind in kinds}
+    shared_planner = build_planner(shared)
+    lane_error = float(np.quantile(shared.error_points(roadmap_points(shared_planner)), LANE_ERROR_QUANTILE))
+    radius = max(spec.radius_m for spec in by_name.values())
+    lanes = build_lanes(
+        shared_planner.safe_roadmap,
+        agent_diameter_m=2.0 * radius,
+        navigation_error_m=lane_error,
+        segment_length_m=segment_length_m,
+        lane_fits=lambda points: lane_keeps_margin(shared, points, radius),
+    )
+    docks = add_docks(lanes, count=2 * n_agents + 2, inside=shared.contains)
+    if len(docks) < (n_agents + 1 if docks_required else 1):
+        raise ValueError(f"the map has room for {len(docks)} docks, a fleet of {n_agents} needs {n_agents + 1}")
+    per_type: dict[str, Planner] = {}
+    if planners:
+        for name, an in areas.items():
+            per_type[name] = shared_planner if an is shared else build_planner(an, limits=by_name[name].motion)
+    return TypedLayout(
+        specs=by_name,
+        areas=areas,
+        shrink=shrink,
+        planners=per_type,
+        shared_an=shared,
+        shared_planner=shared_planner,
+        lanes=lanes,
+        lane_error_m=lane_error,
+        docks=tuple(docks),
+        grid=typed.grid,
+        accessibility={name: accessibility(an) for name, an in areas.items()},
+    )
+
+
+def radii_of(type_of: Mapping[str, str], specs: Mapping[str, AgentSpec]) -> dict[str, float]:
+    """agent id → radius from agent id → type name."""
+    return {agent_id: specs[name].radius_m for agent_id, name in type_of.items()}
+
+
+def controller_layout(typed: TypedLayout) -> Layout:
+    """The traffic core's `Layout` of a multi-type layout: the shared AN, its planner, the lanes and
+    docks every type uses (the per-type ANs and planners stay on the TypedLayout)."""
+    return Layout(an=typed.shared_an, planner=typed.shared_planner, lanes=typed.lanes, docks=typed.docks)
