@@ -58,7 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object as the last line")
 
 
-def _write_generated_warehouse(seed: int, agents: int) -> str:
+def write_generated_warehouse(seed: int, agents: int) -> str:
     """A seeded warehouse (traffic.mapgen: 5 × R shelf blocks, R = max(8, ⌈agents / 25⌉), 3 m
     aisles, 1 m cells: 52 × 45 m for up to 200 agents) written as a MovingAI map into a temporary
     directory (the agent processes read it too)."""
@@ -143,7 +143,7 @@ async def _bench(args: argparse.Namespace) -> dict[str, Any]:
 
     map_spec, resolution = args.map, args.resolution
     if args.map == GENERATED:
-        map_spec, resolution = _write_generated_warehouse(args.seed, args.agents), 1.0
+        map_spec, resolution = write_generated_warehouse(args.seed, args.agents), 1.0
     args.map, args.resolution = map_spec, resolution
     workspace = load_workspace_or_exit(map_spec, resolution)
     from corridor.traffic.robot import start_poses
