@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import asyncio
 import subprocess
-from pathlib import Path
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -47,7 +47,9 @@ def agent_process(port: int, first: int, count: int, size: int, map_spec: str) -
 
 
 @pytest.mark.slow
-def test_fifty_agents_on_the_warehouse_run_to_the_end_without_a_crash_or_conflict(free_port: int, tmp_path: Path) -> None:
+def test_fifty_agents_on_the_warehouse_run_to_the_end_without_a_crash_or_conflict(
+    free_port: int, tmp_path: Path
+) -> None:
     # was: the host crashed in 5 of 6 runs (a float tie in a plan's times); the one that finished
     # had 10 conflicts, margin -0.41 m, 36 re-plans. The built-in warehouse (50 x 30 m) no longer
     # has a dock for each of 50 agents once the lanes are sized by the determined error of
