@@ -14,6 +14,19 @@ clock; the agent follows them (linear interpolation between samples) and publish
 at `state_rate_hz`. A configured fault (`Fault`) makes it freeze for a while (a delay the host must
 notice) or stop publishing entirely (a hang).
 
+Incarnations: the agent picks its `incarnation` (wall-clock ns) when it starts and stamps it on
+every message, `seq` counting within it, so a restarted agent is re-admitted by the host. Commands
+are checked against the host's incarnation: one from an older host life is dropped; a newer one
+(a restarted host) is adopted and starts the round count again; within one host life a move's
+`step` may not jump further ahead than rounds could have passed (`MAX_STEP_JUMP` plus
+`MAX_ROUNDS_PER_S` per second since the last command), so a forged `step = 999999` cannot make the
+agent ignore every later real round.
+
+The host's presence: the agent watches `alive/host`. When the token goes (the host died, or the
+link to it was silent for the lease), the agent holds position on its plan (its mission clock
+stops advancing for it; it reports speed 0 and note "holding: host lost"); when the host is back
+it resumes from there, late, and the host re-plans it from where it is.
+
 Error handling: a malformed command is logged, counted and dropped; the agent keeps serving. A
 `StopCommand` or the stop event ends the runtime; the liveliness token goes with the session.
 """
@@ -32,10 +45,14 @@ from corridor.protocol.codec import decode, encode
 from corridor.protocol.errors import ProtocolError
 from corridor.protocol.keys import Keys
 from corridor.protocol.messages import AgentState, Message, MoveCommand, PlanCommand, Scan, StopCommand
-from corridor.protocol.transport import Bus, Received
+from corridor.protocol.sequence import MAX_SKEW_NS
+from corridor.protocol.transport import Bus, LivelinessEvent, Received
 from corridor.traffic.robot import MoveOrder, Pose, SimRobot
 
 log = logging.getLogger(__name__)
+
+MAX_STEP_JUMP = 8  # rounds a move may skip at once (an agent re-admitted after a short loss)
+MAX_ROUNDS_PER_S = 100.0  # the fastest the host runs rounds: a long silence allows a larger jump
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -52,6 +69,8 @@ class Fault:
 class AgentCounters:
     commands: int = 0
     bad_commands: int = 0
+    old_host_commands: int = 0  # from an older host incarnation, or a step jump: dropped
+    host_losses: int = 0  # times the host's liveliness token went while the agent ran
     scans_sent: int = 0
     states_sent: int = 0
     plans_completed: int = 0
@@ -79,6 +98,11 @@ class AgentRuntime:
         self.fault = fault
         self.counters = AgentCounters()
         self._seq = 0
+        self.incarnation = time.time_ns()  # this life of the agent: a restart is a new one
+        self._host_incarnation = -1  # the host life whose commands we follow
+        self._last_command_ns = time.time_ns()
+        self._host_seen = False
+        self._host_alive = False
         self._last_step = -1
         self._last_scan: bytes | None = None
         self._plan: PlanCommand | None = None
@@ -115,6 +139,7 @@ class AgentRuntime:
             agent_id=self.agent_id,
             seq=self._next_seq(),
             stamp_ns=time.time_ns(),
+            incarnation=self.incarnation,
             step=command.step,
             x_m=pose.x_m,
             y_m=pose.y_m,
@@ -169,9 +194,12 @@ class AgentRuntime:
                     self._time_offset_s += self.state_period_s * plan.time_scale
                 else:
                     self._frozen_until_s = None
+            holding = self.holding and now_s < plan.times_s[-1] + self._time_offset_s
+            if holding:  # the host is gone: stand still where we are (the plan's clock stops for us)
+                self._time_offset_s += self.state_period_s * plan.time_scale
             follow_s = now_s - self._time_offset_s
             x, y, heading, speed = self._position_on_plan(plan, follow_s)
-            if self._frozen_until_s is not None:
+            if self._frozen_until_s is not None or holding:
                 speed = 0.0
             self._pose_override = Pose(x_m=x, y_m=y, heading_rad=heading)
             span = plan.times_s[-1] - plan.times_s[0]
@@ -185,6 +213,7 @@ class AgentRuntime:
             agent_id=self.agent_id,
             seq=self._next_seq(),
             stamp_ns=time.time_ns(),
+            incarnation=self.incarnation,
             mode=mode,
             x_m=x,
             y_m=y,
@@ -193,7 +222,7 @@ class AgentRuntime:
             sim_time_s=sim_time_s,
             plan_id=plan_id,
             progress=progress,
-            note="",
+            note="holding: host lost" if self.holding else "",
         )
         self.bus.put(self.keys.agent_state(self.agent_id), encode(state), reliable=False)
         self.counters.states_sent += 1
@@ -207,6 +236,45 @@ class AgentRuntime:
         self._time_offset_s = 0.0
         self.counters.plans.append(command.plan_id)
 
+    # -- the host's presence and incarnation --------------------------------------------------
+    @property
+    def holding(self) -> bool:
+        """True while the host's token is gone (after it was seen): hold position."""
+        return self._host_seen and not self._host_alive
+
+    def on_host_liveliness(self, event: LivelinessEvent) -> None:
+        if event.alive:
+            if self._host_seen and not self._host_alive:
+                log.warning("%s: the host is back: resuming", self.agent_id)
+            self._host_seen = self._host_alive = True
+        elif self._host_alive:
+            self._host_alive = False
+            self.counters.host_losses += 1
+            log.warning("%s: the host is gone: holding position until it returns", self.agent_id)
+
+    def _from_current_host(self, message: Message) -> bool:
+        """Whether a command comes from the host life we follow (adopting a newer one)."""
+        now_ns = time.time_ns()
+        if message.incarnation < self._host_incarnation:
+            log.warning("%s: dropped a %s from an older host life", self.agent_id, message.TYPE)
+            return False
+        if message.incarnation > now_ns + MAX_SKEW_NS:
+            log.warning("%s: dropped a %s from a host life in the future", self.agent_id, message.TYPE)
+            return False
+        if message.incarnation > self._host_incarnation:
+            if self._host_incarnation >= 0:
+                log.warning("%s: a new host life: following it", self.agent_id)
+            self._host_incarnation = message.incarnation
+            self._last_step, self._last_scan = -1, None
+        if isinstance(message, MoveCommand) and message.step > self._last_step + 1:
+            elapsed_s = (now_ns - self._last_command_ns) * 1e-9
+            if message.step - self._last_step > MAX_STEP_JUMP + MAX_ROUNDS_PER_S * elapsed_s:
+                log.warning("%s: dropped a move for round %d after round %d: too far ahead", self.agent_id,
+                            message.step, self._last_step)  # fmt: skip
+                return False
+        self._last_command_ns = now_ns
+        return True
+
     # -- main loop ---------------------------------------------------------------------------
     def _handle(self, received: Received) -> bool:
         """Apply one command; False when the agent must stop."""
@@ -219,6 +287,9 @@ class AgentRuntime:
         if message.agent_id != self.agent_id:
             self.counters.bad_commands += 1
             log.warning("%s: dropped a command addressed to %s", self.agent_id, message.agent_id)
+            return True
+        if not self._from_current_host(message):
+            self.counters.old_host_commands += 1
             return True
         self.counters.commands += 1
         if isinstance(message, MoveCommand):
@@ -237,9 +308,12 @@ class AgentRuntime:
         commands = self.bus.subscribe(self.keys.agent_cmd(self.agent_id), maxsize=256)
         # The token comes after the subscriber: a host that sees it can already reach us.
         self.bus.declare_token(self.keys.alive_agent(self.agent_id))
+        hosts = self.bus.watch_liveliness(self.keys.alive_host)
         log.info("%s: ready at %s", self.agent_id, self.robot.pose)
         next_state = time.monotonic()
         while not stop.is_set():
+            while (event := hosts.get_nowait()) is not None:
+                self.on_host_liveliness(event)
             timeout = max(next_state - time.monotonic(), 0.0) if self._plan is not None else 0.5
             try:
                 async with asyncio.timeout(timeout):

@@ -44,7 +44,9 @@ from corridor.protocol.messages import (
     ReservationsReply,
     ReservationsRequest,
 )
+from corridor.protocol.sequence import ACCEPTED, SequenceGate
 from corridor.protocol.transport import Bus, Inbox, Received
+from corridor.traffic.admission import DropLedger, Limits, MapExtent, Report, check_state
 from corridor.traffic.execution import min_separation
 from corridor.traffic.lanes import LaneGraph, build_lanes
 from corridor.traffic.missions import Dispatch, Dispatcher, MissionParams, add_docks
@@ -127,6 +129,8 @@ class _Track:
     x_m: list[float] = field(default_factory=list)
     y_m: list[float] = field(default_factory=list)
     last_seq: int = -1
+    incarnation: int = -1  # the agent's life these reports come from (a new one resets `previous`)
+    previous: Report | None = None  # the last admitted report (admission's continuity checks)
 
 
 class FleetPhase:
@@ -141,6 +145,10 @@ class FleetPhase:
         is_alive: Callable[[str], bool],
         next_seq: Callable[[], int],
         on_progress: Callable[[str], None] | None = None,
+        incarnation: int = 0,
+        drops: DropLedger | None = None,
+        inboxes: list[Inbox[Received]] | None = None,
+        extent: MapExtent | None = None,
     ) -> None:
         self.bus = bus
         self.keys = keys
@@ -159,10 +167,20 @@ class FleetPhase:
         self.resumed = False
         self._lost_done: set[str] = set()
         self._dirty = False
+        self.incarnation = incarnation  # the host's, on every message it sends
+        self.drops = drops if drops is not None else DropLedger()
+        self._inboxes = inboxes if inboxes is not None else []
+        self.extent = extent
+        self.limits = Limits(max_speed_mps=max(5.0, 3.0 * config.speed_mps))
+        self.state_gate = SequenceGate()
 
     def _progress(self, text: str) -> None:
         if self.on_progress is not None:
             self.on_progress(f"[sim {max(self.now_s(), 0.0):7.1f} s] {text}")
+
+    def _drop(self, reason: str, agent_id: str) -> None:
+        self.bad_states += 1
+        self.drops.count(reason, agent_id)
 
     # -- clock ---------------------------------------------------------------------------------
     def now_s(self) -> float:
@@ -191,7 +209,8 @@ class FleetPhase:
             ),
         )  # fmt: skip
         # subscribe now: once the host says "executing", states must reach it
-        self.states: Inbox[Received] = self.bus.subscribe(self.keys.all_states, maxsize=16384)
+        self.states: Inbox[Received] = self.bus.subscribe(self.keys.all_states, maxsize=16384, per_sender=256)
+        self._inboxes.append(self.states)
         self.bus.serve(self.keys.host_plan, self._answer_plan)
         self.bus.serve(self.keys.host_reservations, self._answer_reservations)
         if self.recorder is not None:
@@ -226,7 +245,9 @@ class FleetPhase:
     async def _answer_plan(self, payload: bytes | None) -> bytes:
         assert self.layout is not None
         request = decode(payload or b"", expect=PlanRequest)
-        base: dict[str, Any] = dict(agent_id=HOST_ID, seq=self.next_seq(), stamp_ns=time.time_ns())
+        base: dict[str, Any] = dict(
+            agent_id=HOST_ID, seq=self.next_seq(), stamp_ns=time.time_ns(), incarnation=self.incarnation
+        )
         try:
             planned = await asyncio.to_thread(
                 self.layout.planner.plan,
@@ -256,7 +277,8 @@ class FleetPhase:
             if r.t_out_s > request.t_from_s
         ]
         reply = ReservationsReply(
-            agent_id=HOST_ID, seq=self.next_seq(), stamp_ns=time.time_ns(), version=self.dispatcher.table.version,
+            agent_id=HOST_ID, seq=self.next_seq(), stamp_ns=time.time_ns(), incarnation=self.incarnation,
+            version=self.dispatcher.table.version,
             segment_ids=tuple(str(r.segment_id) for r in rows), agent_ids=tuple(r.agent_id for r in rows),
             plan_ids=tuple(r.plan_id for r in rows), t_in_s=tuple(r.t_in_s for r in rows),
             t_out_s=tuple(r.t_out_s for r in rows),
@@ -267,7 +289,8 @@ class FleetPhase:
     def send(self, dispatches: list[Dispatch]) -> None:
         for d in dispatches:
             command = PlanCommand(
-                agent_id=d.agent_id, seq=self.next_seq(), stamp_ns=time.time_ns(), plan_id=d.plan_id,
+                agent_id=d.agent_id, seq=self.next_seq(), stamp_ns=time.time_ns(), incarnation=self.incarnation,
+                plan_id=d.plan_id,
                 mission_index=d.mission_index, epoch_ns=self.epoch_ns, time_scale=self.config.time_scale,
                 times_s=tuple(float(max(t, 0.0)) for t in d.times_s),
                 xs_m=tuple(float(v) for v in d.points_m[:, 0]), ys_m=tuple(float(v) for v in d.points_m[:, 1]),
@@ -294,18 +317,43 @@ class FleetPhase:
         assert self.dispatcher is not None
         try:
             sender = self.keys.agent_id_of(received.key)
+        except KeyError_ as error:
+            self._drop("malformed_state", "?")
+            log.warning("dropped a state on %s: %s", received.key, error)
+            return
+        try:
             state = decode(received.payload, expect=AgentState)
-        except (ProtocolError, KeyError_) as error:
-            self.bad_states += 1
+        except ProtocolError as error:
+            self._drop("malformed_state", sender)
             log.warning("dropped a bad state on %s: %s", received.key, error)
             return
-        if state.agent_id != sender or sender not in self.dispatcher.agents:
-            self.bad_states += 1
+        if state.agent_id != sender:
+            self._drop("spoofed_state", sender)
             log.warning("dropped a state from key %s claiming agent %s", received.key, state.agent_id)
             return
-        track = self.tracks.setdefault(sender, _Track())
-        if state.seq <= track.last_seq:
+        if sender not in self.dispatcher.agents:
+            self._drop("unknown_agent_state", sender)
+            log.warning("dropped a state from %s, not in the fleet", sender)
             return
+        verdict = self.state_gate.admit(sender, state.incarnation, state.seq, received.received_ns)
+        if verdict != ACCEPTED:
+            self._drop(f"{verdict}_state", sender)
+            return
+        track = self.tracks.setdefault(sender, _Track())
+        if state.incarnation != track.incarnation:  # a new life of the agent: no continuity with the old
+            track.incarnation, track.previous = state.incarnation, None
+        now = self.now_s()
+        if self.extent is not None:
+            reason = check_state(
+                self.extent, self.limits, now_s=now, t_s=state.sim_time_s, x_m=state.x_m, y_m=state.y_m,
+                speed_mps=state.speed_mps, previous=track.previous,
+            )  # fmt: skip
+            if reason is not None:
+                self._drop(reason, sender)
+                log.warning("dropped a state from %s: %s (t %.1f, at %.1f, %.1f)", sender, reason,
+                            state.sim_time_s, state.x_m, state.y_m)  # fmt: skip
+                return
+        track.previous = Report(t_s=state.sim_time_s, x_m=state.x_m, y_m=state.y_m)
         track.last_seq = state.seq
         self.state_msgs += 1
         if track.t_s and state.sim_time_s <= track.t_s[-1]:
@@ -315,7 +363,6 @@ class FleetPhase:
         track.y_m.append(state.y_m)
         if self.recorder is not None:
             self.recorder.log_agent_state(state)
-        now = self.now_s()
         agent = self.dispatcher.agents[sender]
         if agent.dispatch is None or state.plan_id != agent.dispatch.plan_id:
             return  # still on an older plan: the new one is on its way

@@ -37,8 +37,10 @@ from corridor.host.store import Store
 from corridor.protocol.codec import decode, encode
 from corridor.protocol.errors import ProtocolError
 from corridor.protocol.keys import HOST_ID, KeyError_, Keys
-from corridor.protocol.messages import HostStatus, MoveCommand, Scan, StopCommand
+from corridor.protocol.messages import MAX_DROP_ROWS, HostStatus, MoveCommand, Scan, StopCommand
+from corridor.protocol.sequence import ACCEPTED, SequenceGate
 from corridor.protocol.transport import Bus, Inbox, LivelinessEvent, Received
+from corridor.traffic.admission import DropLedger, MapExtent, check_scan
 from corridor.traffic.exploration import ExplorationSession, ScanRecord
 from corridor.traffic.pfmap import MapMetrics, evaluate_map, project_free
 from corridor.traffic.robot import Pose
@@ -79,6 +81,8 @@ class HostSummary:
     resumed: bool = False
     bad_states: int = 0
     agents_stuck: tuple[str, ...] = ()
+    dropped: dict[str, dict[str, int]] = field(default_factory=dict)  # agent → reason → count
+    incarnation: int = 0
 
 
 @dataclass(slots=True)
@@ -98,6 +102,8 @@ class HostState:
     lost: list[str] = field(default_factory=list)
     dismissed: set[str] = field(default_factory=set)  # told to stop: their leaving is no loss
     bad: Counter[str] = field(default_factory=Counter)
+    drops: DropLedger = field(default_factory=DropLedger)  # every drop, per reason and per agent
+    scan_gate: SequenceGate = field(default_factory=SequenceGate)  # incarnation + seq per agent
     pending: dict[str, Scan] = field(default_factory=dict)  # newest scan per agent not yet folded
     scans_total: int = 0
     late_scans: int = 0
@@ -134,6 +140,11 @@ class HostService:
             config=config.exploration,
         )
         self._seq = 0
+        self.incarnation = time.time_ns()  # this host's life: agents check commands against it
+        # scans are folded into the map's grid: inside it exactly; states may drift 1 m beyond
+        self.extent = MapExtent(width_m=workspace.width_m, height_m=workspace.height_m, margin_m=0.0)
+        self.state_extent = MapExtent(width_m=workspace.width_m, height_m=workspace.height_m, margin_m=1.0)
+        self._inboxes: list[Inbox[Received]] = []
         self._changed = asyncio.Event()
         self.failure: str | None = None
         self.store = Store(config.state_dir) if config.state_dir else None
@@ -146,31 +157,60 @@ class HostService:
         return self._seq
 
     # -- ingest ------------------------------------------------------------------------------
+    def _drop(self, reason: str, agent_id: str) -> None:
+        self.state.bad[reason] += 1
+        self.state.drops.count(reason, agent_id)
+
+    def drop_rows(self) -> list[tuple[str, str, int]]:
+        """Every drop so far: the ingest's (by reason) and the inboxes' (overflow, backlog)."""
+        ledger = DropLedger()
+        for reason, agent_id, n in self.state.drops.rows():
+            ledger.count(reason, agent_id, n)
+        for inbox in self._inboxes:
+            for (reason, key), n in inbox.drops_by_sender().items():
+                try:
+                    agent_id = self.keys.agent_id_of(key)
+                except KeyError_:
+                    agent_id = "?"
+                ledger.count(reason, agent_id, n)
+        return ledger.rows()
+
     def ingest_scan(self, received: Received) -> None:
         state = self.state
         try:
             sender = self.keys.agent_id_of(received.key)
+        except KeyError_ as error:
+            self._drop("malformed", "?")
+            log.warning("dropped a scan on %s: %s", received.key, error)
+            return
+        try:
             scan = decode(received.payload, expect=Scan)
-        except (ProtocolError, KeyError_) as error:
-            state.bad["malformed"] += 1
+        except ProtocolError as error:
+            self._drop("malformed", sender)
             log.warning("dropped a bad scan on %s: %s", received.key, error)
             return
         if scan.agent_id != sender:
-            state.bad["spoofed"] += 1
+            self._drop("spoofed", sender)
             log.warning("dropped a scan from key %s claiming agent %s", received.key, scan.agent_id)
             return
-        if scan.n_sensors != self.config.exploration.sonar.n_sensors:
-            state.bad["sensor_count"] += 1
-            log.warning("dropped a scan from %s with %d sensors", sender, scan.n_sensors)
+        sonar = self.config.exploration.sonar
+        reason = check_scan(
+            self.extent, x_m=scan.x_m, y_m=scan.y_m, n_sensors=scan.n_sensors, max_range_m=scan.max_range_m,
+            expected_sensors=sonar.n_sensors, expected_max_range_m=sonar.max_range_m,
+        )  # fmt: skip
+        if reason is not None:
+            self._drop(reason, sender)
+            log.warning("dropped a scan from %s: %s (at %.1f, %.1f)", sender, reason, scan.x_m, scan.y_m)
             return
         view = state.agents.get(sender)
         if view is None:
-            state.bad["unknown_agent"] += 1
+            self._drop("unknown_agent", sender)
             log.warning("dropped a scan from %s, which holds no liveliness token", sender)
             return
-        if scan.seq <= view.last_seq:
-            state.bad["stale_seq"] += 1
-            log.debug("dropped stale seq %d from %s (last %d)", scan.seq, sender, view.last_seq)
+        verdict = state.scan_gate.admit(sender, scan.incarnation, scan.seq, received.received_ns)
+        if verdict != ACCEPTED:
+            self._drop(verdict, sender)
+            log.debug("dropped a scan from %s: %s (seq %d)", sender, verdict, scan.seq)
             return
         view.last_seq = scan.seq
         view.pose = Pose(x_m=scan.x_m, y_m=scan.y_m, heading_rad=scan.heading_rad)
@@ -181,7 +221,7 @@ class HostService:
         try:
             agent_id = self.keys.agent_id_of(event.key)
         except KeyError_:
-            self.state.bad["liveliness_key"] += 1
+            self._drop("liveliness_key", "?")
             return
         view = self.state.agents.get(agent_id)
         if event.alive:
@@ -211,10 +251,15 @@ class HostService:
     # -- status ------------------------------------------------------------------------------
     def status(self, message: str = "") -> HostStatus:
         metrics = self.state.last_metrics
+        rows = self.drop_rows()[: MAX_DROP_ROWS]
         return HostStatus(
             agent_id=HOST_ID,
             seq=self._next_seq(),
             stamp_ns=time.time_ns(),
+            incarnation=self.incarnation,
+            dropped_reasons=tuple(r for r, _, _ in rows),
+            dropped_agents=tuple(a for _, a, _ in rows),
+            dropped_counts=tuple(n for _, _, n in rows),
             phase=self.state.phase,
             step=self.session.step,
             agents_alive=tuple(self.state.live_ids()),
@@ -277,6 +322,7 @@ class HostService:
                 agent_id=agent_id,
                 seq=self._next_seq(),
                 stamp_ns=time.time_ns(),
+                incarnation=self.incarnation,
                 step=step,
                 direction_rad=direction_rad,
                 distance_m=distance_m,
@@ -346,7 +392,10 @@ class HostService:
     def dismiss_fleet(self, reason: str) -> None:
         for agent_id in self.state.live_ids():
             self.state.dismissed.add(agent_id)
-            command = StopCommand(agent_id=agent_id, seq=self._next_seq(), stamp_ns=time.time_ns(), reason=reason)
+            command = StopCommand(
+                agent_id=agent_id, seq=self._next_seq(), stamp_ns=time.time_ns(), incarnation=self.incarnation,
+                reason=reason,
+            )  # fmt: skip
             self._send(agent_id, encode(command))
 
     async def wait_for_departures(self, timeout_s: float = 5.0) -> None:
@@ -361,7 +410,9 @@ class HostService:
     async def run(self, stop: asyncio.Event) -> HostSummary:
         started = time.monotonic()
         self._stop = stop
-        scans = self.bus.subscribe(self.keys.all_scans, maxsize=8192)
+        # fair: one agent's flood evicts only its own scans (a round needs one per agent)
+        scans = self.bus.subscribe(self.keys.all_scans, maxsize=8192, per_sender=64)
+        self._inboxes.append(scans)
         alive = self.bus.watch_liveliness(self.keys.alive_agents)
         self.bus.declare_token(self.keys.alive_host)
         if self.recorder is not None:
@@ -413,7 +464,15 @@ class HostService:
             resumed=fleet.resumed if fleet else False,
             bad_states=fleet.bad_states if fleet else 0,
             agents_stuck=fleet.agents_stuck if fleet else (),
+            dropped=self.dropped_summary(),
+            incarnation=self.incarnation,
         )
+
+    def dropped_summary(self) -> dict[str, dict[str, int]]:
+        ledger = DropLedger()
+        for reason, agent_id, n in self.drop_rows():
+            ledger.count(reason, agent_id, n)
+        return ledger.by_agent()
 
     def _is_alive(self, agent_id: str) -> bool:
         view = self.state.agents.get(agent_id)
@@ -423,6 +482,7 @@ class HostService:
         return FleetPhase(
             bus=self.bus, keys=self.keys, config=self.config.missions, recorder=self.recorder, store=self.store,
             is_alive=self._is_alive, next_seq=self._next_seq, on_progress=self.on_progress,
+            incarnation=self.incarnation, drops=self.state.drops, inboxes=self._inboxes, extent=self.state_extent,
         )  # fmt: skip
 
     async def _missions(self, stop: asyncio.Event) -> None:

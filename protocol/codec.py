@@ -3,13 +3,14 @@
 A payload is a msgpack map: `schema` (int, `SCHEMA_VERSION`), `type` (str, a key of
 `MESSAGE_TYPES`) and exactly the fields of that message's dataclass. Decoding order, cheapest
 check first: size limit (before any parsing), msgpack structure (bounded lengths), schema version,
-type, unknown or missing fields, then the dataclass's own validation (types, finiteness, ranges,
+type, unknown or missing fields (a field with a default may be absent), then the dataclass's own
+validation (types, finiteness, ranges,
 lengths, cross-field rules). Any failure raises a `ProtocolError` subclass naming the problem.
 """
 
 from __future__ import annotations
 
-from dataclasses import fields
+from dataclasses import MISSING, fields
 from typing import Any, TypeVar, cast
 
 import msgpack
@@ -81,7 +82,9 @@ def decode(payload: bytes | bytearray | memoryview, *, expect: type[M] | None = 
     unknown = sorted(set(body) - names)
     if unknown:
         raise FieldError(type_name, unknown[0], "unknown field")
-    missing = sorted(names - set(body))
+    # a field with a default (added later, e.g. `incarnation`) may be absent: older senders decode
+    required = {spec.name for spec in fields(cls) if spec.default is MISSING and spec.default_factory is MISSING}
+    missing = sorted(required - set(body))
     if missing:
         raise FieldError(type_name, missing[0], "missing")
     kwargs: dict[str, Any] = {key: tuple(value) if isinstance(value, list) else value for key, value in body.items()}

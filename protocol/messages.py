@@ -11,6 +11,15 @@ message that exists is a valid one, whether it was built in code or decoded from
   [0, max_range_m]; a plan's arrays have one length) are checked in `_check`.
 
 A violation raises `FieldError` (a `ProtocolError`) naming the message type and the field.
+
+Bounds by meaning, not only by type: a coordinate is within ±`MAX_COORD_M` (100 km, far beyond any
+map, far below where float arithmetic on grids overflows), a mission time within [0, `MAX_TIME_S`],
+a speed within `MAX_SPEED_MPS`, a `seq` below 2^53. What needs the host's map and clock (inside
+the map plus a margin, within a window of the mission clock) is `traffic.admission`.
+
+Incarnations: every sender picks an `incarnation` when it starts (wall-clock ns, so a restarted
+process has a larger one); `seq` counts within one incarnation (`protocol.sequence`). The field
+has a default (0: a sender that does not know about incarnations), so older payloads decode.
 """
 
 from __future__ import annotations
@@ -27,21 +36,34 @@ MAX_SENSORS = 64
 MAX_STRING = 256
 MAX_PLAN_POINTS = 20_000
 MAX_FLEET = 4096
+MAX_COORD_M = 1e5  # |x|, |y| of any pose or plan point (100 km)
+MAX_TIME_S = 1e7  # any mission time (~116 days of simulated time)
+MAX_SPEED_MPS = 100.0
+MAX_SEQ = 2**53
+MAX_DROP_ROWS = 4 * MAX_FLEET  # rows of the drop table in HostStatus
 
 AGENT_MODES = frozenset({"idle", "exploring", "executing", "parked", "fault", "done"})
 HOST_PHASES = frozenset({"starting", "exploring", "planning", "executing", "done", "failed"})
 
 
-def _spec(kind: str, **limits: Any) -> Any:
-    return field(metadata={"kind": kind, **limits})
+def _spec(kind: str, default: Any = None, **limits: Any) -> Any:
+    if default is None:
+        return field(metadata={"kind": kind, **limits})
+    if isinstance(default, tuple):
+        return field(default_factory=lambda: default, metadata={"kind": kind, **limits})
+    return field(default=default, metadata={"kind": kind, **limits})
 
 
 def real(*, lo: float = -math.inf, hi: float = math.inf, allow_inf: bool = False) -> Any:
     return _spec("float", lo=lo, hi=hi, allow_inf=allow_inf)
 
 
-def integer(*, lo: int = 0, hi: int = 2**63 - 1) -> Any:
-    return _spec("int", lo=lo, hi=hi)
+def coord() -> Any:
+    return real(lo=-MAX_COORD_M, hi=MAX_COORD_M)
+
+
+def integer(*, lo: int = 0, hi: int = 2**63 - 1, default: int | None = None) -> Any:
+    return _spec("int", default, lo=lo, hi=hi)
 
 
 def text(*, max_len: int = MAX_STRING, choices: frozenset[str] | None = None, identifier: bool = False) -> Any:
@@ -56,8 +78,12 @@ def reals(*, max_len: int, lo: float = -math.inf, hi: float = math.inf, allow_in
     return _spec("floats", max_len=max_len, lo=lo, hi=hi, allow_inf=allow_inf)
 
 
-def texts(*, max_len: int, identifier: bool = False) -> Any:
-    return _spec("strs", max_len=max_len, identifier=identifier)
+def texts(*, max_len: int, identifier: bool = False, default: tuple[str, ...] | None = None) -> Any:
+    return _spec("strs", default, max_len=max_len, identifier=identifier)
+
+
+def integers(*, max_len: int, lo: int = 0, hi: int = 2**63 - 1, default: tuple[int, ...] | None = None) -> Any:
+    return _spec("ints", default, max_len=max_len, lo=lo, hi=hi)
 
 
 def _check_real(name: str, field_name: str, value: Any, meta: dict[str, Any]) -> None:
@@ -81,6 +107,13 @@ def _check_text(name: str, field_name: str, value: Any, meta: dict[str, Any]) ->
         raise FieldError(name, field_name, f"{value!r} is not one of {sorted(choices)}")
 
 
+def _check_int(name: str, field_name: str, value: Any, meta: dict[str, Any]) -> None:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise FieldError(name, field_name, f"expected an integer, got {type(value).__name__}")
+    if not meta["lo"] <= value <= meta["hi"]:
+        raise FieldError(name, field_name, f"{value} is outside [{meta['lo']}, {meta['hi']}]")
+
+
 def _validate(message: Message) -> None:
     name = message.TYPE
     for spec in fields(message):
@@ -90,21 +123,18 @@ def _validate(message: Message) -> None:
         if kind == "float":
             _check_real(name, spec.name, value, meta)
         elif kind == "int":
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise FieldError(name, spec.name, f"expected an integer, got {type(value).__name__}")
-            if not meta["lo"] <= value <= meta["hi"]:
-                raise FieldError(name, spec.name, f"{value} is outside [{meta['lo']}, {meta['hi']}]")
+            _check_int(name, spec.name, value, meta)
         elif kind == "str":
             _check_text(name, spec.name, value, meta)
         elif kind == "bool":
             if not isinstance(value, bool):
                 raise FieldError(name, spec.name, f"expected a boolean, got {type(value).__name__}")
-        elif kind in ("floats", "strs"):
+        elif kind in ("floats", "strs", "ints"):
             if not isinstance(value, tuple):
                 raise FieldError(name, spec.name, f"expected an array, got {type(value).__name__}")
             if len(value) > meta["max_len"]:
                 raise FieldError(name, spec.name, f"{len(value)} values, more than {meta['max_len']}")
-            check = _check_real if kind == "floats" else _check_text
+            check = {"floats": _check_real, "strs": _check_text, "ints": _check_int}[kind]
             item_meta = {**meta, "max_len": MAX_STRING} if kind == "strs" else meta
             for index, item in enumerate(value):
                 check(name, f"{spec.name}[{index}]", item, item_meta)
@@ -118,8 +148,9 @@ class Message:
     TYPE: ClassVar[str] = ""
 
     agent_id: str = text(identifier=True)
-    seq: int = integer()
+    seq: int = integer(hi=MAX_SEQ)
     stamp_ns: int = integer()
+    incarnation: int = integer(default=0)  # chosen by the sender at start (wall-clock ns); 0: unknown
 
     def __post_init__(self) -> None:
         _validate(self)
@@ -135,14 +166,14 @@ class Scan(Message):
     TYPE: ClassVar[str] = "scan"
 
     step: int = integer(hi=1_000_000)
-    x_m: float = real()
-    y_m: float = real()
+    x_m: float = coord()
+    y_m: float = coord()
     heading_rad: float = real(lo=-100.0, hi=100.0)
     n_sensors: int = integer(lo=1, hi=MAX_SENSORS)
     max_range_m: float = real(lo=1e-3, hi=1000.0)
     ranges_m: tuple[float, ...] = reals(max_len=MAX_SENSORS, lo=0.0)
     contact: bool = flag()
-    travelled_m: float = real(lo=0.0, hi=1e6)
+    travelled_m: float = real(lo=0.0, hi=MAX_COORD_M)
 
     def _check(self) -> None:
         if len(self.ranges_m) != self.n_sensors:
@@ -179,12 +210,12 @@ class PlanCommand(Message):
     mission_index: int = integer(hi=1_000_000)
     epoch_ns: int = integer()
     time_scale: float = real(lo=1e-3, hi=1e4)
-    times_s: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS, lo=0.0)
-    xs_m: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS)
-    ys_m: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS)
+    times_s: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS, lo=0.0, hi=MAX_TIME_S)
+    xs_m: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS, lo=-MAX_COORD_M, hi=MAX_COORD_M)
+    ys_m: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS, lo=-MAX_COORD_M, hi=MAX_COORD_M)
     segment_ids: tuple[str, ...] = texts(max_len=MAX_PLAN_POINTS)
-    t_in_s: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS, lo=0.0)
-    t_out_s: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS, lo=0.0, allow_inf=True)
+    t_in_s: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS, lo=0.0, hi=MAX_TIME_S)
+    t_out_s: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS, lo=0.0, hi=math.inf, allow_inf=True)
 
     def _check(self) -> None:
         if not self.times_s:
@@ -216,11 +247,11 @@ class AgentState(Message):
     TYPE: ClassVar[str] = "agent_state"
 
     mode: str = text(choices=AGENT_MODES)
-    x_m: float = real()
-    y_m: float = real()
+    x_m: float = coord()
+    y_m: float = coord()
     heading_rad: float = real(lo=-100.0, hi=100.0)
-    speed_mps: float = real(lo=0.0, hi=100.0)
-    sim_time_s: float = real(lo=0.0)
+    speed_mps: float = real(lo=0.0, hi=MAX_SPEED_MPS)
+    sim_time_s: float = real(lo=0.0, hi=MAX_TIME_S)
     plan_id: str = text()
     progress: float = real(lo=0.0, hi=1.0)
     note: str = text()
@@ -239,6 +270,14 @@ class HostStatus(Message):
     coverage: float = real(lo=0.0, hi=1.0)
     pf_rms_error: float = real(lo=0.0)
     message: str = text(max_len=1024)
+    # every message the host dropped so far, one row per (reason, agent): parallel arrays
+    dropped_reasons: tuple[str, ...] = texts(max_len=MAX_DROP_ROWS, default=())
+    dropped_agents: tuple[str, ...] = texts(max_len=MAX_DROP_ROWS, default=())
+    dropped_counts: tuple[int, ...] = integers(max_len=MAX_DROP_ROWS, default=())
+
+    def _check(self) -> None:
+        if not len(self.dropped_reasons) == len(self.dropped_agents) == len(self.dropped_counts):
+            raise FieldError(self.TYPE, "dropped_reasons", "the drop arrays must have one length")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -247,10 +286,10 @@ class PlanRequest(Message):
 
     TYPE: ClassVar[str] = "plan_request"
 
-    start_x_m: float = real()
-    start_y_m: float = real()
-    goal_x_m: float = real()
-    goal_y_m: float = real()
+    start_x_m: float = coord()
+    start_y_m: float = coord()
+    goal_x_m: float = coord()
+    goal_y_m: float = coord()
     mode: str = text(choices=frozenset({"safe", "fast"}))
 
 
@@ -280,7 +319,7 @@ class ReservationsRequest(Message):
     TYPE: ClassVar[str] = "reservations_request"
 
     filter_agent_id: str = text()
-    t_from_s: float = real(lo=0.0)
+    t_from_s: float = real(lo=0.0, hi=MAX_TIME_S)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -6,9 +6,10 @@ connect to it; multicast scouting and gossip are off; the link lease is 2 s so a
 liveliness token goes within ~2 s (a killed one's within milliseconds).
 
 Bridge: Zenoh calls our callbacks on its own threads. Each callback hands the sample to the event
-loop with `loop.call_soon_threadsafe` into an `Inbox`, a bounded queue. Overflow policy: **drop the
-oldest** item and count it in `Inbox.dropped` (a consumer that falls behind sees fresh data; the
-counter makes the loss visible in status and benchmarks).
+loop with `loop.call_soon_threadsafe` into an `Inbox`, a bounded queue fair between publishing
+keys. Overflow policy: **drop the sender's oldest** item and count it per reason and per sender in
+`Inbox.drops` (a consumer that falls behind sees fresh data, one flooding key cannot evict another
+key's data, and the counters make every loss visible in status and benchmarks).
 
 Lifetime: `async with open_bus(config) as bus:` closes every subscriber, queryable, token and the
 session on every exit path (a callback subscriber left open keeps the process from exiting).
@@ -25,6 +26,7 @@ import logging
 import re
 import threading
 import time
+from collections import Counter, deque
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
@@ -103,46 +105,137 @@ class LivelinessEvent:
     alive: bool
 
 
-class Inbox(Generic[T]):
-    """A bounded asyncio queue fed from Zenoh threads. Overflow: drop the oldest, count it."""
+OVERFLOW = "inbox_overflow"  # the sender's share of the inbox was full: its oldest item went
+BACKLOG = "inbox_backlog"  # the event loop fell behind by more than the inbox holds: dropped on arrival
 
-    def __init__(self, loop: asyncio.AbstractEventLoop, *, maxsize: int) -> None:
+
+class Inbox(Generic[T]):
+    """A bounded asyncio queue fed from Zenoh threads, fair between senders.
+
+    Items are queued per sender (`sender_of(item)`, by default one queue for all) and handed out
+    round-robin, one per sender per turn, so a flooding sender delays nobody else's data. Bounds:
+    a sender's queue holds at most `per_sender` items (its oldest is dropped: it sees fresh data),
+    the inbox at most `maxsize` (the longest queue loses its oldest), and at most `maxsize` items
+    may wait for the event loop between a Zenoh thread and the inbox (beyond that they are dropped
+    on arrival). Every drop is counted in `drops[(reason, sender)]`; `offered` counts every item
+    that arrived, so `offered == delivered + dropped + qsize()` at all times (no loss uncounted).
+    """
+
+    def __init__(
+        self,
+        loop: asyncio.AbstractEventLoop,
+        *,
+        maxsize: int,
+        per_sender: int | None = None,
+        sender_of: Callable[[T], str] | None = None,
+    ) -> None:
         self._loop = loop
-        self._queue: asyncio.Queue[T] = asyncio.Queue(maxsize=maxsize)
-        self.dropped = 0
-        self.received = 0
+        self.maxsize = maxsize
+        self.per_sender = per_sender if per_sender is not None else maxsize
+        self._sender_of = sender_of
+        self._queues: dict[str, deque[T]] = {}
+        self._turns: deque[str] = deque()  # senders with queued items, in round-robin order
+        self._size = 0
+        self._ready = asyncio.Event()
+        self._lock = threading.Lock()  # counters and the backlog are touched from Zenoh threads
+        self._backlog = 0
+        self.drops: Counter[tuple[str, str]] = Counter()
+        self.offered = 0
+        self.delivered = 0
+
+    @property
+    def dropped(self) -> int:
+        with self._lock:
+            return sum(self.drops.values())
+
+    @property
+    def received(self) -> int:
+        """Items that reached the inbox (offered, not dropped on arrival)."""
+        with self._lock:
+            return self.offered - sum(n for (reason, _), n in self.drops.items() if reason == BACKLOG)
+
+    def drops_by_sender(self) -> dict[tuple[str, str], int]:
+        with self._lock:
+            return dict(self.drops)
+
+    def _drop(self, reason: str, sender: str) -> None:
+        with self._lock:
+            self.drops[(reason, sender)] += 1
 
     def _put(self, item: T) -> None:  # runs on the event loop
-        if self._queue.full():
-            self._queue.get_nowait()
-            self.dropped += 1
-        self._queue.put_nowait(item)
-        self.received += 1
+        with self._lock:
+            self._backlog -= 1
+        sender = self._sender_of(item) if self._sender_of is not None else ""
+        queue = self._queues.get(sender)
+        if queue is None:
+            queue = self._queues[sender] = deque()
+        if len(queue) >= self.per_sender:
+            queue.popleft()
+            self._size -= 1
+            self._drop(OVERFLOW, sender)
+        elif self._size >= self.maxsize:
+            longest = max(self._queues, key=lambda s: len(self._queues[s]))
+            self._queues[longest].popleft()
+            self._size -= 1
+            self._drop(OVERFLOW, longest)
+        if not queue:
+            self._turns.append(sender)
+        queue.append(item)
+        self._size += 1
+        self._ready.set()
 
     def push_threadsafe(self, item: T) -> None:
+        with self._lock:
+            self.offered += 1
+            if self._backlog >= self.maxsize:
+                sender = self._sender_of(item) if self._sender_of is not None else ""
+                self.drops[(BACKLOG, sender)] += 1
+                return
+            self._backlog += 1
         try:
             self._loop.call_soon_threadsafe(self._put, item)
         except RuntimeError:  # the loop is closed: the process is shutting down
             pass
 
     def qsize(self) -> int:
-        return self._queue.qsize()
-
-    async def get(self) -> T:
-        return await self._queue.get()
+        return self._size
 
     def get_nowait(self) -> T | None:
-        try:
-            return self._queue.get_nowait()
-        except asyncio.QueueEmpty:
-            return None
+        while self._turns:
+            sender = self._turns.popleft()
+            queue = self._queues.get(sender)
+            if not queue:
+                self._queues.pop(sender, None)
+                continue
+            item = queue.popleft()
+            self._size -= 1
+            self.delivered += 1
+            if queue:
+                self._turns.append(sender)
+            else:
+                del self._queues[sender]
+            return item
+        return None
+
+    async def get(self) -> T:
+        while True:
+            item = self.get_nowait()
+            if item is not None:
+                return item
+            self._ready.clear()
+            await self._ready.wait()
 
     def __aiter__(self) -> AsyncIterator[T]:
         return self._iterate()
 
     async def _iterate(self) -> AsyncIterator[T]:
         while True:
-            yield await self._queue.get()
+            yield await self.get()
+
+
+def sender_key(received: Received) -> str:
+    """The fairness unit of a subscription: the key a sample was published on."""
+    return received.key
 
 
 QueryHandler = Callable[[bytes | None], Awaitable[bytes]]
@@ -170,8 +263,9 @@ class Bus:
         publisher.put(payload)
 
     # -- subscribe ---------------------------------------------------------------------------
-    def subscribe(self, key_expr: str, *, maxsize: int = 4096) -> Inbox[Received]:
-        inbox: Inbox[Received] = Inbox(self._loop, maxsize=maxsize)
+    def subscribe(self, key_expr: str, *, maxsize: int = 4096, per_sender: int | None = None) -> Inbox[Received]:
+        """Samples on `key_expr`, fair between publishing keys (at most `per_sender` queued per key)."""
+        inbox: Inbox[Received] = Inbox(self._loop, maxsize=maxsize, per_sender=per_sender, sender_of=sender_key)
 
         def on_sample(sample: zenoh.Sample) -> None:
             inbox.push_threadsafe(Received(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
@@ -192,6 +286,16 @@ class Bus:
 
         self._declared.append(self.session.liveliness().declare_subscriber(key_expr, on_sample, history=history))
         return inbox
+
+    async def alive_tokens(self, key_expr: str, *, timeout_s: float = 2.0) -> list[str]:
+        """The liveliness tokens matching `key_expr` right now (a liveliness query, on a worker
+        thread: `get` blocks until the replies are in or `timeout_s`)."""
+
+        def blocking_get() -> list[str]:
+            replies = self.session.liveliness().get(key_expr, timeout=timeout_s)
+            return [str(reply.ok.key_expr) for reply in replies if reply.ok is not None]
+
+        return await asyncio.to_thread(blocking_get)
 
     # -- queries -----------------------------------------------------------------------------
     async def query(self, selector: str, payload: bytes | None = None, *, timeout_s: float = 5.0) -> list[bytes]:

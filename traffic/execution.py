@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
+MAX_SEPARATION_SAMPLES = 100_000  # clock points of min_separation (28 h of mission time at 1 s)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -92,6 +93,9 @@ def min_separation(
         return Separation(margin_m=math.inf, agents=None, t_s=math.nan)
     t_lo = min(float(tracks[a][0][0]) for a in ids)
     t_hi = max(float(tracks[a][0][-1]) for a in ids)
+    # Bounded memory (issue 10): at most MAX_SEPARATION_SAMPLES clock points, whatever the span of
+    # the tracks (one report at sim time 1e9 s asked for 149 GiB); past that the step grows.
+    dt_s = max(dt_s, (t_hi - t_lo) / MAX_SEPARATION_SAMPLES)
     clock = np.arange(t_lo, t_hi + dt_s, dt_s)
     xs = np.full((len(ids), clock.size), np.nan)
     ys = np.full((len(ids), clock.size), np.nan)
