@@ -19,3 +19,4 @@ class HostConfig:
     min_round_s: float = 0.0  # pace: a round lasts at least this long (watching a run live, tests)
     missions: FleetConfig = field(default_factory=FleetConfig)  # missions_per_agent = 0: explore only
     state_dir: str | None = None  # persist (and resume from) here
+    claim_timeout_s: float = 1.0  # how long the host asks for another host's token before claiming the fleet

@@ -33,9 +33,9 @@ import numpy as np
 from corridor.host.config import HostConfig
 from corridor.host.fleet import MAP_DOC, MISSION_DOC, FleetPhase, FleetSummary
 from corridor.host.recorder import Recorder
-from corridor.host.store import Store
+from corridor.host.store import Store, mark_finished
 from corridor.protocol.codec import decode, encode
-from corridor.protocol.errors import ProtocolError
+from corridor.protocol.errors import FleetTaken, ProtocolError
 from corridor.protocol.keys import HOST_ID, KeyError_, Keys
 from corridor.protocol.messages import MAX_DROP_ROWS, HostStatus, MoveCommand, Scan, StopCommand
 from corridor.protocol.sequence import ACCEPTED, SequenceGate
@@ -407,6 +407,17 @@ class HostService:
             staying = sorted(self.state.dismissed & set(self.state.live_ids()))
             log.warning("agents %s did not leave within %.0f s of their dismissal", ", ".join(staying), timeout_s)
 
+    async def claim_fleet(self) -> None:
+        """One host per fleet: ask for a live `alive/host` token first; only if none answers,
+        declare ours. Raises FleetTaken (the CLI prints one line, exit 2) if another host holds it."""
+        holders = await self.bus.alive_tokens(self.keys.alive_host, timeout_s=self.config.claim_timeout_s)
+        if holders:
+            raise FleetTaken(
+                f"another host already serves fleet {self.keys.fleet!r} (its token {holders[0]} is alive): "
+                "not starting a second one"
+            )
+        self.bus.declare_token(self.keys.alive_host)
+
     async def run(self, stop: asyncio.Event) -> HostSummary:
         started = time.monotonic()
         self._stop = stop
@@ -414,7 +425,7 @@ class HostService:
         scans = self.bus.subscribe(self.keys.all_scans, maxsize=8192, per_sender=64)
         self._inboxes.append(scans)
         alive = self.bus.watch_liveliness(self.keys.alive_agents)
-        self.bus.declare_token(self.keys.alive_host)
+        await self.claim_fleet()
         if self.recorder is not None:
             self.recorder.log_truth(self.workspace)
         service_stop = asyncio.Event()
@@ -441,6 +452,8 @@ class HostService:
         metrics = self.state.last_metrics
         self.publish_status("finished")
         if self.store is not None:
+            if self.failure != "interrupted":  # a run that ended is kept as a record, not resumed
+                mark_finished(self.store)
             self.store.close()
         fleet = self.fleet_summary
         return HostSummary(

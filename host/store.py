@@ -11,16 +11,24 @@ killed with SIGKILL at any instant restarts from the last committed state (WAL r
 transactions on open). Readers get exactly what a writer committed, never a partial update.
 
 Error handling: a state directory that cannot be created or a database that is not corridor's
-raises StoreError naming the path.
+raises StoreError naming the path. `check_state_dir` (run by the CLI before anything starts) checks
+a directory fully on open: writable, SQLite header, integrity check, schema, documents, epoch.
+
+A finished run (`mark_finished`, at the end of a run that was not interrupted) is kept as a record:
+the next host on the directory moves it to `finished/<UTC time>/` (`archive_finished`) and starts
+a new run.
 """
 
 from __future__ import annotations
 
 import io
 import json
+import os
 import sqlite3
+import tempfile
 import time
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -99,3 +107,148 @@ class Store:
             return None
         array: NDArray[Any] = np.load(io.BytesIO(row[0]), allow_pickle=False)
         return array
+
+
+# -- checks on open (issue 10) ------------------------------------------------------------------
+# Kept apart from the Store class: `check_state_dir` runs before the host starts anything, reads
+# only, and turns every problem into one StoreError line (the CLI exits 2); `mark_finished` and
+# `archive_finished` keep a finished run as a record and let a new run start.
+
+SQLITE_HEADER = b"SQLite format 3\x00"
+FINISHED_KEY = "finished_ns"
+RECORDS_DIR = "finished"  # <state dir>/finished/<UTC time>/state.db: runs that ended
+MAX_EPOCH_SKEW_NS = 60 * 10**9  # a mission epoch may be this far in the future (clock skew)
+STATE_FILES = ("state.db", "state.db-wal", "state.db-shm")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class StateCheck:
+    directory: Path
+    fresh: bool  # no state yet: a new run
+    resumable: bool  # holds a mission to resume
+    finished: bool  # holds a finished run (archive it, then start a new one)
+
+
+def _check_writable(directory: Path) -> None:
+    if not os.access(directory, os.W_OK | os.X_OK):
+        raise StoreError(f"state directory {str(directory)!r} is not writable")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".probe-", dir=directory)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as error:
+        raise StoreError(f"state directory {str(directory)!r} is not writable: {error.strerror}") from None
+
+
+def _check_documents(db: sqlite3.Connection, where: str, now_ns: int) -> tuple[bool, bool]:
+    """(holds a mission, finished); raises StoreError on anything inconsistent."""
+    tables = {row[0] for row in db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+    missing = {"documents", "arrays", "meta"} - tables
+    if missing:
+        raise StoreError(f"{where} is not a corridor state (no table {sorted(missing)[0]!r})")
+    meta = dict(db.execute("SELECT key, value FROM meta").fetchall())
+    if meta.get("schema") != str(SCHEMA):
+        raise StoreError(f"{where} has schema {meta.get('schema')!r}, this build reads {SCHEMA}")
+    documents: dict[str, Any] = {}
+    for name, body in db.execute("SELECT name, body FROM documents"):
+        try:
+            documents[name] = json.loads(body)
+        except (TypeError, ValueError):
+            raise StoreError(f"{where}: document {name!r} is not valid JSON") from None
+    mission = documents.get("mission")
+    if mission is not None:
+        if not isinstance(mission, dict) or not {"epoch_ns", "table", "dispatcher"} <= set(mission):
+            raise StoreError(f"{where}: the mission document lacks epoch_ns, table or dispatcher")
+        epoch = mission["epoch_ns"]
+        if isinstance(epoch, bool) or not isinstance(epoch, int) or epoch <= 0:
+            raise StoreError(f"{where}: the mission epoch {epoch!r} is not a time")
+        if epoch > now_ns + MAX_EPOCH_SKEW_NS:
+            ahead_s = (epoch - now_ns) * 1e-9
+            raise StoreError(f"{where}: the mission epoch is {ahead_s:.0f} s in the future (clock or file wrong)")
+        map_doc = documents.get("map")
+        if not isinstance(map_doc, dict) or not isinstance(map_doc.get("agent_ids"), list):
+            raise StoreError(f"{where}: a mission without its map document (agent_ids)")
+        row = db.execute("SELECT body FROM arrays WHERE name='map/grid'").fetchone()
+        if row is None:
+            raise StoreError(f"{where}: a mission without its map grid")
+        try:
+            grid = np.load(io.BytesIO(row[0]), allow_pickle=False)
+        except (OSError, ValueError) as error:
+            raise StoreError(f"{where}: the map grid is unreadable ({error})") from None
+        if grid.ndim != 2 or grid.size == 0:
+            raise StoreError(f"{where}: the map grid has shape {grid.shape}")
+    return mission is not None, FINISHED_KEY in meta
+
+
+def check_state_dir(directory: str | Path, *, now_ns: int | None = None) -> StateCheck:
+    """Check a state directory before anything opens it for writing; read-only on the database.
+
+    Checks: the path is a directory (or can be one), writable; `state.db`, if present, is a SQLite
+    file (header), passes `PRAGMA integrity_check`, has corridor's tables and schema version, every
+    document is JSON, a mission has its epoch (not in the future), its map document and grid.
+
+    Error handling: raises StoreError with one line naming the path and the problem.
+    """
+    path = Path(directory)
+    now = time.time_ns() if now_ns is None else now_ns
+    if path.exists() and not path.is_dir():
+        raise StoreError(f"state directory {str(path)!r} is not a directory")
+    if not path.exists():
+        parent = path.parent if str(path.parent) else Path(".")
+        while not parent.exists():
+            parent = parent.parent
+        if not parent.is_dir():
+            raise StoreError(f"state directory {str(path)!r} cannot be created: {str(parent)!r} is not a directory")
+        _check_writable(parent)
+        return StateCheck(directory=path, fresh=True, resumable=False, finished=False)
+    _check_writable(path)
+    db_path = path / "state.db"
+    where = f"state {str(db_path)!r}"
+    if not db_path.exists():
+        return StateCheck(directory=path, fresh=True, resumable=False, finished=False)
+    if not db_path.is_file():
+        raise StoreError(f"{where} is not a file")
+    with db_path.open("rb") as handle:
+        header = handle.read(len(SQLITE_HEADER))
+    if header != SQLITE_HEADER:
+        size = db_path.stat().st_size
+        raise StoreError(f"{where} is not a SQLite database ({size} bytes{', empty' if size == 0 else ''})")
+    try:
+        db = sqlite3.connect(db_path, isolation_level=None)
+        try:
+            verdict = [row[0] for row in db.execute("PRAGMA integrity_check(5)")]
+            if verdict != ["ok"]:
+                raise StoreError(f"{where} fails its integrity check: {str(verdict[0])[:200]}")
+            resumable, finished = _check_documents(db, where, now)
+        finally:
+            db.close()
+    except sqlite3.Error as error:
+        raise StoreError(f"{where} is unreadable: {error}") from None
+    return StateCheck(directory=path, fresh=False, resumable=resumable and not finished, finished=finished)
+
+
+def archive_finished(directory: str | Path, *, now_ns: int | None = None) -> Path:
+    """Move a finished run's database into `<directory>/finished/<UTC time>/` (kept as a record);
+    the directory is then empty of state and a new run starts. Returns the record's directory."""
+    path = Path(directory)
+    now = time.time_ns() if now_ns is None else now_ns
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(now // 10**9))
+    record = path / RECORDS_DIR / stamp
+    suffix = 1
+    while record.exists():
+        suffix += 1
+        record = path / RECORDS_DIR / f"{stamp}-{suffix}"
+    try:
+        record.mkdir(parents=True)
+        for name in STATE_FILES:
+            if (path / name).exists():
+                os.replace(path / name, record / name)
+    except OSError as error:
+        raise StoreError(f"cannot keep the finished run in {str(record)!r}: {error}") from None
+    return record
+
+
+def mark_finished(store: Store) -> None:
+    """Record that the run ended (done or failed, not interrupted): the next host on this directory
+    keeps it as a record and starts a new run instead of resuming it."""
+    store._db.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (FINISHED_KEY, str(time.time_ns())))

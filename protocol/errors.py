@@ -5,7 +5,8 @@
     ├── SchemaMismatch          a `schema` version this build does not speak
     └── FieldError              one field is missing, of the wrong type, not finite, out of range
     TransportError              a Zenoh session could not be opened or a config file is unusable
-    └── RouterStartError        a router could not start (port in use, unreadable certificate)
+    ├── RouterStartError        a router could not start (port in use, unreadable certificate)
+    └── FleetTaken              another host already serves this fleet (its `alive/host` token)
 
 Every message names what was wrong (`field 'ranges_m': expected 16 values, got 15`), so a host log
 line is enough to find the sender's bug.
@@ -40,3 +41,7 @@ class TransportError(RuntimeError):
 
 class RouterStartError(TransportError):
     """A router could not start (port in use, unreadable certificate, ...)."""
+
+
+class FleetTaken(TransportError):
+    """Another host already holds this fleet's `alive/host` liveliness token."""

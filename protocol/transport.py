@@ -115,10 +115,12 @@ class Inbox(Generic[T]):
     Items are queued per sender (`sender_of(item)`, by default one queue for all) and handed out
     round-robin, one per sender per turn, so a flooding sender delays nobody else's data. Bounds:
     a sender's queue holds at most `per_sender` items (its oldest is dropped: it sees fresh data),
-    the inbox at most `maxsize` (the longest queue loses its oldest), and at most `maxsize` items
-    may wait for the event loop between a Zenoh thread and the inbox (beyond that they are dropped
-    on arrival). Every drop is counted in `drops[(reason, sender)]`; `offered` counts every item
-    that arrived, so `offered == delivered + dropped + qsize()` at all times (no loss uncounted).
+    the inbox at most `maxsize` (the longest queue loses its oldest); between a Zenoh thread and the
+    event loop at most `per_sender` items of one sender and `4 · maxsize` in all may wait (beyond
+    that they are dropped on arrival: a loop that fell behind does not queue a flood in memory).
+    Every drop is counted in `drops[(reason, sender)]`; `offered` counts every item
+    that arrived, so `offered == delivered + dropped + qsize()` once the loop caught up (no loss
+    uncounted).
     """
 
     def __init__(
@@ -139,6 +141,7 @@ class Inbox(Generic[T]):
         self._ready = asyncio.Event()
         self._lock = threading.Lock()  # counters and the backlog are touched from Zenoh threads
         self._backlog = 0
+        self._backlog_of: dict[str, int] = {}
         self.drops: Counter[tuple[str, str]] = Counter()
         self.offered = 0
         self.delivered = 0
@@ -163,9 +166,14 @@ class Inbox(Generic[T]):
             self.drops[(reason, sender)] += 1
 
     def _put(self, item: T) -> None:  # runs on the event loop
+        sender = self._sender_of(item) if self._sender_of is not None else ""
         with self._lock:
             self._backlog -= 1
-        sender = self._sender_of(item) if self._sender_of is not None else ""
+            left = self._backlog_of[sender] - 1
+            if left:
+                self._backlog_of[sender] = left
+            else:
+                del self._backlog_of[sender]
         queue = self._queues.get(sender)
         if queue is None:
             queue = self._queues[sender] = deque()
@@ -185,13 +193,14 @@ class Inbox(Generic[T]):
         self._ready.set()
 
     def push_threadsafe(self, item: T) -> None:
+        sender = self._sender_of(item) if self._sender_of is not None else ""
         with self._lock:
             self.offered += 1
-            if self._backlog >= self.maxsize:
-                sender = self._sender_of(item) if self._sender_of is not None else ""
+            if self._backlog >= 4 * self.maxsize or self._backlog_of.get(sender, 0) >= self.per_sender:
                 self.drops[(BACKLOG, sender)] += 1
                 return
             self._backlog += 1
+            self._backlog_of[sender] = self._backlog_of.get(sender, 0) + 1
         try:
             self._loop.call_soon_threadsafe(self._put, item)
         except RuntimeError:  # the loop is closed: the process is shutting down

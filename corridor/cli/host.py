@@ -118,6 +118,23 @@ async def serve_host(args: argparse.Namespace, zenoh_config: Any, *, install_sig
             recorder.close()
 
 
+def prepare_state_dir(directory: str) -> None:
+    """Check `--state` before anything starts (one line and exit 2 on any problem, nothing is
+    overwritten); a finished run in it is kept under finished/<UTC time>/ and a new run starts."""
+    from corridor.host.store import StoreError, archive_finished, check_state_dir
+
+    try:
+        checked = check_state_dir(directory)
+        if checked.finished:
+            record = archive_finished(directory)
+            print(f"corridor host: the run in {directory} had finished: kept in {record}; starting a new run",
+                  file=sys.stderr, flush=True)  # fmt: skip
+        elif checked.resumable:
+            print(f"corridor host: resuming the mission in {directory}", file=sys.stderr, flush=True)
+    except StoreError as error:
+        raise UsageError(str(error)) from None
+
+
 def summary_dict(summary: Any) -> dict[str, Any]:
     return asdict(summary)
 
@@ -130,6 +147,8 @@ def run(args: argparse.Namespace) -> int:
         zenoh_config = load_config(args.zenoh) if args.zenoh else loopback_host_config(args.port)
     except TransportError as error:
         raise UsageError(str(error)) from None
+    if args.state is not None:
+        prepare_state_dir(args.state)
     summary = asyncio.run(serve_host(args, zenoh_config))
     print_summary(summary_dict(summary), as_json=args.json, title="corridor host: summary")
     return 0 if summary.failure is None else 1
