@@ -230,6 +230,10 @@ class HostService:
             else:
                 view.alive = True
             self.state.ever_seen.add(agent_id)
+            # a (re)declared token: the agent's next newer incarnation is a restart, not a forgery
+            self.state.scan_gate.announce(agent_id)
+            if self.fleet is not None:
+                self.fleet.state_gate.announce(agent_id)
             log.info("agent %s is alive", agent_id)
         elif view is not None and view.alive:
             view.alive = False

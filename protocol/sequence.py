@@ -11,7 +11,10 @@ per sender, the incarnation it follows, the last `seq` it accepted and when (its
   could have counted since (`max_jump + max_rate_hz · elapsed`): a `seq` of 10^12 is rejected,
   not adopted, so the sender's real messages keep flowing;
 - a newer incarnation: the sender restarted; it is re-admitted and its counting starts again
-  (a forger's fake old incarnation is superseded by the real sender's next message);
+  (a forger's fake old incarnation is superseded by the real sender's next message) -- provided
+  the sender re-announced itself since (`announce`, called when its liveliness token appears: a
+  restarted process declares a new token), so a message that merely claims a newer life is
+  `unannounced_incarnation` and cannot lock the real one out;
 - an older incarnation: a message of a previous life of the process (stale);
 - incarnation 0 (a sender that does not know about incarnations) is one incarnation like any
   other, so the bare-seq behaviour is kept for it.
@@ -32,6 +35,7 @@ STALE_SEQ = "stale_seq"
 SEQ_JUMP = "seq_jump"
 OLD_INCARNATION = "old_incarnation"
 FUTURE_INCARNATION = "future_incarnation"
+UNANNOUNCED_INCARNATION = "unannounced_incarnation"
 
 
 @dataclass(slots=True)
@@ -50,6 +54,11 @@ class SequenceGate:
     max_skew_ns: int = MAX_SKEW_NS
     _senders: dict[str, _Sender] = field(default_factory=dict)
     restarts: dict[str, int] = field(default_factory=dict)  # sender → re-admissions after a restart
+    _announced: set[str] = field(default_factory=set)
+
+    def announce(self, sender: str) -> None:
+        """The sender (re)declared its liveliness token: its next newer incarnation is a restart."""
+        self._announced.add(sender)
 
     def admit(self, sender: str, incarnation: int, seq: int, now_ns: int) -> str:
         """`ACCEPTED` (and remember it) or the reason the message is not new."""
@@ -63,6 +72,9 @@ class SequenceGate:
         known = self._senders.get(sender)
         if known is None or incarnation > known.incarnation:
             if known is not None:
+                if sender not in self._announced:
+                    return UNANNOUNCED_INCARNATION
+                self._announced.discard(sender)
                 self.restarts[sender] = self.restarts.get(sender, 0) + 1
             self._senders[sender] = _Sender(incarnation, seq, now_ns)
             return ACCEPTED

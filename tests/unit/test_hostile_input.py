@@ -19,6 +19,7 @@ from corridor.protocol.sequence import (
     OLD_INCARNATION,
     SEQ_JUMP,
     STALE_SEQ,
+    UNANNOUNCED_INCARNATION,
     SequenceGate,
 )
 from corridor.protocol.transport import BACKLOG, OVERFLOW, Inbox
@@ -128,7 +129,8 @@ def test_first_message_cannot_lock_out_the_real_sender() -> None:
     gate = SequenceGate()
     born = NOW - 10 * 10**9
     assert gate.admit("r1", born, 10**12, NOW) == SEQ_JUMP  # more than it could have counted since born
-    assert gate.admit("r1", 1, 10**12, NOW) == ACCEPTED  # a forged ancient life ...
+    assert gate.admit("r1", 1, 10**12, NOW) == ACCEPTED  # a forged ancient life as the first message ...
+    gate.announce("r1")
     assert gate.admit("r1", born, 5, NOW) == ACCEPTED  # ... is superseded by the real, newer one
 
 
@@ -137,6 +139,8 @@ def test_a_restarted_sender_is_readmitted_and_old_lives_are_stale() -> None:
     first, second = NOW - 100 * 10**9, NOW - 10**9
     for seq in range(1, 500):
         assert gate.admit("r1", first, seq, NOW) == ACCEPTED
+    assert gate.admit("r1", second, 1, NOW) == UNANNOUNCED_INCARNATION  # a claim alone is not a restart
+    gate.announce("r1")  # its liveliness token came again
     assert gate.admit("r1", second, 1, NOW) == ACCEPTED
     assert gate.restarts == {"r1": 1}
     assert gate.admit("r1", first, 500, NOW) == OLD_INCARNATION
