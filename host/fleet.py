@@ -149,6 +149,7 @@ class FleetPhase:
         drops: DropLedger | None = None,
         inboxes: list[Inbox[Received]] | None = None,
         extent: MapExtent | None = None,
+        gate: SequenceGate | None = None,
     ) -> None:
         self.bus = bus
         self.keys = keys
@@ -172,15 +173,18 @@ class FleetPhase:
         self._inboxes = inboxes if inboxes is not None else []
         self.extent = extent
         self.limits = Limits(max_speed_mps=max(5.0, 3.0 * config.speed_mps))
-        self.state_gate = SequenceGate()
+        # one gate per agent for scans and states alike (one seq counter per agent life): the life
+        # learnt during exploration is the one states must come from
+        self.state_gate = gate if gate is not None else SequenceGate()
 
     def _progress(self, text: str) -> None:
         if self.on_progress is not None:
             self.on_progress(f"[sim {max(self.now_s(), 0.0):7.1f} s] {text}")
 
-    def _drop(self, reason: str, agent_id: str) -> None:
+    def _drop(self, reason: str, agent_id: str) -> bool:
+        """Count a drop; True when it is worth a log line (see DropLedger.count)."""
         self.bad_states += 1
-        self.drops.count(reason, agent_id)
+        return self.drops.count(reason, agent_id)
 
     # -- clock ---------------------------------------------------------------------------------
     def now_s(self) -> float:
@@ -318,41 +322,45 @@ class FleetPhase:
         try:
             sender = self.keys.agent_id_of(received.key)
         except KeyError_ as error:
-            self._drop("malformed_state", "?")
-            log.warning("dropped a state on %s: %s", received.key, error)
+            if self._drop("malformed_state", "?"):
+                log.warning("dropped a state on %s: %s", received.key, error)
             return
         try:
             state = decode(received.payload, expect=AgentState)
         except ProtocolError as error:
-            self._drop("malformed_state", sender)
-            log.warning("dropped a bad state on %s: %s", received.key, error)
+            if self._drop("malformed_state", sender):
+                log.warning("dropped a bad state on %s: %s", received.key, error)
             return
         if state.agent_id != sender:
-            self._drop("spoofed_state", sender)
-            log.warning("dropped a state from key %s claiming agent %s", received.key, state.agent_id)
+            if self._drop("spoofed_state", sender):
+                log.warning("dropped a state from key %s claiming agent %s", received.key, state.agent_id)
             return
         if sender not in self.dispatcher.agents:
-            self._drop("unknown_agent_state", sender)
-            log.warning("dropped a state from %s, not in the fleet", sender)
-            return
-        verdict = self.state_gate.admit(sender, state.incarnation, state.seq, received.received_ns)
-        if verdict != ACCEPTED:
-            self._drop(f"{verdict}_state", sender)
+            if self._drop("unknown_agent_state", sender):
+                log.warning("dropped a state from %s, not in the fleet", sender)
             return
         track = self.tracks.setdefault(sender, _Track())
-        if state.incarnation != track.incarnation:  # a new life of the agent: no continuity with the old
-            track.incarnation, track.previous = state.incarnation, None
         now = self.now_s()
+        # meaning first (map, clock, limits), then the sequence gate: a state refused for what it
+        # says never makes the gate adopt its incarnation or seq
         if self.extent is not None:
+            previous = track.previous if state.incarnation == track.incarnation else None
             reason = check_state(
                 self.extent, self.limits, now_s=now, t_s=state.sim_time_s, x_m=state.x_m, y_m=state.y_m,
-                speed_mps=state.speed_mps, previous=track.previous,
+                speed_mps=state.speed_mps, previous=previous,
             )  # fmt: skip
             if reason is not None:
-                self._drop(reason, sender)
-                log.warning("dropped a state from %s: %s (t %.1f, at %.1f, %.1f)", sender, reason,
-                            state.sim_time_s, state.x_m, state.y_m)  # fmt: skip
+                if self._drop(reason, sender):
+                    log.warning("dropped a state from %s: %s (t %.1f, at %.1f, %.1f)", sender, reason,
+                                state.sim_time_s, state.x_m, state.y_m)  # fmt: skip
                 return
+        verdict = self.state_gate.admit(sender, state.incarnation, state.seq, received.received_ns)
+        if verdict != ACCEPTED:
+            if self._drop(f"{verdict}_state", sender):
+                log.warning("dropped a state from %s: %s (seq %d)", sender, verdict, state.seq)
+            return
+        if state.incarnation != track.incarnation:  # a new life of the agent: no continuity with the old
+            track.incarnation = state.incarnation
         track.previous = Report(t_s=state.sim_time_s, x_m=state.x_m, y_m=state.y_m)
         track.last_seq = state.seq
         self.state_msgs += 1

@@ -157,9 +157,11 @@ class HostService:
         return self._seq
 
     # -- ingest ------------------------------------------------------------------------------
-    def _drop(self, reason: str, agent_id: str) -> None:
+    def _drop(self, reason: str, agent_id: str) -> bool:
+        """Count a drop; True when it should be logged (the first few per reason and agent, then
+        every power of two: a flood is counted in full but does not flood the log)."""
         self.state.bad[reason] += 1
-        self.state.drops.count(reason, agent_id)
+        return self.state.drops.count(reason, agent_id)
 
     def drop_rows(self) -> list[tuple[str, str, int]]:
         """Every drop so far: the ingest's (by reason) and the inboxes' (overflow, backlog)."""
@@ -180,18 +182,18 @@ class HostService:
         try:
             sender = self.keys.agent_id_of(received.key)
         except KeyError_ as error:
-            self._drop("malformed", "?")
-            log.warning("dropped a scan on %s: %s", received.key, error)
+            if self._drop("malformed", "?"):
+                log.warning("dropped a scan on %s: %s", received.key, error)
             return
         try:
             scan = decode(received.payload, expect=Scan)
         except ProtocolError as error:
-            self._drop("malformed", sender)
-            log.warning("dropped a bad scan on %s: %s", received.key, error)
+            if self._drop("malformed", sender):
+                log.warning("dropped a bad scan on %s: %s", received.key, error)
             return
         if scan.agent_id != sender:
-            self._drop("spoofed", sender)
-            log.warning("dropped a scan from key %s claiming agent %s", received.key, scan.agent_id)
+            if self._drop("spoofed", sender):
+                log.warning("dropped a scan from key %s claiming agent %s", received.key, scan.agent_id)
             return
         sonar = self.config.exploration.sonar
         reason = check_scan(
@@ -199,18 +201,18 @@ class HostService:
             expected_sensors=sonar.n_sensors, expected_max_range_m=sonar.max_range_m,
         )  # fmt: skip
         if reason is not None:
-            self._drop(reason, sender)
-            log.warning("dropped a scan from %s: %s (at %.1f, %.1f)", sender, reason, scan.x_m, scan.y_m)
+            if self._drop(reason, sender):
+                log.warning("dropped a scan from %s: %s (at %.1f, %.1f)", sender, reason, scan.x_m, scan.y_m)
             return
         view = state.agents.get(sender)
         if view is None:
-            self._drop("unknown_agent", sender)
-            log.warning("dropped a scan from %s, which holds no liveliness token", sender)
+            if self._drop("unknown_agent", sender):
+                log.warning("dropped a scan from %s, which holds no liveliness token", sender)
             return
         verdict = state.scan_gate.admit(sender, scan.incarnation, scan.seq, received.received_ns)
         if verdict != ACCEPTED:
-            self._drop(verdict, sender)
-            log.debug("dropped a scan from %s: %s (seq %d)", sender, verdict, scan.seq)
+            if self._drop(verdict, sender):
+                log.warning("dropped a scan from %s: %s (seq %d)", sender, verdict, scan.seq)
             return
         view.last_seq = scan.seq
         view.pose = Pose(x_m=scan.x_m, y_m=scan.y_m, heading_rad=scan.heading_rad)
@@ -231,9 +233,7 @@ class HostService:
                 view.alive = True
             self.state.ever_seen.add(agent_id)
             # a (re)declared token: the agent's next newer incarnation is a restart, not a forgery
-            self.state.scan_gate.announce(agent_id)
-            if self.fleet is not None:
-                self.fleet.state_gate.announce(agent_id)
+            self.state.scan_gate.announce(agent_id)  # (the fleet phase shares this gate)
             log.info("agent %s is alive", agent_id)
         elif view is not None and view.alive:
             view.alive = False
@@ -500,6 +500,7 @@ class HostService:
             bus=self.bus, keys=self.keys, config=self.config.missions, recorder=self.recorder, store=self.store,
             is_alive=self._is_alive, next_seq=self._next_seq, on_progress=self.on_progress,
             incarnation=self.incarnation, drops=self.state.drops, inboxes=self._inboxes, extent=self.state_extent,
+            gate=self.state.scan_gate,
         )  # fmt: skip
 
     async def _missions(self, stop: asyncio.Event) -> None:

@@ -74,8 +74,8 @@ class SequenceGate:
             if known is not None:
                 if sender not in self._announced:
                     return UNANNOUNCED_INCARNATION
-                self._announced.discard(sender)
                 self.restarts[sender] = self.restarts.get(sender, 0) + 1
+                self._announced.discard(sender)  # an announcement admits one new life
             self._senders[sender] = _Sender(incarnation, seq, now_ns)
             return ACCEPTED
         if incarnation < known.incarnation:
@@ -86,6 +86,7 @@ class SequenceGate:
         if seq - known.seq > self.max_jump + self.max_rate_hz * elapsed_s:
             return SEQ_JUMP
         known.seq, known.at_ns = seq, now_ns
+        self._announced.discard(sender)  # back with the same life (a freeze): the announcement is used up
         return ACCEPTED
 
     def incarnation_of(self, sender: str) -> int | None:

@@ -126,14 +126,17 @@ class DropLedger:
         self._counts: dict[tuple[str, str], int] = {}
         self._agents: set[str] = set()
 
-    def count(self, reason: str, agent_id: str, n: int = 1) -> None:
+    def count(self, reason: str, agent_id: str, n: int = 1) -> bool:
+        """Count; True when this drop is worth a log line (the first 3 per reason and agent, then
+        each power of two)."""
         if agent_id not in self._agents:
             if len(self._agents) >= self.max_agents:
                 agent_id = "*"
             else:
                 self._agents.add(agent_id)
         key = (reason, agent_id)
-        self._counts[key] = self._counts.get(key, 0) + n
+        total = self._counts[key] = self._counts.get(key, 0) + n
+        return total <= 3 or (n == 1 and total & (total - 1) == 0)
 
     def rows(self) -> list[tuple[str, str, int]]:
         """(reason, agent, count), sorted."""
