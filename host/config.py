@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 from corridor.host.fleet import FleetConfig
 from corridor.traffic.exploration import ExplorationConfig
@@ -20,3 +21,4 @@ class HostConfig:
     missions: FleetConfig = field(default_factory=FleetConfig)  # missions_per_agent = 0: explore only
     state_dir: str | None = None  # persist (and resume from) here
     claim_timeout_s: float = 1.0  # how long the host asks for another host's token before claiming the fleet
+    map_source: Literal["explored", "truth"] = "explored"  # truth: skip exploration (benchmarks)

@@ -49,7 +49,6 @@ from corridor.traffic.world import Workspace
 log = logging.getLogger(__name__)
 
 
-
 @dataclass(frozen=True, slots=True, kw_only=True)
 class RoundReport:
     step: int
@@ -83,6 +82,8 @@ class HostSummary:
     agents_stuck: tuple[str, ...] = ()
     dropped: dict[str, dict[str, int]] = field(default_factory=dict)  # agent → reason → count
     incarnation: int = 0
+    agents_unfinished: tuple[str, ...] = ()
+    mission_sim_s: float = 0.0  # mission clock at the end of the mission phase
 
 
 @dataclass(slots=True)
@@ -112,6 +113,25 @@ class HostState:
 
     def live_ids(self) -> list[str]:
         return sorted(a.agent_id for a in self.agents.values() if a.alive)
+
+
+def mission_failure(summary: FleetSummary) -> str | None:
+    """What makes a mission phase a failed run (None: it succeeded): conflicts, a negative
+    separation margin, missions left undone, agents lost or stuck, the timeout."""
+    problems = []
+    if summary.conflicts > 0:
+        problems.append(f"{summary.conflicts} conflict(s)")
+    if summary.min_separation_margin_m < 0:
+        problems.append(f"separation margin {summary.min_separation_margin_m:.3f} m < 0")
+    if summary.missions_completed < summary.missions:
+        problems.append(f"{summary.missions - summary.missions_completed} mission(s) undone")
+    if summary.agents_lost:
+        problems.append(f"agents lost: {', '.join(summary.agents_lost)}")
+    if summary.agents_stuck:
+        problems.append(f"agents stuck: {', '.join(summary.agents_stuck)}")
+    if summary.timed_out:
+        problems.append("mission timed out")
+    return "; ".join(problems) if problems else None
 
 
 class HostService:
@@ -483,6 +503,8 @@ class HostService:
             agents_stuck=fleet.agents_stuck if fleet else (),
             dropped=self.dropped_summary(),
             incarnation=self.incarnation,
+            agents_unfinished=fleet.agents_unfinished if fleet else (),
+            mission_sim_s=fleet.sim_time_s if fleet else 0.0,
         )
 
     def dropped_summary(self) -> dict[str, dict[str, int]]:
@@ -514,6 +536,9 @@ class HostService:
             grid, agent_ids = grid_saved, list(meta["agent_ids"])
             self._exploration_steps = int(meta.get("steps", 0))
             self.state.scans_total = int(meta.get("scans", 0))
+        elif self.config.map_source == "truth":  # exploration skipped (benchmarks): the true map
+            grid = np.where(self.workspace.free, 1, -1).astype(np.int8)
+            agent_ids = self.state.live_ids()
         else:
             pf = self.config.exploration.pf
             snapshot = self.session.snapshot()
@@ -546,7 +571,14 @@ class HostService:
         }
         self.state.phase = "executing"
         self.publish_status(f"{self.config.missions.missions_per_agent} mission(s) per agent")
-        self.fleet_summary = await fleet.run(positions, stop)
+        try:
+            self.fleet_summary = await fleet.run(positions, stop)
+        finally:
+            fleet.close()
+        verdict = mission_failure(self.fleet_summary)
+        if verdict is not None and self.failure is None:
+            self.failure = verdict
+            log.error("mission failed: %s", verdict)
 
     def _resumable(self) -> bool:
         return self.store is not None and self.store.load(MISSION_DOC) is not None
@@ -559,7 +591,11 @@ class HostService:
                 await self._missions(self._stop)
             else:
                 await self.wait_for_fleet()
-                await self.explore()
+                if self.config.map_source == "truth" and self.config.missions.missions_per_agent > 0:
+                    self.state.phase = "exploring"
+                    await self.run_round({a: (0.0, 0.0) for a in self.state.live_ids()})  # poses only
+                else:
+                    await self.explore()
                 if self.config.missions.missions_per_agent > 0:
                     await self._missions(self._stop)
             self.state.phase = "done"

@@ -24,6 +24,7 @@ Pure: no clock of its own (the caller passes `now_ns`), no I/O.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 
 MAX_SEQ_JUMP = 1000  # seq values a sender may skip at once (lost or dropped messages)
@@ -55,13 +56,20 @@ class SequenceGate:
     _senders: dict[str, _Sender] = field(default_factory=dict)
     restarts: dict[str, int] = field(default_factory=dict)  # sender → re-admissions after a restart
     _announced: set[str] = field(default_factory=set)
+    # the host admits scans on its event loop and states on its core thread: one lock for both
+    _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def announce(self, sender: str) -> None:
         """The sender (re)declared its liveliness token: its next newer incarnation is a restart."""
-        self._announced.add(sender)
+        with self._lock:
+            self._announced.add(sender)
 
     def admit(self, sender: str, incarnation: int, seq: int, now_ns: int) -> str:
         """`ACCEPTED` (and remember it) or the reason the message is not new."""
+        with self._lock:
+            return self._admit(sender, incarnation, seq, now_ns)
+
+    def _admit(self, sender: str, incarnation: int, seq: int, now_ns: int) -> str:
         if incarnation > now_ns + self.max_skew_ns:
             return FUTURE_INCARNATION
         if incarnation > 0:

@@ -140,19 +140,20 @@ class DropLedger:
 
     def rows(self) -> list[tuple[str, str, int]]:
         """(reason, agent, count), sorted."""
-        return sorted((reason, agent, n) for (reason, agent), n in self._counts.items())
+        counts = dict(self._counts)  # one C-level copy: safe while another thread counts
+        return sorted((reason, agent, n) for (reason, agent), n in counts.items())
 
     def by_reason(self) -> dict[str, int]:
         out: dict[str, int] = {}
-        for (reason, _), n in self._counts.items():
+        for (reason, _), n in dict(self._counts).items():
             out[reason] = out.get(reason, 0) + n
         return dict(sorted(out.items()))
 
     def by_agent(self) -> dict[str, dict[str, int]]:
         out: dict[str, dict[str, int]] = {}
-        for (reason, agent), n in sorted(self._counts.items()):
+        for (reason, agent), n in sorted(dict(self._counts).items()):
             out.setdefault(agent, {})[reason] = n
         return out
 
     def total(self) -> int:
-        return sum(self._counts.values())
+        return sum(dict(self._counts).values())
