@@ -100,6 +100,7 @@ class FleetConfig:
     segment_length_m: float = 1.0
     timeout_s: float = 300.0  # wall seconds for the whole mission phase
     tick_s: float = 0.2  # wall seconds between monitor ticks
+    grace_s: float = 15.0  # wall seconds a disconnected agent's windows are held before it is a wreck
     delivery_s: float = 0.2  # wall seconds a new plan is given to reach its agent (start margin)
     docks_required: bool = True  # False: a fleet larger than the map's docks (waiting agents; benchmarks)
     until_stopped: bool = False  # keep serving after the missions are over, until stopped (benchmarks)
@@ -178,6 +179,8 @@ class FleetPhase:
         self.resumed = False
         self.metrics = FleetMetrics()
         self._lost_sent: set[str] = set()
+        self._disconnected: dict[str, float] = {}  # agent → monotonic time its token went
+        self.disconnections = 0
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="traffic-core")
         self._core_thread: threading.Thread | None = None
         self.incarnation = incarnation  # the host's, on every message it sends
@@ -359,10 +362,7 @@ class FleetPhase:
             stamps.append(decoded[1])
         if tick:
             now = self.now_s()
-            for agent_id, agent in core.dispatcher.agents.items():
-                if agent_id not in self._lost_sent and not self.is_alive(agent_id) and agent.status != AgentStatus.DONE:
-                    self._lost_sent.add(agent_id)
-                    outputs += core.handle(AgentLost(agent_id=agent_id, now_s=now))
+            outputs += self._presence(now)
             outputs += core.handle(Tick(now_s=now))
         self._apply(outputs)
         done_ns = time.time_ns()
@@ -374,6 +374,33 @@ class FleetPhase:
         if tick and self.recorder is not None and self.layout is not None:
             self.recorder.log_occupancy(self.layout.lanes, core.dispatcher.table, now_s=self.now_s())
         return core.finished
+
+    def _presence(self, now_s: float) -> list[Output]:
+        """Presence with a grace period: a lost token first means *disconnected* (its windows stay
+        held: it may still be driving); back within `grace_s` it simply goes on (late: re-planned
+        from where it is, by the lateness monitor); only past the grace period is it lost, a wreck."""
+        assert self.core is not None
+        outputs: list[Output] = []
+        wall = time.monotonic()
+        for agent_id, agent in self.core.dispatcher.agents.items():
+            if agent_id in self._lost_sent or agent.status == AgentStatus.DONE:
+                continue
+            if self.is_alive(agent_id):
+                since = self._disconnected.pop(agent_id, None)
+                if since is not None:
+                    self._note(Note(text=f"{agent_id} is back after {wall - since:.1f} s: it goes on", t_s=now_s,
+                                    level="WARN", progress=True))  # fmt: skip
+                continue
+            if agent_id not in self._disconnected:
+                self._disconnected[agent_id] = wall
+                self.disconnections += 1
+                self._note(Note(text=f"{agent_id} disconnected: its windows are held for {self.config.grace_s:.0f} s",
+                                t_s=now_s, level="WARN", progress=True))  # fmt: skip
+            elif wall - self._disconnected[agent_id] >= self.config.grace_s:
+                del self._disconnected[agent_id]
+                self._lost_sent.add(agent_id)
+                outputs += self.core.handle(AgentLost(agent_id=agent_id, now_s=now_s))
+        return outputs
 
     def _apply(self, outputs: list[Output]) -> None:
         """Persist first (so no reservation is only in memory), then send, then tell."""

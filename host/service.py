@@ -82,6 +82,7 @@ class HostSummary:
     agents_stuck: tuple[str, ...] = ()
     dropped: dict[str, dict[str, int]] = field(default_factory=dict)  # agent → reason → count
     incarnation: int = 0
+    rejoined: int = 0  # times an agent's token came back after it had gone
     agents_unfinished: tuple[str, ...] = ()
     mission_sim_s: float = 0.0  # mission clock at the end of the mission phase
 
@@ -101,6 +102,7 @@ class HostState:
     agents: dict[str, _AgentView] = field(default_factory=dict)
     ever_seen: set[str] = field(default_factory=set)
     lost: list[str] = field(default_factory=list)
+    rejoined: int = 0
     dismissed: set[str] = field(default_factory=set)  # told to stop: their leaving is no loss
     bad: Counter[str] = field(default_factory=Counter)
     drops: DropLedger = field(default_factory=DropLedger)  # every drop, per reason and per agent
@@ -251,6 +253,10 @@ class HostService:
                 self.state.agents[agent_id] = _AgentView(agent_id)
             else:
                 view.alive = True
+                if agent_id in self.state.lost:  # back (a freeze, a router restart): not lost after all
+                    self.state.lost.remove(agent_id)
+                    self.state.rejoined += 1
+                    log.warning("agent %s is back", agent_id)
             self.state.ever_seen.add(agent_id)
             # a (re)declared token: the agent's next newer incarnation is a restart, not a forgery
             self.state.scan_gate.announce(agent_id)  # (the fleet phase shares this gate)
@@ -261,7 +267,7 @@ class HostService:
                 log.info("agent %s left after dismissal", agent_id)
             else:
                 self.state.lost.append(agent_id)
-                log.warning("agent %s lost (liveliness token gone)", agent_id)
+                log.warning("agent %s disconnected (liveliness token gone)", agent_id)
         self._changed.set()
 
     async def _pump_scans(self, inbox: Inbox[Received]) -> None:
@@ -482,7 +488,9 @@ class HostService:
         fleet = self.fleet_summary
         return HostSummary(
             agents=len(self.state.ever_seen),
-            agents_lost=tuple(self.state.lost),
+            # exploration: whoever is gone at the end; missions: the wrecks (gone past the grace period)
+            agents_lost=tuple(sorted(set(self.state.lost) if fleet is None else set(fleet.agents_lost))),
+            rejoined=self.state.rejoined,
             steps=self.session.move_rounds or self._exploration_steps,
             scans=self.state.scans_total,
             coverage=metrics.coverage if metrics else 0.0,

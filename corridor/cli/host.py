@@ -43,6 +43,10 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mission-timeout", type=float, default=300.0, help="wall seconds for the missions (300)")
     parser.add_argument("--state", metavar="DIR", default=None, help="persist host state here; resume if present")
     parser.add_argument(
+        "--grace", type=float, default=15.0,
+        help="wall seconds a disconnected agent's windows are held before it is a wreck (default: %(default)s)",
+    )  # fmt: skip
+    parser.add_argument(
         "--map-source",
         choices=("explored", "truth"),
         default="explored",
@@ -56,6 +60,8 @@ def host_config(args: argparse.Namespace) -> Any:
     from corridor.host.fleet import FleetConfig
     from corridor.protocol.keys import KeyError_, check_id
 
+    if not 0 <= args.grace <= 3600:
+        raise UsageError("--grace must be within [0, 3600] seconds")
     if args.missions < 0:
         raise UsageError("--missions must not be negative")
     if not (args.time_scale > 0 and args.speed > 0 and args.slack > 0):
@@ -64,6 +70,7 @@ def host_config(args: argparse.Namespace) -> Any:
     missions = FleetConfig(
         missions_per_agent=args.missions, time_scale=args.time_scale, speed_mps=args.speed, slack_s=args.slack,
         robot_radius_m=exploration.robot_radius_m, timeout_s=args.mission_timeout, seed=args.seed,
+        grace_s=args.grace,
     )  # fmt: skip
     try:
         check_id("fleet", args.fleet)

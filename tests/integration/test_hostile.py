@@ -78,6 +78,8 @@ async def test_hostile_scans_commands_and_a_flood_during_exploration(free_port: 
                                                        counted.dropped_counts, strict=True))  # fmt: skip
             assert rows[("outside_map", "r1")] >= 1
             out, err = host.communicate(timeout=180)
+        for agent in fleet:
+            assert agent.wait(timeout=30) == 0  # dismissed at the end, like every run
     assert host.returncode == 0, err[-3000:]
     summary = json_summary(out)
     assert summary["failure"] is None
@@ -93,8 +95,6 @@ async def test_hostile_scans_commands_and_a_flood_during_exploration(free_port: 
     assert set(dropped) == {"r1", "r3"}
     # r1 and r2 were in every round: the flood evicted none of their scans; r2 ignored the forged move
     assert "no scan from r1" not in err and "no scan from r2" not in err and "no scan from r1, r2" not in err
-    for agent in fleet:
-        assert agent.wait(timeout=30) == 0
 
 
 async def test_forged_and_skewed_states_during_missions(free_port: int) -> None:

@@ -1,0 +1,72 @@
+"""Outages with real processes and real routers (issue 10): a router restarted mid-mission and an
+agent frozen for 3 s end with every mission done, no conflict, and the disconnections reported."""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+from pathlib import Path
+
+from corridor.protocol.transport import load_config, open_bus
+from tests.integration.procs import corridor, json_summary, reaped
+from tests.integration.router_util import RouterProcess
+from tests.integration.test_hostile import FAST, KEYS, client_config_file, status_where
+
+
+def check_all_done(summary: dict[str, object], missions: int) -> None:
+    assert summary["failure"] is None, summary["failure"]
+    assert summary["missions"] == summary["missions_completed"] == missions
+    assert summary["conflicts"] == 0
+    assert summary["agents_lost"] == [] and summary["agents_stuck"] == []
+    margin = summary["min_separation_margin_m"]
+    assert isinstance(margin, float) and margin >= 0.0
+
+
+async def test_router_restart_mid_mission_ends_with_every_mission_done(free_port: int, tmp_path: Path) -> None:
+    config = client_config_file(tmp_path, "client", free_port)
+    listen = ["--listen", f"tcp/127.0.0.1:{free_port}"]
+    router = RouterProcess(listen).__enter__()
+    host = corridor("host", "--agents", "3", "--missions", "2", "--zenoh", str(config), "--json", *FAST)
+    fleet = [corridor("agent", "--id", f"r{i}", "--zenoh", str(config), "--fleet-size", "3") for i in (1, 2, 3)]
+    try:
+        with reaped(host, *fleet):
+            async with open_bus(load_config(config)) as bus:
+                status = bus.subscribe(KEYS.host_status)
+                await status_where(status, lambda m: m.phase == "executing")
+            await asyncio.sleep(1.0)  # the agents are on their way
+            router.__exit__(None, None, None)  # every link goes: host and agents lose each other
+            await asyncio.sleep(1.0)
+            router = RouterProcess(listen).__enter__()
+            out, err = host.communicate(timeout=240)
+            for agent in fleet:
+                assert agent.wait(timeout=30) == 0  # dismissed through the new router
+    finally:
+        router.__exit__(None, None, None)
+    assert host.returncode == 0, err[-3000:]
+    summary = json_summary(out)
+    check_all_done(summary, 6)
+    assert summary["rejoined"] == 3  # type: ignore[operator]
+    assert "disconnected: its windows are held" in err and "is back after" in err
+
+
+async def test_agent_frozen_for_3_s_is_readmitted_and_finishes(free_port: int) -> None:
+    port = str(free_port)
+    host = corridor("host", "--agents", "3", "--missions", "2", "--port", port, "--json", *FAST)
+    fleet = [corridor("agent", "--id", f"r{i}", "--port", port, "--fleet-size", "3") for i in (1, 2, 3)]
+    with reaped(host, *fleet):
+        from corridor.protocol.transport import loopback_agent_config
+
+        async with open_bus(loopback_agent_config(free_port)) as bus:
+            status = bus.subscribe(KEYS.host_status)
+            await status_where(status, lambda m: m.phase == "executing")
+            await asyncio.sleep(0.5)
+            fleet[1].send_signal(signal.SIGSTOP)
+            await asyncio.sleep(3.0)  # past the 2 s lease: its token goes
+            fleet[1].send_signal(signal.SIGCONT)
+            out, err = host.communicate(timeout=240)
+        for agent in fleet:
+            assert agent.wait(timeout=30) == 0
+    assert host.returncode == 0, err[-3000:]
+    summary = json_summary(out)
+    check_all_done(summary, 6)
+    assert "r2 disconnected" in err and "r2 is back after" in err
