@@ -186,7 +186,8 @@ class HostService:
         return self.state.drops.count(reason, agent_id)
 
     def drop_rows(self) -> list[tuple[str, str, int]]:
-        """Every drop so far: the ingest's (by reason) and the inboxes' (overflow, backlog)."""
+        """Every drop so far: the ingest's (by reason), the inboxes' (overflow, backlog) and the
+        arrivals the traffic core refused to credit."""
         ledger = DropLedger()
         for reason, agent_id, n in self.state.drops.rows():
             ledger.count(reason, agent_id, n)
@@ -196,6 +197,10 @@ class HostService:
                     agent_id = self.keys.agent_id_of(key)
                 except KeyError_:
                     agent_id = "?"
+                ledger.count(reason, agent_id, n)
+        core = self.fleet.core if self.fleet is not None else None
+        if core is not None:  # "parked" claims the traffic core did not credit (arrival checks)
+            for (reason, agent_id), n in dict(core.refused).items():
                 ledger.count(reason, agent_id, n)
         return ledger.rows()
 

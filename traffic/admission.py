@@ -157,3 +157,37 @@ class DropLedger:
 
     def total(self) -> int:
         return sum(dict(self._counts).values())
+
+
+ARRIVAL_OFF_PLAN = "arrival_off_plan"
+ARRIVAL_EARLY = "arrival_early"
+ARRIVAL_UNSEEN = "arrival_unseen"
+ARRIVAL_JUMP = "arrival_jump"
+
+
+def check_arrival(
+    limits: Limits,
+    *,
+    plan_end_s: float,
+    plan_end_xy: tuple[float, float],
+    t_s: float,
+    x_m: float,
+    y_m: float,
+    previous: Report | None,
+    position_tol_m: float = 0.5,
+    time_tol_s: float = 1.0,
+) -> str | None:
+    """Whether a "parked" report may credit the mission of its plan: the agent is where the plan
+    ends (within `position_tol_m`), not before the plan's end time (agents follow the plan's clock
+    and can only be late), and its track leads there (an earlier report, from which the parked
+    position is within reach at the speed limit). None: credit it; else the reason not to."""
+    if math.hypot(x_m - plan_end_xy[0], y_m - plan_end_xy[1]) > position_tol_m:
+        return ARRIVAL_OFF_PLAN
+    if t_s < plan_end_s - time_tol_s:
+        return ARRIVAL_EARLY
+    if previous is None:
+        return ARRIVAL_UNSEEN
+    reach = limits.max_speed_mps * limits.speed_tolerance * max(t_s - previous.t_s, 0.0) + limits.jump_slack_m
+    if math.hypot(x_m - previous.x_m, y_m - previous.y_m) > reach:
+        return ARRIVAL_JUMP
+    return None

@@ -44,6 +44,7 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
+from corridor.traffic.admission import ARRIVAL_UNSEEN, Limits, Report, check_arrival
 from corridor.traffic.dispatcher import AgentStatus, Dispatch, Dispatcher, MissionParams
 from corridor.traffic.docks import add_docks
 from corridor.traffic.events import (
@@ -171,6 +172,8 @@ class TrafficController:
             lanes=layout.lanes, table=OccupancyTable(), docks=layout.docks, agent_ids=agent_ids, params=params
         )
         self.reported: dict[str, ReportedTrack] = {}
+        self.refused: dict[tuple[str, str], int] = {}  # (reason, agent) → "parked" claims not credited
+        self.arrival_limits = Limits(max_speed_mps=max(5.0, 3.0 * params.speed_mps))
         self.plans: dict[str, tuple[Points, Points]] = {}  # every plan sent, for the executed motion
         self.state_msgs = 0
         self.started = False
@@ -215,6 +218,31 @@ class TrafficController:
         if track.t_s and state.t_s <= track.t_s[-1]:
             return
         on_plan = agent.dispatch is not None and state.plan_id == agent.dispatch.plan_id
+        if on_plan and state.mode == "parked" and agent.dispatch is not None and agent.status == AgentStatus.MOVING:
+            # issue 10: credit an arrival only when the reported track is consistent with the plan
+            # (position, time, continuity); a refused claim is counted and kept off the track
+            end = agent.dispatch.points_m[-1]
+            previous = Report(t_s=track.t_s[-1], x_m=track.x_m[-1], y_m=track.y_m[-1]) if track.t_s else None
+            refused = check_arrival(
+                self.arrival_limits, plan_end_s=float(agent.dispatch.times_s[-1]),
+                plan_end_xy=(float(end[0]), float(end[1])), t_s=state.t_s, x_m=state.x_m, y_m=state.y_m,
+                previous=previous,
+            )  # fmt: skip
+            if refused is not None:
+                key = (refused, state.agent_id)
+                self.refused[key] = self.refused.get(key, 0) + 1
+                if self.refused[key] <= 3:
+                    text = f"{state.agent_id}: arrival on {state.plan_id} not credited ({refused})"
+                    out.append(Note(text=text, level="WARN", t_s=state.now_s))
+                if refused != ARRIVAL_UNSEEN:
+                    return
+                # the first report after a host restart: on the track, credited from the next one
+                track.t_s.append(state.t_s)
+                track.x_m.append(state.x_m)
+                track.y_m.append(state.y_m)
+                track.plan_id.append(state.plan_id)
+                track.plan_t_s.append(math.nan)
+                return
         plan_t = math.nan
         lateness = 0.0
         if on_plan and state.mode != "parked":

@@ -1,4 +1,4 @@
-"""`corridor bench pf|plan|mapf|fleet|missions`: benchmarks that print figures (`--json` for one object).
+"""`corridor bench pf|plan|mapf|fleet|missions|faults`: benchmarks that print figures (`--json` for one object).
 
 Each benchmark lives in `cli/bench_<name>.py` with `add_arguments(parser)` and `run(args) -> int`.
 """
@@ -14,6 +14,7 @@ BENCHMARKS: dict[str, str] = {
     "mapf": "multi-agent planning scaling series on MovingAI and warehouse maps",
     "fleet": "the real host with N agents over Zenoh: state throughput, latency, loop lag, plan queries",
     "missions": "seeded whole missions with the real host and agents: conflicts, margin, re-plans per row",
+    "faults": "a seeded fault campaign (hostile messages, host kill, freeze, router restart): counts per row",
 }
 
 

@@ -180,3 +180,46 @@ def test_bad_state_directory_is_one_line_and_exit_2(tmp_path: Path) -> None:
     expected = f"corridor host: error: state {str(db)!r} is not a SQLite database (4096 bytes)"
     assert err.strip().splitlines() == [expected]
     assert db.read_bytes() == b"\0" * 4096
+
+
+async def test_forged_parked_states_are_not_credited(free_port: int, tmp_path: Path) -> None:
+    """Through a router a forger sees an agent's states and plan (its incarnation, seq, plan id,
+    the plan's end) and claims "parked" at the end of the plan in the agent's own life: the host
+    credits no mission for it; every claim is counted; the real missions all complete."""
+    from corridor.protocol.messages import PlanCommand
+
+    config = client_config_file(tmp_path, "client", free_port)
+    with RouterProcess(["--listen", f"tcp/127.0.0.1:{free_port}"]):
+        host = corridor("host", "--agents", "2", "--missions", "1", "--zenoh", str(config), "--json", *FAST)
+        fleet = [corridor("agent", "--id", f"r{i}", "--zenoh", str(config), "--fleet-size", "2") for i in (1, 2)]
+        forged = 0
+        with reaped(host, *fleet):
+            async with open_bus(load_config(config)) as bus:
+                cmds = bus.subscribe(KEYS.agent_cmd("r1"))
+                states = bus.subscribe(KEYS.agent_state("r1"))
+                async with asyncio.timeout(120):
+                    while not isinstance(plan := decode((await cmds.get()).payload), PlanCommand):
+                        pass
+                    real = decode((await states.get()).payload, expect=AgentState)
+                    while real.plan_id != plan.plan_id or real.mode != "executing":
+                        real = decode((await states.get()).payload, expect=AgentState)
+                for i in range(50):
+                    claim = AgentState(
+                        agent_id="r1", seq=real.seq + 1 + i, stamp_ns=time.time_ns(), incarnation=real.incarnation,
+                        mode="parked", x_m=plan.xs_m[-1], y_m=plan.ys_m[-1], heading_rad=0.0, speed_mps=0.0,
+                        sim_time_s=real.sim_time_s + 0.01 * (i + 1), plan_id=plan.plan_id, progress=1.0, note="",
+                    )  # fmt: skip
+                    bus.put(KEYS.agent_state("r1"), encode(claim))
+                    forged += 1
+                out, err = host.communicate(timeout=240)
+    assert host.returncode == 0, err[-3000:]
+    summary = json_summary(out)
+    assert summary["failure"] is None
+    assert summary["missions_completed"] == summary["missions"] == 2
+    assert summary["conflicts"] == 0
+    refused = summary["dropped"]["r1"]
+    # refused by admission (a jump from where r1 really was) or by the arrival check; a claim that
+    # came after r1's real seq moved past it is stale
+    assert sum(refused.values()) >= forged, refused
+    assert set(refused) <= {"teleport", "arrival_off_plan", "arrival_early", "arrival_jump", "stale_seq_state",
+                            "seq_jump_state"}, refused  # fmt: skip

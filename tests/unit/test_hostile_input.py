@@ -227,3 +227,27 @@ async def test_round_robin_between_senders() -> None:
     await asyncio.sleep(0.01)
     first_two = [await inbox.get(), await inbox.get()]
     assert {s for s, _ in first_two} == {"a", "b"}
+
+
+def test_arrival_is_credited_only_when_the_track_leads_there() -> None:
+    from corridor.traffic.admission import (
+        ARRIVAL_EARLY,
+        ARRIVAL_JUMP,
+        ARRIVAL_OFF_PLAN,
+        ARRIVAL_UNSEEN,
+        check_arrival,
+    )
+
+    limits = Limits(max_speed_mps=3.0)
+
+    def verdict(t: float, x: float, previous: Report | None) -> str | None:
+        return check_arrival(limits, plan_end_s=50.0, plan_end_xy=(10.0, 5.0), t_s=t, x_m=x, y_m=5.0,
+                             previous=previous)  # fmt: skip
+
+    near = Report(t_s=49.9, x_m=9.9, y_m=5.0)
+    assert verdict(50.0, 10.0, near) is None
+    assert verdict(70.0, 10.0, near) is None  # late is fine
+    assert verdict(50.0, 12.0, near) == ARRIVAL_OFF_PLAN
+    assert verdict(30.0, 10.0, Report(t_s=29.9, x_m=9.9, y_m=5.0)) == ARRIVAL_EARLY
+    assert verdict(50.0, 10.0, None) == ARRIVAL_UNSEEN
+    assert verdict(50.0, 10.0, Report(t_s=49.9, x_m=40.0, y_m=5.0)) == ARRIVAL_JUMP
