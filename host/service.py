@@ -475,9 +475,14 @@ class HostService:
             await asyncio.wait([mission, stopper], return_when=asyncio.FIRST_COMPLETED)
             if not mission.done():
                 log.warning("stop requested: ending the mission")
-                mission.cancel()
-                self.state.phase = "failed"
                 self.failure = "interrupted"
+                if self.state.phase == "executing":
+                    # the mission loop sees `stop` within a tick and returns its summary: an
+                    # interrupted run still reports what was done (missions, conflicts, margin)
+                    await asyncio.wait([mission], timeout=15.0)
+                if not mission.done():
+                    mission.cancel()
+                self.state.phase = "failed"
             stopper.cancel()
             service_stop.set()
             for pump in pumps:
@@ -552,6 +557,9 @@ class HostService:
         elif self.config.map_source == "truth":  # exploration skipped (benchmarks): the true map
             grid = np.where(self.workspace.free, 1, -1).astype(np.int8)
             agent_ids = self.state.live_ids()
+            if self.store is not None:  # a resumed host needs the map and the fleet (check_state_dir)
+                self.store.save(MAP_DOC, {"agent_ids": agent_ids, "steps": 0, "scans": self.state.scans_total},
+                                arrays={"map/grid": grid})  # fmt: skip
         else:
             pf = self.config.exploration.pf
             snapshot = self.session.snapshot()
@@ -589,9 +597,9 @@ class HostService:
         finally:
             fleet.close()
         verdict = mission_failure(self.fleet_summary)
-        if verdict is not None and self.failure is None:
-            self.failure = verdict
-            log.error("mission failed: %s", verdict)
+        if verdict is not None and self.failure in (None, "interrupted"):
+            self.failure = verdict if self.failure is None else f"interrupted: {verdict}"
+            log.error("mission failed: %s", self.failure)
 
     def _resumable(self) -> bool:
         return self.store is not None and self.store.load(MISSION_DOC) is not None
@@ -611,8 +619,8 @@ class HostService:
                     await self.explore()
                 if self.config.missions.missions_per_agent > 0:
                     await self._missions(self._stop)
-            self.state.phase = "done"
-            self.dismiss_fleet("mission complete")
+            self.state.phase = "failed" if self._stop.is_set() else "done"
+            self.dismiss_fleet("host stopped" if self._stop.is_set() else "mission complete")
             await self.wait_for_departures()
         except RuntimeError as error:
             self.state.phase = "failed"

@@ -209,14 +209,23 @@ async def _campaign(args: argparse.Namespace, seed: int, work: Path) -> dict[str
 
             pumper = asyncio.create_task(pump())
 
-            async def host_status(predicate: Callable[[HostStatus], bool], timeout_s: float) -> HostStatus:
-                async with asyncio.timeout(timeout_s):
-                    while True:
-                        message = decode((await status.get()).payload, expect=HostStatus)
-                        if predicate(message):
-                            return message
+            async def host_status(
+                predicate: Callable[[HostStatus], bool], timeout_s: float, process: subprocess.Popen[str], err: _Drain
+            ) -> HostStatus:
+                deadline = time.monotonic() + timeout_s
+                while time.monotonic() < deadline:
+                    if process.poll() is not None:
+                        raise RuntimeError(f"the host exited ({process.returncode}): {err.text()[-500:]}")
+                    try:
+                        async with asyncio.timeout(0.5):
+                            message = decode((await status.get()).payload, expect=HostStatus)
+                    except TimeoutError:
+                        continue
+                    if predicate(message):
+                        return message
+                raise TimeoutError(f"no host status as expected within {timeout_s:.0f} s")
 
-            seen = await host_status(lambda m: m.phase == "executing", args.row_timeout)
+            seen = await host_status(lambda m: m.phase == "executing", args.row_timeout, first, first_err)
             await asyncio.sleep(1.0)
             _say(f"seed {seed}: missions running; SIGKILL the host and restart it on the same --state")
             first.kill()
@@ -225,7 +234,9 @@ async def _campaign(args: argparse.Namespace, seed: int, work: Path) -> dict[str
             host = _corridor(*host_args, stdout=subprocess.PIPE)
             processes.append(host)
             host_err = _Drain(host)
-            resumed = await host_status(lambda m: m.incarnation != seen.incarnation and m.phase == "executing", 120)
+            resumed = await host_status(
+                lambda m: m.incarnation != seen.incarnation and m.phase == "executing", 120, host, host_err
+            )
             await asyncio.sleep(1.0)
             rss: list[float] = []
             stop_sampling = asyncio.Event()

@@ -166,4 +166,6 @@ def run(args: argparse.Namespace) -> int:
         prepare_state_dir(args.state)
     summary = asyncio.run(serve_host(args, zenoh_config))
     print_summary(summary_dict(summary), as_json=args.json, title="corridor host: summary")
+    if summary.failure is not None and summary.failure.startswith("interrupted"):
+        return 130  # the summary still says what was done
     return 0 if summary.failure is None else 1

@@ -104,15 +104,20 @@ async def test_killed_agent_is_an_obstacle_and_the_others_finish(free_port: int)
             await asyncio.sleep(0.5)  # 10 s of mission time: r2 is on its way to its first dock
             fleet[1].send_signal(signal.SIGKILL)
             out, err = host.communicate(timeout=240)
-    assert host.returncode == 0, err[-3000:]
+    # an honest outcome (issue 10): a wreck leaves its missions undone, so the run failed and says why
+    assert host.returncode == 1, err[-3000:]
     summary = json_summary(out)
-    check_clean_run(summary, missions=6)
+    failure = summary["failure"]
+    assert isinstance(failure, str) and "agents lost: r2" in failure and "mission(s) undone" in failure
+    assert summary["missions"] == 6 and summary["conflicts"] == 0
+    margin = summary["min_separation_margin_m"]
+    assert isinstance(margin, float) and margin >= 0.0
     assert summary["agents_lost"] == ["r2"]
     # r1 and r3 finish their two missions, unless the wreck walls one of them in (then it says so)
     stuck = summary["agents_stuck"]
     assert isinstance(stuck, list) and set(stuck) <= {"r1", "r3"}
     assert summary["missions_completed"] >= 4 - 2 * len(stuck)
-    assert "r2 lost during its mission" in err
+    assert "r2 disconnected: its windows are held" in err and "r2 lost" in err
 
 
 async def test_host_killed_mid_run_resumes_with_the_same_reservations(free_port: int, tmp_path: Path) -> None:
