@@ -18,7 +18,8 @@ loopback, and then, once the missions run:
 4. the router restarted (every link goes for about a second);
 5. with `--agent-kill`, one agent SIGKILLed (never restarted: a wreck, so the row fails honestly).
 
-Per row: host_up (the restarted host ran to its end and exited by itself with 0 or 1, no
+Per row: faults (each injected fault with the host's phase at that moment: "executing" means
+mid-mission), host_up (the restarted host ran to its end and exited by itself with 0 or 1, no
 traceback), missions_completed / missions, conflicts, min_separation_margin_m, hostile_sent
 (messages to the host), dropped_total and dropped_by_reason (the host's summary), uncounted =
 max(0, hostile_sent − dropped_total) (target 0), other_dropped (drops beyond the hostile ones),
@@ -58,11 +59,11 @@ STATE_KINDS = (
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--agents", type=int, default=3, help="robots (default: %(default)s)")
-    parser.add_argument("--missions", type=int, default=2, help="missions per agent (default: %(default)s)")
+    parser.add_argument("--missions", type=int, default=3, help="missions per agent (default: %(default)s)")
     parser.add_argument("--seeds", default="0", help="seeds, one row each, e.g. 0,1 (default: %(default)s)")
     parser.add_argument("--hostile", type=int, default=1000, help="messages of every kind (default: %(default)s)")
     parser.add_argument("--flood", type=int, default=20_000, help="junk states on one key (default: %(default)s)")
-    parser.add_argument("--time-scale", type=float, default=20.0, help="sim s per wall s (default: %(default)s)")
+    parser.add_argument("--time-scale", type=float, default=10.0, help="sim s per wall s (default: %(default)s)")
     parser.add_argument(
         "--map-source", choices=("explored", "truth"), default="truth",
         help="see `corridor host` (default: %(default)s)",
@@ -208,6 +209,13 @@ async def _campaign(args: argparse.Namespace, seed: int, work: Path) -> dict[str
                     await asyncio.sleep(0.02)
 
             pumper = asyncio.create_task(pump())
+            faults: dict[str, str] = {}  # fault → the host's phase and progress when it was injected
+            latest: list[HostStatus] = []
+
+            def phase_now() -> str:
+                while (item := status.get_nowait()) is not None:
+                    latest[:] = [decode(item.payload, expect=HostStatus)]
+                return latest[0].phase if latest else "?"
 
             async def host_status(
                 predicate: Callable[[HostStatus], bool], timeout_s: float, process: subprocess.Popen[str], err: _Drain
@@ -228,6 +236,7 @@ async def _campaign(args: argparse.Namespace, seed: int, work: Path) -> dict[str
             seen = await host_status(lambda m: m.phase == "executing", args.row_timeout, first, first_err)
             await asyncio.sleep(1.0)
             _say(f"seed {seed}: missions running; SIGKILL the host and restart it on the same --state")
+            faults["host_sigkill_restart"] = seen.phase
             first.kill()
             first.wait()
             first_err.text()
@@ -312,17 +321,20 @@ async def _campaign(args: argparse.Namespace, seed: int, work: Path) -> dict[str
             hostile_sent = sum(sent.values())
             _say(f"seed {seed}: {hostile_sent} hostile messages sent to the host")
             _say(f"seed {seed}: freeze {ids[0]} for 3 s")
+            faults["agent_freeze_3s"] = phase_now()
             agents[0].send_signal(signal.SIGSTOP)
             await asyncio.sleep(3.0)
             agents[0].send_signal(signal.SIGCONT)
             await asyncio.sleep(2.0)
             _say(f"seed {seed}: restart the router")
+            faults["router_restart"] = phase_now()
             router.stop()
             await asyncio.sleep(1.0)
             router.start()
             if args.agent_kill:
                 await asyncio.sleep(2.0)
                 _say(f"seed {seed}: SIGKILL {ids[-1]}")
+                faults["agent_sigkill"] = phase_now()
                 agents[-1].kill()
             out, _ = await asyncio.to_thread(host.communicate, timeout=args.row_timeout)
             stop_sampling.set()
@@ -343,7 +355,7 @@ async def _campaign(args: argparse.Namespace, seed: int, work: Path) -> dict[str
             missions_completed=summary.get("missions_completed", 0), missions=summary.get("missions", row["missions"]),
             conflicts=summary.get("conflicts"), min_separation_margin_m=summary.get("min_separation_margin_m"),
             agents_lost=summary.get("agents_lost"), agents_stuck=summary.get("agents_stuck"),
-            rejoined=summary.get("rejoined"), hostile_sent=hostile_sent, hostile_by_kind=dict(sorted(sent.items())),
+            rejoined=summary.get("rejoined"), faults=faults, hostile_sent=hostile_sent, hostile_by_kind=dict(sorted(sent.items())),
             dropped_total=dropped_total, dropped_by_reason=dict(sorted(by_reason.items())),
             uncounted=max(0, hostile_sent - dropped_total), other_dropped=max(0, dropped_total - hostile_sent),
             rss_start_mb=round(rss[0], 1) if rss else None, rss_max_mb=round(max(rss), 1) if rss else None,

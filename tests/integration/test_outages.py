@@ -70,3 +70,57 @@ async def test_agent_frozen_for_3_s_is_readmitted_and_finishes(free_port: int) -
     summary = json_summary(out)
     check_all_done(summary, 6)
     assert "r2 disconnected" in err and "r2 is back after" in err
+
+
+async def test_host_killed_during_exploration_starts_it_again(free_port: int, tmp_path: Path) -> None:
+    """The agents follow the new host's life (its incarnation): round 0 of the restarted host is
+    answered, not ignored as an old round."""
+    from corridor.protocol.transport import loopback_agent_config
+
+    port = str(free_port)
+    args = ("host", "--agents", "3", "--steps", "8", "--port", port, "--json", "--min-round", "0.3",
+            "--state", str(tmp_path / "state"))  # fmt: skip
+    host = corridor(*args)
+    fleet = [corridor("agent", "--id", f"r{i}", "--port", port, "--fleet-size", "3") for i in (1, 2, 3)]
+    with reaped(host, *fleet):
+        async with open_bus(loopback_agent_config(free_port)) as bus:
+            status = bus.subscribe(KEYS.host_status)
+            await status_where(status, lambda m: m.step >= 3)
+        host.kill()
+        host.wait(timeout=10)
+        restarted = corridor(*args)
+        with reaped(restarted):
+            out, err = restarted.communicate(timeout=180)
+        for agent in fleet:
+            assert agent.wait(timeout=30) == 0
+    assert restarted.returncode == 0, err[-3000:]
+    summary = json_summary(out)
+    assert summary["failure"] is None and summary["steps"] == 8
+    assert summary["agents_lost"] == []
+    assert "no scan from" not in err
+    assert summary["scans"] == 3 * 9
+
+
+async def test_interrupted_run_reports_what_was_done(free_port: int) -> None:
+    from corridor.protocol.transport import loopback_agent_config
+
+    port = str(free_port)
+    host = corridor("host", "--agents", "2", "--missions", "3", "--port", port, "--json", *FAST)
+    fleet = [corridor("agent", "--id", f"r{i}", "--port", port, "--fleet-size", "2") for i in (1, 2)]
+    with reaped(host, *fleet):
+        async with open_bus(loopback_agent_config(free_port)) as bus:
+            status = bus.subscribe(KEYS.host_status)
+            await status_where(status, lambda m: m.phase == "executing")
+        await asyncio.sleep(4.0)
+        host.send_signal(signal.SIGINT)
+        out, err = host.communicate(timeout=60)
+        for agent in fleet:
+            assert agent.wait(timeout=30) == 0  # dismissed
+    assert host.returncode == 130, err[-3000:]
+    summary = json_summary(out)
+    assert summary["missions"] == 6
+    assert isinstance(summary["failure"], str) and summary["failure"].startswith("interrupted")
+    assert "mission(s) undone" in summary["failure"]
+    assert summary["conflicts"] == 0
+    assert isinstance(summary["min_separation_margin_m"], float)
+    assert 0 <= summary["missions_completed"] < 6
