@@ -221,5 +221,5 @@ async def test_forged_parked_states_are_not_credited(free_port: int, tmp_path: P
     # refused by admission (a jump from where r1 really was) or by the arrival check; a claim that
     # came after r1's real seq moved past it is stale
     assert sum(refused.values()) >= forged, refused
-    assert set(refused) <= {"teleport", "arrival_off_plan", "arrival_early", "arrival_jump", "stale_seq_state",
-                            "seq_jump_state"}, refused  # fmt: skip
+    assert set(refused) <= {"teleport", "time_backwards", "arrival_off_plan", "arrival_early", "arrival_jump",
+                            "stale_seq_state", "seq_jump_state"}, refused  # fmt: skip
