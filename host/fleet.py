@@ -241,6 +241,16 @@ class FleetPhase:
         assert self.core is not None
         history = self.store.load_history() if self.store is not None else []
         self.core.restore(dict(document), history)
+        # issue 10: the saved reservations must name segments of the layout rebuilt from the saved
+        # map (a state directory from another map, or edited, would reserve segments that do not exist)
+        assert self.layout is not None
+        unknown = sorted({str(r.segment_id) for r in self.core.dispatcher.table.reservations()}
+                         - {str(s) for s in self.layout.lanes.segments})  # fmt: skip
+        if unknown:
+            raise RuntimeError(
+                f"the saved mission does not fit its layout: {len(unknown)} reserved segment(s) do not exist "
+                f"(e.g. {unknown[0]!r}); move the state directory away to start a new run"
+            )
         self.epoch_ns = int(document["epoch_ns"])
         self.resumed = True
         log.info(
