@@ -105,6 +105,7 @@ class AgentRuntime:
         self._last_command_ns = time.time_ns()
         self._host_seen = False
         self._host_alive = False
+        self._hold_from_s: float | None = None  # mission time the current hold began
         self._last_step = -1
         self._last_scan: bytes | None = None
         self._plan: PlanCommand | None = None
@@ -196,10 +197,16 @@ class AgentRuntime:
                     self._time_offset_s += self.state_period_s * plan.time_scale
                 else:
                     self._frozen_until_s = None
-            holding = self.holding and now_s < plan.times_s[-1] + self._time_offset_s
+            holding = self.holding and now_s - self._time_offset_s < plan.times_s[-1]
             if holding:  # the host is gone: stand still where we are (the plan's clock stops for us)
-                self._time_offset_s += self.state_period_s * plan.time_scale
-            follow_s = now_s - self._time_offset_s
+                if self._hold_from_s is None:
+                    self._hold_from_s = now_s
+                follow_s = self._hold_from_s - self._time_offset_s
+            else:
+                if self._hold_from_s is not None:  # resume from where we stood: late by the hold
+                    self._time_offset_s += now_s - self._hold_from_s
+                    self._hold_from_s = None
+                follow_s = now_s - self._time_offset_s
             x, y, heading, speed = self._position_on_plan(plan, follow_s)
             if self._frozen_until_s is not None or holding:
                 speed = 0.0
@@ -236,6 +243,7 @@ class AgentRuntime:
         self._plan = command
         self._plan_done_sent = False
         self._time_offset_s = 0.0
+        self._hold_from_s = None
         self.counters.plans.append(command.plan_id)
 
     # -- the host's presence and incarnation --------------------------------------------------
