@@ -39,7 +39,7 @@ from corridor.protocol.errors import FleetTaken, ProtocolError
 from corridor.protocol.keys import HOST_ID, KeyError_, Keys
 from corridor.protocol.messages import MAX_DROP_ROWS, HostStatus, MoveCommand, Scan, StopCommand
 from corridor.protocol.sequence import ACCEPTED, SequenceGate
-from corridor.protocol.transport import Bus, Inbox, LivelinessEvent, Received
+from corridor.protocol.transport import Bus, Inbox, LivelinessEvent, Received, ThreadInbox
 from corridor.traffic.admission import DropLedger, MapExtent, check_scan
 from corridor.traffic.exploration import ExplorationSession, ScanRecord
 from corridor.traffic.pfmap import MapMetrics, evaluate_map, project_free
@@ -166,7 +166,7 @@ class HostService:
         # scans are folded into the map's grid: inside it exactly; states may drift 1 m beyond
         self.extent = MapExtent(width_m=workspace.width_m, height_m=workspace.height_m, margin_m=0.0)
         self.state_extent = MapExtent(width_m=workspace.width_m, height_m=workspace.height_m, margin_m=1.0)
-        self._inboxes: list[Inbox[Received]] = []
+        self._inboxes: list[Inbox[Received] | ThreadInbox[Received]] = []
         self._changed = asyncio.Event()
         self.failure: str | None = None
         self.store = Store(config.state_dir) if config.state_dir else None
@@ -580,22 +580,22 @@ class HostService:
         fleet = self._new_fleet_phase()
         self.fleet = fleet
         try:
-            await fleet.prepare(grid, resolution_m=self.workspace.resolution_m, agent_ids=agent_ids)
-        except ValueError as error:
-            raise RuntimeError(f"cannot lay out missions on this map: {error}") from None
-        if saved is not None:
-            fleet.restore(saved)
-        positions = {
-            a: (view.pose.x_m, view.pose.y_m)
-            for a, view in self.state.agents.items()
-            if a in agent_ids and view.pose is not None
-        }
-        self.state.phase = "executing"
-        self.publish_status(f"{self.config.missions.missions_per_agent} mission(s) per agent")
-        try:
+            try:
+                await fleet.prepare(grid, resolution_m=self.workspace.resolution_m, agent_ids=agent_ids)
+            except ValueError as error:
+                raise RuntimeError(f"cannot lay out missions on this map: {error}") from None
+            if saved is not None:
+                fleet.restore(saved)
+            positions = {
+                a: (view.pose.x_m, view.pose.y_m)
+                for a, view in self.state.agents.items()
+                if a in agent_ids and view.pose is not None
+            }
+            self.state.phase = "executing"
+            self.publish_status(f"{self.config.missions.missions_per_agent} mission(s) per agent")
             self.fleet_summary = await fleet.run(positions, stop)
         finally:
-            fleet.close()
+            await asyncio.to_thread(fleet.close)
         verdict = mission_failure(self.fleet_summary)
         if verdict is not None and self.failure in (None, "interrupted"):
             self.failure = verdict if self.failure is None else f"interrupted: {verdict}"

@@ -9,7 +9,9 @@ Bridge: Zenoh calls our callbacks on its own threads. Each callback hands the sa
 loop with `loop.call_soon_threadsafe` into an `Inbox`, a bounded queue fair between publishing
 keys. Overflow policy: **drop the sender's oldest** item and count it per reason and per sender in
 `Inbox.drops` (a consumer that falls behind sees fresh data, one flooding key cannot evict another
-key's data, and the counters make every loss visible in status and benchmarks).
+key's data, and the counters make every loss visible in status and benchmarks). A high-rate stream
+consumed by a worker thread (the host's agent states) goes into a `ThreadInbox` instead
+(`Bus.subscribe_thread`): same fairness and counting, no event-loop hop per sample.
 
 Lifetime: `async with open_bus(config) as bus:` closes every subscriber, queryable, token and the
 session on every exit path (a callback subscriber left open keeps the process from exiting).
@@ -247,6 +249,94 @@ def sender_key(received: Received) -> str:
     return received.key
 
 
+class ThreadInbox(Generic[T]):
+    """A bounded queue fed from Zenoh threads and read by one worker thread, never by the event
+    loop (high-rate streams a worker consumes: no per-sample `call_soon_threadsafe`). Fair like
+    `Inbox`: items are queued per sender and handed out round-robin; a sender's queue holds at most
+    `per_sender` items (its oldest is dropped), the inbox at most `maxsize` (the longest queue loses
+    its oldest); every drop is counted in `drops[(reason, sender)]`, so `offered == delivered +
+    dropped + qsize()` at all times. `get_batch` waits up to a timeout; `wake` ends a wait."""
+
+    def __init__(
+        self, *, maxsize: int, per_sender: int | None = None, sender_of: Callable[[T], str] | None = None
+    ) -> None:
+        self._queues: dict[str, deque[T]] = {}
+        self._turns: deque[str] = deque()
+        self._size = 0
+        self._ready = threading.Condition()
+        self._maxsize = maxsize
+        self.per_sender = per_sender if per_sender is not None else maxsize
+        self._sender_of = sender_of
+        self._woken = False
+        self.drops: Counter[tuple[str, str]] = Counter()
+        self.offered = 0
+        self.delivered = 0
+
+    @property
+    def dropped(self) -> int:
+        with self._ready:
+            return sum(self.drops.values())
+
+    @property
+    def received(self) -> int:
+        return self.offered
+
+    def drops_by_sender(self) -> dict[tuple[str, str], int]:
+        with self._ready:
+            return dict(self.drops)
+
+    def push(self, item: T) -> None:
+        sender = self._sender_of(item) if self._sender_of is not None else ""
+        with self._ready:
+            self.offered += 1
+            queue = self._queues.get(sender)
+            if queue is None:
+                queue = self._queues[sender] = deque()
+            if len(queue) >= self.per_sender:
+                queue.popleft()
+                self._size -= 1
+                self.drops[(OVERFLOW, sender)] += 1
+            elif self._size >= self._maxsize:
+                longest = max(self._queues, key=lambda s: len(self._queues[s]))
+                self._queues[longest].popleft()
+                self._size -= 1
+                self.drops[(OVERFLOW, longest)] += 1
+            if not queue:
+                self._turns.append(sender)
+            queue.append(item)
+            self._size += 1
+            self._ready.notify()
+
+    def wake(self) -> None:
+        with self._ready:
+            self._woken = True
+            self._ready.notify()
+
+    def get_batch(self, *, max_items: int, timeout_s: float) -> list[T]:
+        with self._ready:
+            if not self._size and not self._woken:
+                self._ready.wait(max(timeout_s, 0.0))
+            self._woken = False
+            out: list[T] = []
+            while len(out) < max_items and self._turns:
+                sender = self._turns.popleft()
+                queue = self._queues.get(sender)
+                if not queue:
+                    self._queues.pop(sender, None)
+                    continue
+                out.append(queue.popleft())
+                self._size -= 1
+                if queue:
+                    self._turns.append(sender)
+                else:
+                    del self._queues[sender]
+            self.delivered += len(out)
+            return out
+
+    def qsize(self) -> int:
+        return self._size
+
+
 QueryHandler = Callable[[bytes | None], Awaitable[bytes]]
 
 
@@ -283,6 +373,18 @@ class Bus:
         return inbox
 
     # -- liveliness --------------------------------------------------------------------------
+    def subscribe_thread(
+        self, key_expr: str, *, maxsize: int = 65536, per_sender: int | None = None
+    ) -> ThreadInbox[Received]:
+        """Like `subscribe`, for a consumer on a worker thread (`ThreadInbox`), fair between keys."""
+        inbox: ThreadInbox[Received] = ThreadInbox(maxsize=maxsize, per_sender=per_sender, sender_of=sender_key)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            inbox.push(Received(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+
+        self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
+        return inbox
+
     def declare_token(self, key: str) -> None:
         self._declared.append(self.session.liveliness().declare_token(key))
 
