@@ -268,7 +268,7 @@ class HostStatus(Message):
     agents_alive: tuple[str, ...] = texts(max_len=MAX_FLEET, identifier=True)
     scans: int = integer()
     coverage: float = real(lo=0.0, hi=1.0)
-    pf_rms_error: float = real(lo=0.0)
+    pf_rms_error: float = real(lo=0.0, hi=1e6)
     message: str = text(max_len=1024)
     # every message the host dropped so far, one row per (reason, agent): parallel arrays
     dropped_reasons: tuple[str, ...] = texts(max_len=MAX_DROP_ROWS, default=())
@@ -300,12 +300,12 @@ class PlanReply(Message):
     TYPE: ClassVar[str] = "plan_reply"
 
     error: str = text(max_len=1024)
-    nodes: int = integer()
-    length_m: float = real(lo=0.0)
-    execution_time_s: float = real(lo=0.0)
-    complexity: float = real(lo=0.0)
-    xs_m: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS)
-    ys_m: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS)
+    nodes: int = integer(hi=10 * MAX_PLAN_POINTS)
+    length_m: float = real(lo=0.0, hi=100 * MAX_COORD_M)
+    execution_time_s: float = real(lo=0.0, hi=MAX_TIME_S)
+    complexity: float = real(lo=0.0, hi=1e12)
+    xs_m: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS, lo=-MAX_COORD_M, hi=MAX_COORD_M)
+    ys_m: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS, lo=-MAX_COORD_M, hi=MAX_COORD_M)
 
     def _check(self) -> None:
         if len(self.xs_m) != len(self.ys_m):
@@ -332,7 +332,7 @@ class ReservationsReply(Message):
     segment_ids: tuple[str, ...] = texts(max_len=MAX_PLAN_POINTS * 4)
     agent_ids: tuple[str, ...] = texts(max_len=MAX_PLAN_POINTS * 4, identifier=True)
     plan_ids: tuple[str, ...] = texts(max_len=MAX_PLAN_POINTS * 4)
-    t_in_s: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS * 4, lo=0.0)
+    t_in_s: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS * 4, lo=0.0, hi=MAX_TIME_S)
     t_out_s: tuple[float, ...] = reals(max_len=MAX_PLAN_POINTS * 4, lo=0.0, allow_inf=True)
 
     def _check(self) -> None:

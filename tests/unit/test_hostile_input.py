@@ -251,3 +251,18 @@ def test_arrival_is_credited_only_when_the_track_leads_there() -> None:
     assert verdict(30.0, 10.0, Report(t_s=29.9, x_m=9.9, y_m=5.0)) == ARRIVAL_EARLY
     assert verdict(50.0, 10.0, None) == ARRIVAL_UNSEEN
     assert verdict(50.0, 10.0, Report(t_s=49.9, x_m=40.0, y_m=5.0)) == ARRIVAL_JUMP
+
+
+def test_thread_inbox_is_fair_and_counts_every_drop() -> None:
+    from corridor.protocol.transport import ThreadInbox
+
+    inbox: ThreadInbox[tuple[str, int]] = ThreadInbox(maxsize=100, per_sender=10, sender_of=lambda item: item[0])
+    inbox.push(("r2", 0))
+    for i in range(5000):
+        inbox.push(("r1", i))
+    inbox.push(("r3", 0))
+    batch = inbox.get_batch(max_items=1000, timeout_s=0.0)
+    assert ("r2", 0) in batch and ("r3", 0) in batch
+    assert [i for s, i in batch if s == "r1"] == list(range(4990, 5000))  # its freshest ten
+    assert inbox.drops_by_sender() == {(OVERFLOW, "r1"): 4990}
+    assert inbox.offered == inbox.delivered + inbox.dropped + inbox.qsize() == 5002
