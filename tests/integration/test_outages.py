@@ -124,3 +124,33 @@ async def test_interrupted_run_reports_what_was_done(free_port: int) -> None:
     assert summary["conflicts"] == 0
     assert isinstance(summary["min_separation_margin_m"], float)
     assert 0 <= summary["missions_completed"] < 6
+
+
+async def test_agent_restarted_during_exploration_is_readmitted(free_port: int) -> None:
+    """A restarted agent process is a new incarnation: its scans (seq counting from 1 again) are
+    admitted once its token is back, not dropped as stale."""
+    from corridor.protocol.transport import loopback_agent_config
+
+    port = str(free_port)
+    host = corridor("host", "--agents", "3", "--steps", "14", "--port", port, "--json", "--min-round", "0.3",
+                    "--round-timeout", "2")  # fmt: skip
+    fleet = [corridor("agent", "--id", f"r{i}", "--port", port, "--fleet-size", "3") for i in (1, 2, 3)]
+    with reaped(host, *fleet):
+        async with open_bus(loopback_agent_config(free_port)) as bus:
+            status = bus.subscribe(KEYS.host_status)
+            await status_where(status, lambda m: m.step >= 3)
+            fleet[1].kill()
+            fleet[1].wait(timeout=10)
+            again = corridor("agent", "--id", "r2", "--port", port, "--fleet-size", "3")
+            with reaped(again):
+                out, err = host.communicate(timeout=180)
+                assert again.wait(timeout=30) == 0
+        for agent in (fleet[0], fleet[2]):
+            assert agent.wait(timeout=30) == 0
+    assert host.returncode == 0, err[-3000:]
+    summary = json_summary(out)
+    assert summary["failure"] is None and summary["steps"] == 14
+    assert summary["agents_lost"] == [] and summary["rejoined"] == 1
+    assert "stale_seq" not in summary["dropped"].get("r2", {})
+    last_rounds = [line for line in err.splitlines() if line.startswith("step ")][-3:]
+    assert all("scans 3" in line for line in last_rounds), last_rounds
