@@ -305,8 +305,12 @@ class HostService:
         )
 
     def publish_status(self, message: str = "") -> None:
-        if not message and self.state.bad:
-            message = "dropped: " + ", ".join(f"{n} {reason}" for reason, n in sorted(self.state.bad.items()))
+        if not message:
+            by_reason: Counter[str] = Counter()
+            for reason, _, n in self.drop_rows():
+                by_reason[reason] += n
+            if by_reason:
+                message = ("dropped: " + ", ".join(f"{n} {r}" for r, n in sorted(by_reason.items())))[:1000]
         self.bus.put(self.keys.host_status, encode(self.status(message)))
 
     async def _status_loop(self, stop: asyncio.Event) -> None:

@@ -72,6 +72,17 @@ async def test_hostile_scans_commands_and_a_flood_during_exploration(free_port: 
             status = bus.subscribe(KEYS.host_status)
             seen = await status_where(status, lambda m: m.step >= 2)
             assert seen.incarnation > 0
+            sentinels = 0  # junk on r1's scan key until the host counted one: the route is up
+            async with asyncio.timeout(60):
+                while True:
+                    bus.put(KEYS.agent_scan("r1"), b"sentinel")
+                    sentinels += 1
+                    try:
+                        async with asyncio.timeout(1.5):
+                            await status_where(status, lambda m: "malformed" in m.dropped_reasons)
+                        break
+                    except TimeoutError:
+                        continue
             await send_hostile_scans_and_commands(bus, seen.incarnation)
             counted = await status_where(status, lambda m: "outside_map" in m.dropped_reasons)
             rows = dict(((r, a), n) for r, a, n in zip(counted.dropped_reasons, counted.dropped_agents,
@@ -85,9 +96,8 @@ async def test_hostile_scans_commands_and_a_flood_during_exploration(free_port: 
     assert summary["failure"] is None
     assert summary["steps"] == 8 and summary["agents_lost"] == []
     dropped = summary["dropped"]
-    assert dropped["r1"] == {
-        "malformed": 1, "outside_map": 2, "seq_jump": 1, "future_incarnation": 1, "unannounced_incarnation": 1,
-    }  # fmt: skip
+    assert 1 + 1 <= dropped["r1"].pop("malformed") <= 1 + sentinels  # the huge one + the sentinels that got there
+    assert dropped["r1"] == {"outside_map": 2, "seq_jump": 1, "future_incarnation": 1, "unannounced_incarnation": 1}
     # every flood message is counted: dropped at the inbox (overflow, backlog) or as malformed;
     # at most r3's own few real scans among them were evicted by its own flood
     flood_counted = sum(dropped["r3"].values())
@@ -124,6 +134,18 @@ async def test_forged_and_skewed_states_during_missions(free_port: int) -> None:
                 state(incarnation=now + 3600 * 10**9),  # a life in the future
                 state(x_m=1e4),  # far outside the map
             ]
+            # a barrier: junk on r1's key until the host has counted one (the route is up), then the rest
+            sentinels = 0
+            async with asyncio.timeout(60):
+                while True:
+                    bus.put(KEYS.agent_state("r1"), b"sentinel")
+                    sentinels += 1
+                    try:
+                        async with asyncio.timeout(1.5):
+                            await status_where(status, lambda m: "malformed_state" in m.dropped_reasons)
+                        break
+                    except TimeoutError:
+                        continue
             for payload in hostile:
                 bus.put(KEYS.agent_state("r1"), payload)
             out, err = host.communicate(timeout=240)
@@ -133,8 +155,11 @@ async def test_forged_and_skewed_states_during_missions(free_port: int) -> None:
     assert summary["missions_completed"] == summary["missions"] == 2
     assert summary["conflicts"] == 0
     assert summary["min_separation_margin_m"] >= 0.0
-    assert sum(summary["dropped"]["r1"].values()) == len(hostile)
-    assert summary["dropped"]["r1"]["malformed_state"] == 1
+    # sentinels sent before the route to the host existed never left the probe (Zenoh drops a put
+    # nobody is known to subscribe to); every one that reached the host is counted, and every hostile one
+    counted_sentinels = summary["dropped"]["r1"]["malformed_state"] - 1
+    assert 1 <= counted_sentinels <= sentinels
+    assert sum(summary["dropped"]["r1"].values()) == len(hostile) + counted_sentinels
 
 
 def client_config_file(directory: Path, name: str, port: int) -> Path:
