@@ -22,7 +22,8 @@ Per row: faults (each injected fault with the host's phase at that moment: "exec
 mid-mission), host_up (the restarted host ran to its end and exited by itself with 0 or 1, no
 traceback), missions_completed / missions, conflicts, min_separation_margin_m, hostile_sent
 (messages to the host), dropped_total and dropped_by_reason (the host's summary), uncounted =
-max(0, hostile_sent − dropped_total) (target 0), other_dropped (drops beyond the hostile ones),
+Σ over agents of max(0, hostile messages sent on its keys − drops the host counted for it)
+(target 0), other_dropped (drops beyond the hostile ones: real messages of flooded keys),
 host RSS at the start of the campaign, its maximum and the growth, failure, wall_s. A row fails
 when missions are undone, conflicts > 0, uncounted > 0, the host did not stay up, or the host
 reported a failure. Progress on stderr; `--json` prints one JSON object (`rows`, `failed_rows`)
@@ -262,9 +263,13 @@ async def _campaign(args: argparse.Namespace, seed: int, work: Path) -> dict[str
             sent: dict[str, int] = {}
             now = time.time_ns()
 
+            sent_to: dict[str, int] = {}  # hostile messages per agent key
+
             def put(kind: str, key: str, payload: bytes) -> None:
                 bus.put(key, payload)
                 sent[kind] = sent.get(kind, 0) + 1
+                agent_id = keys.agent_id_of(key)
+                sent_to[agent_id] = sent_to.get(agent_id, 0) + 1
 
             base_scan = Scan(
                 agent_id="r1", seq=1, stamp_ns=now, step=0, x_m=5.0, y_m=5.0, heading_rad=0.0, n_sensors=16,
@@ -358,7 +363,8 @@ async def _campaign(args: argparse.Namespace, seed: int, work: Path) -> dict[str
             rejoined=summary.get("rejoined"), faults=faults, hostile_sent=hostile_sent,
             hostile_by_kind=dict(sorted(sent.items())),
             dropped_total=dropped_total, dropped_by_reason=dict(sorted(by_reason.items())),
-            uncounted=max(0, hostile_sent - dropped_total), other_dropped=max(0, dropped_total - hostile_sent),
+            uncounted=sum(max(0, n - sum(dropped.get(a, {}).values())) for a, n in sent_to.items()),
+            other_dropped=max(0, dropped_total - hostile_sent),
             rss_start_mb=round(rss[0], 1) if rss else None, rss_max_mb=round(max(rss), 1) if rss else None,
             rss_growth_mb=round(max(rss) - rss[0], 1) if rss else None, failure=summary.get("failure"),
             wall_s=round(time.monotonic() - started, 1),
