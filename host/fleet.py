@@ -63,7 +63,9 @@ from corridor.traffic.admission import DropLedger, Limits, MapExtent, Report, ch
 from corridor.traffic.controller import Layout, TrafficController, build_layout
 from corridor.traffic.dispatcher import AgentStatus, Dispatch, MissionParams
 from corridor.traffic.events import (
+    AgentDisconnected,
     AgentLost,
+    AgentReconnected,
     HistoryAppended,
     Input,
     MissionStarted,
@@ -405,12 +407,14 @@ class FleetPhase:
                 if since is not None:
                     self._note(Note(text=f"{agent_id} is back after {wall - since:.1f} s: it goes on", t_s=now_s,
                                     level="WARN", progress=True))  # fmt: skip
+                    outputs += self.core.handle(AgentReconnected(agent_id=agent_id, now_s=now_s))
                 continue
             if agent_id not in self._disconnected:
                 self._disconnected[agent_id] = wall
                 self.disconnections += 1
                 self._note(Note(text=f"{agent_id} disconnected: its windows are held for {self.config.grace_s:.0f} s",
                                 t_s=now_s, level="WARN", progress=True))  # fmt: skip
+                outputs += self.core.handle(AgentDisconnected(agent_id=agent_id, now_s=now_s))
             elif wall - self._disconnected[agent_id] >= self.config.grace_s:
                 del self._disconnected[agent_id]
                 self._lost_sent.add(agent_id)

@@ -50,7 +50,9 @@ from corridor.traffic.admission import ARRIVAL_UNSEEN, Limits, Report, check_arr
 from corridor.traffic.dispatcher import AgentStatus, Dispatch, Dispatcher, MissionParams
 from corridor.traffic.docks import add_docks
 from corridor.traffic.events import (
+    AgentDisconnected,
     AgentLost,
+    AgentReconnected,
     HistoryAppended,
     Input,
     MissionFinished,
@@ -202,6 +204,10 @@ class TrafficController:
             self._on_tick(event.now_s, out)
         elif isinstance(event, AgentLost):
             self._on_lost(event, out)
+        elif isinstance(event, AgentDisconnected):
+            self._on_disconnected(event, out)
+        elif isinstance(event, AgentReconnected):
+            self._on_reconnected(event, out)
         elif isinstance(event, MissionStarted):
             self.started = True
             self._send(self.dispatcher.start(event.positions, event.now_s), out)
@@ -278,6 +284,31 @@ class TrafficController:
             out.append(Note(text=text, level="WARN", t_s=state.now_s, progress=True))
             self._send(replanned, out)
             out.append(StateChanged())
+
+    def _on_disconnected(self, event: AgentDisconnected, out: list[Output]) -> None:
+        """Issue 10: a disconnected agent may stand anywhere on its current segment (a frozen or cut
+        off robot stops; agents hold position when they lose the host): its segment is held until it
+        is back or lost, and the agents due to enter that zone are re-planned around it."""
+        agent = self.dispatcher.agents.get(event.agent_id)
+        if agent is None or agent.status != AgentStatus.MOVING:
+            return  # parked, waiting or done: it holds its segment already
+        replanned = self.dispatcher.on_disconnected(event.agent_id, event.now_s)
+        if replanned:
+            text = f"{event.agent_id} disconnected: its segment is held, {len(replanned)} agent(s) re-planned"
+            out.append(Note(text=text, level="WARN", t_s=event.now_s, progress=True))
+        self._send(replanned, out)
+        out.append(StateChanged())
+
+    def _on_reconnected(self, event: AgentReconnected, out: list[Output]) -> None:
+        """Back within the grace period: planned again from the segment it held (its old plan's
+        future windows were given up when it was disconnected)."""
+        if event.agent_id not in self.dispatcher.disconnected:
+            return
+        replanned = self.dispatcher.on_reconnected(event.agent_id, event.now_s)
+        text = f"{event.agent_id} reconnected: planned again from its held segment ({len(replanned)} plan(s) sent)"
+        out.append(Note(text=text, level="WARN", t_s=event.now_s, progress=True))
+        self._send(replanned, out)
+        out.append(StateChanged())
 
     def _on_lost(self, event: AgentLost, out: list[Output]) -> None:
         agent = self.dispatcher.agents.get(event.agent_id)

@@ -124,6 +124,7 @@ class Dispatcher:
         self.events: list[str] = []
         self._reach_cache: dict[frozenset[str], dict[str, set[str]]] = {}
         self._retry_cursor = 0
+        self.disconnected: set[str] = set()  # issue 10: silent agents, holding their segment, not planned
 
     # -- bookkeeping ---------------------------------------------------------------------------
     @property
@@ -332,6 +333,7 @@ class Dispatcher:
                 break
             if (
                 agent.status == AgentStatus.WAITING
+                and agent.agent_id not in self.disconnected
                 and now_s >= agent.ready_s
                 and agent.failed_version != self.table.version
             ):
@@ -346,6 +348,7 @@ class Dispatcher:
         if (
             active
             and not sent
+            and not self.disconnected  # a disconnected agent may come back: not a deadlock yet
             and all(
                 a.status == AgentStatus.WAITING and a.failed_version == self.table.version and now_s >= a.ready_s
                 for a in active
@@ -540,11 +543,37 @@ class Dispatcher:
             agent.dispatch = dispatch
         return [dispatch, *sent]
 
+    def on_disconnected(self, agent_id: str, now_s: float) -> list[Dispatch]:
+        """Issue 10: the agent went silent; it holds its current segment (to ∞ for now, like a
+        wreck, but it stays MOVING): every agent due to enter the zone is re-planned around it.
+        Back within the grace period it is re-planned (`on_late`); past it, `on_lost`."""
+        agent = self.agents[agent_id]
+        if agent.status != AgentStatus.MOVING or agent.dispatch is None:
+            return []
+        segment = self._current_segment(agent, now_s)
+        self._truncate_history(agent, now_s)
+        self.events.append(f"{agent_id}: disconnected on {segment}; held until it is back")
+        sent = self._blocked(agent, segment, now_s)  # holds `segment` to ∞, drops its plan
+        agent.status = AgentStatus.WAITING  # planned again (from `segment`) once it is back
+        agent.ready_s = now_s
+        agent.failed_version = -1
+        self.disconnected.add(agent_id)
+        return sent
+
+    def on_reconnected(self, agent_id: str, now_s: float) -> list[Dispatch]:
+        """Back within the grace period: it gets a plan from its held segment on the next retry."""
+        if agent_id not in self.disconnected:
+            return []
+        self.disconnected.discard(agent_id)
+        self.events.append(f"{agent_id}: back; re-planned from its segment")
+        return self.retry(now_s)
+
     def on_lost(self, agent_id: str, now_s: float) -> list[Dispatch]:
         """A lost agent is an obstacle on its current segment forever; re-plan around it."""
         agent = self.agents[agent_id]
         if agent.status == AgentStatus.LOST:
             return []
+        self.disconnected.discard(agent_id)
         segment = self._current_segment(agent, now_s)
         self._truncate_history(agent, now_s)
         self.events.append(f"{agent_id}: lost on {segment}; held as an obstacle")

@@ -8,6 +8,8 @@ Inputs                                   Outputs
     MissionStarted(positions, now_s)         PlanToSend(dispatch)
     StateArrived(agent_id, t_s, ...)         Note(text, level, t_s, progress)
     AgentLost(agent_id, now_s)               HistoryAppended(rows)      (persist: append only)
+    AgentDisconnected(agent_id, now_s)       (its segment held, the agents due there re-planned)
+    AgentReconnected(agent_id, now_s)        (re-planned from where it last reported)
     Tick(now_s)                              StateChanged()             (persist: a snapshot is due)
     ReservationsQuery(t_from_s, agent_id)    ReservationsAnswer(version, rows)
                                              MissionFinished(now_s)
@@ -55,6 +57,22 @@ class AgentLost:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class AgentDisconnected:
+    """The agent's liveliness token went (issue 10): not yet lost (grace period)."""
+
+    agent_id: str
+    now_s: float
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class AgentReconnected:
+    """The agent's token is back within the grace period."""
+
+    agent_id: str
+    now_s: float
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class Tick:
     """Time passes: waiting agents are retried, past windows expire."""
 
@@ -67,7 +85,7 @@ class ReservationsQuery:
     agent_id: str | None = None
 
 
-Input = MissionStarted | StateArrived | AgentLost | Tick | ReservationsQuery
+Input = MissionStarted | StateArrived | AgentLost | AgentDisconnected | AgentReconnected | Tick | ReservationsQuery
 
 
 # -- outputs ----------------------------------------------------------------------------------
