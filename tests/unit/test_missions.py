@@ -189,3 +189,37 @@ def test_export_restore_round_trip() -> None:
     twin.restore(document)
     assert twin.export() == document
     assert table.reservations() == dispatcher.table.reservations()
+
+
+def test_a_disconnected_agent_holds_its_segment_and_is_planned_again_when_back() -> None:
+    """Issue 10: while r2 is silent its segment is held (others are re-planned around it) and it
+    gets no plan; back, it is planned again from that segment; every mission completes, no conflict."""
+    from corridor.traffic.dispatcher import AgentStatus
+
+    dispatcher, positions = make_dispatcher(4, 2)
+    plans = {d.agent_id: d for d in dispatcher.start(positions, 0.0)}
+    events: dict[str, float] = {}
+
+    def hook(now: float, current: dict[str, Dispatch]) -> list[Dispatch]:
+        agent = dispatcher.agents["r2"]
+        if "off" not in events and now >= 10.0 and agent.status == AgentStatus.MOVING:
+            events["off"] = now
+            sent = dispatcher.on_disconnected("r2", now)
+            current.pop("r2", None)  # it follows nothing while silent
+            held = dispatcher.table.reservations(agent_id="r2")
+            assert len(held) == 1 and math.isinf(held[0].t_out_s)
+            assert agent.status == AgentStatus.WAITING and "r2" in dispatcher.disconnected
+            return sent
+        if "off" in events and "on" not in events:
+            retried = dispatcher.retry(now)
+            assert all(d.agent_id != "r2" for d in retried)  # never planned while silent
+            if now >= events["off"] + 20.0:
+                events["on"] = now
+                return [*retried, *dispatcher.on_reconnected("r2", now)]
+            return retried
+        return []
+
+    now = run(dispatcher, plans, until_s=3000, hook=hook)
+    assert "on" in events
+    assert dispatcher.finished and dispatcher.missions_completed == 8 and not dispatcher.stuck
+    assert_no_conflict(dispatcher, now)
