@@ -188,6 +188,21 @@ async def test_bad_and_forged_states_do_not_disturb_a_run(free_port: int) -> Non
                 agent_id="r1", seq=10**12, stamp_ns=1, mode="parked", x_m=0.0, y_m=0.0, heading_rad=0.0,
                 speed_mps=0.0, sim_time_s=1.0, plan_id="nope", progress=1.0, note="",
             )  # fmt: skip
+            # a barrier (issue 10): junk until the host counted one, so the route to it is up (Zenoh
+            # drops puts nobody is known to subscribe to yet), then the three
+            sentinels = 0
+            async with asyncio.timeout(60):
+                while True:
+                    bus.put(KEYS.agent_state("r2"), b"sentinel")
+                    sentinels += 1
+                    try:
+                        async with asyncio.timeout(1.5):
+                            while "malformed_state" not in decode((await status.get()).payload,
+                                                                  expect=HostStatus).dropped_reasons:  # fmt: skip
+                                pass
+                        break
+                    except TimeoutError:
+                        continue
             for payload in (b"junk", b"\x00" * 100_000, encode(forged)):
                 bus.put(KEYS.agent_state("r2"), payload)  # wrong agent / garbage on r2's key
             bus.put(KEYS.agent_cmd("r1"), b"not a command")  # the agent drops it and keeps going
@@ -196,7 +211,11 @@ async def test_bad_and_forged_states_do_not_disturb_a_run(free_port: int) -> Non
     summary = json_summary(out)
     check_clean_run(summary, missions=2)
     assert summary["missions_completed"] == 2
-    assert summary["bad_states"] == 3
+    dropped = summary["dropped"]["r2"]  # type: ignore[index]
+    counted_sentinels = dropped["malformed_state"] - 2
+    assert 1 <= counted_sentinels <= sentinels
+    assert dropped == {"malformed_state": 2 + counted_sentinels, "spoofed_state": 1}
+    assert summary["bad_states"] == 3 + counted_sentinels
 
 
 async def test_plan_queryable_answers_on_the_hosts_map_and_count_agents_share_a_process(free_port: int) -> None:
