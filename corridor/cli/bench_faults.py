@@ -71,6 +71,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     parser.add_argument("--agent-kill", action="store_true", help="also SIGKILL one agent (default: %(default)s)")
     parser.add_argument("--row-timeout", type=float, default=600.0, help="wall seconds per row (default: %(default)s)")
+    parser.add_argument("--log-dir", default=None, help="keep the hosts' logs here (default: %(default)s)")
     parser.add_argument("--json", action="store_true", help="print one JSON object as the last line")
 
 
@@ -346,6 +347,9 @@ async def _campaign(args: argparse.Namespace, seed: int, work: Path) -> dict[str
             await sampler
             pumper.cancel()
         err = host_err.text()
+        if args.log_dir is not None:
+            Path(args.log_dir).mkdir(parents=True, exist_ok=True)
+            (Path(args.log_dir) / f"host-seed{seed}.log").write_text(err)
         lines = [line for line in out.strip().splitlines() if line.strip()]
         summary: dict[str, Any] = json.loads(lines[-1]) if lines else {}
         dropped: dict[str, dict[str, int]] = summary.get("dropped", {})
