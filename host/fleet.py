@@ -126,6 +126,7 @@ class FleetSummary:
     segments: int
     resumed: bool
     timed_out: bool
+    core_error: str | None = None
 
 
 @dataclass(slots=True)
@@ -191,6 +192,7 @@ class FleetPhase:
         self._core_stop = threading.Event()
         self._on_finished: Callable[[], object] | None = None
         self._core_thread: threading.Thread | None = None
+        self.core_error: str | None = None
         self.incarnation = incarnation  # the host's, on every message it sends
         self.drops = drops if drops is not None else DropLedger()
         self._inboxes = inboxes if inboxes is not None else []
@@ -533,18 +535,21 @@ class FleetPhase:
                     except BaseException as error:  # handed to the awaiting coroutine
                         future.set_exception(error)
             if not self._running.is_set():
-                continue  # states before the mission runs (or after it) are not the core's yet
+                for received in batch:  # before the mission runs (or after it): checked and counted only
+                    self._decode_state(received, self.now_s())
+                continue
             tick = time.monotonic() >= next_tick
             if tick:
                 next_tick = time.monotonic() + self.config.tick_s
             try:
                 ended = self._work(batch, tick)
-            except Exception:
+            except Exception as error:  # the run fails and says why; the thread keeps serving calls
                 log.exception("the traffic core failed")
+                self.core_error = f"traffic core failed: {type(error).__name__}: {error}"
                 self._running.clear()
                 if self._on_finished is not None:
                     self._on_finished()
-                raise
+                continue
             if ended and not said_finished and not self.config.until_stopped and self._on_finished is not None:
                 said_finished = True
                 self._on_finished()
@@ -569,7 +574,7 @@ class FleetPhase:
             min_separation_margin_m=s.min_separation_margin_m, replans=s.replans, agents_lost=s.agents_lost,
             agents_stuck=s.agents_stuck, agents_unfinished=s.agents_unfinished, sim_time_s=now,
             state_msgs=s.state_msgs, bad_states=self.bad_states, docks=s.docks, segments=s.segments,
-            resumed=self.resumed, timed_out=timed_out,
+            resumed=self.resumed, timed_out=timed_out, core_error=self.core_error,
         )  # fmt: skip
 
     def close(self) -> None:
