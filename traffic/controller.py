@@ -120,6 +120,7 @@ def build_layout(
 
 
 LANE_TOLERANCE_M = 1e-3  # outermost lanes run on the AN's boundary
+RESEND_AFTER = 20  # reports on an older plan (2 s at 10 Hz) before the current plan is sent again
 
 
 def _clear(an: AreaOfNavigation, points: Points, clearance_m: float) -> bool:
@@ -182,6 +183,7 @@ class TrafficController:
             params=params,
         )
         self.reported: dict[str, ReportedTrack] = {}
+        self._stale_reports: dict[str, int] = {}  # reports on an older plan since the current was sent
         self.refused: dict[tuple[str, str], int] = {}  # (reason, agent) → "parked" claims not credited
         self.arrival_limits = Limits(max_speed_mps=max(5.0, 3.0 * params.speed_mps))
         self.plans: dict[str, tuple[Points, Points]] = {}  # every plan sent, for the executed motion
@@ -268,7 +270,15 @@ class TrafficController:
         track.plan_id.append(state.plan_id)
         track.plan_t_s.append(plan_t)
         if not on_plan:
-            return  # still on an older plan: the new one is on its way
+            # still on an older plan: the new one is on its way -- unless it was lost on the way
+            # (issue 10: a plan sent while the agent's link was coming back after an outage never
+            # arrives): after RESEND_AFTER reports on an older plan, the current one goes again
+            if agent.dispatch is not None:
+                stale = self._stale_reports[state.agent_id] = self._stale_reports.get(state.agent_id, 0) + 1
+                if stale % RESEND_AFTER == 0:
+                    out.append(PlanToSend(dispatch=agent.dispatch))
+            return
+        self._stale_reports.pop(state.agent_id, None)
         if state.mode == "parked":
             before = d.missions_completed
             self._send(d.on_arrived(state.agent_id, state.plan_id, state.now_s), out)
