@@ -57,12 +57,16 @@ from corridor.protocol.messages import (
     ReservationsReply,
     ReservationsRequest,
 )
-from corridor.protocol.transport import Bus, Received, ThreadInbox
+from corridor.protocol.sequence import ACCEPTED, SequenceGate
+from corridor.protocol.transport import Bus, Inbox, Received, ThreadInbox
+from corridor.traffic.admission import DropLedger, Limits, MapExtent, Report, check_state
 from corridor.traffic.agent_types import BUILTIN_TYPES, AgentSpec
 from corridor.traffic.controller import Layout, TrafficController
 from corridor.traffic.dispatcher import AgentStatus, Dispatch, MissionParams
 from corridor.traffic.events import (
+    AgentDisconnected,
     AgentLost,
+    AgentReconnected,
     HistoryAppended,
     Input,
     MissionStarted,
@@ -105,6 +109,7 @@ class FleetConfig:
     segment_length_m: float = 1.0
     timeout_s: float = 300.0  # wall seconds for the whole mission phase
     tick_s: float = 0.2  # wall seconds between monitor ticks
+    grace_s: float = 15.0  # wall seconds a disconnected agent's windows are held before it is a wreck
     delivery_s: float = 0.2  # wall seconds a new plan is given to reach its agent (start margin)
     docks_required: bool = True  # False: a fleet larger than the map's docks (waiting agents; benchmarks)
     until_stopped: bool = False  # keep serving after the missions are over, until stopped (benchmarks)
@@ -149,6 +154,14 @@ class FleetMetrics:
     inbox_dropped: int = 0
 
 
+@dataclass(slots=True)
+class _Admitted:
+    """What admission remembers of one agent's reports: the life they come from and the last one."""
+
+    incarnation: int = -1
+    previous: Report | None = None
+
+
 class FleetPhase:
     def __init__(
         self,
@@ -161,6 +174,11 @@ class FleetPhase:
         is_alive: Callable[[str], bool],
         next_seq: Callable[[], int],
         on_progress: Callable[[str], None] | None = None,
+        incarnation: int = 0,
+        drops: DropLedger | None = None,
+        inboxes: list[Inbox[Received] | ThreadInbox[Received]] | None = None,
+        extent: MapExtent | None = None,
+        gate: SequenceGate | None = None,
     ) -> None:
         self.bus = bus
         self.keys = keys
@@ -179,8 +197,9 @@ class FleetPhase:
         self.bad_states = 0
         self.resumed = False
         self.metrics = FleetMetrics()
-        self._last_seq: dict[str, int] = {}
         self._lost_sent: set[str] = set()
+        self._disconnected: dict[str, float] = {}  # agent → monotonic time its token went
+        self.disconnections = 0
         self.states: ThreadInbox[Received] = ThreadInbox(maxsize=1)  # replaced in prepare()
         self._calls: queue.SimpleQueue[tuple[Callable[..., Any], tuple[Any, ...], concurrent.futures.Future[Any]]] = (
             queue.SimpleQueue()
@@ -190,6 +209,20 @@ class FleetPhase:
         self._on_finished: Callable[[], object] | None = None
         self._core_thread: threading.Thread | None = None
         self.core_error: str | None = None
+        self.incarnation = incarnation  # the host's, on every message it sends
+        self.drops = drops if drops is not None else DropLedger()
+        self._inboxes = inboxes if inboxes is not None else []
+        self.extent = extent
+        self.limits = Limits(max_speed_mps=max(5.0, 3.0 * config.speed_mps))
+        # one gate per agent for scans and states alike (one seq counter per agent life): the life
+        # learnt during exploration is the one states must come from
+        self.state_gate = gate if gate is not None else SequenceGate()
+        self._admitted: dict[str, _Admitted] = {}
+
+    def _drop(self, reason: str, agent_id: str) -> bool:
+        """Count a drop; True when it is worth a log line (see DropLedger.count)."""
+        self.bad_states += 1
+        return self.drops.count(reason, agent_id)
 
     # -- clock ---------------------------------------------------------------------------------
     def now_s(self) -> float:
@@ -244,7 +277,9 @@ class FleetPhase:
                 len(access.components), len(access.narrow_gaps), an.max_error_m,
             )  # fmt: skip
         # subscribe now: once the host says "executing", states must reach it
-        self.states = self.bus.subscribe_thread(self.keys.all_states, maxsize=65536)
+        # fair: one agent's flood evicts only its own states
+        self.states = self.bus.subscribe_thread(self.keys.all_states, maxsize=65536, per_sender=1024)
+        self._inboxes.append(self.states)
         self._core_thread = threading.Thread(target=self._core_loop, name="traffic-core", daemon=True)
         self._core_thread.start()
         self.bus.serve(self.keys.host_plan, self._answer_plan)
@@ -258,6 +293,16 @@ class FleetPhase:
         assert self.core is not None
         history = self.store.load_history() if self.store is not None else []
         self.core.restore(dict(document), history)
+        # issue 10: the saved reservations must name segments of the layout rebuilt from the saved
+        # map (a state directory from another map, or edited, would reserve segments that do not exist)
+        assert self.layout is not None
+        unknown = sorted({str(r.segment_id) for r in self.core.dispatcher.table.reservations()}
+                         - {str(s) for s in self.layout.lanes.segments})  # fmt: skip
+        if unknown:
+            raise RuntimeError(
+                f"the saved mission does not fit its layout: {len(unknown)} reserved segment(s) do not exist "
+                f"(e.g. {unknown[0]!r}); move the state directory away to start a new run"
+            )
         self.epoch_ns = int(document["epoch_ns"])
         self.resumed = True
         log.info(
@@ -270,7 +315,9 @@ class FleetPhase:
     async def _answer_plan(self, payload: bytes | None) -> bytes:
         assert self.layout is not None and self.typed is not None
         request = decode(payload or b"", expect=PlanRequest)
-        base: dict[str, Any] = dict(agent_id=HOST_ID, seq=self.next_seq(), stamp_ns=time.time_ns())
+        base: dict[str, Any] = dict(
+            agent_id=HOST_ID, seq=self.next_seq(), stamp_ns=time.time_ns(), incarnation=self.incarnation
+        )
         type_name = request.agent_type or self.config.default_type
         planner = self.typed.planners.get(type_name)
         if planner is None:  # per type (issue 14): each type plans on its own AN
@@ -306,7 +353,8 @@ class FleetPhase:
         answer = next(o for o in outputs if isinstance(o, ReservationsAnswer))
         rows = answer.rows
         reply = ReservationsReply(
-            agent_id=HOST_ID, seq=self.next_seq(), stamp_ns=time.time_ns(), version=answer.version,
+            agent_id=HOST_ID, seq=self.next_seq(), stamp_ns=time.time_ns(), incarnation=self.incarnation,
+            version=answer.version,
             segment_ids=tuple(str(r.segment_id) for r in rows), agent_ids=tuple(r.agent_id for r in rows),
             plan_ids=tuple(r.plan_id for r in rows), t_in_s=tuple(r.t_in_s for r in rows),
             t_out_s=tuple(r.t_out_s for r in rows),
@@ -319,18 +367,45 @@ class FleetPhase:
         assert self.core is not None
         try:
             sender = self.keys.agent_id_of(received.key)
+        except KeyError_ as error:
+            if self._drop("malformed_state", "?"):
+                log.warning("dropped a state on %s: %s", received.key, error)
+            return None
+        try:
             state = decode(received.payload, expect=AgentState)
-        except (ProtocolError, KeyError_) as error:
-            self.bad_states += 1
-            log.warning("dropped a bad state on %s: %s", received.key, error)
+        except ProtocolError as error:
+            if self._drop("malformed_state", sender):
+                log.warning("dropped a bad state on %s: %s", received.key, error)
             return None
-        if state.agent_id != sender or sender not in self.core.dispatcher.agents:
-            self.bad_states += 1
-            log.warning("dropped a state from key %s claiming agent %s", received.key, state.agent_id)
+        if state.agent_id != sender:
+            if self._drop("spoofed_state", sender):
+                log.warning("dropped a state from key %s claiming agent %s", received.key, state.agent_id)
             return None
-        if state.seq <= self._last_seq.get(sender, -1):
+        if sender not in self.core.dispatcher.agents:
+            if self._drop("unknown_agent_state", sender):
+                log.warning("dropped a state from %s, not in the fleet", sender)
             return None
-        self._last_seq[sender] = state.seq
+        admitted = self._admitted.setdefault(sender, _Admitted())
+        # meaning first (map, clock, limits), then the sequence gate: a state refused for what it
+        # says never makes the gate adopt its incarnation or seq
+        if self.extent is not None:
+            previous = admitted.previous if state.incarnation == admitted.incarnation else None
+            reason = check_state(
+                self.extent, self.limits, now_s=now_s, t_s=state.sim_time_s, x_m=state.x_m, y_m=state.y_m,
+                speed_mps=state.speed_mps, previous=previous,
+            )  # fmt: skip
+            if reason is not None:
+                if self._drop(reason, sender):
+                    log.warning("dropped a state from %s: %s (t %.1f, at %.1f, %.1f)", sender, reason,
+                                state.sim_time_s, state.x_m, state.y_m)  # fmt: skip
+                return None
+        verdict = self.state_gate.admit(sender, state.incarnation, state.seq, received.received_ns)
+        if verdict != ACCEPTED:
+            if self._drop(f"{verdict}_state", sender):
+                log.warning("dropped a state from %s: %s (seq %d)", sender, verdict, state.seq)
+            return None
+        admitted.incarnation = state.incarnation
+        admitted.previous = Report(t_s=state.sim_time_s, x_m=state.x_m, y_m=state.y_m)
         if self.recorder is not None:
             self.recorder.log_agent_state(state)
         arrived = StateArrived(
@@ -356,10 +431,7 @@ class FleetPhase:
             stamps.append(decoded[1])
         if tick:
             now = self.now_s()
-            for agent_id, agent in core.dispatcher.agents.items():
-                if agent_id not in self._lost_sent and not self.is_alive(agent_id) and agent.status != AgentStatus.DONE:
-                    self._lost_sent.add(agent_id)
-                    outputs += core.handle(AgentLost(agent_id=agent_id, now_s=now))
+            outputs += self._presence(now)
             outputs += core.handle(Tick(now_s=now))
         self._apply(outputs)
         done_ns = time.time_ns()
@@ -371,6 +443,35 @@ class FleetPhase:
         if tick and self.recorder is not None and self.layout is not None:
             self.recorder.log_occupancy(self.layout.lanes, core.dispatcher.table, now_s=self.now_s())
         return core.finished
+
+    def _presence(self, now_s: float) -> list[Output]:
+        """Presence with a grace period: a lost token first means *disconnected* (its windows stay
+        held: it may still be driving); back within `grace_s` it simply goes on (late: re-planned
+        from where it is, by the lateness monitor); only past the grace period is it lost, a wreck."""
+        assert self.core is not None
+        outputs: list[Output] = []
+        wall = time.monotonic()
+        for agent_id, agent in self.core.dispatcher.agents.items():
+            if agent_id in self._lost_sent or agent.status == AgentStatus.DONE:
+                continue
+            if self.is_alive(agent_id):
+                since = self._disconnected.pop(agent_id, None)
+                if since is not None:
+                    self._note(Note(text=f"{agent_id} is back after {wall - since:.1f} s: it goes on", t_s=now_s,
+                                    level="WARN", progress=True))  # fmt: skip
+                    outputs += self.core.handle(AgentReconnected(agent_id=agent_id, now_s=now_s))
+                continue
+            if agent_id not in self._disconnected:
+                self._disconnected[agent_id] = wall
+                self.disconnections += 1
+                self._note(Note(text=f"{agent_id} disconnected: its windows are held for {self.config.grace_s:.0f} s",
+                                t_s=now_s, level="WARN", progress=True))  # fmt: skip
+                outputs += self.core.handle(AgentDisconnected(agent_id=agent_id, now_s=now_s))
+            elif wall - self._disconnected[agent_id] >= self.config.grace_s:
+                del self._disconnected[agent_id]
+                self._lost_sent.add(agent_id)
+                outputs += self.core.handle(AgentLost(agent_id=agent_id, now_s=now_s))
+        return outputs
 
     def _apply(self, outputs: list[Output]) -> None:
         """Persist first (so no reservation is only in memory), then send, then tell."""
@@ -393,7 +494,8 @@ class FleetPhase:
 
     def _send(self, d: Dispatch) -> None:
         command = PlanCommand(
-            agent_id=d.agent_id, seq=self.next_seq(), stamp_ns=time.time_ns(), plan_id=d.plan_id,
+            agent_id=d.agent_id, seq=self.next_seq(), stamp_ns=time.time_ns(), incarnation=self.incarnation,
+            plan_id=d.plan_id,
             mission_index=d.mission_index, epoch_ns=self.epoch_ns, time_scale=self.config.time_scale,
             times_s=tuple(float(t) for t in d.times_s),
             xs_m=tuple(float(v) for v in d.points_m[:, 0]), ys_m=tuple(float(v) for v in d.points_m[:, 1]),

@@ -34,12 +34,14 @@ import numpy as np
 from corridor.host.config import HostConfig
 from corridor.host.fleet import MAP_DOC, MISSION_DOC, FleetPhase, FleetSummary
 from corridor.host.recorder import Recorder
-from corridor.host.store import Store
+from corridor.host.store import Store, mark_finished
 from corridor.protocol.codec import decode, encode
-from corridor.protocol.errors import ProtocolError
+from corridor.protocol.errors import FleetTaken, ProtocolError
 from corridor.protocol.keys import HOST_ID, KeyError_, Keys
-from corridor.protocol.messages import HostStatus, MoveCommand, Scan, StopCommand
-from corridor.protocol.transport import Bus, Inbox, LivelinessEvent, Received
+from corridor.protocol.messages import MAX_DROP_ROWS, HostStatus, MoveCommand, Scan, StopCommand
+from corridor.protocol.sequence import ACCEPTED, SequenceGate
+from corridor.protocol.transport import Bus, Inbox, LivelinessEvent, Received, ThreadInbox
+from corridor.traffic.admission import DropLedger, MapExtent, check_scan
 from corridor.traffic.exploration import ExplorationSession, ScanRecord
 from corridor.traffic.map_error import MapQuality, map_quality
 from corridor.traffic.pfmap import MapMetrics, evaluate_map, project_free
@@ -86,6 +88,9 @@ class HostSummary:
     an_parts: dict[str, int] = field(default_factory=dict)  # connected parts of each type's AN (1: accessible)
     lane_width_m: float | None = None
     min_obstacle_margin_m: dict[str, float] | None = None  # per type: reported poses vs the true map
+    dropped: dict[str, dict[str, int]] = field(default_factory=dict)  # agent → reason → count
+    incarnation: int = 0
+    rejoined: int = 0  # times an agent's token came back after it had gone
     agents_unfinished: tuple[str, ...] = ()
     mission_sim_s: float = 0.0  # mission clock at the end of the mission phase
 
@@ -106,8 +111,11 @@ class HostState:
     agents: dict[str, _AgentView] = field(default_factory=dict)
     ever_seen: set[str] = field(default_factory=set)
     lost: list[str] = field(default_factory=list)
+    rejoined: int = 0
     dismissed: set[str] = field(default_factory=set)  # told to stop: their leaving is no loss
     bad: Counter[str] = field(default_factory=Counter)
+    drops: DropLedger = field(default_factory=DropLedger)  # every drop, per reason and per agent
+    scan_gate: SequenceGate = field(default_factory=SequenceGate)  # incarnation + seq per agent
     pending: dict[str, Scan] = field(default_factory=dict)  # newest scan per agent not yet folded
     scans_total: int = 0
     late_scans: int = 0
@@ -168,6 +176,11 @@ class HostService:
             config=config.exploration,
         )
         self._seq = 0
+        self.incarnation = time.time_ns()  # this host's life: agents check commands against it
+        # scans are folded into the map's grid: inside it exactly; states may drift 1 m beyond
+        self.extent = MapExtent(width_m=workspace.width_m, height_m=workspace.height_m, margin_m=0.0)
+        self.state_extent = MapExtent(width_m=workspace.width_m, height_m=workspace.height_m, margin_m=1.0)
+        self._inboxes: list[Inbox[Received] | ThreadInbox[Received]] = []
         self._changed = asyncio.Event()
         self.failure: str | None = None
         self.store = Store(config.state_dir) if config.state_dir else None
@@ -180,31 +193,67 @@ class HostService:
         return self._seq
 
     # -- ingest ------------------------------------------------------------------------------
+    def _drop(self, reason: str, agent_id: str) -> bool:
+        """Count a drop; True when it should be logged (the first few per reason and agent, then
+        every power of two: a flood is counted in full but does not flood the log)."""
+        self.state.bad[reason] += 1
+        return self.state.drops.count(reason, agent_id)
+
+    def drop_rows(self) -> list[tuple[str, str, int]]:
+        """Every drop so far: the ingest's (by reason), the inboxes' (overflow, backlog) and the
+        arrivals the traffic core refused to credit."""
+        ledger = DropLedger()
+        for reason, agent_id, n in self.state.drops.rows():
+            ledger.count(reason, agent_id, n)
+        for inbox in self._inboxes:
+            for (reason, key), n in inbox.drops_by_sender().items():
+                try:
+                    agent_id = self.keys.agent_id_of(key)
+                except KeyError_:
+                    agent_id = "?"
+                ledger.count(reason, agent_id, n)
+        core = self.fleet.core if self.fleet is not None else None
+        if core is not None:  # "parked" claims the traffic core did not credit (arrival checks)
+            for (reason, agent_id), n in dict(core.refused).items():
+                ledger.count(reason, agent_id, n)
+        return ledger.rows()
+
     def ingest_scan(self, received: Received) -> None:
         state = self.state
         try:
             sender = self.keys.agent_id_of(received.key)
+        except KeyError_ as error:
+            if self._drop("malformed", "?"):
+                log.warning("dropped a scan on %s: %s", received.key, error)
+            return
+        try:
             scan = decode(received.payload, expect=Scan)
-        except (ProtocolError, KeyError_) as error:
-            state.bad["malformed"] += 1
-            log.warning("dropped a bad scan on %s: %s", received.key, error)
+        except ProtocolError as error:
+            if self._drop("malformed", sender):
+                log.warning("dropped a bad scan on %s: %s", received.key, error)
             return
         if scan.agent_id != sender:
-            state.bad["spoofed"] += 1
-            log.warning("dropped a scan from key %s claiming agent %s", received.key, scan.agent_id)
+            if self._drop("spoofed", sender):
+                log.warning("dropped a scan from key %s claiming agent %s", received.key, scan.agent_id)
             return
-        if scan.n_sensors != self.config.exploration.sonar.n_sensors:
-            state.bad["sensor_count"] += 1
-            log.warning("dropped a scan from %s with %d sensors", sender, scan.n_sensors)
+        sonar = self.config.exploration.sonar
+        reason = check_scan(
+            self.extent, x_m=scan.x_m, y_m=scan.y_m, n_sensors=scan.n_sensors, max_range_m=scan.max_range_m,
+            expected_sensors=sonar.n_sensors, expected_max_range_m=sonar.max_range_m,
+        )  # fmt: skip
+        if reason is not None:
+            if self._drop(reason, sender):
+                log.warning("dropped a scan from %s: %s (at %.1f, %.1f)", sender, reason, scan.x_m, scan.y_m)
             return
         view = state.agents.get(sender)
         if view is None:
-            state.bad["unknown_agent"] += 1
-            log.warning("dropped a scan from %s, which holds no liveliness token", sender)
+            if self._drop("unknown_agent", sender):
+                log.warning("dropped a scan from %s, which holds no liveliness token", sender)
             return
-        if scan.seq <= view.last_seq:
-            state.bad["stale_seq"] += 1
-            log.debug("dropped stale seq %d from %s (last %d)", scan.seq, sender, view.last_seq)
+        verdict = state.scan_gate.admit(sender, scan.incarnation, scan.seq, received.received_ns)
+        if verdict != ACCEPTED:
+            if self._drop(verdict, sender):
+                log.warning("dropped a scan from %s: %s (seq %d)", sender, verdict, scan.seq)
             return
         view.last_seq = scan.seq
         view.pose = Pose(x_m=scan.x_m, y_m=scan.y_m, heading_rad=scan.heading_rad)
@@ -216,7 +265,7 @@ class HostService:
         try:
             agent_id = self.keys.agent_id_of(event.key)
         except KeyError_:
-            self.state.bad["liveliness_key"] += 1
+            self._drop("liveliness_key", "?")
             return
         view = self.state.agents.get(agent_id)
         if event.alive:
@@ -224,7 +273,13 @@ class HostService:
                 self.state.agents[agent_id] = _AgentView(agent_id)
             else:
                 view.alive = True
+                if agent_id in self.state.lost:  # back (a freeze, a router restart): not lost after all
+                    self.state.lost.remove(agent_id)
+                    self.state.rejoined += 1
+                    log.warning("agent %s is back", agent_id)
             self.state.ever_seen.add(agent_id)
+            # a (re)declared token: the agent's next newer incarnation is a restart, not a forgery
+            self.state.scan_gate.announce(agent_id)  # (the fleet phase shares this gate)
             log.info("agent %s is alive", agent_id)
         elif view is not None and view.alive:
             view.alive = False
@@ -232,7 +287,7 @@ class HostService:
                 log.info("agent %s left after dismissal", agent_id)
             else:
                 self.state.lost.append(agent_id)
-                log.warning("agent %s lost (liveliness token gone)", agent_id)
+                log.warning("agent %s disconnected (liveliness token gone)", agent_id)
         self._changed.set()
 
     async def _pump_scans(self, inbox: Inbox[Received]) -> None:
@@ -246,10 +301,15 @@ class HostService:
     # -- status ------------------------------------------------------------------------------
     def status(self, message: str = "") -> HostStatus:
         metrics = self.state.last_metrics
+        rows = self.drop_rows()[: MAX_DROP_ROWS]
         return HostStatus(
             agent_id=HOST_ID,
             seq=self._next_seq(),
             stamp_ns=time.time_ns(),
+            incarnation=self.incarnation,
+            dropped_reasons=tuple(r for r, _, _ in rows),
+            dropped_agents=tuple(a for _, a, _ in rows),
+            dropped_counts=tuple(n for _, _, n in rows),
             phase=self.state.phase,
             step=self.session.step,
             agents_alive=tuple(self.state.live_ids()),
@@ -260,8 +320,12 @@ class HostService:
         )
 
     def publish_status(self, message: str = "") -> None:
-        if not message and self.state.bad:
-            message = "dropped: " + ", ".join(f"{n} {reason}" for reason, n in sorted(self.state.bad.items()))
+        if not message:
+            by_reason: Counter[str] = Counter()
+            for reason, _, n in self.drop_rows():
+                by_reason[reason] += n
+            if by_reason:
+                message = ("dropped: " + ", ".join(f"{n} {r}" for r, n in sorted(by_reason.items())))[:1000]
         self.bus.put(self.keys.host_status, encode(self.status(message)))
 
     async def _status_loop(self, stop: asyncio.Event) -> None:
@@ -312,6 +376,7 @@ class HostService:
                 agent_id=agent_id,
                 seq=self._next_seq(),
                 stamp_ns=time.time_ns(),
+                incarnation=self.incarnation,
                 step=step,
                 direction_rad=direction_rad,
                 distance_m=distance_m,
@@ -381,7 +446,10 @@ class HostService:
     def dismiss_fleet(self, reason: str) -> None:
         for agent_id in self.state.live_ids():
             self.state.dismissed.add(agent_id)
-            command = StopCommand(agent_id=agent_id, seq=self._next_seq(), stamp_ns=time.time_ns(), reason=reason)
+            command = StopCommand(
+                agent_id=agent_id, seq=self._next_seq(), stamp_ns=time.time_ns(), incarnation=self.incarnation,
+                reason=reason,
+            )  # fmt: skip
             self._send(agent_id, encode(command))
 
     async def wait_for_departures(self, timeout_s: float = 5.0) -> None:
@@ -393,12 +461,25 @@ class HostService:
             staying = sorted(self.state.dismissed & set(self.state.live_ids()))
             log.warning("agents %s did not leave within %.0f s of their dismissal", ", ".join(staying), timeout_s)
 
+    async def claim_fleet(self) -> None:
+        """One host per fleet: ask for a live `alive/host` token first; only if none answers,
+        declare ours. Raises FleetTaken (the CLI prints one line, exit 2) if another host holds it."""
+        holders = await self.bus.alive_tokens(self.keys.alive_host, timeout_s=self.config.claim_timeout_s)
+        if holders:
+            raise FleetTaken(
+                f"another host already serves fleet {self.keys.fleet!r} (its token {holders[0]} is alive): "
+                "not starting a second one"
+            )
+        self.bus.declare_token(self.keys.alive_host)
+
     async def run(self, stop: asyncio.Event) -> HostSummary:
         started = time.monotonic()
         self._stop = stop
-        scans = self.bus.subscribe(self.keys.all_scans, maxsize=8192)
+        # fair: one agent's flood evicts only its own scans (a round needs one per agent)
+        scans = self.bus.subscribe(self.keys.all_scans, maxsize=8192, per_sender=64)
+        self._inboxes.append(scans)
         alive = self.bus.watch_liveliness(self.keys.alive_agents)
-        self.bus.declare_token(self.keys.alive_host)
+        await self.claim_fleet()
         if self.recorder is not None:
             self.recorder.log_truth(self.workspace)
         service_stop = asyncio.Event()
@@ -413,9 +494,14 @@ class HostService:
             await asyncio.wait([mission, stopper], return_when=asyncio.FIRST_COMPLETED)
             if not mission.done():
                 log.warning("stop requested: ending the mission")
-                mission.cancel()
-                self.state.phase = "failed"
                 self.failure = "interrupted"
+                if self.state.phase == "executing":
+                    # the mission loop sees `stop` within a tick and returns its summary: an
+                    # interrupted run still reports what was done (missions, conflicts, margin)
+                    await asyncio.wait([mission], timeout=15.0)
+                if not mission.done():
+                    mission.cancel()
+                self.state.phase = "failed"
             stopper.cancel()
             service_stop.set()
             for pump in pumps:
@@ -425,11 +511,15 @@ class HostService:
         metrics = self.state.last_metrics
         self.publish_status("finished")
         if self.store is not None:
+            if self.failure != "interrupted":  # a run that ended is kept as a record, not resumed
+                mark_finished(self.store)
             self.store.close()
         fleet = self.fleet_summary
         return HostSummary(
             agents=len(self.state.ever_seen),
-            agents_lost=tuple(self.state.lost),
+            # exploration: whoever is gone at the end; missions: the wrecks (gone past the grace period)
+            agents_lost=tuple(sorted(set(self.state.lost) if fleet is None else set(fleet.agents_lost))),
+            rejoined=self.state.rejoined,
             steps=self.session.move_rounds or self._exploration_steps,
             scans=self.state.scans_total,
             coverage=metrics.coverage if metrics else 0.0,
@@ -454,9 +544,17 @@ class HostService:
             an_parts=dict(fleet.an_parts) if fleet else {},
             lane_width_m=fleet.lane_width_m if fleet else None,
             min_obstacle_margin_m=fleet.min_obstacle_margin_m if fleet else None,
+            dropped=self.dropped_summary(),
+            incarnation=self.incarnation,
             agents_unfinished=fleet.agents_unfinished if fleet else (),
             mission_sim_s=fleet.sim_time_s if fleet else 0.0,
         )
+
+    def dropped_summary(self) -> dict[str, dict[str, int]]:
+        ledger = DropLedger()
+        for reason, agent_id, n in self.drop_rows():
+            ledger.count(reason, agent_id, n)
+        return ledger.by_agent()
 
     def _is_alive(self, agent_id: str) -> bool:
         view = self.state.agents.get(agent_id)
@@ -466,6 +564,8 @@ class HostService:
         return FleetPhase(
             bus=self.bus, keys=self.keys, config=self.config.missions, recorder=self.recorder, store=self.store,
             is_alive=self._is_alive, next_seq=self._next_seq, on_progress=self.on_progress,
+            incarnation=self.incarnation, drops=self.state.drops, inboxes=self._inboxes, extent=self.state_extent,
+            gate=self.state.scan_gate,
         )  # fmt: skip
 
     async def _missions(self, stop: asyncio.Event) -> None:
@@ -486,6 +586,9 @@ class HostService:
             grid = np.where(self.workspace.free, 1, -1).astype(np.int8)
             agent_ids = self.state.live_ids()
             type_of, quality = self._announced_types(agent_ids), None
+            if self.store is not None:  # a resumed host needs the map and the fleet (check_state_dir)
+                self.store.save(MAP_DOC, {"agent_ids": agent_ids, "steps": 0, "scans": self.state.scans_total},
+                                arrays={"map/grid": grid})  # fmt: skip
         else:
             pf = self.config.exploration.pf
             snapshot = self.session.snapshot()
@@ -529,9 +632,9 @@ class HostService:
         finally:
             await asyncio.to_thread(fleet.close)
         verdict = mission_failure(self.fleet_summary)
-        if verdict is not None and self.failure is None:
-            self.failure = verdict
-            log.error("mission failed: %s", verdict)
+        if verdict is not None and self.failure in (None, "interrupted"):
+            self.failure = verdict if self.failure is None else f"interrupted: {verdict}"
+            log.error("mission failed: %s", self.failure)
 
     def _announced_types(self, agent_ids: list[str]) -> dict[str, str]:
         """agent id → the type it announced in its scans ("" when it announced none)."""
@@ -565,8 +668,8 @@ class HostService:
                     await self.explore()
                 if self.config.missions.missions_per_agent > 0:
                     await self._missions(self._stop)
-            self.state.phase = "done"
-            self.dismiss_fleet("mission complete")
+            self.state.phase = "failed" if self._stop.is_set() else "done"
+            self.dismiss_fleet("host stopped" if self._stop.is_set() else "mission complete")
             await self.wait_for_departures()
         except RuntimeError as error:
             self.state.phase = "failed"

@@ -46,10 +46,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from corridor.traffic.admission import ARRIVAL_UNSEEN, Limits, Report, check_arrival
 from corridor.traffic.dispatcher import AgentStatus, Dispatch, Dispatcher, MissionParams
 from corridor.traffic.docks import add_docks
 from corridor.traffic.events import (
+    AgentDisconnected,
     AgentLost,
+    AgentReconnected,
     HistoryAppended,
     Input,
     MissionFinished,
@@ -117,6 +120,7 @@ def build_layout(
 
 
 LANE_TOLERANCE_M = 1e-3  # outermost lanes run on the AN's boundary
+RESEND_AFTER = 20  # reports on an older plan (2 s at 10 Hz) before the current plan is sent again
 
 
 def _clear(an: AreaOfNavigation, points: Points, clearance_m: float) -> bool:
@@ -181,6 +185,9 @@ class TrafficController:
             params=params,
         )
         self.reported: dict[str, ReportedTrack] = {}
+        self._stale_reports: dict[str, int] = {}  # reports on an older plan since the current was sent
+        self.refused: dict[tuple[str, str], int] = {}  # (reason, agent) → "parked" claims not credited
+        self.arrival_limits = Limits(max_speed_mps=max(5.0, 3.0 * params.speed_mps))
         self.plans: dict[str, tuple[Points, Points]] = {}  # every plan sent, for the executed motion
         self.state_msgs = 0
         self.started = False
@@ -201,6 +208,10 @@ class TrafficController:
             self._on_tick(event.now_s, out)
         elif isinstance(event, AgentLost):
             self._on_lost(event, out)
+        elif isinstance(event, AgentDisconnected):
+            self._on_disconnected(event, out)
+        elif isinstance(event, AgentReconnected):
+            self._on_reconnected(event, out)
         elif isinstance(event, MissionStarted):
             self.started = True
             self._send(self.dispatcher.start(event.positions, event.now_s), out)
@@ -225,6 +236,31 @@ class TrafficController:
         if track.t_s and state.t_s <= track.t_s[-1]:
             return
         on_plan = agent.dispatch is not None and state.plan_id == agent.dispatch.plan_id
+        if on_plan and state.mode == "parked" and agent.dispatch is not None and agent.status == AgentStatus.MOVING:
+            # issue 10: credit an arrival only when the reported track is consistent with the plan
+            # (position, time, continuity); a refused claim is counted and kept off the track
+            end = agent.dispatch.points_m[-1]
+            previous = Report(t_s=track.t_s[-1], x_m=track.x_m[-1], y_m=track.y_m[-1]) if track.t_s else None
+            refused = check_arrival(
+                self.arrival_limits, plan_end_s=float(agent.dispatch.times_s[-1]),
+                plan_end_xy=(float(end[0]), float(end[1])), t_s=state.t_s, x_m=state.x_m, y_m=state.y_m,
+                previous=previous,
+            )  # fmt: skip
+            if refused is not None:
+                key = (refused, state.agent_id)
+                self.refused[key] = self.refused.get(key, 0) + 1
+                if self.refused[key] <= 3:
+                    text = f"{state.agent_id}: arrival on {state.plan_id} not credited ({refused})"
+                    out.append(Note(text=text, level="WARN", t_s=state.now_s))
+                if refused != ARRIVAL_UNSEEN:
+                    return
+                # the first report after a host restart: on the track, credited from the next one
+                track.t_s.append(state.t_s)
+                track.x_m.append(state.x_m)
+                track.y_m.append(state.y_m)
+                track.plan_id.append(state.plan_id)
+                track.plan_t_s.append(math.nan)
+                return
         plan_t = math.nan
         lateness = 0.0
         if on_plan and state.mode != "parked":
@@ -236,7 +272,15 @@ class TrafficController:
         track.plan_id.append(state.plan_id)
         track.plan_t_s.append(plan_t)
         if not on_plan:
-            return  # still on an older plan: the new one is on its way
+            # still on an older plan: the new one is on its way -- unless it was lost on the way
+            # (issue 10: a plan sent while the agent's link was coming back after an outage never
+            # arrives): after RESEND_AFTER reports on an older plan, the current one goes again
+            if agent.dispatch is not None:
+                stale = self._stale_reports[state.agent_id] = self._stale_reports.get(state.agent_id, 0) + 1
+                if stale % RESEND_AFTER == 0:
+                    out.append(PlanToSend(dispatch=agent.dispatch))
+            return
+        self._stale_reports.pop(state.agent_id, None)
         if state.mode == "parked":
             before = d.missions_completed
             self._send(d.on_arrived(state.agent_id, state.plan_id, state.now_s), out)
@@ -252,6 +296,31 @@ class TrafficController:
             out.append(Note(text=text, level="WARN", t_s=state.now_s, progress=True))
             self._send(replanned, out)
             out.append(StateChanged())
+
+    def _on_disconnected(self, event: AgentDisconnected, out: list[Output]) -> None:
+        """Issue 10: a disconnected agent may stand anywhere on its current segment (a frozen or cut
+        off robot stops; agents hold position when they lose the host): its segment is held until it
+        is back or lost, and the agents due to enter that zone are re-planned around it."""
+        agent = self.dispatcher.agents.get(event.agent_id)
+        if agent is None or agent.status != AgentStatus.MOVING:
+            return  # parked, waiting or done: it holds its segment already
+        replanned = self.dispatcher.on_disconnected(event.agent_id, event.now_s)
+        if replanned:
+            text = f"{event.agent_id} disconnected: its segment is held, {len(replanned)} agent(s) re-planned"
+            out.append(Note(text=text, level="WARN", t_s=event.now_s, progress=True))
+        self._send(replanned, out)
+        out.append(StateChanged())
+
+    def _on_reconnected(self, event: AgentReconnected, out: list[Output]) -> None:
+        """Back within the grace period: planned again from the segment it held (its old plan's
+        future windows were given up when it was disconnected)."""
+        if event.agent_id not in self.dispatcher.disconnected:
+            return
+        replanned = self.dispatcher.on_reconnected(event.agent_id, event.now_s)
+        text = f"{event.agent_id} reconnected: planned again from its held segment ({len(replanned)} plan(s) sent)"
+        out.append(Note(text=text, level="WARN", t_s=event.now_s, progress=True))
+        self._send(replanned, out)
+        out.append(StateChanged())
 
     def _on_lost(self, event: AgentLost, out: list[Output]) -> None:
         agent = self.dispatcher.agents.get(event.agent_id)

@@ -1,5 +1,5 @@
-"""`corridor bench pf|plan|mapf|fleet|missions|navigation`: benchmarks that print figures (`--json` for one
-object).
+"""`corridor bench pf|plan|mapf|fleet|missions|navigation|faults`: benchmarks that print figures
+(`--json` for one object).
 
 Each benchmark lives in `cli/bench_<name>.py` with `add_arguments(parser)` and `run(args) -> int`.
 """
@@ -17,6 +17,7 @@ BENCHMARKS: dict[str, str] = {
     "fleet": "the real host with N agents over Zenoh: state throughput, latency, loop lag, plan queries",
     "missions": "seeded whole missions with the real host and agents: conflicts, margin, re-plans per row",
     "navigation": "error of navigation on explored maps: AN per type, missions, obstacle margin vs truth",
+    "faults": "a seeded fault campaign (hostile messages, host kill, freeze, router restart): counts per row",
 }
 
 

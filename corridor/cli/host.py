@@ -72,6 +72,10 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
         help="agent-type file (.yaml/.json) beside the built-ins sim, small, large (agents announce their type)",
     )  # fmt: skip
     parser.add_argument(
+        "--grace", type=float, default=15.0,
+        help="wall seconds a disconnected agent's windows are held before it is a wreck (default: %(default)s)",
+    )  # fmt: skip
+    parser.add_argument(
         "--map-source",
         choices=("explored", "truth"),
         default="explored",
@@ -95,6 +99,8 @@ def host_config(args: argparse.Namespace, resolution_m: float) -> HostConfig:
     from corridor.host.fleet import FleetConfig
     from corridor.protocol.keys import KeyError_, check_id
 
+    if not 0 <= args.grace <= 3600:
+        raise UsageError("--grace must be within [0, 3600] seconds")
     if args.missions < 0:
         raise UsageError(f"--missions must not be negative, got {args.missions}")
     for flag in ("time_scale", "speed", "slack", "round_timeout", "startup_timeout", "mission_timeout"):
@@ -113,6 +119,7 @@ def host_config(args: argparse.Namespace, resolution_m: float) -> HostConfig:
     missions = FleetConfig(
         missions_per_agent=args.missions, time_scale=args.time_scale, speed_mps=args.speed, slack_s=args.slack,
         agent_types=agent_types, timeout_s=args.mission_timeout, seed=args.seed,
+        grace_s=args.grace,
     )  # fmt: skip
     try:
         check_id("fleet", args.fleet)
@@ -206,6 +213,23 @@ def save_explored_map(path: str, service: Any) -> None:
     print(f"explored map saved: {yaml_path}", file=sys.stderr, flush=True)
 
 
+def prepare_state_dir(directory: str) -> None:
+    """Check `--state` before anything starts (one line and exit 2 on any problem, nothing is
+    overwritten); a finished run in it is kept under finished/<UTC time>/ and a new run starts."""
+    from corridor.host.store import StoreError, archive_finished, check_state_dir
+
+    try:
+        checked = check_state_dir(directory)
+        if checked.finished:
+            record = archive_finished(directory)
+            print(f"corridor host: the run in {directory} had finished: kept in {record}; starting a new run",
+                  file=sys.stderr, flush=True)  # fmt: skip
+        elif checked.resumable:
+            print(f"corridor host: resuming the mission in {directory}", file=sys.stderr, flush=True)
+    except StoreError as error:
+        raise UsageError(str(error)) from None
+
+
 def summary_dict(summary: HostSummary) -> dict[str, Any]:
     return asdict(summary)
 
@@ -233,6 +257,10 @@ def run(args: argparse.Namespace) -> int:
         zenoh_config = load_config(args.zenoh) if args.zenoh else loopback_host_config(args.port)
     except TransportError as error:
         raise UsageError(str(error)) from None
+    if args.state is not None:
+        prepare_state_dir(args.state)
     summary = asyncio.run(serve_host(args, zenoh_config))
     print_summary(summary_dict(summary), as_json=args.json, title="corridor host: summary")
+    if summary.failure is not None and summary.failure.startswith("interrupted"):
+        return 130  # the summary still says what was done
     return 0 if summary.failure is None else 1

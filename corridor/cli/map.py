@@ -101,7 +101,7 @@ def _lanes(args: argparse.Namespace, workspace: Any) -> int:
     from corridor.cli.common import emit_json
     from corridor.export import write_geojson, write_nav_graph
     from corridor.host.fleet import FleetConfig
-    from corridor.traffic.controller import build_layout
+    from corridor.traffic.fleet_types import build_typed_layout
 
     if args.nav_graph is None and args.geojson is None:
         raise UsageError("give --nav-graph F.yaml and/or --geojson F.geojson")
@@ -110,9 +110,9 @@ def _lanes(args: argparse.Namespace, workspace: Any) -> int:
     grid = explored_grid(args.state) if args.state else np.where(workspace.occupied, -1, 1).astype(np.int8)
     try:
         fleet = FleetConfig()
-        layout = build_layout(
-            grid, resolution_m=workspace.resolution_m, robot_radius_m=fleet.robot_radius_m,
-            navigation_error_m=fleet.navigation_error_m, segment_length_m=fleet.segment_length_m, n_agents=args.agents,
+        layout = build_typed_layout(
+            grid, resolution_m=workspace.resolution_m, specs=[fleet.agent_types[fleet.default_type]],
+            n_agents=args.agents, segment_length_m=fleet.segment_length_m, planners=False,
         )  # fmt: skip
     except ValueError as error:
         raise UsageError(f"map {workspace.name!r}: {error}") from None
