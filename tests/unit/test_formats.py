@@ -14,9 +14,11 @@ import yaml
 from PIL import Image
 
 from corridor.export import ExportError, write_geojson, write_nav_graph, write_ros_map
-from corridor.host.fleet import FleetConfig, Layout, build_layout
+from corridor.host.fleet import FleetConfig
 from corridor.maps import load_ros_map, load_workspace, ros_free_cells
 from corridor.traffic.exploration import ExplorationConfig, run_exploration
+from corridor.traffic.fleet_types import TypedLayout as Layout
+from corridor.traffic.fleet_types import build_typed_layout
 from corridor.traffic.formats import PGM_FREE, PGM_OCCUPIED, PGM_UNKNOWN, nav_graph_arcs, pgm_bytes, ros_map_image
 from corridor.traffic.navarea import AgentType, area_from_workspace, area_of_navigation
 from corridor.traffic.pfmap import project_free
@@ -28,7 +30,10 @@ ORIGIN = (-10.0, -6.0)
 @pytest.fixture(scope="module")
 def layout() -> Layout:
     grid = np.where(hall().occupied, -1, 1).astype(np.int8)
-    return build_layout(grid, resolution_m=0.5, config=FleetConfig(), n_agents=3)
+    fleet = FleetConfig()
+    return build_typed_layout(
+        grid, resolution_m=0.5, specs=[fleet.agent_types[fleet.default_type]], n_agents=3, planners=False
+    )
 
 
 def _ros_yaml(tmp_path: Path, image: str, **fields: Any) -> Path:
