@@ -3,6 +3,7 @@ import (the air-traffic toolbox on the package index is called `traffic`)."""
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -42,7 +43,10 @@ def test_installs_beside_a_foreign_traffic_package(tmp_path: Path) -> None:
         "import traffic, corridor, corridor.traffic.world as w; "
         "print(traffic.WHO); print(w.__file__); print(corridor.load_workspace('hall').name)"
     )
-    done = subprocess.run([str(python), "-c", probe], capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}  # only the venv
+    done = subprocess.run(
+        [str(python), "-c", probe], capture_output=True, text=True, cwd=tmp_path, timeout=120, env=env
+    )
     assert done.returncode == 0, done.stderr
     who, world_file, name = done.stdout.split("\n")[:3]
     assert who == "someone else's traffic"
