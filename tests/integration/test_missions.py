@@ -188,7 +188,9 @@ def _superseded(row: tuple[str, str, str, float, float], after: set[tuple[str, s
 
 async def test_bad_and_forged_states_do_not_disturb_a_run(free_port: int) -> None:
     port = str(free_port)
-    host = corridor("host", "--agents", "2", "--missions", "1", "--port", port, "--json", *FAST)
+    # time scale 5, not FAST: the mission phase must outlast the 1 s status period and the time the
+    # route to this probe takes to form, or the probe never sees "executing" (seen once under load)
+    host = corridor("host", "--agents", "2", "--missions", "1", "--port", port, "--json", "--time-scale", "5")
     fleet = agents(port, 2)
     with reaped(host, *fleet):
         async with open_bus(loopback_agent_config(free_port)) as bus:
