@@ -19,6 +19,7 @@ vertex they see: the fast roadmap is connected wherever the safe one is.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import networkx as nx
@@ -177,25 +178,14 @@ def _add_narrow_vertices(
     component = np.concatenate([component, extra_component])
     for index in range(first, len(vertices)):
         graph.add_node(index, xy=(float(vertices[index, 0]), float(vertices[index, 1])))
-    for k in range(first, len(vertices)):
-        others = np.nonzero((component == component[k]) & (np.arange(len(vertices)) != k))[0]
-        others = others[(others < first) | (others > k)]
-        if len(others) == 0:
-            continue
-        at = np.broadcast_to(vertices[k], (len(others), 2))
-        others = others[_tangent(vertices[others], at, prevs[others], nexts[others])]
-        for samples in (16, 0):
-            if len(others) == 0:
-                break
-            at = np.broadcast_to(vertices[k], (len(others), 2))
-            others = others[_mask_clear(an, reach, at, vertices[others], samples=samples)]
-        if len(others) == 0:
-            continue
-        at = np.broadcast_to(vertices[k], (len(others), 2))
-        lines = shapely.linestrings(np.stack([at, vertices[others]], axis=1))
-        visible = shapely.covers(polygon, lines) | shapely.covers(an.geometry, lines)
-        for j in others[visible].tolist():
-            graph.add_edge(k, j, length_m=float(np.hypot(*(vertices[k] - vertices[j]))))
+    for k in range(first, len(vertices)):  # each added vertex to the others it sees, each pair once
+
+        def linked(others: NDArray[np.int64], k: int = k) -> NDArray[np.bool_]:
+            return np.asarray((others >= first) & (others <= k), dtype=np.bool_)
+
+        _link_visible(
+            an, graph, polygon, reach, vertices, prevs, nexts, component, k, tangent_only=True, skip=linked
+        )
     return vertices, prevs, nexts, component
 
 
@@ -289,10 +279,16 @@ def _link_visible(
     hub: int,
     *,
     tangent_only: bool,
+    skip: Callable[[NDArray[np.int64]], NDArray[np.bool_]] | None = None,
 ) -> None:
     """Edges from vertex `hub` to the vertices of its component it sees (inside the smoothed
-    polygon or the AN), optionally only those tangent at their far end."""
+    polygon or the AN), optionally only those tangent at their far end; `skip` masks candidates
+    out (the added vertices link each pair once)."""
     others = np.nonzero((component == component[hub]) & (np.arange(len(vertices)) != hub))[0]
+    if skip is not None:
+        others = others[~skip(others)]
+    if len(others) == 0:
+        return
     if tangent_only:
         at = np.broadcast_to(vertices[hub], (len(others), 2))
         others = others[_tangent(vertices[others], at, prevs[others], nexts[others])]
