@@ -6,6 +6,11 @@ corridor/<fleet>/agent/<agent_id>/cmd      host → agent   MoveCommand, Mission
 corridor/<fleet>/host/status               host → all     HostStatus
 corridor/<fleet>/host/plan                 queryable      single-agent planning
 corridor/<fleet>/host/reservations         queryable      occupancy-table queries
+corridor/<fleet>/host/task/submit          queryable      operator → host: TaskSubmit → TaskReply
+corridor/<fleet>/host/task/cancel          queryable      operator → host: TaskCancel → TaskReply
+corridor/<fleet>/host/task/query           queryable      operator → host: TaskQuery → TaskList
+corridor/<fleet>/host/task/events          host → all     TaskEvent (a stream: every task transition)
+corridor/<fleet>/host/fleet/command        queryable      operator → host: FleetCommand → TaskReply
 corridor/<fleet>/alive/agent/<agent_id>    liveliness token of an agent
 corridor/<fleet>/alive/host                liveliness token of the host
 """
@@ -81,6 +86,31 @@ class Keys:
     @property
     def host_reservations(self) -> str:
         return f"{self.prefix}/host/reservations"
+
+    @property
+    def task_submit(self) -> str:
+        return f"{self.prefix}/host/task/submit"
+
+    @property
+    def task_cancel(self) -> str:
+        return f"{self.prefix}/host/task/cancel"
+
+    @property
+    def task_query(self) -> str:
+        return f"{self.prefix}/host/task/query"
+
+    @property
+    def task_events(self) -> str:
+        return f"{self.prefix}/host/task/events"
+
+    @property
+    def fleet_command(self) -> str:
+        return f"{self.prefix}/host/fleet/command"
+
+    @property
+    def operator_space(self) -> str:
+        """What an operator identity may query (access control): the task and fleet interfaces."""
+        return f"{self.prefix}/host/task/**"
 
     def alive_agent(self, agent_id: str) -> str:
         return f"{self.prefix}/alive/agent/{check_id('agent id', agent_id)}"

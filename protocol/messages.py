@@ -348,6 +348,116 @@ class ReservationsReply(Message):
             raise FieldError(self.TYPE, "segment_ids", "all reservation arrays must have one length")
 
 
+MAX_STOPS = 64
+MAX_TASKS_LISTED = 4096
+TASK_STATES = frozenset({"queued", "assigned", "active", "done", "failed", "cancelled"})
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TaskSubmit(Message):
+    """query payload for `host/task/submit` (agent_id: the operator's id): an ordered list of stops,
+    each `dock:<n>`, `place:<name>` or `xy:<x>,<y>` (metres); optionally one agent, a priority
+    (higher first) and an earliest start (mission seconds)."""
+
+    TYPE: ClassVar[str] = "task_submit"
+
+    stops: tuple[str, ...] = texts(max_len=MAX_STOPS)
+    assign_to: str = optional_id()
+    priority: int = integer(lo=-1000, hi=1000, default=0)
+    earliest_start_s: float = real(lo=0.0, hi=MAX_TIME_S)
+    request_id: str = text(max_len=64)
+
+    def _check(self) -> None:
+        if not self.stops:
+            raise FieldError(self.TYPE, "stops", "a task needs at least one stop")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TaskCancel(Message):
+    """query payload for `host/task/cancel`."""
+
+    TYPE: ClassVar[str] = "task_cancel"
+
+    task_id: str = text(identifier=True)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class FleetCommand(Message):
+    """query payload for `host/fleet/command`: `dismiss` an agent (out of service after its task)."""
+
+    TYPE: ClassVar[str] = "fleet_command"
+
+    action: str = text(choices=frozenset({"dismiss"}))
+    target: str = text(identifier=True)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TaskReply(Message):
+    """reply of submit, cancel and fleet commands: `error` empty on success, else why refused."""
+
+    TYPE: ClassVar[str] = "task_reply"
+
+    task_id: str = text(max_len=64)
+    error: str = text(max_len=1024)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TaskQuery(Message):
+    """query payload for `host/task/query`: one task (`task_id`), or a list filtered by state and
+    agent (empty: any), newest first, at most `limit`."""
+
+    TYPE: ClassVar[str] = "task_query"
+
+    task_id: str = text(max_len=64)
+    state: str = text(max_len=16)
+    assigned: str = text(max_len=64)
+    limit: int = integer(lo=1, hi=MAX_TASKS_LISTED, default=100)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TaskList(Message):
+    """reply of `host/task/query`: one row per task in parallel arrays (and the book's counts)."""
+
+    TYPE: ClassVar[str] = "task_list"
+
+    error: str = text(max_len=1024)
+    task_ids: tuple[str, ...] = texts(max_len=MAX_TASKS_LISTED)
+    states: tuple[str, ...] = texts(max_len=MAX_TASKS_LISTED)
+    agents: tuple[str, ...] = texts(max_len=MAX_TASKS_LISTED)
+    stops: tuple[str, ...] = texts(max_len=MAX_TASKS_LISTED)  # comma-joined
+    stop_index: tuple[int, ...] = integers(max_len=MAX_TASKS_LISTED)
+    priorities: tuple[int, ...] = integers(max_len=MAX_TASKS_LISTED, lo=-1000, hi=1000)
+    submitted_s: tuple[float, ...] = reals(max_len=MAX_TASKS_LISTED, lo=0.0, hi=MAX_TIME_S)
+    finished_s: tuple[float, ...] = reals(max_len=MAX_TASKS_LISTED, lo=-1.0, hi=MAX_TIME_S)
+    whys: tuple[str, ...] = texts(max_len=MAX_TASKS_LISTED)
+    count_states: tuple[str, ...] = texts(max_len=16, default=())
+    count_values: tuple[int, ...] = integers(max_len=16, default=())
+
+    def _check(self) -> None:
+        n = len(self.task_ids)
+        arrays = (self.states, self.agents, self.stops, self.stop_index, self.priorities, self.submitted_s,
+                  self.finished_s, self.whys)  # fmt: skip
+        if any(len(a) != n for a in arrays):
+            raise FieldError(self.TYPE, "task_ids", "all task arrays must have one length")
+        if len(self.count_states) != len(self.count_values):
+            raise FieldError(self.TYPE, "count_states", "count arrays must have one length")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TaskEvent(Message):
+    """host → all on `host/task/events`: one task transition."""
+
+    TYPE: ClassVar[str] = "task_event"
+
+    task_id: str = text(identifier=True)
+    state: str = text(choices=TASK_STATES)
+    assigned: str = text(max_len=64)
+    stop_index: int = integer(hi=MAX_STOPS)
+    stops_total: int = integer(hi=MAX_STOPS)
+    why: str = text(max_len=1024)
+    sim_time_s: float = real(lo=0.0, hi=MAX_TIME_S)
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.TYPE: cls
     for cls in (
@@ -361,5 +471,12 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         PlanReply,
         ReservationsRequest,
         ReservationsReply,
+        TaskSubmit,
+        TaskCancel,
+        FleetCommand,
+        TaskReply,
+        TaskQuery,
+        TaskList,
+        TaskEvent,
     )
 }
