@@ -30,6 +30,22 @@ modules it calls: `traffic.dispatcher` for the plan lifecycle, `traffic.occupanc
   each) and `StateChanged` whenever a snapshot is due (the shell persists it before it sends the
   plans of the same call, so no reservation is ever only in memory).
 
+Serving tasks (issue 11; `MissionParams.missions_per_agent == 0`, the service that runs until
+stopped): the core keeps a `traffic.tasks.TaskBook`. A submitted task's stops are resolved to
+docks and checked (unknown place, no dock near x,y, unreachable from every agent in service, no
+agent of the asked type: refused with the reason). On every tick the ready tasks, highest priority
+first, are assigned to idle agents by the `assignment` rule:
+
+- `arrival` (the default): among the oldest `ASSIGN_WINDOW` ready tasks and the idle agents, the
+  pair whose planned arrival at the task's first stop is earliest, planned on the occupancy table
+  (SIPP from where the agent stands, against everyone's reservations) for the `ASSIGN_SHORTLIST`
+  pairs best by lane-graph time; repeated while tasks and idle agents remain;
+- `first-idle`: the oldest task to the agent idle the longest (the obvious rule, for comparison).
+
+An agent lost or stuck with a task gives it back (queued again from the stop it had reached; a
+task pinned to it fails). Joined agents are admitted when they stand in the AN; dismissed ones
+finish their task, park and are retired (`AgentRetired`: the shell sends them a stop).
+
 The run's verdict (`summary`): the independent validator (`traffic.validate`) on the executed
 windows and on the executed motion of every agent (`traffic.execution.executed_motion`: its
 reported states, followed along the plan it was executing in between, so a report every 2 s of
@@ -47,12 +63,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from corridor.traffic.admission import ARRIVAL_UNSEEN, Limits, Report, check_arrival
-from corridor.traffic.dispatcher import AgentStatus, Dispatch, Dispatcher, MissionParams
+from corridor.traffic.dispatcher import FINAL, AgentStatus, Dispatch, Dispatcher, MissionParams
 from corridor.traffic.docks import add_docks
 from corridor.traffic.events import (
     AgentDisconnected,
+    AgentDismissed,
+    AgentJoined,
     AgentLost,
     AgentReconnected,
+    AgentRetired,
     HistoryAppended,
     Input,
     MissionFinished,
@@ -64,6 +83,13 @@ from corridor.traffic.events import (
     ReservationsQuery,
     StateArrived,
     StateChanged,
+    TaskAnswer,
+    TaskCancelled,
+    TaskChanged,
+    TaskQuery,
+    TaskRows,
+    TasksArchived,
+    TaskSubmitted,
     Tick,
 )
 from corridor.traffic.execution import executed_motion, min_separation
@@ -71,7 +97,9 @@ from corridor.traffic.geometry import densify
 from corridor.traffic.lanes import LaneGraph, build_lanes
 from corridor.traffic.navarea import AgentType, AreaOfNavigation, area_of_navigation
 from corridor.traffic.occupancy import OccupancyTable
+from corridor.traffic.planner import plan_sipp
 from corridor.traffic.single_agent import Planner, build_planner
+from corridor.traffic.tasks import Task, TaskBook, TaskRefused, TaskState, resolve_stop
 from corridor.traffic.validate import Conflict, Trajectory, validate
 
 Points = NDArray[np.float64]
@@ -121,6 +149,11 @@ def build_layout(
 
 LANE_TOLERANCE_M = 1e-3  # outermost lanes run on the AN's boundary
 RESEND_AFTER = 20  # reports on an older plan (2 s at 10 Hz) before the current plan is sent again
+ASSIGN_SHORTLIST = 4  # agents whose arrival is planned on the table, per task (nearest by lane time)
+ASSIGN_PER_TICK = 16  # tasks assigned per tick at most (a burst is spread over ticks)
+ASSIGN_WINDOW = 8  # the oldest ready tasks (of the top priority) an idle agent may be paired with
+ASSIGN_EXPANSIONS = 20_000  # SIPP states per arrival estimate
+ASSIGNMENT_RULES = ("arrival", "first-idle")
 
 
 def _clear(an: AreaOfNavigation, points: Points, clearance_m: float) -> bool:
@@ -157,6 +190,7 @@ class TrafficSummary:
     docks: int
     segments: int
     first_conflicts: tuple[Conflict, ...]
+    tasks: Mapping[str, int] = field(default_factory=dict)  # serving: tasks ever, by state
 
 
 class TrafficController:
@@ -171,7 +205,13 @@ class TrafficController:
         robot_radius_m: float,
         expire_after_s: float = 30.0,
         radii_m: Mapping[str, float] | None = None,
+        type_of: Mapping[str, str] | None = None,
+        places: Mapping[str, tuple[float, float]] | None = None,
+        assignment: str = "arrival",
+        keep_finished_tasks: int = 2000,
     ) -> None:
+        if assignment not in ASSIGNMENT_RULES:
+            raise ValueError(f"assignment must be one of {ASSIGNMENT_RULES}, got {assignment!r}")
         self.layout = layout
         self.params = params
         self.robot_radius_m = robot_radius_m
@@ -194,10 +234,20 @@ class TrafficController:
         self._history_sent = 0
         self._events_seen = 0
         self._finished_said = False
+        self.type_of = dict(type_of or {})  # agent → its type ("" when unknown)
+        self.places = dict(places or {})
+        self.assignment = assignment
+        self.book = TaskBook(keep_finished=keep_finished_tasks)
+        self.task_types: dict[str, str] = {}  # task → the agent type it asked for (only when it asked)
+        self.assign_estimates = 0  # SIPP arrival estimates made (the cost of the arrival rule)
+
+    @property
+    def serving(self) -> bool:
+        return self.dispatcher.serve
 
     @property
     def finished(self) -> bool:
-        return self.started and self.dispatcher.finished
+        return self.started and not self.serving and self.dispatcher.finished
 
     # -- the one entry point -------------------------------------------------------------------
     def handle(self, event: Input) -> list[Output]:
@@ -216,14 +266,270 @@ class TrafficController:
             self.started = True
             self._send(self.dispatcher.start(event.positions, event.now_s), out)
             out.append(StateChanged())
+        elif isinstance(event, TaskSubmitted):
+            self._on_submit(event, out)
+        elif isinstance(event, TaskCancelled):
+            self._on_cancel(event, out)
+        elif isinstance(event, TaskQuery):
+            self._on_query(event, out)
+            return out
+        elif isinstance(event, AgentJoined):
+            self._on_joined(event, out)
+        elif isinstance(event, AgentDismissed):
+            self._on_dismissed(event, out)
         elif isinstance(event, ReservationsQuery):
             rows = tuple(
                 r for r in self.dispatcher.table.reservations(agent_id=event.agent_id) if r.t_out_s > event.t_from_s
             )
             out.append(ReservationsAnswer(version=self.dispatcher.table.version, rows=rows))
             return out
-        self._drain(out, getattr(event, "now_s", 0.0), check_end=not isinstance(event, StateArrived) or bool(out))
+        now_s = getattr(event, "now_s", 0.0)
+        if self.serving and self.started:
+            self._serve(now_s, out, assign=isinstance(event, Tick | TaskSubmitted | AgentJoined))
+        self._drain(out, now_s, check_end=not isinstance(event, StateArrived) or bool(out))
         return out
+
+    # -- serving tasks ---------------------------------------------------------------------------
+    def _changed(self, task: Task, now_s: float, out: list[Output]) -> None:
+        out.append(TaskChanged(task=task, t_s=now_s))
+        out.append(StateChanged())
+
+    def _candidates(self, agent_type: str = "") -> list[str]:
+        """Agents in service (not final, not dismissed), of `agent_type` when given."""
+        return [
+            a for a, agent in self.dispatcher.agents.items()
+            if agent.status not in FINAL and not agent.dismissed
+            and (not agent_type or self.type_of.get(a, "") == agent_type)
+        ]  # fmt: skip
+
+    def _reaches(self, agent_id: str, stops: Sequence[str]) -> bool:
+        agent = self.dispatcher.agents[agent_id]
+        reachable = self.dispatcher._reachable(agent, agent.segment)
+        return all(stop in reachable for stop in stops)
+
+    def _on_submit(self, event: TaskSubmitted, out: list[Output]) -> None:
+        d = self.dispatcher
+        try:
+            if not self.serving:
+                raise TaskRefused("this host runs a batch of missions (--missions), not a task service")
+            stops = [
+                resolve_stop(text, docks=self.layout.docks, dock_xy=self.layout.lanes.midpoint, places=self.places)
+                for text in event.stops
+            ]
+            types = set(self.type_of.values())
+            if event.agent_type and event.agent_type not in types:
+                raise TaskRefused(f"no agent of type {event.agent_type!r} in this fleet (types: {sorted(types)})")
+            if event.assign_to:
+                agent = d.agents.get(event.assign_to)
+                if agent is None:
+                    raise TaskRefused(f"no agent {event.assign_to!r} in this fleet")
+                if agent.status in FINAL or agent.dismissed:
+                    raise TaskRefused(f"agent {event.assign_to} is not in service ({agent.status})")
+                candidates = [event.assign_to]
+            else:
+                candidates = self._candidates(event.agent_type)
+            if not candidates:
+                raise TaskRefused("no agent in service can take it")
+            if self.started and not any(self._reaches(a, stops) for a in candidates):
+                raise TaskRefused(f"unreachable: no agent in service can reach {', '.join(sorted(set(stops)))}")
+        except TaskRefused as refused:
+            out.append(TaskAnswer(error=str(refused)))
+            return
+        task = self.book.submit(
+            stops, requested=event.stops, now_s=event.now_s, assign_to=event.assign_to, priority=event.priority,
+            earliest_start_s=event.earliest_start_s,
+        )  # fmt: skip
+        if event.agent_type:
+            self.task_types[task.task_id] = event.agent_type
+        out.append(TaskAnswer(task_id=task.task_id))
+        self._changed(task, event.now_s, out)
+
+    def _on_cancel(self, event: TaskCancelled, out: list[Output]) -> None:
+        try:
+            task = self.book.cancel(event.task_id, event.now_s)
+        except TaskRefused as refused:
+            out.append(TaskAnswer(task_id=event.task_id, error=str(refused)))
+            return
+        if task.agent and task.agent in self.dispatcher.agents:
+            self.dispatcher.unassign(task.agent)
+        out.append(TaskAnswer(task_id=task.task_id))
+        self._changed(task, event.now_s, out)
+
+    def _on_query(self, event: TaskQuery, out: list[Output]) -> None:
+        counts = dict(self.book.counts)
+        counts.update(self.book.open_counts())
+        if event.task_id:
+            task = self.book.get(event.task_id)
+            error = "" if task is not None else f"no task {event.task_id!r}"
+            out.append(TaskRows(tasks=() if task is None else (task,), counts=counts, error=error))
+            return
+        found = self.book.query(state=event.state, agent=event.agent, limit=event.limit)
+        out.append(TaskRows(tasks=tuple(found), counts=counts))
+
+    def _on_joined(self, event: AgentJoined, out: list[Output]) -> None:
+        d = self.dispatcher
+        if event.agent_id in d.agents:
+            return
+        why = ""
+        if not self.serving:
+            why = "this host runs a batch of missions: agents join before it starts"
+        elif event.agent_type and self.type_of and event.agent_type not in set(self.type_of.values()) | {""}:
+            why = f"agent type {event.agent_type!r} is not one this layout was built for"
+        elif not self.layout.an.contains(event.x_m, event.y_m):
+            why = f"its start pose ({event.x_m:.2f}, {event.y_m:.2f}) is outside the area of navigation"
+        if not why:
+            try:
+                self._send(d.add_agent(event.agent_id, (event.x_m, event.y_m), event.now_s), out)
+            except ValueError as error:
+                why = str(error)
+        if why:
+            out.append(Note(text=f"{event.agent_id} refused: {why}", level="WARN", t_s=event.now_s, progress=True))
+            out.append(AgentRetired(agent_id=event.agent_id, reason=f"refused: {why}"))
+            return
+        self.type_of[event.agent_id] = event.agent_type
+        text = f"{event.agent_id} joined at ({event.x_m:.1f}, {event.y_m:.1f}): {len(d.agents)} agents"
+        out.append(Note(text=text, level="INFO", t_s=event.now_s, progress=True))
+        out.append(StateChanged())
+
+    def _on_dismissed(self, event: AgentDismissed, out: list[Output]) -> None:
+        agent = self.dispatcher.agents.get(event.agent_id)
+        if agent is None:
+            out.append(TaskAnswer(error=f"no agent {event.agent_id!r} in this fleet"))
+            return
+        if agent.status in FINAL or agent.dismissed:
+            out.append(TaskAnswer(error=f"agent {event.agent_id} is out of service already ({agent.status})"))
+            return
+        self.dispatcher.dismiss(event.agent_id, event.now_s)
+        for task in self.book.open_tasks():  # tasks pinned to it and not started: failed
+            if task.assign_to == event.agent_id and task.state == TaskState.QUEUED:
+                failed = self.book.fail(task.task_id, f"{event.agent_id} was dismissed", event.now_s)
+                self._changed(failed, event.now_s, out)
+        text = f"{event.agent_id} dismissed: out of service after its current task"
+        out.append(Note(text=text, level="INFO", t_s=event.now_s, progress=True))
+        out.append(TaskAnswer())
+        out.append(StateChanged())
+
+    def _serve(self, now_s: float, out: list[Output], *, assign: bool) -> None:
+        d = self.dispatcher
+        for progress in d.task_events:
+            if progress.kind == "retired":
+                out.append(AgentRetired(agent_id=progress.agent_id, reason="dismissed"))
+                text = f"{progress.agent_id} retired at {progress.segment}"
+                out.append(Note(text=text, level="INFO", t_s=now_s, progress=True))
+                continue
+            task = self.book.get(progress.task_id)
+            if task is None or task.state not in (TaskState.ASSIGNED, TaskState.ACTIVE):
+                continue  # cancelled on the way
+            task = self.book.reached(task.task_id, now_s)
+            self._changed(task, now_s, out)
+            if task.state == TaskState.DONE:
+                text = f"task {task.task_id} done by {task.agent} ({len(task.stops)} stop(s))"
+                out.append(Note(text=text, level="INFO", t_s=now_s, progress=True))
+        d.task_events.clear()
+        if d.pending:
+            self._send(d.pending, out)
+            d.pending.clear()
+        for agent_id, agent in d.agents.items():  # lost or stuck with a task: it goes back
+            if agent.task_id and agent.status in (AgentStatus.LOST, AgentStatus.STUCK):
+                task = self.book.get(agent.task_id)
+                agent.task_id, agent.stops = "", []
+                if task is not None and task.state in (TaskState.ASSIGNED, TaskState.ACTIVE):
+                    self._changed(self.book.requeue(task.task_id, f"{agent_id} {agent.status}"), now_s, out)
+        if assign:
+            self._assign(now_s, out)
+        archived = self.book.take_archive()
+        if archived:
+            for task in archived:
+                self.task_types.pop(task.task_id, None)
+            out.append(TasksArchived(tasks=tuple(archived)))
+
+    def _assign(self, now_s: float, out: list[Output]) -> None:
+        """Ready tasks to idle agents. Pinned tasks first (to their agent, when it is idle); then,
+        among the `ASSIGN_WINDOW` oldest ready tasks of the highest ready priority, the pairs
+        (task, idle agent) one at a time by the assignment rule."""
+        d = self.dispatcher
+        ready = self.book.ready(now_s)
+        if not ready:
+            return
+        idle = {a.agent_id: a for a in d.idle_agents()}
+        free: list[Task] = []
+        for task in ready:
+            first = task.stops[task.stop_index]
+            wanted = self.task_types.get(task.task_id, "")
+            if task.assign_to:
+                pinned = d.agents.get(task.assign_to)
+                if pinned is None or pinned.status in FINAL:
+                    why = f"its agent {task.assign_to} is {'gone' if pinned is None else pinned.status}"
+                    self._changed(self.book.fail(task.task_id, why, now_s), now_s, out)
+                elif task.assign_to in idle and self._reaches(task.assign_to, [first]):
+                    self._give(task, idle.pop(task.assign_to), now_s, out)
+            elif not any(self._reaches(a, [first]) for a in self._candidates(wanted)):
+                self._changed(self.book.fail(task.task_id, f"unreachable: {first}", now_s), now_s, out)
+            else:
+                free.append(task)
+        if not free:
+            return
+        top = free[0].priority
+        window = [t for t in free if t.priority == top][:ASSIGN_WINDOW]
+        for _ in range(ASSIGN_PER_TICK):
+            if not window or not idle:
+                break
+            pair = self._choose(window, list(idle.values()), now_s)
+            if pair is None:
+                break
+            task, agent = pair
+            window.remove(task)
+            del idle[agent.agent_id]
+            self._give(task, agent, now_s, out)
+
+    def _give(self, task: Task, agent: Any, now_s: float, out: list[Output]) -> None:
+        task = self.book.assign(task.task_id, agent.agent_id, now_s)
+        self._send(self.dispatcher.assign(agent.agent_id, task.task_id, self.book.remaining_stops(task), now_s), out)
+        self._changed(task, now_s, out)
+
+    def _choose(self, window: list[Task], idle: list[Any], now_s: float) -> tuple[Task, Any] | None:
+        """The assignment rule (module docstring): first-idle gives the oldest task to the agent
+        idle the longest; arrival gives the pair with the earliest planned arrival at the task's
+        first stop (pairs ranked by lane-graph time, the best `ASSIGN_SHORTLIST` planned by SIPP
+        on the table)."""
+        d = self.dispatcher
+        pairs = [
+            (task, a) for task in window for a in idle
+            if self.task_types.get(task.task_id, "") in ("", self.type_of.get(a.agent_id, ""))
+            and self._reaches(a.agent_id, [task.stops[task.stop_index]])
+        ]  # fmt: skip
+        if not pairs:
+            return None
+        if self.assignment == "first-idle":
+            return min(pairs, key=lambda p: (p[0].serial, p[1].idle_since_s, p[1].agent_id))
+        speed = self.params.speed_mps
+        t0 = now_s + self.params.start_margin_s
+
+        def rough(pair: tuple[Task, Any]) -> float:
+            task, a = pair
+            h = d.heuristics.get(task.stops[task.stop_index], speed)
+            if a.status == AgentStatus.MOVING and a.dispatch is not None:
+                return float(a.dispatch.times_s[-1]) + h.get(a.goal, math.inf)
+            return t0 + h.get(a.segment, math.inf)
+
+        ranked = sorted(pairs, key=lambda p: (rough(p), p[0].serial, p[1].agent_id))[:ASSIGN_SHORTLIST]
+        best, best_t = ranked[0], math.inf
+        for task, a in ranked:
+            first = task.stops[task.stop_index]
+            if a.segment == first and a.status != AgentStatus.MOVING:
+                return task, a
+            if a.status == AgentStatus.MOVING:
+                t = rough((task, a))
+            else:
+                self.assign_estimates += 1
+                plan = plan_sipp(
+                    d.lanes, d.table, agent_id=a.agent_id, start=a.segment, goal=first, t_start_s=t0, speed=speed,
+                    heuristics=d.heuristics, max_expansions=ASSIGN_EXPANSIONS,
+                )  # fmt: skip
+                t = math.inf if plan is None else plan.arrival_s
+            if t < best_t:
+                best, best_t = (task, a), t
+        return best
 
     # -- transitions ---------------------------------------------------------------------------
     def _on_state(self, state: StateArrived, out: list[Output]) -> None:
@@ -285,7 +591,7 @@ class TrafficController:
             before = d.missions_completed
             self._send(d.on_arrived(state.agent_id, state.plan_id, state.now_s), out)
             out.append(StateChanged())
-            if d.missions_completed > before:
+            if d.missions_completed > before and not self.serving:
                 total = self.params.missions_per_agent * len(d.agents)
                 text = f"mission {d.missions_completed}/{total}: {state.agent_id} docked at {agent.segment}"
                 out.append(Note(text=text, level="INFO", t_s=state.now_s, progress=True))
@@ -390,9 +696,12 @@ class TrafficController:
         unfinished = tuple(
             sorted(a for a, agent in d.agents.items() if agent.completed < self.params.missions_per_agent)
         )
+        missions, completed = self.params.missions_per_agent * len(d.agents), d.missions_completed
+        if self.serving:  # a service's missions are its tasks (open ones at a stop are not a failure)
+            missions, completed, unfinished = self.book.serial, self.book.counts[str(TaskState.DONE)], ()
         return TrafficSummary(
-            missions=self.params.missions_per_agent * len(d.agents),
-            missions_completed=d.missions_completed,
+            missions=missions,
+            missions_completed=completed,
             conflicts=len(conflicts),
             min_separation_margin_m=separation.margin_m,
             replans=d.replans,
@@ -403,18 +712,26 @@ class TrafficController:
             docks=len(self.layout.docks),
             segments=len(self.layout.lanes.segments),
             first_conflicts=tuple(conflicts[:10]),
+            tasks={**self.book.counts, **self.book.open_counts()} if self.serving else {},
         )
 
     # -- persistence ---------------------------------------------------------------------------
     def export(self) -> dict[str, Any]:
         """A snapshot of what changes (table and dispatcher, without the executed history, which
         the shell appends as it comes in `HistoryAppended`)."""
-        return {"table": self.dispatcher.table.export(), "dispatcher": self.dispatcher.export(with_history=False)}
+        return {
+            "table": self.dispatcher.table.export(), "dispatcher": self.dispatcher.export(with_history=False),
+            "tasks": self.book.export(), "task_types": dict(self.task_types), "type_of": dict(self.type_of),
+        }  # fmt: skip
 
     def restore(self, document: dict[str, Any], history: Sequence[Any] = ()) -> None:
         self.dispatcher.table = OccupancyTable.import_(document["table"])
         self.dispatcher.restore(document["dispatcher"])
         self.dispatcher.history = list(history)
+        if "tasks" in document:
+            self.book = TaskBook.restore(document["tasks"])
+            self.task_types.update(document.get("task_types", {}))
+            self.type_of.update(document.get("type_of", {}))
         self._history_sent = len(self.dispatcher.history)
         for agent in self.dispatcher.agents.values():
             if agent.dispatch is not None:

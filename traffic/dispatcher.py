@@ -23,6 +23,15 @@ replaced) is kept, so an independent validator can check what really happened.
 
 Statuses (`AgentStatus`): WAITING (holds a segment, retried), MOVING (on a reserved plan), PARKED
 (at a dock between missions), DONE, LOST, STUCK (no free dock reachable, or a deadlock).
+
+**Serving tasks** (issue 11; `MissionParams.missions_per_agent == 0`): goals come from the
+agent's task instead of a random dock. An agent with a task drives to its stops in order (each
+reached stop is a `TaskProgress` in `task_events`); one without goes to the nearest free dock and
+parks there, out of the through lanes, idle until `assign` gives it a task. A stop held by an idle
+parked agent is cleared first: that agent is sent to another free dock (`make way`). Agents can
+join after the start (`add_agent`: it holds the segment it stands on, the agents due there are
+re-planned around it) and be dismissed (`dismiss`: out of service once it has no task and is
+parked; it keeps its dock).
 """
 
 from __future__ import annotations
@@ -30,7 +39,7 @@ from __future__ import annotations
 import enum
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -95,6 +104,21 @@ class _Agent:
     matched_index: int = 0
     ready_s: float = 0.0  # a waiting agent is retried once it stands on its held segment
     failed_version: int = -1  # table version of its last failed attempt (no change: no retry)
+    task_id: str = ""  # serving tasks: the task it works on ("" = idle)
+    stops: list[str] = field(default_factory=list)  # the task's stops still to reach
+    dismissed: bool = False  # out of service once idle
+    idle_since_s: float = 0.0
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TaskProgress:
+    """A serving agent reached a stop of its task (`kind` "reached"), or a dismissed agent is
+    out of service (`kind` "retired")."""
+
+    kind: str
+    agent_id: str
+    task_id: str
+    segment: str
 
 
 class Dispatcher:
@@ -125,6 +149,10 @@ class Dispatcher:
         self._reach_cache: dict[frozenset[str], dict[str, set[str]]] = {}
         self._retry_cursor = 0
         self.disconnected: set[str] = set()  # issue 10: silent agents, holding their segment, not planned
+        self.serve = params.missions_per_agent == 0  # issue 11: goals come from tasks
+        self.task_events: list[TaskProgress] = []  # drained by the controller
+        self.pending: list[Dispatch] = []  # plans made on the side (make way), drained by the controller
+        self.extra_cost: Mapping[str, float] | None = None  # issue 11: TrD penalty per segment (s)
 
     # -- bookkeeping ---------------------------------------------------------------------------
     @property
@@ -259,6 +287,8 @@ class Dispatcher:
         return dispatch
 
     def _next_mission(self, agent: _Agent, now_s: float) -> Dispatch | None:
+        if self.serve:
+            return self._next_stop(agent, now_s)
         if agent.completed >= self.params.missions_per_agent:
             agent.status = AgentStatus.DONE
             return None
@@ -290,6 +320,165 @@ class Dispatcher:
                 self._hold(agent, start, now_s)
             agent.failed_version = self.table.version
         return dispatch
+
+    # -- serving tasks (issue 11) ---------------------------------------------------------------
+    def _next_stop(self, agent: _Agent, now_s: float) -> Dispatch | None:
+        """Serving: the agent's next goal is its task's next stop, else the nearest free dock
+        (parked there it is idle). Waits when the stop is taken; clears it of an idle agent."""
+        on_dock = agent.segment in self._dock_set
+        while agent.stops and agent.stops[0] == agent.segment and agent.status != AgentStatus.MOVING:
+            agent.stops.pop(0)
+            self.task_events.append(TaskProgress(kind="reached", agent_id=agent.agent_id, task_id=agent.task_id,
+                                                 segment=agent.segment))  # fmt: skip
+            if not agent.stops:
+                agent.task_id = ""
+                agent.idle_since_s = now_s
+        start = agent.segment
+        if agent.stops:
+            goal = agent.stops[0]
+            if goal not in self._free_docks(agent):
+                sitter = next(
+                    (a for a in self.agents.values()
+                     if a is not agent and a.segment == goal and a.status == AgentStatus.PARKED and not a.stops),
+                    None,
+                )  # fmt: skip
+                if sitter is not None:  # an idle agent parked on the stop: it makes way
+                    moved = self._park_elsewhere(sitter, now_s)
+                    if moved is not None:
+                        self.pending.append(moved)
+                elif on_dock and any(a is not agent and a.stops and a.stops[0] == start for a in self.agents.values()):
+                    # it sits on a stop another agent waits for, and waits for a taken one itself:
+                    # it waits on another free dock instead (no circle of agents waiting on each other's docks)
+                    goal = self._parking_for(agent, start)
+                    if goal is not None:
+                        agent.goal = goal
+                        dispatch = self._plan(agent, start, now_s + self.params.start_margin_s)
+                        if dispatch is not None:
+                            self.events.append(f"{agent.agent_id}: makes way at {start}, waits at {goal}")
+                            return dispatch
+                return self._wait(agent, start, now_s)
+        elif on_dock:
+            if agent.dismissed:
+                agent.status = AgentStatus.DONE  # it keeps holding its dock
+                self.task_events.append(TaskProgress(kind="retired", agent_id=agent.agent_id, task_id="",
+                                                     segment=agent.segment))  # fmt: skip
+                return None
+            agent.status = AgentStatus.PARKED
+            if not self._holds_forever(agent, start):
+                self._hold(agent, start, now_s)
+            return None
+        else:
+            goal = self._parking_for(agent, start)
+            if goal is None:
+                if not self._free_docks(agent):
+                    return self._wait(agent, start, now_s)
+                agent.status = AgentStatus.STUCK
+                self.events.append(f"{agent.agent_id}: no free dock is reachable from {start}; it stays there")
+                self._hold(agent, start, now_s)
+                return None
+        if goal not in self._reachable(agent, start):
+            return self._wait(agent, start, now_s)  # the controller fails or re-queues the task
+        agent.goal = goal
+        dispatch = self._plan(agent, start, now_s + self.params.start_margin_s)
+        if dispatch is None:
+            return self._wait(agent, start, now_s)
+        return dispatch
+
+    def _wait(self, agent: _Agent, start: str, now_s: float) -> None:
+        agent.status = AgentStatus.WAITING
+        if not self._holds_forever(agent, start):
+            self._hold(agent, start, now_s)
+        agent.failed_version = self.table.version
+        return None
+
+    @property
+    def _dock_set(self) -> set[str]:
+        found = getattr(self, "_docks_cached", None)
+        if found is None:
+            found = self._docks_cached = set(self.docks)
+        return found
+
+    def _parking_for(self, agent: _Agent, start: str) -> str | None:
+        """The free dock reachable from `start` nearest to it (straight line), or None."""
+        reachable = self._reachable(agent, start)
+        choices = [d for d in self._free_docks(agent) if d in reachable]
+        if not choices:
+            return None
+        x, y = self.lanes.midpoint(start)
+        return min(choices, key=lambda d: (math.dist((x, y), self.lanes.midpoint(d)), d))
+
+    def _park_elsewhere(self, agent: _Agent, now_s: float) -> Dispatch | None:
+        """Send an idle parked agent to another free dock (it makes way for a task's stop)."""
+        goal = self._parking_for(agent, agent.segment)
+        if goal is None:
+            return None
+        agent.goal = goal
+        self._truncate_history(agent, now_s)
+        dispatch = self._plan(agent, agent.segment, now_s + self.params.start_margin_s)
+        if dispatch is None:
+            agent.status = AgentStatus.PARKED
+        else:
+            self.events.append(f"{agent.agent_id}: makes way at {agent.segment}, parks at {goal}")
+        return dispatch
+
+    def idle_agents(self) -> list[_Agent]:
+        """Agents without a task that can take one (parked or waiting, connected, in service)."""
+        return [
+            a for a in self.agents.values()
+            if not a.task_id and not a.dismissed and a.agent_id not in self.disconnected
+            and a.status in (AgentStatus.PARKED, AgentStatus.WAITING, AgentStatus.MOVING)
+        ]  # fmt: skip
+
+    def assign(self, agent_id: str, task_id: str, stops: Sequence[str], now_s: float) -> list[Dispatch]:
+        """Give an idle agent a task: parked, it leaves now; waiting, on its next retry; moving (to a
+        parking dock), once it is there."""
+        agent = self.agents[agent_id]
+        agent.task_id = task_id
+        agent.stops = list(stops)
+        if agent.status == AgentStatus.PARKED:
+            self._truncate_history(agent, now_s)
+            dispatch = self._next_mission(agent, now_s)
+            return [] if dispatch is None else [dispatch]
+        if agent.status == AgentStatus.WAITING:
+            agent.failed_version = -1
+        return []
+
+    def unassign(self, agent_id: str) -> None:
+        """Its task is gone (cancelled): it finishes the drive it is on, then is idle."""
+        agent = self.agents[agent_id]
+        agent.task_id = ""
+        agent.stops = []
+        if agent.status == AgentStatus.WAITING:
+            agent.failed_version = -1
+
+    def add_agent(self, agent_id: str, position: tuple[float, float], now_s: float) -> list[Dispatch]:
+        """An agent that joins after the start: it holds the free lane segment nearest to it (the
+        agents due there are re-planned around it), then goes to park like the others."""
+        if agent_id in self.agents:
+            return []
+        agent = self.agents[agent_id] = _Agent(agent_id, idle_since_s=now_s)
+        self.tracks[agent_id] = []
+        held_forever = {str(r.segment_id) for r in self.table.reservations() if math.isinf(r.t_out_s)}
+        lane_ids = [s for s, seg in self.lanes.segments.items() if seg.kind == "lane" and s not in held_forever]
+        if not lane_ids:
+            raise ValueError("no free lane segment to admit the agent on")
+        x, y = position
+        segment = min(lane_ids, key=lambda s: math.dist((x, y), self.lanes.midpoint(s)))
+        self.events.append(f"{agent_id}: joined on {segment}")
+        sent = self._blocked(agent, segment, now_s)
+        agent.status = AgentStatus.WAITING
+        agent.ready_s = now_s
+        agent.failed_version = -1
+        return sent
+
+    def dismiss(self, agent_id: str, now_s: float) -> None:
+        """Out of service after its current task: parked without a task, it is done."""
+        agent = self.agents[agent_id]
+        agent.dismissed = True
+        if agent.status == AgentStatus.PARKED and not agent.stops:
+            self._next_mission(agent, now_s)
+        elif agent.status == AgentStatus.WAITING:
+            agent.failed_version = -1
 
     def _may_reach(self, agent: _Agent, start: str, t_start_s: float) -> bool:
         """A quick necessary condition for a plan: the goal is reachable from `start` avoiding the
@@ -396,6 +585,10 @@ class Dispatcher:
         agent.completed += 1
         agent.segment = agent.goal
         agent.status = AgentStatus.PARKED
+        if self.serve:
+            self._truncate_history(agent, now_s)
+            dispatch = self._next_mission(agent, now_s)
+            return [] if dispatch is None else [dispatch]
         self.events.append(f"{agent_id}: mission {agent.completed} complete at {agent.goal}")
         if agent.completed >= self.params.missions_per_agent:
             agent.status = AgentStatus.DONE  # its last window holds the dock to ∞
@@ -664,6 +857,8 @@ class Dispatcher:
                 a.agent_id: {
                     "status": str(a.status), "segment": a.segment, "completed": a.completed, "goal": a.goal,
                     "plan_counter": a.plan_counter, "dispatch": dispatch_doc(a.dispatch),
+                    "task_id": a.task_id, "stops": list(a.stops), "dismissed": a.dismissed,
+                    "idle_since_s": a.idle_since_s,
                 }
                 for a in self.agents.values()
             },
@@ -684,6 +879,9 @@ class Dispatcher:
             agent.status, agent.segment = AgentStatus(doc["status"]), doc["segment"]
             agent.completed = int(doc["completed"])
             agent.goal, agent.plan_counter = doc["goal"], int(doc["plan_counter"])
+            agent.task_id, agent.stops = str(doc.get("task_id", "")), list(doc.get("stops", []))
+            agent.dismissed, agent.idle_since_s = bool(doc.get("dismissed", False)), float(doc.get("idle_since_s", 0.0))
+            self.tracks.setdefault(agent_id, [])
             d = doc["dispatch"]
             agent.dispatch = (
                 None

@@ -13,6 +13,12 @@ Inputs                                   Outputs
     Tick(now_s)                              StateChanged()             (persist: a snapshot is due)
     ReservationsQuery(t_from_s, agent_id)    ReservationsAnswer(version, rows)
                                              MissionFinished(now_s)
+  serving tasks (issue 11):
+    TaskSubmitted(stops, ..., now_s)         TaskAnswer(task_id, error)   (submit, cancel, dismiss)
+    TaskCancelled(task_id, now_s)            TaskChanged(task)            (the event stream; persist)
+    TaskQuery(task_id, state, agent, limit)  TaskRows(tasks, counts)
+    AgentJoined(agent_id, x_m, y_m, ...)     AgentRetired(agent_id, reason)  (send it a stop)
+    AgentDismissed(agent_id, now_s)          TasksArchived(tasks)         (persist: append only)
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from typing import Literal
 
 from corridor.traffic.dispatcher import Dispatch
 from corridor.traffic.occupancy import Reservation
+from corridor.traffic.tasks import Task
 
 Level = Literal["INFO", "WARN", "ERROR"]
 
@@ -85,7 +92,55 @@ class ReservationsQuery:
     agent_id: str | None = None
 
 
-Input = MissionStarted | StateArrived | AgentLost | AgentDisconnected | AgentReconnected | Tick | ReservationsQuery
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TaskSubmitted:
+    """An operator submits a task (stops as written: dock:<n>, place:<name>, xy:<x>,<y>)."""
+
+    stops: tuple[str, ...]
+    now_s: float
+    assign_to: str = ""
+    agent_type: str = ""
+    priority: int = 0
+    earliest_start_s: float = 0.0
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TaskCancelled:
+    task_id: str
+    now_s: float
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TaskQuery:
+    task_id: str = ""
+    state: str = ""
+    agent: str = ""
+    limit: int = 100
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class AgentJoined:
+    """An agent the core does not know reports from (x_m, y_m): admitted if it stands in the AN."""
+
+    agent_id: str
+    x_m: float
+    y_m: float
+    agent_type: str
+    now_s: float
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class AgentDismissed:
+    """Out of service after its current task."""
+
+    agent_id: str
+    now_s: float
+
+
+Input = (
+    MissionStarted | StateArrived | AgentLost | AgentDisconnected | AgentReconnected | Tick | ReservationsQuery
+    | TaskSubmitted | TaskCancelled | TaskQuery | AgentJoined | AgentDismissed
+)  # fmt: skip
 
 
 # -- outputs ----------------------------------------------------------------------------------
@@ -127,4 +182,41 @@ class MissionFinished:
     now_s: float
 
 
-Output = PlanToSend | Note | HistoryAppended | StateChanged | ReservationsAnswer | MissionFinished
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TaskAnswer:
+    """The reply to a submit, cancel or dismiss: `error` empty on success."""
+
+    task_id: str = ""
+    error: str = ""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TaskChanged:
+    task: Task
+    t_s: float
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TaskRows:
+    tasks: tuple[Task, ...]
+    counts: Mapping[str, int]
+    error: str = ""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class AgentRetired:
+    """Send the agent a stop: dismissed and parked, or refused when it joined."""
+
+    agent_id: str
+    reason: str
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TasksArchived:
+    tasks: tuple[Task, ...]
+
+
+Output = (
+    PlanToSend | Note | HistoryAppended | StateChanged | ReservationsAnswer | MissionFinished | TaskAnswer
+    | TaskChanged | TaskRows | AgentRetired | TasksArchived
+)  # fmt: skip

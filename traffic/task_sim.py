@@ -1,0 +1,149 @@
+"""The task service run in-process by perfect agents (no processes, no Zenoh): issue 11's yardstick.
+
+The same `traffic.controller.TrafficController` the host runs, in serving mode, fed on a simulated
+clock: a seeded task generator submits tasks (`TaskSubmitted`, Poisson arrivals at `rate_per_min`,
+stops drawn from the docks), every agent drives its dispatched trajectory exactly and reports its
+state every `report_s` (mode "parked" once its plan has ended), and the core ticks every `tick_s`.
+Afterwards the core's own verdict (independent validator, separation margin) is reported with the
+throughput (tasks done per sim-hour and per agent-hour), the task latency (submit → done) and the
+assignment's cost (SIPP arrival estimates).
+
+It compares assignment rules and traffic-density weights on equal terms (same layout, same task
+stream) far faster than the real fleet; `corridor bench lifelong` runs the real host and agents.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from corridor.traffic.controller import Layout, TrafficController
+from corridor.traffic.dispatcher import MissionParams
+from corridor.traffic.events import MissionStarted, PlanToSend, StateArrived, TaskChanged, TaskSubmitted, Tick
+from corridor.traffic.tasks import TaskState
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ServiceRun:
+    agents: int
+    sim_s: float
+    submitted: int
+    done: int
+    failed: int
+    refused: int
+    conflicts: int
+    min_separation_margin_m: float
+    tasks_per_hour: float
+    tasks_per_agent_hour: float
+    latency_p50_s: float
+    latency_p95_s: float
+    assign_estimates: int
+    replans: int
+    agents_stuck: tuple[str, ...]
+
+    @property
+    def failure(self) -> str | None:
+        if self.conflicts:
+            return f"{self.conflicts} conflict(s)"
+        if self.min_separation_margin_m < 0:
+            return f"separation margin {self.min_separation_margin_m:.3f} m"
+        if self.agents_stuck:
+            return f"stuck: {', '.join(self.agents_stuck)}"
+        return None
+
+
+def start_positions(layout: Layout, n_agents: int, seed: int) -> dict[str, tuple[float, float]]:
+    """Distinct lane segments' midpoints, seeded (agents spread over the map)."""
+    lanes = layout.lanes
+    ids = sorted(s for s, seg in lanes.segments.items() if seg.kind == "lane")
+    if len(ids) < n_agents:
+        raise ValueError(f"the layout has {len(ids)} lane segments, fewer than {n_agents} agents")
+    rng = np.random.default_rng(seed)
+    chosen = rng.choice(len(ids), size=n_agents, replace=False)
+    return {f"r{i + 1}": lanes.midpoint(ids[int(k)]) for i, k in enumerate(chosen)}
+
+
+def _position(times: np.ndarray, points: np.ndarray, t: float) -> tuple[float, float]:
+    if t <= times[0]:
+        return float(points[0, 0]), float(points[0, 1])
+    if t >= times[-1]:
+        return float(points[-1, 0]), float(points[-1, 1])
+    return float(np.interp(t, times, points[:, 0])), float(np.interp(t, times, points[:, 1]))
+
+
+def run_service(
+    layout: Layout,
+    *,
+    n_agents: int,
+    rate_per_min: float,
+    duration_s: float,
+    stops_per_task: int = 2,
+    assignment: str = "arrival",
+    seed: int = 0,
+    speed_mps: float = 1.0,
+    robot_radius_m: float = 0.25,
+    tick_s: float = 1.0,
+    report_s: float = 1.0,
+    docks: Sequence[str] | None = None,
+) -> ServiceRun:
+    """Run the service for `duration_s` simulated seconds (module docstring)."""
+    ids = [f"r{i + 1}" for i in range(n_agents)]
+    core = TrafficController(
+        layout=layout, agent_ids=ids, robot_radius_m=robot_radius_m, assignment=assignment,
+        params=MissionParams(missions_per_agent=0, speed_mps=speed_mps, seed=seed),
+    )  # fmt: skip
+    positions = start_positions(layout, n_agents, seed)
+    plans: dict[str, PlanToSend] = {}
+    submitted_at: dict[str, float] = {}
+    latencies: list[float] = []
+    refused = 0
+    rng = np.random.default_rng(seed + 1)
+    stop_pool = list(docks if docks is not None else layout.docks)
+
+    def take(outputs: list[object]) -> None:
+        for o in outputs:
+            if isinstance(o, PlanToSend):
+                plans[o.dispatch.agent_id] = o
+            elif isinstance(o, TaskChanged) and o.task.state == TaskState.DONE:
+                latencies.append(o.t_s - o.task.submitted_s)
+
+    take(list(core.handle(MissionStarted(positions=positions, now_s=0.0))))
+    step = min(tick_s, report_s)
+    next_task = float(rng.exponential(60.0 / rate_per_min)) if rate_per_min > 0 else math.inf
+    t = 0.0
+    while t < duration_s:
+        t = round(t + step, 9)
+        while next_task <= t:
+            chosen = rng.choice(len(stop_pool), size=min(stops_per_task, len(stop_pool)), replace=False)
+            event = TaskSubmitted(stops=tuple(stop_pool[int(k)] for k in chosen), now_s=next_task)
+            outputs = core.handle(event)
+            answer = next(o for o in outputs if type(o).__name__ == "TaskAnswer")
+            if answer.error:  # type: ignore[attr-defined]
+                refused += 1
+            else:
+                submitted_at[answer.task_id] = next_task  # type: ignore[attr-defined]
+            take(list(outputs))
+            next_task += float(rng.exponential(60.0 / rate_per_min))
+        for agent_id, sent in list(plans.items()):
+            d = sent.dispatch
+            x, y = _position(d.times_s, d.points_m, t)
+            mode = "parked" if t >= float(d.times_s[-1]) else "executing"
+            state = StateArrived(agent_id=agent_id, t_s=t, now_s=t, x_m=x, y_m=y, mode=mode, plan_id=d.plan_id)
+            take(list(core.handle(state)))
+        take(list(core.handle(Tick(now_s=t))))
+    summary = core.summary(t)
+    counts = core.book.counts
+    done = counts[str(TaskState.DONE)]
+    hours = duration_s / 3600.0
+    lat = np.asarray(latencies) if latencies else np.asarray([math.nan])
+    return ServiceRun(
+        agents=n_agents, sim_s=duration_s, submitted=core.book.serial, done=done,
+        failed=counts[str(TaskState.FAILED)], refused=refused, conflicts=summary.conflicts,
+        min_separation_margin_m=summary.min_separation_margin_m, tasks_per_hour=done / hours,
+        tasks_per_agent_hour=done / hours / n_agents, latency_p50_s=float(np.nanpercentile(lat, 50)),
+        latency_p95_s=float(np.nanpercentile(lat, 95)), assign_estimates=core.assign_estimates,
+        replans=summary.replans, agents_stuck=summary.agents_stuck,
+    )  # fmt: skip
