@@ -235,6 +235,7 @@ class AgentRuntime:
             plan_id=plan_id,
             progress=progress,
             note="holding: host lost" if self.holding else "",
+            agent_type=self.agent_type,
         )
         self.bus.put(self.keys.agent_state(self.agent_id), encode(state), reliable=False)
         self.counters.states_sent += 1

@@ -39,7 +39,7 @@ import queue
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -51,22 +51,33 @@ from corridor.protocol.errors import ProtocolError
 from corridor.protocol.keys import HOST_ID, KeyError_, Keys
 from corridor.protocol.messages import (
     AgentState,
+    FleetCommand,
     PlanCommand,
     PlanReply,
     PlanRequest,
     ReservationsReply,
     ReservationsRequest,
+    StopCommand,
+    TaskCancel,
+    TaskEvent,
+    TaskList,
+    TaskReply,
+    TaskSubmit,
 )
+from corridor.protocol.messages import TaskQuery as TaskQueryMessage
 from corridor.protocol.sequence import ACCEPTED, SequenceGate
 from corridor.protocol.transport import Bus, Inbox, Received, ThreadInbox
-from corridor.traffic.admission import DropLedger, Limits, MapExtent, Report, check_state
+from corridor.traffic.admission import DropLedger, Limits, MapExtent, Report, check_pose, check_state
 from corridor.traffic.agent_types import BUILTIN_TYPES, AgentSpec
 from corridor.traffic.controller import Layout, TrafficController
 from corridor.traffic.dispatcher import AgentStatus, Dispatch, MissionParams
 from corridor.traffic.events import (
     AgentDisconnected,
+    AgentDismissed,
+    AgentJoined,
     AgentLost,
     AgentReconnected,
+    AgentRetired,
     HistoryAppended,
     Input,
     MissionStarted,
@@ -77,6 +88,13 @@ from corridor.traffic.events import (
     ReservationsQuery,
     StateArrived,
     StateChanged,
+    TaskAnswer,
+    TaskCancelled,
+    TaskChanged,
+    TaskQuery,
+    TaskRows,
+    TasksArchived,
+    TaskSubmitted,
     Tick,
 )
 from corridor.traffic.fleet_types import TypedLayout, build_typed_layout, controller_layout
@@ -84,6 +102,7 @@ from corridor.traffic.map_error import MapQuality
 from corridor.traffic.obstacle_margin import obstacle_margins
 from corridor.traffic.occupancy import Reservation
 from corridor.traffic.roadmap import PlanningError
+from corridor.traffic.tasks import Task
 from corridor.traffic.world import Workspace
 
 __all__ = ["MAP_DOC", "MISSION_DOC", "FleetConfig", "FleetMetrics", "FleetPhase", "FleetSummary", "Layout"]
@@ -114,6 +133,10 @@ class FleetConfig:
     docks_required: bool = True  # False: a fleet larger than the map's docks (waiting agents; benchmarks)
     until_stopped: bool = False  # keep serving after the missions are over, until stopped (benchmarks)
     seed: int = 0
+    serve: bool = False  # issue 11: a task service that runs until stopped (missions_per_agent unused)
+    assignment: str = "arrival"  # task assignment rule (traffic.controller): arrival | first-idle
+    places: Mapping[str, tuple[float, float]] = field(default_factory=dict)  # named task stops (x, y m)
+    keep_finished_tasks: int = 200  # finished tasks in the core's book (older: the store's archive)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -140,6 +163,8 @@ class FleetSummary:
     an_parts: dict[str, int] = field(default_factory=dict)  # per type: connected parts of its AN (1: accessible)
     lane_width_m: float = 0.0
     min_obstacle_margin_m: dict[str, float] | None = None  # per type, vs the true map (simulation)
+    serving: bool = False
+    tasks: dict[str, int] = field(default_factory=dict)  # serving: tasks ever, by state
 
 
 @dataclass(slots=True)
@@ -218,6 +243,8 @@ class FleetPhase:
         # learnt during exploration is the one states must come from
         self.state_gate = gate if gate is not None else SequenceGate()
         self._admitted: dict[str, _Admitted] = {}
+        self._refused_joins: set[str] = set()  # agents refused when they tried to join (told to stop)
+        self.on_retired: Callable[[str], None] | None = None  # the service marks them as leaving
 
     def _drop(self, reason: str, agent_id: str) -> bool:
         """Count a drop; True when it is worth a log line (see DropLedger.count)."""
@@ -262,13 +289,15 @@ class FleetPhase:
             time.monotonic() - started,
         )  # fmt: skip
         params = MissionParams(
-            missions_per_agent=c.missions_per_agent, speed_mps=c.speed_mps, slack_s=c.slack_s, seed=c.seed,
+            missions_per_agent=0 if c.serve else c.missions_per_agent, speed_mps=c.speed_mps, slack_s=c.slack_s,
+            seed=c.seed,
             start_margin_s=max(1.0, c.delivery_s * c.time_scale),
         )  # fmt: skip
         radii = {a: c.agent_types[t].radius_m for a, t in self.type_of.items()}
         self.core = TrafficController(
             layout=layout, agent_ids=agent_ids, params=params, robot_radius_m=max(radii.values()),
-            expire_after_s=max(30.0, 4 * c.slack_s), radii_m=radii,
+            expire_after_s=max(30.0, 4 * c.slack_s), radii_m=radii, type_of=self.type_of, places=c.places,
+            assignment=c.assignment, keep_finished_tasks=c.keep_finished_tasks,
         )  # fmt: skip
         for name, an in self.typed.areas.items():
             access = self.typed.accessibility[name]
@@ -362,7 +391,7 @@ class FleetPhase:
         return encode(reply)
 
     # -- the core thread -------------------------------------------------------------------------
-    def _decode_state(self, received: Received, now_s: float) -> tuple[StateArrived, int] | None:
+    def _decode_state(self, received: Received, now_s: float) -> tuple[Input, int] | None:
         """The checked input of a state sample and its agent's publish time (`stamp_ns`)."""
         assert self.core is not None
         try:
@@ -382,9 +411,7 @@ class FleetPhase:
                 log.warning("dropped a state from key %s claiming agent %s", received.key, state.agent_id)
             return None
         if sender not in self.core.dispatcher.agents:
-            if self._drop("unknown_agent_state", sender):
-                log.warning("dropped a state from %s, not in the fleet", sender)
-            return None
+            return self._decode_join(state, sender, received, now_s)
         admitted = self._admitted.setdefault(sender, _Admitted())
         # meaning first (map, clock, limits), then the sequence gate: a state refused for what it
         # says never makes the gate adopt its incarnation or seq
@@ -413,6 +440,115 @@ class FleetPhase:
             plan_id=state.plan_id,
         )  # fmt: skip
         return arrived, state.stamp_ns
+
+    def _decode_join(
+        self, state: AgentState, sender: str, received: Received, now_s: float
+    ) -> tuple[Input, int] | None:
+        """A state from an agent the core does not know: in a running service, a robot that joins
+        (issue 11); its pose must be on the map (the core checks it against the AN)."""
+        assert self.core is not None
+        if not (self.core.serving and self._running.is_set()) or sender in self._refused_joins:
+            if self._drop("unknown_agent_state", sender):
+                log.warning("dropped a state from %s, not in the fleet", sender)
+            return None
+        reason = check_pose(self.extent, state.x_m, state.y_m) if self.extent is not None else None
+        if reason is not None:
+            if self._drop(reason, sender):
+                log.warning("dropped a state from %s joining at (%.1f, %.1f): %s", sender, state.x_m, state.y_m, reason)
+            return None
+        verdict = self.state_gate.admit(sender, state.incarnation, state.seq, received.received_ns)
+        if verdict != ACCEPTED:
+            if self._drop(f"{verdict}_state", sender):
+                log.warning("dropped a state from %s: %s (seq %d)", sender, verdict, state.seq)
+            return None
+        joined = AgentJoined(agent_id=sender, x_m=state.x_m, y_m=state.y_m, agent_type=state.agent_type, now_s=now_s)
+        return joined, state.stamp_ns
+
+    def _handle_now(self, event: Input) -> list[Output]:
+        """One input from a query (task interface), handled and applied (persisted first) on the core thread."""
+        assert self.core is not None
+        outputs = self.core.handle(event)
+        self._apply(outputs)
+        return outputs
+
+    # -- the task interface (issue 11) -------------------------------------------------------------
+    def _reply_base(self) -> dict[str, Any]:
+        return dict(agent_id=HOST_ID, seq=self.next_seq(), stamp_ns=time.time_ns(), incarnation=self.incarnation)
+
+    async def _answer_submit(self, payload: bytes | None) -> bytes:
+        try:
+            request = decode(payload or b"", expect=TaskSubmit)
+        except ProtocolError as error:
+            return encode(TaskReply(**self._reply_base(), task_id="", error=f"bad request: {error}"[:1000]))
+        event = TaskSubmitted(
+            stops=request.stops, now_s=self.now_s(), assign_to=request.assign_to, agent_type=request.agent_type,
+            priority=request.priority, earliest_start_s=request.earliest_start_s,
+        )  # fmt: skip
+        outputs: list[Output] = await self._on_core(self._handle_now, event)
+        answer = next(o for o in outputs if isinstance(o, TaskAnswer))
+        if answer.error:
+            log.warning("task refused (from %s: %s): %s", request.agent_id, ",".join(request.stops), answer.error)
+        return encode(TaskReply(**self._reply_base(), task_id=answer.task_id, error=answer.error[:1000]))
+
+    async def _answer_cancel(self, payload: bytes | None) -> bytes:
+        try:
+            request = decode(payload or b"", expect=TaskCancel)
+        except ProtocolError as error:
+            return encode(TaskReply(**self._reply_base(), task_id="", error=f"bad request: {error}"[:1000]))
+        outputs: list[Output] = await self._on_core(
+            self._handle_now, TaskCancelled(task_id=request.task_id, now_s=self.now_s())
+        )
+        answer = next(o for o in outputs if isinstance(o, TaskAnswer))
+        return encode(TaskReply(**self._reply_base(), task_id=request.task_id, error=answer.error[:1000]))
+
+    async def _answer_fleet(self, payload: bytes | None) -> bytes:
+        try:
+            request = decode(payload or b"", expect=FleetCommand)
+        except ProtocolError as error:
+            return encode(TaskReply(**self._reply_base(), task_id="", error=f"bad request: {error}"[:1000]))
+        outputs: list[Output] = await self._on_core(
+            self._handle_now, AgentDismissed(agent_id=request.target, now_s=self.now_s())
+        )
+        answer = next(o for o in outputs if isinstance(o, TaskAnswer))
+        return encode(TaskReply(**self._reply_base(), task_id="", error=answer.error[:1000]))
+
+    async def _answer_tasks(self, payload: bytes | None) -> bytes:
+        assert self.core is not None
+        try:
+            request = decode(payload or b"", expect=TaskQueryMessage)
+        except ProtocolError as error:
+            return encode(_task_list(self._reply_base(), (), {}, f"bad request: {error}"))
+        query = TaskQuery(task_id=request.task_id, state=request.state, agent=request.assigned, limit=request.limit)
+        outputs: list[Output] = await self._on_core(self.core.handle, query)
+        rows = next(o for o in outputs if isinstance(o, TaskRows))
+        tasks, error = rows.tasks, rows.error
+        if error and request.task_id and self.store is not None:  # finished long ago: in the archive
+            found = await self._on_core(self.store.archived_task, request.task_id)
+            if found is not None:
+                tasks, error = (Task.from_doc(found),), ""
+        return encode(_task_list(self._reply_base(), tasks, rows.counts, error))
+
+    def _task_event(self, changed: TaskChanged) -> None:
+        task = changed.task
+        log.info("task %s %s%s%s", task.task_id, task.state, f" by {task.agent}" if task.agent else "",
+                 f": {task.why}" if task.why else "")  # fmt: skip
+        event = TaskEvent(
+            **self._reply_base(), task_id=task.task_id, state=str(task.state), assigned=task.agent,
+            stop_index=task.stop_index, stops_total=len(task.stops), why=task.why[:1000],
+            sim_time_s=min(max(changed.t_s, 0.0), 1e7),
+        )  # fmt: skip
+        self.bus.put(self.keys.task_events, encode(event))
+        if self.recorder is not None and task.state in ("done", "failed", "cancelled"):
+            self.recorder.log_event(f"task {task.task_id} {task.state} {task.why}".strip(), level="INFO",
+                                    sim_time_s=changed.t_s)  # fmt: skip
+
+    def _retire(self, retired: AgentRetired) -> None:
+        if retired.reason.startswith("refused"):
+            self._refused_joins.add(retired.agent_id)
+        elif self.on_retired is not None:
+            self.on_retired(retired.agent_id)
+        stop = StopCommand(**{**self._reply_base(), "agent_id": retired.agent_id}, reason=retired.reason[:256])
+        self.bus.put(self.keys.agent_cmd(retired.agent_id), encode(stop))
 
     def _work(self, batch: list[Received], tick: bool, extra: Input | None = None) -> bool:
         """One turn of the core thread: the states, then (when due) liveliness and a tick, then
@@ -478,11 +614,16 @@ class FleetPhase:
         assert self.core is not None
         history: list[Reservation] = []
         changed = False
+        archived: list[Task] = []
         for output in outputs:
             if isinstance(output, HistoryAppended):
                 history.extend(output.rows)
             elif isinstance(output, StateChanged):
                 changed = True
+            elif isinstance(output, TasksArchived):
+                archived.extend(output.tasks)
+        if self.store is not None and archived:  # before the snapshot that no longer holds them
+            self.store.archive_tasks([t.to_doc() for t in archived])
         if self.store is not None and (changed or history):
             document = {"epoch_ns": self.epoch_ns, **self.core.export()} if changed else None
             self.store.save_mission(MISSION_DOC, document, history)
@@ -491,6 +632,10 @@ class FleetPhase:
                 self._send(output.dispatch)
             elif isinstance(output, Note):
                 self._note(output)
+            elif isinstance(output, TaskChanged):
+                self._task_event(output)
+            elif isinstance(output, AgentRetired):
+                self._retire(output)
 
     def _send(self, d: Dispatch) -> None:
         command = PlanCommand(
@@ -537,11 +682,16 @@ class FleetPhase:
         else:
             self.epoch_ns = time.time_ns()
             await self._on_core(self._work, [], False, MissionStarted(positions=dict(positions), now_s=self.now_s()))
+        if self.config.serve:  # the task interface, once the mission clock runs
+            self.bus.serve(self.keys.task_submit, self._answer_submit)
+            self.bus.serve(self.keys.task_cancel, self._answer_cancel)
+            self.bus.serve(self.keys.task_query, self._answer_tasks)
+            self.bus.serve(self.keys.fleet_command, self._answer_fleet)
         if self.on_progress is not None:
+            what = "serving tasks" if self.config.serve else f"{self.config.missions_per_agent} mission(s) each"
             self.on_progress(
-                f"[sim {max(self.now_s(), 0.0):7.1f} s] missions: {len(core.dispatcher.agents)} agents, "
-                f"{self.config.missions_per_agent} each, {len(layout.lanes.segments)} segments, "
-                f"{len(layout.docks)} docks"
+                f"[sim {max(self.now_s(), 0.0):7.1f} s] {what}: {len(core.dispatcher.agents)} agents, "
+                f"{len(layout.lanes.segments)} segments, {len(layout.docks)} docks"
             )
         loop = asyncio.get_running_loop()
         finished = asyncio.Event()
@@ -551,7 +701,8 @@ class FleetPhase:
         timed_out = False
         try:
             waiters = [asyncio.create_task(finished.wait()), asyncio.create_task(stop.wait())]
-            done, _ = await asyncio.wait(waiters, timeout=self.config.timeout_s, return_when=asyncio.FIRST_COMPLETED)
+            timeout = None if self.config.serve else self.config.timeout_s  # a service runs until stopped
+            done, _ = await asyncio.wait(waiters, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
             for waiter in waiters:
                 waiter.cancel()
             if not done:
@@ -644,7 +795,7 @@ class FleetPhase:
             },
             an_parts={} if self.typed is None else {n: len(a.components) for n, a in self.typed.accessibility.items()},
             lane_width_m=self.layout.lanes.lane_width_m if self.layout is not None else 0.0,
-            min_obstacle_margin_m=margins,
+            min_obstacle_margin_m=margins, serving=self.config.serve, tasks=dict(s.tasks),
         )  # fmt: skip
 
     def close(self) -> None:
@@ -653,3 +804,15 @@ class FleetPhase:
         self.states.wake()
         if self._core_thread is not None:
             self._core_thread.join(timeout=10.0)
+
+
+def _task_list(base: Mapping[str, Any], tasks: Sequence[Task], counts: Mapping[str, int], error: str) -> TaskList:
+    return TaskList(
+        **base, error=error[:1000], task_ids=tuple(t.task_id for t in tasks), states=tuple(str(t.state) for t in tasks),
+        agents=tuple(t.agent for t in tasks), stops=tuple(",".join(t.requested)[:256] for t in tasks),
+        stop_index=tuple(t.stop_index for t in tasks), priorities=tuple(t.priority for t in tasks),
+        submitted_s=tuple(min(max(t.submitted_s, 0.0), 1e7) for t in tasks),
+        finished_s=tuple(-1.0 if t.finished_s != t.finished_s else min(t.finished_s, 1e7) for t in tasks),
+        whys=tuple(t.why[:256] for t in tasks), count_states=tuple(sorted(counts)),
+        count_values=tuple(int(counts[k]) for k in sorted(counts)),
+    )  # fmt: skip

@@ -93,6 +93,7 @@ class HostSummary:
     rejoined: int = 0  # times an agent's token came back after it had gone
     agents_unfinished: tuple[str, ...] = ()
     mission_sim_s: float = 0.0  # mission clock at the end of the mission phase
+    tasks: dict[str, int] = field(default_factory=dict)  # serving (issue 11): tasks ever, by state
 
 
 @dataclass(slots=True)
@@ -136,7 +137,7 @@ def mission_failure(summary: FleetSummary) -> str | None:
         problems.append(f"{summary.conflicts} conflict(s)")
     if summary.min_separation_margin_m < 0:
         problems.append(f"separation margin {summary.min_separation_margin_m:.3f} m < 0")
-    if summary.missions_completed < summary.missions:
+    if summary.missions_completed < summary.missions and not summary.serving:  # a service's open tasks stay queued
         problems.append(f"{summary.missions - summary.missions_completed} mission(s) undone")
     if summary.agents_lost:
         problems.append(f"agents lost: {', '.join(summary.agents_lost)}")
@@ -493,15 +494,17 @@ class HostService:
             stopper = group.create_task(stop.wait())
             await asyncio.wait([mission, stopper], return_when=asyncio.FIRST_COMPLETED)
             if not mission.done():
-                log.warning("stop requested: ending the mission")
-                self.failure = "interrupted"
+                serving = self.config.missions.serve and self.state.phase == "executing"
+                log.warning("stop requested: %s", "the service stops" if serving else "ending the mission")
+                # a service stopped is not a failed run: its tasks stay in the state, the next start resumes them
+                self.failure = None if serving else "interrupted"
                 if self.state.phase == "executing":
                     # the mission loop sees `stop` within a tick and returns its summary: an
                     # interrupted run still reports what was done (missions, conflicts, margin)
                     await asyncio.wait([mission], timeout=15.0)
                 if not mission.done():
                     mission.cancel()
-                self.state.phase = "failed"
+                self.state.phase = "done" if serving else "failed"
             stopper.cancel()
             service_stop.set()
             for pump in pumps:
@@ -511,7 +514,8 @@ class HostService:
         metrics = self.state.last_metrics
         self.publish_status("finished")
         if self.store is not None:
-            if self.failure != "interrupted":  # a run that ended is kept as a record, not resumed
+            # a run that ended is kept as a record, not resumed; a service is resumed when it starts again
+            if self.failure != "interrupted" and not self.config.missions.serve:
                 mark_finished(self.store)
             self.store.close()
         fleet = self.fleet_summary
@@ -548,6 +552,7 @@ class HostService:
             incarnation=self.incarnation,
             agents_unfinished=fleet.agents_unfinished if fleet else (),
             mission_sim_s=fleet.sim_time_s if fleet else 0.0,
+            tasks=dict(fleet.tasks) if fleet else {},
         )
 
     def dropped_summary(self) -> dict[str, dict[str, int]]:
@@ -561,12 +566,14 @@ class HostService:
         return view is not None and view.alive
 
     def _new_fleet_phase(self) -> FleetPhase:
-        return FleetPhase(
+        phase = FleetPhase(
             bus=self.bus, keys=self.keys, config=self.config.missions, recorder=self.recorder, store=self.store,
             is_alive=self._is_alive, next_seq=self._next_seq, on_progress=self.on_progress,
             incarnation=self.incarnation, drops=self.state.drops, inboxes=self._inboxes, extent=self.state_extent,
             gate=self.state.scan_gate,
         )  # fmt: skip
+        phase.on_retired = self.state.dismissed.add  # a retired agent's leaving is no loss
+        return phase
 
     async def _missions(self, stop: asyncio.Event) -> None:
         """Plan and run the missions on the explored map (or resume them from the store)."""
@@ -627,7 +634,10 @@ class HostService:
                 if a in agent_ids and view.pose is not None
             }
             self.state.phase = "executing"
-            self.publish_status(f"{self.config.missions.missions_per_agent} mission(s) per agent")
+            self.publish_status(
+                "serving tasks" if self.config.missions.serve
+                else f"{self.config.missions.missions_per_agent} mission(s) per agent"
+            )  # fmt: skip
             self.fleet_summary = await fleet.run(positions, stop)
         finally:
             await asyncio.to_thread(fleet.close)
@@ -661,13 +671,18 @@ class HostService:
                 await self._missions(self._stop)
             else:
                 await self.wait_for_fleet()
-                if self.config.map_source == "truth" and self.config.missions.missions_per_agent > 0:
+                runs_missions = self.config.missions.missions_per_agent > 0 or self.config.missions.serve
+                if self.config.map_source == "truth" and runs_missions:
                     self.state.phase = "exploring"
                     await self.run_round({a: (0.0, 0.0) for a in self.state.live_ids()})  # poses only
                 else:
                     await self.explore()
-                if self.config.missions.missions_per_agent > 0:
+                if runs_missions:
                     await self._missions(self._stop)
+            if self.config.missions.serve and self._stop.is_set():
+                # the service stops (an upgrade, a restart): the robots hold position until a host is back
+                self.state.phase = "done"
+                return
             self.state.phase = "failed" if self._stop.is_set() else "done"
             self.dismiss_fleet("host stopped" if self._stop.is_set() else "mission complete")
             await self.wait_for_departures()

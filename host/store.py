@@ -64,6 +64,9 @@ class Store:
                 "CREATE TABLE IF NOT EXISTS history"
                 " (seq INTEGER PRIMARY KEY, segment_id TEXT, agent_id TEXT, plan_id TEXT, t_in_s REAL, t_out_s REAL)"
             )
+            self._db.execute(  # issue 11: finished tasks that left the core's bounded book
+                "CREATE TABLE IF NOT EXISTS task_archive (task_id TEXT PRIMARY KEY, state TEXT, body TEXT)"
+            )
             row = self._db.execute("SELECT value FROM meta WHERE key='schema'").fetchone()
             if row is None:
                 self._db.execute("INSERT INTO meta VALUES ('schema', ?)", (str(SCHEMA),))
@@ -124,6 +127,17 @@ class Store:
         except BaseException:
             self._db.execute("ROLLBACK")
             raise
+
+    def archive_tasks(self, tasks: Sequence[Mapping[str, Any]]) -> None:
+        """Append finished tasks (their documents) to the task archive (append only)."""
+        self._db.executemany(
+            "INSERT OR REPLACE INTO task_archive VALUES (?, ?, ?)",
+            [(str(t["task_id"]), str(t["state"]), json.dumps(t, allow_nan=True)) for t in tasks],
+        )
+
+    def archived_task(self, task_id: str) -> dict[str, Any] | None:
+        row = self._db.execute("SELECT body FROM task_archive WHERE task_id=?", (task_id,)).fetchone()
+        return None if row is None else dict(json.loads(row[0]))
 
     def load_history(self) -> list[Reservation]:
         rows = self._db.execute("SELECT segment_id, agent_id, plan_id, t_in_s, t_out_s FROM history ORDER BY seq")

@@ -261,6 +261,7 @@ class AgentState(Message):
     plan_id: str = text()
     progress: float = real(lo=0.0, hi=1.0)
     note: str = text()
+    agent_type: str = optional_id()  # issue 11: an agent joining a running service says its type
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -366,6 +367,7 @@ class TaskSubmit(Message):
     priority: int = integer(lo=-1000, hi=1000, default=0)
     earliest_start_s: float = real(lo=0.0, hi=MAX_TIME_S)
     request_id: str = text(max_len=64)
+    agent_type: str = optional_id()  # only agents of this type may take it ("" = any)
 
     def _check(self) -> None:
         if not self.stops:

@@ -60,13 +60,24 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--startup-timeout", type=float, default=30.0, help="seconds to wait for the fleet (30)")
     parser.add_argument("--min-round", type=float, default=0.0, help="pace: seconds a round lasts at least (0)")
     parser.add_argument(
-        "--missions", type=int, default=0, help="missions per agent after exploration (0: explore only)"
+        "--missions", type=int, default=None,
+        help="the demo's task generator: missions per agent after exploration, then exit (0: explore only); "
+        "without it the host serves tasks until stopped (corridor task submit)"
     )
     parser.add_argument("--time-scale", type=float, default=10.0, help="simulated seconds per wall second (10)")
     parser.add_argument("--speed", type=float, default=1.0, help="agent speed on the lanes, m/s (1)")
     parser.add_argument("--slack", type=float, default=3.0, help="lateness (sim s) that triggers a re-plan (3)")
     parser.add_argument("--mission-timeout", type=float, default=300.0, help="wall seconds for the missions (300)")
     parser.add_argument("--state", metavar="DIR", default=None, help="persist host state here; resume if present")
+    parser.add_argument(
+        "--assignment", choices=("arrival", "first-idle"), default="arrival",
+        help="serving: which idle agent takes a task -- earliest planned arrival on the occupancy table, "
+        "or the agent idle the longest",
+    )  # fmt: skip
+    parser.add_argument(
+        "--places", metavar="FILE.json", default=None,
+        help='serving: named task stops, a JSON object {"name": [x_m, y_m], ...} (used as place:<name>)',
+    )  # fmt: skip
     parser.add_argument(
         "--agent-types", metavar="FILE", default=None,
         help="agent-type file (.yaml/.json) beside the built-ins sim, small, large (agents announce their type)",
@@ -93,6 +104,29 @@ def check_live_recording_flags(args: argparse.Namespace) -> None:
         raise UsageError(f"--rerun-connect must look like rerun+http://HOST:PORT/proxy, got {url!r}")
 
 
+def load_places(path: str) -> dict[str, tuple[float, float]]:
+    """--places: {"name": [x_m, y_m]} (UsageError naming the file and the problem)."""
+    import json
+    import math
+
+    try:
+        with open(path, encoding="utf-8") as handle:
+            document = json.load(handle)
+    except OSError as error:
+        raise UsageError(f"--places: cannot read {path}: {error.strerror or error}") from None
+    except json.JSONDecodeError as error:
+        raise UsageError(f"--places: {path} is not JSON: {error}") from None
+    if not isinstance(document, dict):
+        raise UsageError(f'--places: {path} must hold an object {{"name": [x_m, y_m], ...}}')
+    places: dict[str, tuple[float, float]] = {}
+    for name, value in document.items():
+        ok = isinstance(value, list) and len(value) == 2 and all(isinstance(v, int | float) for v in value)
+        if not ok or not all(math.isfinite(v) for v in value):
+            raise UsageError(f"--places: place {name!r} in {path} must be [x_m, y_m], got {value!r}")
+        places[str(name)] = (float(value[0]), float(value[1]))
+    return places
+
+
 def host_config(args: argparse.Namespace, resolution_m: float) -> HostConfig:
     from corridor.cli.checks import check_non_negative, check_port, check_positive
     from corridor.host.config import HostConfig
@@ -101,8 +135,9 @@ def host_config(args: argparse.Namespace, resolution_m: float) -> HostConfig:
 
     if not 0 <= args.grace <= 3600:
         raise UsageError("--grace must be within [0, 3600] seconds")
-    if args.missions < 0:
+    if args.missions is not None and args.missions < 0:
         raise UsageError(f"--missions must not be negative, got {args.missions}")
+    places = load_places(args.places) if getattr(args, "places", None) else {}
     for flag in ("time_scale", "speed", "slack", "round_timeout", "startup_timeout", "mission_timeout"):
         check_positive(getattr(args, flag), flag="--" + flag.replace("_", "-"))
     check_non_negative(args.min_round, flag="--min-round")
@@ -117,9 +152,10 @@ def host_config(args: argparse.Namespace, resolution_m: float) -> HostConfig:
     except AgentTypeError as error:
         raise UsageError(str(error)) from None
     missions = FleetConfig(
-        missions_per_agent=args.missions, time_scale=args.time_scale, speed_mps=args.speed, slack_s=args.slack,
+        missions_per_agent=args.missions or 0, time_scale=args.time_scale, speed_mps=args.speed, slack_s=args.slack,
         agent_types=agent_types, timeout_s=args.mission_timeout, seed=args.seed,
-        grace_s=args.grace,
+        grace_s=args.grace, serve=args.missions is None, assignment=getattr(args, "assignment", "arrival"),
+        places=places,
     )  # fmt: skip
     try:
         check_id("fleet", args.fleet)
@@ -169,7 +205,7 @@ async def serve_host(
     recorder = None
     if args.record or args.rerun_serve is not None or args.rerun_connect:
         recorder = Recorder(
-            args.record or None, pf=config.exploration.pf, timeline="sim_time" if args.missions else "step",
+            args.record or None, pf=config.exploration.pf, timeline="step" if args.missions == 0 else "sim_time",
             serve_port=args.rerun_serve, connect_url=args.rerun_connect,
         )  # fmt: skip
         if recorder.serve_uri is not None:

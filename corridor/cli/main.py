@@ -43,6 +43,9 @@ SUBCOMMANDS: dict[str, str] = {
     "mapf": "multi-agent path finding on a MovingAI map + scenario with the occupancy table",
     "map": "maps and lanes out: ROS map_server YAML + PGM, Open-RMF nav graph, GeoJSON",
     "bench": "benchmarks: pf, plan, mapf, fleet",
+    "task": "submit, list, show, cancel and watch the tasks of a running service",
+    "status": "what a running host is doing: phase, agents, reservations, tasks, drops",
+    "fleet": "change a running service's fleet: dismiss an agent",
 }
 
 

@@ -273,6 +273,8 @@ def test_corridor_host_and_agents_run_through_the_secured_router(tmp_path: Path)
             for agent_id in ("r1", "r2")
         ]
         host_args = [
+            "--missions",
+            "0",
             "--agents",
             "2",
             "--steps",
