@@ -53,6 +53,8 @@ log = logging.getLogger(__name__)
 
 MAX_STEP_JUMP = 8  # rounds a move may skip at once (an agent re-admitted after a short loss)
 MAX_ROUNDS_PER_S = 100.0  # the fastest the host runs rounds: a long silence allows a larger jump
+IDLE_BEACON_AFTER_S = 3.0  # no plan and no command for this long: say where we are (a service admits us)
+IDLE_BEACON_PERIOD_S = 1.0
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -325,10 +327,18 @@ class AgentRuntime:
         hosts = self.bus.watch_liveliness(self.keys.alive_host)
         log.info("%s: ready at %s", self.agent_id, self.robot.pose)
         next_state = time.monotonic()
+        next_beacon = time.monotonic() + IDLE_BEACON_AFTER_S
         while not stop.is_set():
             while (event := hosts.get_nowait()) is not None:
                 self.on_host_liveliness(event)
             publishing = self._plan is not None or self.state_when_idle
+            # issue 11: a robot started after the exploration (joining a running service) gets no
+            # move: without a plan and without commands it reports an idle state every second, so
+            # the host can admit it
+            quiet_s = (time.time_ns() - self._last_command_ns) * 1e-9
+            if not publishing and quiet_s >= IDLE_BEACON_AFTER_S and time.monotonic() >= next_beacon:
+                next_beacon = time.monotonic() + IDLE_BEACON_PERIOD_S
+                self._state_tick()
             timeout = max(next_state - time.monotonic(), 0.0) if publishing else 0.5
             try:
                 async with asyncio.timeout(timeout):

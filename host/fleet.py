@@ -412,6 +412,8 @@ class FleetPhase:
             return None
         if sender not in self.core.dispatcher.agents:
             return self._decode_join(state, sender, received, now_s)
+        if state.mode == "idle" and not state.plan_id and state.sim_time_s == 0.0:
+            return None  # an agent without a plan yet says where it is (a join beacon): nothing to do
         admitted = self._admitted.setdefault(sender, _Admitted())
         # meaning first (map, clock, limits), then the sequence gate: a state refused for what it
         # says never makes the gate adopt its incarnation or seq
