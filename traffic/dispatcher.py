@@ -356,7 +356,9 @@ class Dispatcher:
                         if dispatch is not None:
                             self.events.append(f"{agent.agent_id}: makes way at {start}, waits at {goal}")
                             return dispatch
-                return self._wait(agent, start, now_s)
+                self._wait(agent, start, now_s)
+                agent.failed_version = -1  # its stop may be free at any time (no table change): retried, cheaply
+                return None
         elif on_dock:
             if agent.dismissed:
                 agent.status = AgentStatus.DONE  # it keeps holding its dock

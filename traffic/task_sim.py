@@ -18,11 +18,20 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import networkx as nx
 import numpy as np
 
 from corridor.traffic.controller import Layout, TrafficController
 from corridor.traffic.dispatcher import MissionParams
-from corridor.traffic.events import MissionStarted, PlanToSend, StateArrived, TaskChanged, TaskSubmitted, Tick
+from corridor.traffic.events import (
+    MissionStarted,
+    PlanToSend,
+    StateArrived,
+    TaskAnswer,
+    TaskChanged,
+    TaskSubmitted,
+    Tick,
+)
 from corridor.traffic.tasks import TaskState
 
 
@@ -55,10 +64,23 @@ class ServiceRun:
         return None
 
 
+def main_part(layout: Layout) -> set[str]:
+    """The segments of the largest strongly connected part of the lane graph that holds docks (a
+    map's lanes may fall apart into pieces; agents and task stops are drawn from this one)."""
+    graph = nx.DiGraph()
+    for segment in layout.lanes.segments:
+        graph.add_node(segment)
+        graph.add_edges_from((segment, nxt) for nxt in layout.lanes.successor_ids(segment))
+    docks = set(layout.docks)
+    parts = [set(p) for p in nx.strongly_connected_components(graph)]
+    return max(parts, key=lambda p: (len(p & docks), len(p)))
+
+
 def start_positions(layout: Layout, n_agents: int, seed: int) -> dict[str, tuple[float, float]]:
-    """Distinct lane segments' midpoints, seeded (agents spread over the map)."""
+    """Distinct lane segments' midpoints of the main part (`main_part`), seeded."""
     lanes = layout.lanes
-    ids = sorted(s for s, seg in lanes.segments.items() if seg.kind == "lane")
+    part = main_part(layout)
+    ids = sorted(s for s, seg in lanes.segments.items() if seg.kind == "lane" and s in part)
     if len(ids) < n_agents:
         raise ValueError(f"the layout has {len(ids)} lane segments, fewer than {n_agents} agents")
     rng = np.random.default_rng(seed)
@@ -74,6 +96,43 @@ def _position(times: np.ndarray, points: np.ndarray, t: float) -> tuple[float, f
     return float(np.interp(t, times, points[:, 0])), float(np.interp(t, times, points[:, 1]))
 
 
+class PerfectFleet:
+    """Agents that drive their dispatched trajectories exactly, around one core (for the service
+    run below and for tests): `handle` feeds an input and keeps the plans it sends; `step(t)`
+    reports every agent's state at `t` (mode "parked" once its plan has ended), then ticks."""
+
+    def __init__(self, core: TrafficController) -> None:
+        self.core = core
+        self.plans: dict[str, PlanToSend] = {}
+        self.outputs: list[object] = []  # everything the core said, in order
+
+    def handle(self, event: object) -> list[object]:
+        out = list(self.core.handle(event))  # type: ignore[arg-type]
+        for o in out:
+            if isinstance(o, PlanToSend):
+                self.plans[o.dispatch.agent_id] = o
+        self.outputs += out
+        return out
+
+    def position(self, agent_id: str, t: float) -> tuple[float, float]:
+        d = self.plans[agent_id].dispatch
+        return _position(d.times_s, d.points_m, t)
+
+    def step(self, t: float, *, silent: frozenset[str] = frozenset()) -> list[object]:
+        out: list[object] = []
+        for agent_id, sent in list(self.plans.items()):
+            if agent_id in silent:
+                continue
+            d = sent.dispatch
+            x, y = _position(d.times_s, d.points_m, t)
+            mode = "parked" if t >= float(d.times_s[-1]) else "executing"
+            out += self.handle(
+                StateArrived(agent_id=agent_id, t_s=t, now_s=t, x_m=x, y_m=y, mode=mode, plan_id=d.plan_id)
+            )
+        out += self.handle(Tick(now_s=t))
+        return out
+
+
 def run_service(
     layout: Layout,
     *,
@@ -85,8 +144,7 @@ def run_service(
     seed: int = 0,
     speed_mps: float = 1.0,
     robot_radius_m: float = 0.25,
-    tick_s: float = 1.0,
-    report_s: float = 1.0,
+    step_s: float = 1.0,
     docks: Sequence[str] | None = None,
 ) -> ServiceRun:
     """Run the service for `duration_s` simulated seconds (module docstring)."""
@@ -95,45 +153,30 @@ def run_service(
         layout=layout, agent_ids=ids, robot_radius_m=robot_radius_m, assignment=assignment,
         params=MissionParams(missions_per_agent=0, speed_mps=speed_mps, seed=seed),
     )  # fmt: skip
-    positions = start_positions(layout, n_agents, seed)
-    plans: dict[str, PlanToSend] = {}
-    submitted_at: dict[str, float] = {}
+    fleet = PerfectFleet(core)
     latencies: list[float] = []
     refused = 0
     rng = np.random.default_rng(seed + 1)
-    stop_pool = list(docks if docks is not None else layout.docks)
+    part = main_part(layout)
+    stop_pool = [d for d in (docks if docks is not None else layout.docks) if d in part]
 
-    def take(outputs: list[object]) -> None:
+    def done_in(outputs: list[object]) -> None:
         for o in outputs:
-            if isinstance(o, PlanToSend):
-                plans[o.dispatch.agent_id] = o
-            elif isinstance(o, TaskChanged) and o.task.state == TaskState.DONE:
+            if isinstance(o, TaskChanged) and o.task.state == TaskState.DONE:
                 latencies.append(o.t_s - o.task.submitted_s)
 
-    take(list(core.handle(MissionStarted(positions=positions, now_s=0.0))))
-    step = min(tick_s, report_s)
+    done_in(fleet.handle(MissionStarted(positions=start_positions(layout, n_agents, seed), now_s=0.0)))
     next_task = float(rng.exponential(60.0 / rate_per_min)) if rate_per_min > 0 else math.inf
     t = 0.0
     while t < duration_s:
-        t = round(t + step, 9)
+        t = round(t + step_s, 9)
         while next_task <= t:
             chosen = rng.choice(len(stop_pool), size=min(stops_per_task, len(stop_pool)), replace=False)
-            event = TaskSubmitted(stops=tuple(stop_pool[int(k)] for k in chosen), now_s=next_task)
-            outputs = core.handle(event)
-            answer = next(o for o in outputs if type(o).__name__ == "TaskAnswer")
-            if answer.error:  # type: ignore[attr-defined]
-                refused += 1
-            else:
-                submitted_at[answer.task_id] = next_task  # type: ignore[attr-defined]
-            take(list(outputs))
+            outputs = fleet.handle(TaskSubmitted(stops=tuple(stop_pool[int(k)] for k in chosen), now_s=next_task))
+            refused += sum(1 for o in outputs if isinstance(o, TaskAnswer) and o.error)
+            done_in(outputs)
             next_task += float(rng.exponential(60.0 / rate_per_min))
-        for agent_id, sent in list(plans.items()):
-            d = sent.dispatch
-            x, y = _position(d.times_s, d.points_m, t)
-            mode = "parked" if t >= float(d.times_s[-1]) else "executing"
-            state = StateArrived(agent_id=agent_id, t_s=t, now_s=t, x_m=x, y_m=y, mode=mode, plan_id=d.plan_id)
-            take(list(core.handle(state)))
-        take(list(core.handle(Tick(now_s=t))))
+        done_in(fleet.step(t))
     summary = core.summary(t)
     counts = core.book.counts
     done = counts[str(TaskState.DONE)]
