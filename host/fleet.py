@@ -463,7 +463,10 @@ class FleetPhase:
             if self._drop(f"{verdict}_state", sender):
                 log.warning("dropped a state from %s: %s (seq %d)", sender, verdict, state.seq)
             return None
-        joined = AgentJoined(agent_id=sender, x_m=state.x_m, y_m=state.y_m, agent_type=state.agent_type, now_s=now_s)
+        joined = AgentJoined(
+            agent_id=sender, x_m=state.x_m, y_m=state.y_m, agent_type=state.agent_type or self.config.default_type,
+            now_s=now_s,
+        )  # fmt: skip
         return joined, state.stamp_ns
 
     def _handle_now(self, event: Input) -> list[Output]:
@@ -774,6 +777,9 @@ class FleetPhase:
         for conflict in s.first_conflicts:
             log.error("validator: %s", conflict)
         margins = None
+        for agent_id, type_name in self.core.type_of.items():  # agents that joined the running service
+            if agent_id not in self.type_of:
+                self.type_of[agent_id] = type_name if type_name in self.config.agent_types else self.config.default_type
         if self.truth is not None and self.typed is not None:  # every reported pose vs the real obstacles
             reported = {a: np.column_stack([t.x_m, t.y_m]) for a, t in self.core.reported.items() if t.t_s}
             radii = {a: self.typed.specs[t].radius_m for a, t in self.type_of.items()}

@@ -386,6 +386,9 @@ class TrafficController:
             out.append(Note(text=f"{event.agent_id} refused: {why}", level="WARN", t_s=event.now_s, progress=True))
             out.append(AgentRetired(agent_id=event.agent_id, reason=f"refused: {why}"))
             return
+        same_type = next((a for a, t in self.type_of.items() if t == event.agent_type and a in self.radii_m), None)
+        if same_type is not None:
+            self.radii_m[event.agent_id] = self.radii_m[same_type]
         self.type_of[event.agent_id] = event.agent_type
         text = f"{event.agent_id} joined at ({event.x_m:.1f}, {event.y_m:.1f}): {len(d.agents)} agents"
         out.append(Note(text=text, level="INFO", t_s=event.now_s, progress=True))

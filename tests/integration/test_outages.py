@@ -132,7 +132,8 @@ async def test_agent_restarted_during_exploration_is_readmitted(free_port: int) 
     from corridor.protocol.transport import loopback_agent_config
 
     port = str(free_port)
-    host = corridor("host", "--missions", "0", "--agents", "3", "--steps", "14", "--port", port, "--json", "--min-round", "0.3",
+    host = corridor("host", "--missions", "0",
+                    "--agents", "3", "--steps", "14", "--port", port, "--json", "--min-round", "0.3",
                     "--round-timeout", "2")  # fmt: skip
     fleet = [corridor("agent", "--id", f"r{i}", "--port", port, "--fleet-size", "3") for i in (1, 2, 3)]
     with reaped(host, *fleet):
