@@ -27,7 +27,8 @@ async def wait_for_step(status: Inbox[Received], step: int, timeout_s: float = 6
 async def test_killed_agent_is_reported_and_the_others_finish(free_port: int) -> None:
     port = str(free_port)
     host = corridor(
-        "host", "--missions", "0", "--agents", "3", "--steps", "10", "--port", port, "--json", "--round-timeout", "3", "--min-round", "0.3"
+        "host", "--missions", "0",
+        "--agents", "3", "--steps", "10", "--port", port, "--json", "--round-timeout", "3", "--min-round", "0.3"
     )
     agents = [corridor("agent", "--id", f"r{i}", "--port", port, "--fleet-size", "3") for i in (1, 2, 3)]
     with reaped(host, *agents):
@@ -56,7 +57,8 @@ async def test_host_survives_malformed_oversized_and_wrong_version(free_port: in
     """Bad payloads arrive while the host is serving (waiting for its second agent, with the first
     alive); the run then completes normally and the host has counted every one."""
     port = str(free_port)
-    host = corridor("host", "--missions", "0", "--agents", "2", "--steps", "6", "--port", port, "--json", "--startup-timeout", "60")
+    host = corridor("host", "--missions", "0",
+                    "--agents", "2", "--steps", "6", "--port", port, "--json", "--startup-timeout", "60")
     first = corridor("agent", "--id", "r1", "--port", port, "--fleet-size", "2")
     second = None
     with reaped(host, first):
@@ -118,7 +120,8 @@ async def test_frozen_agent_is_dropped_after_the_lease(free_port: int) -> None:
 
     port = str(free_port)
     host = corridor(
-        "host", "--missions", "0", "--agents", "2", "--steps", "12", "--port", port, "--json", "--round-timeout", "1", "--min-round", "0.3"
+        "host", "--missions", "0",
+        "--agents", "2", "--steps", "12", "--port", port, "--json", "--round-timeout", "1", "--min-round", "0.3"
     )
     agents = [corridor("agent", "--id", f"r{i}", "--port", port, "--fleet-size", "2") for i in (1, 2)]
     with reaped(host, *agents):

@@ -64,7 +64,8 @@ async def send_hostile_scans_and_commands(bus: Bus, host_incarnation: int) -> No
 async def test_hostile_scans_commands_and_a_flood_during_exploration(free_port: int) -> None:
     port = str(free_port)
     host = corridor(
-        "host", "--missions", "0", "--agents", "3", "--steps", "8", "--port", port, "--json", "--round-timeout", "3", "--min-round", "0.3"
+        "host", "--missions", "0",
+        "--agents", "3", "--steps", "8", "--port", port, "--json", "--round-timeout", "3", "--min-round", "0.3"
     )
     fleet = [corridor("agent", "--id", f"r{i}", "--port", port, "--fleet-size", "3") for i in (1, 2, 3)]
     with reaped(host, *fleet):
@@ -177,7 +178,8 @@ def client_config_file(directory: Path, name: str, port: int) -> Path:
 async def test_a_second_host_on_the_fleet_refuses_to_start(free_port: int, tmp_path: Path) -> None:
     config = client_config_file(tmp_path, "client", free_port)
     with RouterProcess(["--listen", f"tcp/127.0.0.1:{free_port}"]):
-        first = corridor("host", "--missions", "0", "--agents", "1", "--zenoh", str(config), "--startup-timeout", "60", "--json")
+        first = corridor("host", "--missions", "0",
+                         "--agents", "1", "--zenoh", str(config), "--startup-timeout", "60", "--json")
         with reaped(first):
             async with open_bus(load_config(config)) as bus:
                 status = bus.subscribe(KEYS.host_status)
