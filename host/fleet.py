@@ -79,6 +79,7 @@ from corridor.traffic.events import (
     AgentReconnected,
     AgentRetired,
     HistoryAppended,
+    HistoryTrimmed,
     Input,
     MissionStarted,
     Note,
@@ -137,6 +138,7 @@ class FleetConfig:
     assignment: str = "arrival"  # task assignment rule (traffic.controller): arrival | first-idle
     places: Mapping[str, tuple[float, float]] = field(default_factory=dict)  # named task stops (x, y m)
     keep_finished_tasks: int = 200  # finished tasks in the core's book (older: the store's archive)
+    archive_keep: int = 5000  # finished tasks the store's archive keeps (older ones: only counted)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -629,6 +631,10 @@ class FleetPhase:
                 archived.extend(output.tasks)
         if self.store is not None and archived:  # before the snapshot that no longer holds them
             self.store.archive_tasks([t.to_doc() for t in archived])
+            self.store.trim(archive_keep=self.config.archive_keep)
+        trimmed = [o.before_s for o in outputs if isinstance(o, HistoryTrimmed)]
+        if self.store is not None and trimmed:
+            self.store.trim(history_before_s=max(trimmed))
         if self.store is not None and (changed or history):
             document = {"epoch_ns": self.epoch_ns, **self.core.export()} if changed else None
             self.store.save_mission(MISSION_DOC, document, history)

@@ -135,6 +135,19 @@ class Store:
             [(str(t["task_id"]), str(t["state"]), json.dumps(t, allow_nan=True)) for t in tasks],
         )
 
+    def trim(self, *, history_before_s: float | None = None, archive_keep: int | None = None) -> None:
+        """A service that runs for days stays flat: executed windows that ended before
+        `history_before_s` (validated already) and all but the newest `archive_keep` archived tasks
+        are deleted (SQLite reuses their pages)."""
+        if history_before_s is not None:
+            self._db.execute("DELETE FROM history WHERE t_out_s IS NOT NULL AND t_out_s < ?", (history_before_s,))
+        if archive_keep is not None:
+            self._db.execute(
+                "DELETE FROM task_archive WHERE rowid NOT IN"
+                " (SELECT rowid FROM task_archive ORDER BY rowid DESC LIMIT ?)",
+                (archive_keep,),
+            )
+
     def archived_task(self, task_id: str) -> dict[str, Any] | None:
         row = self._db.execute("SELECT body FROM task_archive WHERE task_id=?", (task_id,)).fetchone()
         return None if row is None else dict(json.loads(row[0]))

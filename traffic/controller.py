@@ -73,6 +73,7 @@ from corridor.traffic.events import (
     AgentReconnected,
     AgentRetired,
     HistoryAppended,
+    HistoryTrimmed,
     Input,
     MissionFinished,
     MissionStarted,
@@ -154,6 +155,8 @@ ASSIGN_PER_TICK = 16  # tasks assigned per tick at most (a burst is spread over 
 ASSIGN_WINDOW = 8  # the oldest ready tasks (of the top priority) an idle agent may be paired with
 ASSIGN_EXPANSIONS = 20_000  # SIPP states per arrival estimate
 ASSIGNMENT_RULES = ("arrival", "first-idle")
+VERDICT_EVERY_S = 120.0  # serving: the validator runs on the recent past this often (mission s) ...
+VERDICT_KEEP_S = 60.0  # ... and what ended longer ago than this before it is dropped (bounded memory)
 
 
 def _clear(an: AreaOfNavigation, points: Points, clearance_m: float) -> bool:
@@ -240,6 +243,10 @@ class TrafficController:
         self.book = TaskBook(keep_finished=keep_finished_tasks)
         self.task_types: dict[str, str] = {}  # task → the agent type it asked for (only when it asked)
         self.assign_estimates = 0  # SIPP arrival estimates made (the cost of the arrival rule)
+        self._verdict_at_s = 0.0  # serving: the rolling verdict's last run
+        self._conflict_keys: set[tuple[str, str, str, float]] = set()
+        self._conflicts_seen: list[Conflict] = []  # the first ones, for the report
+        self._min_margin_m = math.inf
 
     @property
     def serving(self) -> bool:
@@ -652,6 +659,63 @@ class TrafficController:
         table.trim_log(table.version)
         if sent or table.version != before:
             out.append(StateChanged())
+        if self.serving and now_s - self._verdict_at_s >= VERDICT_EVERY_S:
+            self._rolling_verdict(now_s, out)
+
+    # -- the rolling verdict (serving) -----------------------------------------------------------
+    def _verdict_now(self, now_s: float) -> tuple[list[Conflict], float]:
+        d = self.dispatcher
+        motion = self.executed_trajectories()
+        radii = {a: self.radii_m.get(a, self.robot_radius_m) for a in d.agents}
+        real = {a: Trajectory(t_s=t, xy_m=p, parked=False, waiting_before=False) for a, (t, p) in motion.items()}
+        conflicts = validate(
+            d.executed_windows(now_s), conflicting=self.layout.lanes.conflicting, trajectories=real, radii_m=radii
+        )
+        separation = min_separation({a: (t, p[:, 0], p[:, 1]) for a, (t, p) in motion.items()}, radii)
+        return conflicts, separation.margin_m
+
+    def _count(self, conflicts: Sequence[Conflict]) -> int:
+        """Conflicts not counted before (a rolling verdict's windows overlap); adds them."""
+        new = 0
+        for c in conflicts:
+            a, b = sorted((c.agent_a, c.agent_b))
+            key = (str(c.kind), a, b, round(c.t_s, 0))
+            if key not in self._conflict_keys:
+                self._conflict_keys.add(key)
+                new += 1
+                if len(self._conflicts_seen) < 10:
+                    self._conflicts_seen.append(c)
+        return new
+
+    def _rolling_verdict(self, now_s: float, out: list[Output]) -> None:
+        """A service runs for days: every VERDICT_EVERY_S the validator checks what was retained
+        (the executed windows and motion since the last cut, and VERDICT_KEEP_S before it, so
+        nothing crossing the cut goes unchecked), its findings are kept (counted once), and what
+        ended before now − VERDICT_KEEP_S is dropped: memory and the stored history stay flat."""
+        self._drain(out, now_s, check_end=False)  # every history row is out before rows are cut
+        conflicts, margin = self._verdict_now(now_s)
+        if self._count(conflicts):
+            out.append(Note(text=f"validator: {len(self._conflict_keys)} conflict(s) so far", level="ERROR",
+                            t_s=now_s, progress=True))  # fmt: skip
+        self._min_margin_m = min(self._min_margin_m, margin)
+        self._verdict_at_s = now_s
+        cutoff = now_s - VERDICT_KEEP_S
+        d = self.dispatcher
+        kept = [r for r in d.history if r.t_out_s >= cutoff]
+        self._history_sent -= len(d.history) - len(kept)
+        d.history = kept
+        for agent_id, parts in d.tracks.items():
+            d.tracks[agent_id] = [(t, p) for t, p in parts if len(t) and float(t[-1]) >= cutoff]
+        referenced = {a.dispatch.plan_id for a in d.agents.values() if a.dispatch is not None}
+        for track in self.reported.values():
+            first = next((i for i, t in enumerate(track.t_s) if t >= cutoff), len(track.t_s))
+            first = max(first - 1, 0)  # one report before the cut: the motion stays continuous
+            if first:
+                for name in ("t_s", "x_m", "y_m", "plan_id", "plan_t_s"):
+                    del getattr(track, name)[:first]
+            referenced.update(track.plan_id)
+        self.plans = {k: v for k, v in self.plans.items() if k in referenced}
+        out.append(HistoryTrimmed(before_s=cutoff))
 
     def _send(self, dispatches: list[Dispatch], out: list[Output]) -> None:
         for dispatch in dispatches:
@@ -689,13 +753,12 @@ class TrafficController:
 
     def summary(self, now_s: float) -> TrafficSummary:
         d = self.dispatcher
-        motion = self.executed_trajectories()
-        radii = {a: self.radii_m.get(a, self.robot_radius_m) for a in d.agents}
-        real = {a: Trajectory(t_s=t, xy_m=p, parked=False, waiting_before=False) for a, (t, p) in motion.items()}
-        conflicts = validate(
-            d.executed_windows(now_s), conflicting=self.layout.lanes.conflicting, trajectories=real, radii_m=radii
-        )
-        separation = min_separation({a: (t, p[:, 0], p[:, 1]) for a, (t, p) in motion.items()}, radii)
+        conflicts, margin = self._verdict_now(now_s)
+        n_conflicts, first = len(conflicts), conflicts[:10]
+        if self.serving:  # with what the rolling verdict found before (counted once)
+            self._count(conflicts)
+            n_conflicts, first = len(self._conflict_keys), list(self._conflicts_seen)
+            margin = min(margin, self._min_margin_m)
         unfinished = tuple(
             sorted(a for a, agent in d.agents.items() if agent.completed < self.params.missions_per_agent)
         )
@@ -705,8 +768,8 @@ class TrafficController:
         return TrafficSummary(
             missions=missions,
             missions_completed=completed,
-            conflicts=len(conflicts),
-            min_separation_margin_m=separation.margin_m,
+            conflicts=n_conflicts,
+            min_separation_margin_m=margin,
             replans=d.replans,
             agents_lost=tuple(sorted(a for a, agent in d.agents.items() if agent.status == AgentStatus.LOST)),
             agents_stuck=tuple(d.stuck),
@@ -714,7 +777,7 @@ class TrafficController:
             state_msgs=self.state_msgs,
             docks=len(self.layout.docks),
             segments=len(self.layout.lanes.segments),
-            first_conflicts=tuple(conflicts[:10]),
+            first_conflicts=tuple(first),
             tasks={**self.book.counts, **self.book.open_counts()} if self.serving else {},
         )
 

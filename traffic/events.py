@@ -167,6 +167,14 @@ class HistoryAppended:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class HistoryTrimmed:
+    """A service that runs for days keeps a bounded history: rows ending before `before_s` were
+    validated (rolling verdict) and may be deleted."""
+
+    before_s: float
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class StateChanged:
     """The dispatcher or the table changed: the shell persists a snapshot before sending plans."""
 
@@ -218,5 +226,5 @@ class TasksArchived:
 
 Output = (
     PlanToSend | Note | HistoryAppended | StateChanged | ReservationsAnswer | MissionFinished | TaskAnswer
-    | TaskChanged | TaskRows | AgentRetired | TasksArchived
+    | TaskChanged | TaskRows | AgentRetired | TasksArchived | HistoryTrimmed
 )  # fmt: skip

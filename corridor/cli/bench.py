@@ -1,4 +1,4 @@
-"""`corridor bench pf|plan|mapf|fleet|missions|navigation|faults`: benchmarks that print figures
+"""`corridor bench pf|plan|mapf|fleet|missions|navigation|faults|lifelong`: benchmarks that print figures
 (`--json` for one object).
 
 Each benchmark lives in `cli/bench_<name>.py` with `add_arguments(parser)` and `run(args) -> int`.
@@ -18,6 +18,7 @@ BENCHMARKS: dict[str, str] = {
     "missions": "seeded whole missions with the real host and agents: conflicts, margin, re-plans per row",
     "navigation": "error of navigation on explored maps: AN per type, missions, obstacle margin vs truth",
     "faults": "a seeded fault campaign (hostile messages, host kill, freeze, router restart): counts per row",
+    "lifelong": "the task service under a task stream (real host, agents, Zenoh task interface): throughput",
 }
 
 

@@ -1,0 +1,242 @@
+"""`corridor bench lifelong`: the task service under a steady stream of tasks (issue 11).
+
+    corridor bench lifelong --agents 30 --tasks-per-min 40 --duration 120 --map warehouse [--compare] [--json]
+
+Setup: this process runs the real host (`host.service.HostService`, what `corridor host` runs) as a
+task service on a free loopback port, exploration skipped (the true map), with a state directory
+(`--state`, default a temporary one); the agents run as `corridor agent --count C` processes. A
+task generator in this process opens its own Zenoh session, as an operator would, and submits
+tasks through the real task interface (`host/task/submit`): Poisson arrivals at `--tasks-per-min`
+(per minute of mission time), each task `--stops` random docks. It follows the task event stream
+(`host/task/events`) for the latencies.
+
+Measured over `--duration` wall seconds (mission time = wall × `--time-scale`), one row per
+assignment rule (`--compare`: the chosen rule, then first-idle as the baseline, on the same seed):
+- tasks submitted / refused / done / failed; throughput per sim-hour and per agent-hour;
+- task latency p50/p95 (queued → done) and assignment time p50/p99 (queued → assigned), sim s;
+- conflicts and the separation margin from the host's own validator; the host's loop lag p99;
+- the host's memory (RSS, MB) and state-directory size (MB) at 25 % of the run and at its end.
+
+Exit code 1 when a row has conflicts, a negative margin, stuck or lost agents.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import math
+import os
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from corridor.cli.main import UsageError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--agents", type=int, default=6, help="agents in the fleet")
+    parser.add_argument("--tasks-per-min", type=float, default=10.0, help="task arrivals per minute of mission time")
+    parser.add_argument("--duration", type=float, default=60.0, help="wall seconds of service per row")
+    parser.add_argument("--map", default="hall", help="built-in map name, a map file, or gen-warehouse")
+    parser.add_argument("--resolution", type=float, default=None, help="metres per cell for image maps")
+    parser.add_argument("--stops", type=int, default=2, help="stops per task")
+    parser.add_argument("--assignment", choices=("arrival", "first-idle"), default="arrival")
+    parser.add_argument("--compare", action="store_true", help="also run first-idle as the baseline (same seed)")
+    parser.add_argument("--time-scale", type=float, default=20.0, help="simulated seconds per wall second")
+    parser.add_argument("--agents-per-process", type=int, default=50, help="agents per agent process")
+    parser.add_argument("--state", metavar="DIR", default=None, help="the host's state directory (default: temp)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", action="store_true", help="one JSON object on stdout")
+
+
+def _percentile(values: list[float], q: float) -> float:
+    import numpy as np
+
+    return float(np.percentile(np.asarray(values), q)) if values else math.nan
+
+
+def _rss_mb() -> float:
+    try:
+        with open("/proc/self/statm") as handle:
+            pages = int(handle.read().split()[1])
+        return pages * os.sysconf("SC_PAGE_SIZE") / 1e6
+    except (OSError, ValueError):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3
+
+
+def _dir_mb(path: Path) -> float:
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file()) / 1e6
+
+
+async def _generate(bus: Any, keys: Any, docks: list[str], args: argparse.Namespace, stop: asyncio.Event,
+                    counts: dict[str, int]) -> None:  # fmt: skip
+    import numpy as np
+
+    from corridor.protocol.codec import decode, encode
+    from corridor.protocol.messages import TaskReply, TaskSubmit
+
+    rng = np.random.default_rng(args.seed + 7)
+    wall_rate = args.tasks_per_min * args.time_scale / 60.0  # tasks per wall second
+    seq = 0
+    while not stop.is_set():
+        await asyncio.sleep(float(rng.exponential(1.0 / wall_rate)))
+        chosen = rng.choice(len(docks), size=min(args.stops, len(docks)), replace=False)
+        seq += 1
+        request = TaskSubmit(
+            agent_id="bench-operator", seq=seq, stamp_ns=time.time_ns(), stops=tuple(docks[int(k)] for k in chosen),
+            earliest_start_s=0.0, request_id=f"q{seq}",
+        )  # fmt: skip
+        replies = await bus.query(keys.task_submit, encode(request), timeout_s=10.0)
+        if not replies:
+            counts["unanswered"] += 1
+            continue
+        reply = decode(replies[0], expect=TaskReply)
+        counts["submitted" if not reply.error else "refused"] += 1
+
+
+async def _row(args: argparse.Namespace, assignment: str, workspace: Any, state_dir: Path) -> dict[str, Any]:
+    from corridor.cli.bench_fleet import free_port
+    from corridor.cli.up import stop_processes
+    from corridor.host.config import HostConfig
+    from corridor.host.fleet import FleetConfig
+    from corridor.host.service import HostService
+    from corridor.protocol.codec import decode
+    from corridor.protocol.errors import ProtocolError
+    from corridor.protocol.messages import TaskEvent
+    from corridor.protocol.transport import loopback_agent_config, loopback_host_config, open_bus
+    from corridor.traffic.exploration import ExplorationConfig
+    from corridor.traffic.task_sim import main_part
+
+    port = free_port()
+    config = HostConfig(
+        fleet="bench", expected_agents=args.agents,
+        exploration=ExplorationConfig(n_agents=args.agents, steps=0, seed=args.seed),
+        round_timeout_s=60.0, startup_timeout_s=180.0,
+        missions=FleetConfig(time_scale=args.time_scale, seed=args.seed, serve=True, assignment=assignment),
+        map_source="truth", state_dir=str(state_dir),
+    )  # fmt: skip
+    per = max(1, args.agents_per_process)
+    processes: dict[str, asyncio.subprocess.Process] = {}
+    stop = asyncio.Event()
+    counts = {"submitted": 0, "refused": 0, "unanswered": 0}
+    queued_at: dict[str, float] = {}
+    latency: list[float] = []
+    assign_time: list[float] = []
+    finals = {"done": 0, "failed": 0, "cancelled": 0}
+    async with open_bus(loopback_host_config(port)) as bus:
+        service = HostService(bus=bus, workspace=workspace, config=config)
+        host = asyncio.create_task(service.run(stop))
+        try:
+            for first in range(1, args.agents + 1, per):
+                count = min(per, args.agents - first + 1)
+                command = [
+                    sys.executable, "-m", "corridor.cli.main", "agent", "--id", "b", "--first", str(first),
+                    "--count", str(count), "--fleet", "bench", "--port", str(port), "--map", args.map,
+                    "--seed", str(args.seed), "--fleet-size", str(args.agents), "--exit-with-parent",
+                ]  # fmt: skip
+                if args.resolution is not None:
+                    command += ["--resolution", str(args.resolution)]
+                processes[f"b{first}"] = await asyncio.create_subprocess_exec(
+                    *command, stdin=asyncio.subprocess.DEVNULL
+                )
+            async with asyncio.timeout(600.0):
+                while service.state.phase != "executing" or service.fleet is None or service.fleet.core is None:
+                    if host.done():
+                        raise RuntimeError(f"the host ended before serving: {service.failure}")
+                    await asyncio.sleep(0.1)
+            fleet = service.fleet
+            assert fleet.layout is not None
+            part = main_part(fleet.layout)
+            docks = [d for d in fleet.layout.docks if d in part]
+            async with open_bus(loopback_agent_config(port)) as operator:  # the operator's own session
+                events = operator.subscribe(service.keys.task_events, maxsize=65536)
+                gen_stop = asyncio.Event()
+                generator = asyncio.create_task(_generate(operator, service.keys, docks, args, gen_stop, counts))
+                started = time.monotonic()
+                lag0 = fleet.metrics.lag_samples
+                early: tuple[float, float] | None = None
+                while (elapsed := time.monotonic() - started) < args.duration:
+                    if early is None and elapsed >= 0.25 * args.duration:
+                        early = (_rss_mb(), _dir_mb(state_dir))
+                    try:
+                        async with asyncio.timeout(0.5):
+                            received = await events.get()
+                    except TimeoutError:
+                        continue
+                    try:
+                        event = decode(received.payload, expect=TaskEvent)
+                    except ProtocolError:
+                        continue
+                    if event.state == "queued" and event.task_id not in queued_at:
+                        queued_at[event.task_id] = event.sim_time_s
+                    elif event.state == "assigned" and event.task_id in queued_at and event.stop_index == 0:
+                        assign_time.append(event.sim_time_s - queued_at[event.task_id])
+                    elif event.state in finals:
+                        finals[event.state] += 1
+                        if event.state == "done" and event.task_id in queued_at:
+                            latency.append(event.sim_time_s - queued_at.pop(event.task_id))
+                gen_stop.set()
+                generator.cancel()
+                elapsed = time.monotonic() - started
+            lag_ms = list(fleet.metrics.loop_lag_ms)[-max(fleet.metrics.lag_samples - lag0, 0) :]
+            late = (_rss_mb(), _dir_mb(state_dir))
+        finally:
+            stop.set()
+            summary = await host
+            await stop_processes(processes, 5.0)
+    sim_hours = elapsed * args.time_scale / 3600.0
+    early = early or late
+    return {
+        "map": args.map, "agents": args.agents, "assignment": assignment, "tasks_per_min": args.tasks_per_min,
+        "wall_s": round(elapsed, 1), "sim_s": round(elapsed * args.time_scale, 1),
+        "submitted": counts["submitted"], "refused": counts["refused"], "unanswered": counts["unanswered"],
+        "done": finals["done"], "failed": finals["failed"],
+        "tasks_per_sim_hour": finals["done"] / sim_hours,
+        "tasks_per_agent_hour": finals["done"] / sim_hours / args.agents,
+        "latency_p50_s": _percentile(latency, 50), "latency_p95_s": _percentile(latency, 95),
+        "assign_p50_s": _percentile(assign_time, 50), "assign_p99_s": _percentile(assign_time, 99),
+        "conflicts": summary.conflicts, "min_separation_margin_m": summary.min_separation_margin_m,
+        "agents_stuck": list(summary.agents_stuck), "agents_lost": list(summary.agents_lost),
+        "loop_lag_p99_ms": _percentile(lag_ms, 99), "failure": summary.failure,
+        "rss_mb_at_25pct": round(early[0], 1), "rss_mb_end": round(late[0], 1),
+        "state_mb_at_25pct": round(early[1], 2), "state_mb_end": round(late[1], 2),
+    }  # fmt: skip
+
+
+def run(args: argparse.Namespace) -> int:
+    from corridor.cli.bench_fleet import GENERATED, write_generated_warehouse
+    from corridor.cli.common import emit_json, load_workspace_or_exit
+
+    if args.agents < 1 or args.tasks_per_min <= 0 or args.duration <= 0 or args.stops < 1:
+        raise UsageError("--agents, --tasks-per-min, --duration and --stops must be positive")
+    if not args.time_scale > 0 or args.agents_per_process < 1:
+        raise UsageError("--time-scale and --agents-per-process must be positive")
+    if args.map == GENERATED:
+        args.map, args.resolution = write_generated_warehouse(args.seed, args.agents), 1.0
+    workspace = load_workspace_or_exit(args.map, args.resolution)
+    rules = [args.assignment] + (["first-idle"] if args.compare and args.assignment != "first-idle" else [])
+    rows = []
+    for rule in rules:
+        print(
+            f"bench lifelong: {args.agents} agents on {Path(args.map).name}, {args.tasks_per_min:g} tasks/min, "
+            f"{args.duration:g} s wall x{args.time_scale:g}, assignment {rule}", file=sys.stderr, flush=True,
+        )  # fmt: skip
+        with tempfile.TemporaryDirectory(prefix="corridor-lifelong-") as temp:
+            state = Path(args.state) / rule if args.state else Path(temp) / "state"
+            row = asyncio.run(_row(args, rule, workspace, state))
+        rows.append(row)
+        out = sys.stderr if args.json else sys.stdout
+        for key, value in row.items():
+            print(f"  {key:<24} {value:.3f}" if isinstance(value, float) else f"  {key:<24} {value}", file=out)
+    result: dict[str, Any] = {"rows": rows}
+    if len(rows) == 2 and rows[1]["tasks_per_sim_hour"] > 0:
+        result["throughput_vs_first_idle"] = rows[0]["tasks_per_sim_hour"] / rows[1]["tasks_per_sim_hour"]
+        print(f"  throughput {rules[0]} / first-idle: {result['throughput_vs_first_idle']:.2f}x",
+              file=sys.stderr if args.json else sys.stdout)  # fmt: skip
+    if args.json:
+        emit_json(result)
+    bad = [r for r in rows if r["failure"] or r["conflicts"] or r["min_separation_margin_m"] < 0]
+    return 1 if bad else 0
