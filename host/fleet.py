@@ -139,6 +139,7 @@ class FleetConfig:
     places: Mapping[str, tuple[float, float]] = field(default_factory=dict)  # named task stops (x, y m)
     keep_finished_tasks: int = 200  # finished tasks in the core's book (older: the store's archive)
     archive_keep: int = 5000  # finished tasks the store's archive keeps (older ones: only counted)
+    capacity: int = 0  # serving: docks for this many robots (those that join later too); 0 = the fleet
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -280,7 +281,8 @@ class FleetPhase:
         specs = [c.agent_types[name] for name in sorted(set(self.type_of.values()))]
         self.truth = truth
         self.typed = await asyncio.to_thread(
-            build_typed_layout, grid, resolution_m=resolution_m, specs=specs, n_agents=len(agent_ids),
+            build_typed_layout, grid, resolution_m=resolution_m, specs=specs,
+            n_agents=max(len(agent_ids), c.capacity),
             segment_length_m=c.segment_length_m, quality=quality, docks_required=c.docks_required,
         )  # fmt: skip
         self.layout = controller_layout(self.typed)

@@ -75,6 +75,10 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
         "or the agent idle the longest",
     )  # fmt: skip
     parser.add_argument(
+        "--capacity", type=int, default=0,
+        help="serving: lay out docks for this many robots, so robots can join later (0: --agents)",
+    )  # fmt: skip
+    parser.add_argument(
         "--places", metavar="FILE.json", default=None,
         help='serving: named task stops, a JSON object {"name": [x_m, y_m], ...} (used as place:<name>)',
     )  # fmt: skip
@@ -138,6 +142,8 @@ def host_config(args: argparse.Namespace, resolution_m: float) -> HostConfig:
     if args.missions is not None and args.missions < 0:
         raise UsageError(f"--missions must not be negative, got {args.missions}")
     places = load_places(args.places) if getattr(args, "places", None) else {}
+    if getattr(args, "capacity", 0) < 0:
+        raise UsageError(f"--capacity must not be negative, got {args.capacity}")
     for flag in ("time_scale", "speed", "slack", "round_timeout", "startup_timeout", "mission_timeout"):
         check_positive(getattr(args, flag), flag="--" + flag.replace("_", "-"))
     check_non_negative(args.min_round, flag="--min-round")
@@ -155,7 +161,7 @@ def host_config(args: argparse.Namespace, resolution_m: float) -> HostConfig:
         missions_per_agent=args.missions or 0, time_scale=args.time_scale, speed_mps=args.speed, slack_s=args.slack,
         agent_types=agent_types, timeout_s=args.mission_timeout, seed=args.seed,
         grace_s=args.grace, serve=args.missions is None, assignment=getattr(args, "assignment", "arrival"),
-        places=places,
+        places=places, capacity=getattr(args, "capacity", 0),
     )  # fmt: skip
     try:
         check_id("fleet", args.fleet)
