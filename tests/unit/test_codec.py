@@ -13,11 +13,18 @@ from corridor.protocol.errors import FieldError, PayloadTooLarge, ProtocolError,
 from corridor.protocol.messages import (
     MESSAGE_TYPES,
     AgentState,
+    FleetCommand,
     HostStatus,
     MoveCommand,
     PlanCommand,
     Scan,
     StopCommand,
+    TaskCancel,
+    TaskEvent,
+    TaskList,
+    TaskQuery,
+    TaskReply,
+    TaskSubmit,
 )
 
 
@@ -85,6 +92,17 @@ SAMPLES = [
         pf_rms_error=0.1,
         message="",
     ),
+    TaskSubmit(agent_id="op", seq=1, stamp_ns=2, stops=("dock:3", "xy:1.5,2"), assign_to="r2", priority=5,
+               earliest_start_s=10.0, request_id="q1", agent_type="large"),  # fmt: skip
+    TaskCancel(agent_id="op", seq=2, stamp_ns=3, task_id="t7"),
+    FleetCommand(agent_id="op", seq=3, stamp_ns=4, action="dismiss", target="r3"),
+    TaskReply(agent_id="host", seq=4, stamp_ns=5, task_id="t7", error=""),
+    TaskQuery(agent_id="op", seq=5, stamp_ns=6, task_id="", state="queued", assigned="", limit=10),
+    TaskList(agent_id="host", seq=6, stamp_ns=7, error="", task_ids=("t1",), states=("done",), agents=("r1",),
+             stops=("dock:1,dock:2",), stop_index=(2,), priorities=(0,), submitted_s=(1.0,), finished_s=(9.0,),
+             whys=("",), count_states=("done",), count_values=(1,)),  # fmt: skip
+    TaskEvent(agent_id="host", seq=7, stamp_ns=8, task_id="t1", state="active", assigned="r1", stop_index=1,
+              stops_total=2, why="", sim_time_s=4.5),  # fmt: skip
 ]
 
 
@@ -210,3 +228,16 @@ def test_plan_cross_field_rules() -> None:
 def test_construction_validates_too() -> None:
     with pytest.raises(FieldError, match="ranges_m"):
         make_scan(ranges_m=(1.0,))
+
+
+def test_task_messages_refuse_what_they_cannot_mean() -> None:
+    with pytest.raises(FieldError, match="at least one stop"):
+        TaskSubmit(agent_id="op", seq=1, stamp_ns=2, stops=(), earliest_start_s=0.0, request_id="")
+    with pytest.raises(FieldError, match="priority"):
+        TaskSubmit(agent_id="op", seq=1, stamp_ns=2, stops=("dock:1",), priority=10**6, earliest_start_s=0.0,
+                   request_id="")  # fmt: skip
+    with pytest.raises(FieldError, match="action"):
+        FleetCommand(agent_id="op", seq=1, stamp_ns=2, action="explode", target="r1")
+    with pytest.raises(FieldError, match="one length"):
+        TaskList(agent_id="host", seq=1, stamp_ns=2, error="", task_ids=("t1",), states=(), agents=(), stops=(),
+                 stop_index=(), priorities=(), submitted_s=(), finished_s=(), whys=())  # fmt: skip
