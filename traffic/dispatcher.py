@@ -615,10 +615,15 @@ class Dispatcher:
         if agent.dispatch is None:
             return agent.segment
         scheduled_s = float(agent.dispatch.times_s[min(agent.matched_index, len(agent.dispatch.times_s) - 1)])
-        for segment, t_in, t_out in agent.dispatch.windows:
+        windows = agent.dispatch.windows
+        if scheduled_s < windows[0][1]:
+            # before its first window: a plan re-made while it was late starts at "now", ahead of
+            # the windows (they begin a start margin later): it is still where that plan begins
+            return str(windows[0][0])
+        for segment, t_in, t_out in windows:
             if t_in <= scheduled_s < t_out:
                 return str(segment)
-        return str(agent.dispatch.windows[-1][0])
+        return str(windows[-1][0])
 
     def _zone(self, segment: str) -> set[str]:
         """A segment and those it conflicts with: who holds one of them keeps the others clear."""

@@ -124,12 +124,6 @@ def test_a_backlog_in_the_host_is_not_lateness() -> None:
     assert summary.missions_completed == 6 and summary.conflicts == 0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="open defect (README, 'Known defects'): with the junction-cluster roadmap of issue 12 a bay's way in "
-    "passes 0.35 m from an agent waiting in a nearby junction; the gate conflicts only with its two lane "
-    "segments. Adding geometric conflicts to the gate deadlocked the hall runs; left for the next change.",
-)
 def test_a_really_late_agent_is_replanned_and_the_run_stays_conflict_free() -> None:
     controller, positions = core("hall", 6, 2, seed=1)
     outputs = drive(controller, positions, report_every_s=0.5, until_s=3000.0, delay=("r2", 6.0, 8.0))
