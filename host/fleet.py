@@ -87,6 +87,7 @@ from corridor.traffic.events import (
     PlanToSend,
     ReservationsAnswer,
     ReservationsQuery,
+    Resumed,
     StateArrived,
     StateChanged,
     TaskAnswer,
@@ -248,6 +249,9 @@ class FleetPhase:
         self._admitted: dict[str, _Admitted] = {}
         self._refused_joins: set[str] = set()  # agents refused when they tried to join (told to stop)
         self.on_retired: Callable[[str], None] | None = None  # the service marks them as leaving
+        self.on_resumed: Callable[[], None] | None = None  # the service declares its token then
+        self._poses: dict[str, tuple[float, float]] = {}  # last reported position before the run
+        self.resume_wait_s = 5.0  # wall seconds a restarted host waits for the agents' first reports
 
     def _drop(self, reason: str, agent_id: str) -> bool:
         """Count a drop; True when it is worth a log line (see DropLedger.count)."""
@@ -691,7 +695,23 @@ class FleetPhase:
         probe_stop = asyncio.Event()
         probe = asyncio.create_task(self._probe_lag(probe_stop))
         if self.resumed:
-            await self._on_core(self._apply, [PlanToSend(dispatch=d) for d in core.current_plans()])
+            # issue 10: the agents hold position while no host is alive (this host's token is not
+            # declared yet); each is held where its first report says it stands and all are planned
+            # again against each other, and only then does the token go up and they move
+            moving = {d.agent_id for d in core.current_plans()}
+            deadline = time.monotonic() + self.resume_wait_s
+            while not moving <= set(self._poses) and time.monotonic() < deadline:
+                await asyncio.sleep(0.1)
+            positions = {a: xy for a, xy in self._poses.items() if a in moving}
+            missing = sorted(moving - set(positions))
+            if missing:
+                log.warning("resumed without a report from %s: their plans are sent again as they were",
+                            ", ".join(missing))  # fmt: skip
+            await self._on_core(self._work, [], False, Resumed(positions=positions, now_s=self.now_s()))
+            await self._on_core(self._apply, [PlanToSend(dispatch=d) for d in core.current_plans()
+                                              if d.agent_id in missing])  # fmt: skip
+            if self.on_resumed is not None:
+                self.on_resumed()
         else:
             self.epoch_ns = time.time_ns()
             await self._on_core(self._work, [], False, MissionStarted(positions=dict(positions), now_s=self.now_s()))
@@ -751,7 +771,9 @@ class FleetPhase:
                         future.set_exception(error)
             if not self._running.is_set():
                 for received in batch:  # before the mission runs (or after it): checked and counted only
-                    self._decode_state(received, self.now_s())
+                    decoded = self._decode_state(received, self.now_s())
+                    if decoded is not None and isinstance(decoded[0], StateArrived):
+                        self._poses[decoded[0].agent_id] = (decoded[0].x_m, decoded[0].y_m)
                 continue
             tick = time.monotonic() >= next_tick
             if tick:

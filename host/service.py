@@ -184,6 +184,7 @@ class HostService:
         self._inboxes: list[Inbox[Received] | ThreadInbox[Received]] = []
         self._changed = asyncio.Event()
         self.failure: str | None = None
+        self._token_declared = True  # alive/host (a resuming host declares it once its agents are held)
         self.store = Store(config.state_dir) if config.state_dir else None
         self.fleet: FleetPhase | None = None
         self.fleet_summary: FleetSummary | None = None
@@ -462,16 +463,24 @@ class HostService:
             staying = sorted(self.state.dismissed & set(self.state.live_ids()))
             log.warning("agents %s did not leave within %.0f s of their dismissal", ", ".join(staying), timeout_s)
 
-    async def claim_fleet(self) -> None:
+    async def claim_fleet(self, *, declare: bool = True) -> None:
         """One host per fleet: ask for a live `alive/host` token first; only if none answers,
-        declare ours. Raises FleetTaken (the CLI prints one line, exit 2) if another host holds it."""
+        declare ours (`declare=False`: a resuming host declares it once its agents are planned
+        again, so they hold position until then). Raises FleetTaken (the CLI prints one line,
+        exit 2) if another host holds it."""
         holders = await self.bus.alive_tokens(self.keys.alive_host, timeout_s=self.config.claim_timeout_s)
         if holders:
             raise FleetTaken(
                 f"another host already serves fleet {self.keys.fleet!r} (its token {holders[0]} is alive): "
                 "not starting a second one"
             )
-        self.bus.declare_token(self.keys.alive_host)
+        if declare:
+            self.bus.declare_token(self.keys.alive_host)
+
+    def declare_alive(self) -> None:
+        if not self._token_declared:
+            self._token_declared = True
+            self.bus.declare_token(self.keys.alive_host)
 
     async def run(self, stop: asyncio.Event) -> HostSummary:
         started = time.monotonic()
@@ -480,7 +489,9 @@ class HostService:
         scans = self.bus.subscribe(self.keys.all_scans, maxsize=8192, per_sender=64)
         self._inboxes.append(scans)
         alive = self.bus.watch_liveliness(self.keys.alive_agents)
-        await self.claim_fleet()
+        resuming = self._resumable()
+        await self.claim_fleet(declare=not resuming)
+        self._token_declared = not resuming
         if self.recorder is not None:
             self.recorder.log_truth(self.workspace)
         service_stop = asyncio.Event()
@@ -573,6 +584,7 @@ class HostService:
             gate=self.state.scan_gate,
         )  # fmt: skip
         phase.on_retired = self.state.dismissed.add  # a retired agent's leaving is no loss
+        phase.on_resumed = self.declare_alive
         return phase
 
     async def _missions(self, stop: asyncio.Event) -> None:

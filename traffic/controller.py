@@ -82,6 +82,7 @@ from corridor.traffic.events import (
     PlanToSend,
     ReservationsAnswer,
     ReservationsQuery,
+    Resumed,
     StateArrived,
     StateChanged,
     TaskAnswer,
@@ -273,6 +274,8 @@ class TrafficController:
             self.started = True
             self._send(self.dispatcher.start(event.positions, event.now_s), out)
             out.append(StateChanged())
+        elif isinstance(event, Resumed):
+            self._on_resumed(event, out)
         elif isinstance(event, TaskSubmitted):
             self._on_submit(event, out)
         elif isinstance(event, TaskCancelled):
@@ -612,6 +615,24 @@ class TrafficController:
             out.append(Note(text=text, level="WARN", t_s=state.now_s, progress=True))
             self._send(replanned, out)
             out.append(StateChanged())
+
+    def _on_resumed(self, event: Resumed, out: list[Output]) -> None:
+        """A restarted host: every agent with a plan is held where it reports it stands, then all are
+        planned again against each other (`Dispatcher.hold_where_it_is`); agents that sent no report
+        keep their plans (the presence check deals with them)."""
+        d = self.dispatcher
+        held = 0
+        for agent_id in sorted(event.positions):
+            if agent_id not in d.agents:
+                continue
+            hold = d.hold_where_it_is(agent_id, event.positions[agent_id], event.now_s)
+            if hold is not None:
+                held += 1
+                self._send([hold], out)
+        text = f"resumed: {held} agent(s) held where they stand, planned again from there"
+        out.append(Note(text=text, level="WARN", t_s=event.now_s, progress=True))
+        self._send(d.retry(event.now_s), out)
+        out.append(StateChanged())
 
     def _on_disconnected(self, event: AgentDisconnected, out: list[Output]) -> None:
         """Issue 10: a disconnected agent may stand anywhere on its current segment (a frozen or cut

@@ -153,6 +153,7 @@ class Dispatcher:
         self.task_events: list[TaskProgress] = []  # drained by the controller
         self.pending: list[Dispatch] = []  # plans made on the side (make way), drained by the controller
         self.extra_cost: Mapping[str, float] | None = None  # issue 11: TrD penalty per segment (s)
+        self.resume_xy: dict[str, tuple[float, float]] = {}  # after a host restart: plan from where it stands
 
     # -- bookkeeping ---------------------------------------------------------------------------
     @property
@@ -561,6 +562,16 @@ class Dispatcher:
                 if agent.dispatch is not None:  # a stop-before plan: it is on its way to the pivot
                     self._truncate_history(agent, now_s)
                 dispatch = self._next_mission(agent, now_s)
+                xy = self.resume_xy.pop(agent.agent_id, None)
+                if dispatch is not None and xy is not None and len(dispatch.times_s) > 1:
+                    times, points = starting_now(dispatch.times_s, dispatch.points_m, now_s, xy)
+                    dispatch = Dispatch(
+                        agent_id=dispatch.agent_id, plan_id=dispatch.plan_id, mission_index=dispatch.mission_index,
+                        goal=dispatch.goal, windows=dispatch.windows, times_s=times, points_m=points,
+                    )  # fmt: skip
+                    agent.dispatch = dispatch
+                elif dispatch is None and xy is not None:
+                    self.resume_xy[agent.agent_id] = xy
                 if dispatch is not None:
                     sent.append(dispatch)
         active = [a for a in self.agents.values() if a.status not in FINAL]
@@ -795,6 +806,32 @@ class Dispatcher:
         self.disconnected.discard(agent_id)
         self.events.append(f"{agent_id}: back; re-planned from its segment")
         return self.retry(now_s)
+
+    def hold_where_it_is(self, agent_id: str, xy: tuple[float, float], now_s: float) -> Dispatch | None:
+        """After a host restart (issue 10): the agent stands at `xy` somewhere on the plan it had
+        (it held position while no host was alive). Every such agent is first held on the segment
+        it stands on, then all are planned again one by one against each other's holds (`retry`),
+        from where they stand: none is re-planned against plans the others no longer follow.
+        Returns the plan that keeps it where it is until then (None: it had no plan)."""
+        agent = self.agents[agent_id]
+        if agent.dispatch is None or agent.status in FINAL:
+            return None
+        d = agent.dispatch
+        agent.matched_index = match_on_plan(d.times_s, d.points_m, xy, now_s, from_index=0).index
+        segment = self._current_segment(agent, now_s)
+        self._truncate_history(agent, now_s)
+        self._hold(agent, segment, now_s)
+        agent.status = AgentStatus.WAITING
+        agent.ready_s = now_s
+        agent.failed_version = -1
+        self.resume_xy[agent_id] = xy
+        agent.plan_counter += 1
+        self.events.append(f"{agent_id}: held on {segment} where it stands after the host restart")
+        return Dispatch(
+            agent_id=agent_id, plan_id=f"{agent_id}.r{agent.plan_counter}", mission_index=agent.completed,
+            goal=agent.goal, windows=((segment, now_s, math.inf),), times_s=np.array([now_s]),
+            points_m=np.array([xy], dtype=np.float64),
+        )  # fmt: skip
 
     def on_lost(self, agent_id: str, now_s: float) -> list[Dispatch]:
         """A lost agent is an obstacle on its current segment forever; re-plan around it."""

@@ -93,6 +93,14 @@ class ReservationsQuery:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class Resumed:
+    """A restarted host has restored the core: where each agent stands (its first reports)."""
+
+    positions: Mapping[str, tuple[float, float]]
+    now_s: float
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class TaskSubmitted:
     """An operator submits a task (stops as written: dock:<n>, place:<name>, xy:<x>,<y>)."""
 
@@ -139,7 +147,7 @@ class AgentDismissed:
 
 Input = (
     MissionStarted | StateArrived | AgentLost | AgentDisconnected | AgentReconnected | Tick | ReservationsQuery
-    | TaskSubmitted | TaskCancelled | TaskQuery | AgentJoined | AgentDismissed
+    | TaskSubmitted | TaskCancelled | TaskQuery | AgentJoined | AgentDismissed | Resumed
 )  # fmt: skip
 
 

@@ -124,12 +124,6 @@ async def test_killed_agent_is_an_obstacle_and_the_others_finish(free_port: int)
     assert "r2 disconnected: its windows are held" in err and "r2 lost: held as an obstacle" in err
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="open defect (README, 'Known defects'): after the restart the agents, which held position while the "
-    "host was gone, are re-planned one at a time; in about 1 run of 3 here two of them came 0.43 m apart "
-    "(margin -0.07 m) and the run fails (exit 1). Nothing reserved is lost; the conflict is real.",
-)
 async def test_host_killed_mid_run_resumes_with_the_same_reservations(free_port: int, tmp_path: Path) -> None:
     port = str(free_port)
     state = tmp_path / "state"
