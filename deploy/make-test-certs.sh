@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
-# make-test-certs.sh OUTDIR [AGENT_ID ...]
+# make-test-certs.sh OUTDIR [NAME ...]      (NAME: an agent id, a --group name or an operator name)
 #
 # TEST CERTIFICATES ONLY. Makes a throw-away certificate authority and, signed by it:
 #   router.pem / router-key.pem   server (and client) cert of the Zenoh router, CN=router,
 #                                 SAN localhost + 127.0.0.1 (+ $ROUTER_SANS, e.g.
 #                                 ROUTER_SANS="DNS:router.lan,IP:10.0.0.5")
 #   host.pem / host-key.pem       client cert of the corridor host, CN=host
-#   <id>.pem / <id>-key.pem       client cert of each agent, CN=<id> (default ids r1..r6)
+#   <id>.pem / <id>-key.pem       client cert of each agent, CN=<id> (default ids r1..r6); an
+#                                 operator (make_acl.py --operators NAME) is one more NAME here:
+#                                 the router's ACL matches the common name, whatever the role
 #   ca.pem                        the CA certificate every node trusts (root_ca_certificate)
 #
 # Re-running with the same OUTDIR keeps the CA and every certificate already there and makes only
@@ -18,7 +20,7 @@
 set -euo pipefail
 
 if [[ $# -lt 1 || "$1" == "-h" || "$1" == "--help" ]]; then
-    echo "usage: $0 OUTDIR [AGENT_ID ...]   (test certificates only)" >&2
+    echo "usage: $0 OUTDIR [NAME ...]   (agent, group or operator names; test certificates only)" >&2
     exit 2
 fi
 command -v openssl >/dev/null || { echo "$0: openssl not found" >&2; exit 2; }

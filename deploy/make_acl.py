@@ -4,12 +4,15 @@
     python deploy/make_acl.py --fleet default --agents r1,r2,r3 --out deploy
     python deploy/make_acl.py --agents r1,r2 --auth tls --cert-dir deploy/certs --out deploy/tls
     python deploy/make_acl.py --group sim=r1,r2,r3 --out /tmp/fleet   # one identity, 3 agents
+    python deploy/make_acl.py --agents r1,r2 --operators alice,wms --out deploy   # + 2 operators
 
 Output in OUT:
     router.json5          the router: listen endpoints, authentication, access control
     host.json5            the host's client config (user `host` and/or certificate CN=host)
     agents/<id>.json5     one client config per agent (user <id> and/or certificate CN=<id>),
                           and agents/<group>.json5 per --group (user/CN <group>)
+    operators/<name>.json5  one client config per --operators name (user/CN <name>): the
+                          identity of a person or a warehouse system that submits tasks
     credentials.txt       (usrpwd) the router's user:password dictionary, kept and extended on
                           re-runs so adding an agent does not change the others' passwords
 
@@ -24,17 +27,35 @@ explicit allow > default). Keys from protocol/keys.py, F = the fleet:
     agent rX, ingress (what rX may send):
         put/delete     corridor/F/agent/rX/**   (scan, state) but never */cmd (explicit deny)
         token          corridor/F/alive/agent/rX
-        subscribe      corridor/F/agent/rX/cmd, corridor/F/host/**
+        subscribe      corridor/F/agent/rX/cmd, corridor/F/host/status
         query          corridor/F/host/plan, corridor/F/host/reservations
         liveliness     subscribe/query corridor/F/alive/host (to see the host come and go)
     agent rX, egress (what the router forwards to rX):
-        put/delete     corridor/F/agent/rX/cmd, corridor/F/host/**
+        put/delete     corridor/F/agent/rX/cmd, corridor/F/host/status
         reply          corridor/F/host/plan, corridor/F/host/reservations
         token          corridor/F/alive/host
         declarations   the host's subscribers (agent/*/scan, agent/*/state), rX's own space and
-                       host/** (so rX's publishers know somebody listens); never another agent's
+                       host/status, host/plan, host/reservations (so rX's publishers and queries
+                       know somebody listens); never another agent's
+    every agent, both ways, every message type: explicit deny on the operator interface
+        corridor/F/host/task/** and corridor/F/host/fleet/** (no submitting, cancelling, listing,
+        dismissing, no task events, no queryable that would pose as the host's)
+    operator NAME, ingress:
+        query          corridor/F/host/task/** (submit, cancel, query), corridor/F/host/fleet/command,
+                       corridor/F/host/reservations
+        subscribe      corridor/F/host/status, corridor/F/host/task/events
+    operator NAME, egress:
+        reply          the keys it may query
+        put            corridor/F/host/status, corridor/F/host/task/events
+    An operator sends nothing else: no put (no fake task events, no commands, no scans), no
+    queryable (it cannot pose as the host), no liveliness token; it never sees the agents' spaces.
 A message is allowed only if its key is *included in* a rule's key expression (a subscription to
 `corridor/F/**` is a superset of `corridor/F/agent/rX/**` and is refused).
+
+What the access control does not do: it sees key expressions and message types, never payloads.
+Every operator may submit, cancel and dismiss anything (per-operator ownership of tasks is the
+host's business), and the host does not learn *which* operator sent a query: the `agent_id` field
+of a TaskSubmit is what the sender wrote, not its authenticated identity. It does not limit rates.
 
 Passwords are random (`secrets.token_urlsafe`) unless `--demo-passwords` writes `<user>-demo`
 ones, which the committed example under deploy/ uses: never deploy those.
@@ -55,6 +76,7 @@ from typing import Any, Literal
 ROOT = "corridor"  # protocol/keys.py ROOT; deploy/ is a stand-alone script, so spelled here too
 ID_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 RESERVED_IDS = frozenset({"host", "router", "ca"})
+OPERATORS_DIR = "operators"  # OUT/operators/<name>.json5
 ALL_MESSAGES = (
     "put",
     "delete",
@@ -86,6 +108,8 @@ class Deployment:
     # Shared identities: (name, agent ids) for K simulated agents in one process
     # (`corridor agent --count K` opens one session): subject `name` may act as any of its ids.
     groups: tuple[tuple[str, tuple[str, ...]], ...] = ()
+    # Operator identities (people, warehouse systems): the task and fleet interface, no agent's space.
+    operator_ids: tuple[str, ...] = ()
     auth: Auth = "usrpwd"
     router_listen: tuple[str, ...] = ("tcp/0.0.0.0:7447",)
     connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
@@ -109,6 +133,17 @@ class Deployment:
             raise DeployError("a group name equals an agent id or another group's name")
         if any(not ids for _, ids in self.groups):
             raise DeployError("a group without agents")
+        for name in self.operator_ids:
+            check_id("operator name", name)
+            if name in RESERVED_IDS:
+                raise DeployError(f"operator name {name!r} is reserved ({', '.join(sorted(RESERVED_IDS))})")
+        if len(set(self.operator_ids)) != len(self.operator_ids):
+            raise DeployError("duplicate operator names")
+        clash = sorted(set(self.operator_ids) & (set(everyone) | set(names)))
+        if clash:
+            raise DeployError(
+                f"operator name {clash[0]!r} is also an agent id or a group name: an identity is one or the other"
+            )
         if self.auth not in AUTH_CHOICES:
             raise DeployError(f"auth {self.auth!r}: use one of {', '.join(AUTH_CHOICES)}")
         if not self.router_listen or not self.connect:
@@ -120,6 +155,11 @@ class Deployment:
     def principals(self) -> tuple[tuple[str, tuple[str, ...]], ...]:
         """(identity, agent ids it may act as): each single agent, then each group."""
         return tuple((agent_id, (agent_id,)) for agent_id in self.agent_ids) + self.groups
+
+    @property
+    def identities(self) -> tuple[str, ...]:
+        """Every user / certificate common name: the host, agents and groups, operators."""
+        return (HOST_USER, *(name for name, _ in self.principals), *self.operator_ids)
 
     @property
     def uses_password(self) -> bool:
@@ -160,7 +200,7 @@ def agent_rules(d: Deployment, agent_id: str) -> list[dict[str, Any]]:
     return [
         _rule(f"{agent_id}/in/publish-own", "ingress", ["put", "delete"], [f"{own}/**"]),
         _rule(f"{agent_id}/in/token", "ingress", ["liveliness_token"], [f"{p}/alive/agent/{agent_id}"]),
-        _rule(f"{agent_id}/in/subscribe", "ingress", ["declare_subscriber"], [f"{own}/cmd", f"{p}/host/**"]),
+        _rule(f"{agent_id}/in/subscribe", "ingress", ["declare_subscriber"], [f"{own}/cmd", f"{p}/host/status"]),
         _rule(f"{agent_id}/in/query", "ingress", ["query"], queries),
         _rule(
             f"{agent_id}/in/watch-host",
@@ -168,15 +208,33 @@ def agent_rules(d: Deployment, agent_id: str) -> list[dict[str, Any]]:
             ["declare_liveliness_subscriber", "liveliness_query"],
             [f"{p}/alive/host"],
         ),
-        _rule(f"{agent_id}/out/data", "egress", ["put", "delete"], [f"{own}/cmd", f"{p}/host/**"]),
+        _rule(f"{agent_id}/out/data", "egress", ["put", "delete"], [f"{own}/cmd", f"{p}/host/status"]),
         _rule(f"{agent_id}/out/reply", "egress", ["reply"], queries),
         _rule(f"{agent_id}/out/host-token", "egress", ["liveliness_token"], [f"{p}/alive/host"]),
         _rule(
             f"{agent_id}/out/declarations",
             "egress",
             ["declare_subscriber", "declare_queryable"],
-            [f"{p}/agent/*/scan", f"{p}/agent/*/state", f"{own}/**", f"{p}/host/**"],
+            [f"{p}/agent/*/scan", f"{p}/agent/*/state", f"{own}/**", f"{p}/host/status", *queries],
         ),
+    ]
+
+
+def operator_interface(d: Deployment) -> list[str]:
+    """The key expressions of the task and fleet interface (protocol/keys.py task_*, fleet_command)."""
+    return [f"{d.prefix}/host/task/**", f"{d.prefix}/host/fleet/**"]
+
+
+def operator_rules(d: Deployment, name: str) -> list[dict[str, Any]]:
+    """The allow rules of one operator identity (see the module docstring for the policy)."""
+    p = d.prefix
+    queries = [f"{p}/host/task/**", f"{p}/host/fleet/command", f"{p}/host/reservations"]
+    streams = [f"{p}/host/status", f"{p}/host/task/events"]
+    return [
+        _rule(f"{name}/in/query", "ingress", ["query"], queries),
+        _rule(f"{name}/in/subscribe", "ingress", ["declare_subscriber"], streams),
+        _rule(f"{name}/out/reply", "egress", ["reply"], queries),
+        _rule(f"{name}/out/data", "egress", ["put"], streams),
     ]
 
 
@@ -184,11 +242,18 @@ def access_control(d: Deployment) -> dict[str, Any]:
     """The router's `access_control` section: one subject and one policy per principal."""
     p = d.prefix
     deny_cmd = _rule("agents/in/no-commands", "ingress", ["put", "delete"], [f"{p}/agent/*/cmd"], allow=False)
+    deny_ops = {
+        "id": "agents/no-operator-interface",
+        "permission": "deny",
+        "flows": ["ingress", "egress"],
+        "messages": list(ALL_MESSAGES),
+        "key_exprs": operator_interface(d),
+    }
     host_rules = [
         _rule("host/in/all", "ingress", ALL_MESSAGES, [f"{p}/**"]),
         _rule("host/out/all", "egress", ALL_MESSAGES, [f"{p}/**"]),
     ]
-    rules: list[dict[str, Any]] = [*host_rules, deny_cmd]
+    rules: list[dict[str, Any]] = [*host_rules, deny_cmd, deny_ops]
     subjects = [_subject(d, HOST_USER)]
     policies: list[dict[str, Any]] = [
         {"id": "host", "subjects": [HOST_USER], "rules": [r["id"] for r in host_rules]},
@@ -198,8 +263,13 @@ def access_control(d: Deployment) -> dict[str, Any]:
         rules.extend(own_rules)
         subjects.append(_subject(d, name))
         policies.append(
-            {"id": name, "subjects": [name], "rules": [r["id"] for r in own_rules] + [deny_cmd["id"]]}
+            {"id": name, "subjects": [name], "rules": [r["id"] for r in own_rules] + [deny_cmd["id"], deny_ops["id"]]}
         )
+    for name in d.operator_ids:
+        own_rules = operator_rules(d, name)
+        rules.extend(own_rules)
+        subjects.append(_subject(d, name))
+        policies.append({"id": name, "subjects": [name], "rules": [r["id"] for r in own_rules]})
     return {
         "enabled": True,
         "default_permission": "deny",
@@ -246,7 +316,7 @@ def router_config(d: Deployment) -> dict[str, Any]:
 
 
 def client_config(d: Deployment, name: str, password: str | None) -> dict[str, Any]:
-    """The client config of the host (name 'host') or of one agent (name = its id)."""
+    """The client config of the host (name 'host'), of one agent (name = its id) or operator."""
     config = _common(d, "client")
     config["connect"] = {"endpoints": list(d.connect)}
     transport = config["transport"]
@@ -316,21 +386,26 @@ def _compact(value: Any, indent: int, lead: int = 0, width: int = 170) -> str:
 
 
 def write_deployment(d: Deployment, out_dir: Path, *, demo_passwords: bool = False) -> list[Path]:
-    """Write router.json5, host.json5, agents/<id>.json5 (and credentials.txt) into out_dir."""
+    """Write router.json5, host.json5, agents/<id>.json5, operators/<name>.json5 (and
+    credentials.txt) into out_dir."""
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "agents").mkdir(exist_ok=True)
+    if d.operator_ids:
+        (out_dir / OPERATORS_DIR).mkdir(exist_ok=True)
     written: list[Path] = []
     passwords: dict[str, str] = {}
     if d.uses_password:
         credentials = out_dir / "credentials.txt"
         passwords = complete_credentials(
             read_credentials(credentials),
-            [HOST_USER, *(name for name, _ in d.principals)],
+            d.identities,
             demo=demo_passwords,
         )
         _write_secret(credentials, "".join(f"{user}:{pw}\n" for user, pw in passwords.items()))
         written.append(credentials)
     agents = " ".join(name if ids == (name,) else f"{name}={','.join(ids)}" for name, ids in d.principals)
+    if d.operator_ids:
+        agents += f", operators {' '.join(d.operator_ids)}"
     router = out_dir / "router.json5"
     router.write_text(
         render(
@@ -344,8 +419,14 @@ def write_deployment(d: Deployment, out_dir: Path, *, demo_passwords: bool = Fal
         name: f"agent {name}" if ids == (name,) else f"agents {','.join(ids)} (one process, --count)"
         for name, ids in d.principals
     }
+    roles |= {name: f"operator {name} (task and fleet interface)" for name in d.operator_ids}
     for name, role in roles.items():
-        path = out_dir / "host.json5" if name == HOST_USER else out_dir / "agents" / f"{name}.json5"
+        if name == HOST_USER:
+            path = out_dir / "host.json5"
+        elif name in d.operator_ids:
+            path = out_dir / OPERATORS_DIR / f"{name}.json5"
+        else:
+            path = out_dir / "agents" / f"{name}.json5"
         text = render(
             client_config(d, name, passwords.get(name)),
             f"corridor {role}, fleet {d.fleet!r}: a client of the router.",
@@ -375,6 +456,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         metavar="NAME=IDS",
         help="a shared identity for agents run in one process, e.g. sim=r1,r2,r3 (repeatable)",
+    )
+    parser.add_argument(
+        "--operators",
+        default="",
+        metavar="NAMES",
+        help="comma-separated operator identities (task submit/cancel/query, fleet commands): alice,wms",
     )
     parser.add_argument("--out", type=Path, default=Path("deploy"), help="output directory (default: deploy)")
     parser.add_argument(
@@ -417,6 +504,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             fleet=args.fleet,
             agent_ids=_split(args.agents),
             groups=tuple(groups),
+            operator_ids=_split(args.operators),
             auth=args.auth,
             router_listen=tuple(args.listen or [f"{scheme}/0.0.0.0:7447"]),
             connect=tuple(args.connect or [f"{scheme}/127.0.0.1:7447"]),

@@ -1,4 +1,5 @@
-"""Flags shared by `up`, `host` and `explore`, and the summary printing they share."""
+"""Flags shared by `up`, `host` and `explore`, and the summary printing they share; the Zenoh
+flags of the client commands (an operator's task and fleet commands) on top of the task interface."""
 
 from __future__ import annotations
 
@@ -11,6 +12,9 @@ from typing import TYPE_CHECKING, Any
 from corridor.cli.main import UsageError
 
 if TYPE_CHECKING:  # the heavy modules are imported inside the functions, to keep --help fast
+    import zenoh
+
+    from corridor.protocol.keys import Keys
     from corridor.traffic.exploration import ExplorationConfig
     from corridor.traffic.world import Workspace
 
@@ -103,6 +107,44 @@ def exploration_config(args: argparse.Namespace, resolution_m: float) -> Explora
         resolution_m, paper=paper, association=args.association, n_agents=args.agents, steps=args.steps,
         strategy=Strategy(args.strategy), seed=args.seed,
     )  # fmt: skip
+
+
+def add_zenoh_client_arguments(parser: argparse.ArgumentParser) -> None:
+    """`--zenoh CONFIG`, `--port`, `--fleet` of a client of the host, the way `corridor agent` takes
+    them: through a secured router an operator passes its own config, e.g. the one
+    `deploy/make_acl.py --operators NAME` writes as `operators/NAME.json5` (user/password or
+    certificate CN=NAME); without `--zenoh` it connects to a loopback host (`corridor host`, `up`)."""
+    parser.add_argument(
+        "--zenoh",
+        metavar="CONFIG",
+        default=None,
+        help="Zenoh JSON5 client config, e.g. deploy/operators/NAME.json5 (default: the host on loopback)",
+    )
+    parser.add_argument("--port", type=int, default=7447, help="host port on loopback when no --zenoh (7447)")
+    parser.add_argument("--fleet", default="default", help="fleet name in the key space (default 'default')")
+
+
+def zenoh_client_config(args: argparse.Namespace) -> tuple[zenoh.Config, Keys]:
+    """The Zenoh config and the fleet's keys of `add_zenoh_client_arguments`' flags.
+
+    Error handling: a missing or invalid config file, a bad port or fleet name is a UsageError
+    (one line, exit code 2)."""
+    from corridor.protocol.errors import TransportError
+    from corridor.protocol.keys import KeyError_, Keys
+    from corridor.protocol.transport import load_config, loopback_agent_config
+
+    try:
+        keys = Keys(args.fleet)
+    except KeyError_ as error:
+        raise UsageError(str(error)) from None
+    if args.zenoh:
+        try:
+            return load_config(args.zenoh), keys
+        except TransportError as error:
+            raise UsageError(str(error)) from None
+    if not 0 < args.port < 65536:
+        raise UsageError(f"--port must be in 1..65535, got {args.port}")
+    return loopback_agent_config(args.port), keys
 
 
 JSON_DECIMALS = 6  # every command's JSON rounds floats the same way

@@ -37,6 +37,7 @@ from tests.integration.router_util import (
 
 SHIPPED = Keys("default")
 SHIPPED_AGENTS = "r1,r2,r3,r4,r5,r6"
+SHIPPED_OPERATORS = "operator"
 
 
 @pytest.fixture(scope="module")
@@ -110,7 +111,7 @@ async def test_without_access_control_every_forgery_arrives(tmp_path: Path) -> N
 
 def test_shipped_configs_load_and_match_the_generator(tmp_path: Path) -> None:
     shipped = sorted(DEPLOY.rglob("*.json5"))
-    assert len(shipped) >= 3 + 2 * 8  # plain trio, and router + host + 6 agents twice
+    assert len(shipped) >= 3 + 2 * 9  # plain trio, and router + host + 6 agents + 1 operator twice
     for path in shipped:
         zenoh.Config.from_file(str(path))  # raises on any unknown field or bad value
     runs = {
@@ -120,7 +121,8 @@ def test_shipped_configs_load_and_match_the_generator(tmp_path: Path) -> None:
     extra = {"usrpwd": ["--demo-passwords", "--listen", "tcp/127.0.0.1:7447"], "tls": []}
     for name, args in runs.items():
         done = subprocess.run(
-            [sys.executable, str(DEPLOY / "make_acl.py"), "--agents", SHIPPED_AGENTS, *args, *extra[name]],
+            [sys.executable, str(DEPLOY / "make_acl.py"), "--agents", SHIPPED_AGENTS, "--operators", SHIPPED_OPERATORS]
+            + [*args, *extra[name]],
             capture_output=True,
             text=True,
             check=False,
