@@ -23,7 +23,13 @@ planning restarts with that agent first (the other agents keep their order), unt
 or the time limit passes.
 
 The traffic density TrD of eq (19) for a corridor is `OccupancyTable.density` over its segments;
-`traffic.lanes.corridor_densities` writes it onto the roadmap edges.
+`traffic.lanes.corridor_densities` writes it onto the roadmap edges. In the search it enters as
+`plan_sipp(..., extra_cost_s=...)` (built by `traffic.density.trd_penalties`): a penalty in seconds
+per segment entered, added to the cost the search minimises (arrival time + penalties, eq (19)'s
+w_l·L + w_n·TrD with L as traversal time) but never to the plan's timing, so the windows reserved
+are the real ones. The penalty is ≥ 0, so the time heuristic stays consistent; a state is then a
+label (entry time, penalty paid) and one label prunes another only when it is no later and no
+dearer (an earlier entry can always wait). Without penalties the search is the plain SIPP above.
 """
 
 from __future__ import annotations
@@ -31,9 +37,10 @@ from __future__ import annotations
 import heapq
 import itertools
 import math
+import numbers
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 from corridor.traffic.occupancy import OccupancyTable, ReservationConflict, SegmentId, Window
@@ -76,6 +83,7 @@ class Plan:
     arrival_s: float
     parked: bool
     expansions: int = 0
+    penalty_s: float = 0.0  # the extra cost of the segments entered (plan_sipp's extra_cost_s); 0 without
 
     @property
     def segments(self) -> list[SegmentId]:
@@ -178,12 +186,29 @@ def plan_sipp(
     plan_id: str | None = None,
     heuristics: HeuristicCache | None = None,
     max_expansions: int = 1_000_000,
+    extra_cost_s: Mapping[SegmentId, float] | None = None,
 ) -> Plan | None:
     """The earliest-arrival plan for one agent against the table (the table is not changed; the
     agent's own reservations are ignored, so release them before reserving the result).
-    None when no plan exists (or `max_expansions` states were expanded)."""
+    None when no plan exists (or `max_expansions` states were expanded).
+
+    `extra_cost_s`: a penalty in seconds (finite, ≥ 0) for entering each listed segment (the start
+    segment is never charged); the plan then minimises arrival + penalties instead of arrival (see
+    the module docstring), its windows still the real timing. None, an empty map or all zeros: the
+    earliest-arrival search itself.
+
+    Error handling: ValueError for a speed ≤ 0 or a negative / non-finite penalty."""
     if not (math.isfinite(speed) and speed > 0):
         raise ValueError(f"speed must be positive, got {speed}")
+    pen: Mapping[SegmentId, float] | None = None
+    if extra_cost_s is not None:
+        for segment_id, value in extra_cost_s.items():
+            number = isinstance(value, numbers.Real) and not isinstance(value, bool)
+            if not (number and math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"extra cost of segment {segment_id!r} must be a finite number >= 0, got {value!r}")
+        if any(value > 0.0 for value in extra_cost_s.values()):
+            pen = extra_cost_s
+    weighted = pen is not None
     h_table = (heuristics or HeuristicCache(graph)).get(goal, speed)
     if start not in h_table:
         return None
@@ -213,13 +238,21 @@ def plan_sipp(
     # Nodes: (segment, interval index, entry time, parent node index).
     nodes: list[tuple[SegmentId, int, float, int]] = [(start, start_iv, t_start_s, -1)]
     best: dict[tuple[SegmentId, int], float] = {(start, start_iv): t_start_s}
+    # With penalties: the penalty paid on the way to each node, the live (non-dominated) nodes of
+    # each state, and the nodes that a better label superseded after they were pushed.
+    paid: list[float] = [0.0]
+    labels: dict[tuple[SegmentId, int], list[int]] = {(start, start_iv): [0]}
+    dead: set[int] = set()
     counter = itertools.count()
     heap: list[tuple[float, float, int, int]] = [(t_start_s + h_table[start], -t_start_s, next(counter), 0)]
     expansions = 0
     while heap:
         _, _, _, node = heapq.heappop(heap)
         s, iv, t, _parent = nodes[node]
-        if best[(s, iv)] < t:
+        if weighted:
+            if node in dead:
+                continue
+        elif best[(s, iv)] < t:
             continue
         expansions += 1
         if expansions > max_expansions:
@@ -227,7 +260,8 @@ def plan_sipp(
         lo_s, hi_s = intervals_of(s)[iv]
         leave = t + tau_of(s)
         if s == goal and (hi_s == math.inf if park_at_goal else leave <= hi_s + EPS_S):
-            return _make_plan(nodes, node, agent_id, plan_id or agent_id, t_start_s, leave, park_at_goal, expansions)
+            plan = _make_plan(nodes, node, agent_id, plan_id or agent_id, t_start_s, leave, park_at_goal, expansions)
+            return replace(plan, penalty_s=paid[node]) if weighted else plan
         if leave > hi_s + EPS_S:
             continue  # cannot get through s before the next agent comes
         for v in graph.successors(s):
@@ -248,12 +282,46 @@ def plan_sipp(
                     if entering is not None and entering == _holder(table, v, a, entering=False):
                         continue  # swap
                 key = (v, j)
+                if weighted:
+                    assert pen is not None
+                    cost = paid[node] + pen.get(v, 0.0)
+                    if not _keep_label(labels.setdefault(key, []), a, cost, nodes, paid, dead, len(nodes)):
+                        continue
+                    nodes.append((v, j, a, node))
+                    paid.append(cost)
+                    heapq.heappush(heap, (a + cost + h_v, -a, next(counter), len(nodes) - 1))
+                    continue
                 if best.get(key, math.inf) <= a:
                     continue
                 best[key] = a
                 nodes.append((v, j, a, node))
                 heapq.heappush(heap, (a + h_v, -a, next(counter), len(nodes) - 1))
     return None
+
+
+def _keep_label(
+    live: list[int],
+    t_s: float,
+    cost_s: float,
+    nodes: list[tuple[SegmentId, int, float, int]],
+    paid: list[float],
+    dead: set[int],
+    new_node: int,
+) -> bool:
+    """Whether the label (entry t_s, penalty cost_s) of a state is worth a node: False when a live
+    label is no later and no dearer; else the live labels it beats die and `new_node` joins them."""
+    for other in live:
+        if nodes[other][2] <= t_s and paid[other] <= cost_s:
+            return False
+    keep: list[int] = []
+    for other in live:
+        if t_s <= nodes[other][2] and cost_s <= paid[other]:
+            dead.add(other)
+        else:
+            keep.append(other)
+    keep.append(new_node)
+    live[:] = keep
+    return True
 
 
 def _make_plan(
