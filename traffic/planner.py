@@ -194,21 +194,29 @@ def plan_sipp(
 
     `extra_cost_s`: a penalty in seconds (finite, ≥ 0) for entering each listed segment (the start
     segment is never charged); the plan then minimises arrival + penalties instead of arrival (see
-    the module docstring), its windows still the real timing. None, an empty map or all zeros: the
-    earliest-arrival search itself.
+    the module docstring), its windows still the real timing. Only `.get(segment)` is called, for
+    the segments the search reaches (a lazy mapping such as `traffic.density.TrdPenalties` costs
+    nothing for the rest). None or an empty map: the earliest-arrival search itself (all zeros
+    give the same plan, through the labelled search).
 
-    Error handling: ValueError for a speed ≤ 0 or a negative / non-finite penalty."""
+    Error handling: ValueError for a speed ≤ 0, or a negative / non-finite penalty when the search
+    reaches its segment."""
     if not (math.isfinite(speed) and speed > 0):
         raise ValueError(f"speed must be positive, got {speed}")
-    pen: Mapping[SegmentId, float] | None = None
-    if extra_cost_s is not None:
-        for segment_id, value in extra_cost_s.items():
+    weighted = bool(extra_cost_s)
+    penalties: dict[SegmentId, float] = {}
+
+    def penalty_of(segment_id: SegmentId) -> float:
+        found = penalties.get(segment_id)
+        if found is None:
+            assert extra_cost_s is not None
+            value = extra_cost_s.get(segment_id, 0.0)
             number = isinstance(value, numbers.Real) and not isinstance(value, bool)
             if not (number and math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"extra cost of segment {segment_id!r} must be a finite number >= 0, got {value!r}")
-        if any(value > 0.0 for value in extra_cost_s.values()):
-            pen = extra_cost_s
-    weighted = pen is not None
+            found = penalties[segment_id] = float(value)
+        return found
+
     h_table = (heuristics or HeuristicCache(graph)).get(goal, speed)
     if start not in h_table:
         return None
@@ -283,8 +291,7 @@ def plan_sipp(
                         continue  # swap
                 key = (v, j)
                 if weighted:
-                    assert pen is not None
-                    cost = paid[node] + pen.get(v, 0.0)
+                    cost = paid[node] + penalty_of(v)
                     if not _keep_label(labels.setdefault(key, []), a, cost, nodes, paid, dead, len(nodes)):
                         continue
                     nodes.append((v, j, a, node))

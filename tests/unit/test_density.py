@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from corridor.traffic.density import (
+    DensityTracker,
     busy_time_s,
     group_densities,
     lane_groups,
@@ -324,3 +325,65 @@ def test_the_penalised_search_is_optimal_against_a_time_expanded_reference() -> 
         plain = plan_sipp(graph, table, **args)  # type: ignore[arg-type]
         detours += plain is not None and plain.segments != plan.segments
     assert checked >= 30 and detours >= 5
+
+
+def test_the_tracker_follows_the_table_through_every_kind_of_change() -> None:
+    """Random reserves, releases, expiries, a trimmed log and moving windows: the tracker's busy
+    times equal a full read of the table every time, and it re-reads only when it must."""
+    rng = np.random.default_rng(3)
+    table = OccupancyTable(headway_s=0.0)
+    tracker = DensityTracker(table, horizon_s=20.0, quantum_s=2.0)
+    plans: list[str] = []
+    now = 0.0
+    for step in range(400):
+        action = rng.choice(["reserve", "reserve", "release", "expire", "trim", "move", "query"])
+        if action == "reserve":
+            agent = f"a{int(rng.integers(0, 8))}"
+            plan_id = f"p{step}"
+            t, windows = now + float(rng.uniform(0.0, 15.0)), []
+            for k in range(int(rng.integers(1, 6))):
+                segment = int(rng.integers(0, 30)) * 10 + k  # distinct segments within a plan
+                end = t + float(rng.uniform(0.5, 4.0))
+                windows.append((segment, t, math.inf if k == 4 and rng.random() < 0.3 else end))
+                t = end
+            try:
+                table.reserve_plan(agent, plan_id, windows)
+                plans.append(plan_id)
+            except Exception:  # a conflict: nothing was reserved
+                pass
+        elif action == "release" and plans:
+            table.release_plan(plans.pop(int(rng.integers(0, len(plans)))))
+        elif action == "expire":
+            table.expire(now - 1.0)
+        elif action == "trim":
+            table.trim_log(table.version)
+        elif action == "move":
+            now += float(rng.uniform(0.0, 3.0))
+        ignore = f"a{int(rng.integers(0, 8))}" if rng.random() < 0.5 else None
+        got = tracker.busy(now, ignore_agent=ignore)
+        expected = busy_time_s(table, t0_s=tracker.window_start(now), horizon_s=20.0, ignore_agent=ignore)
+        expected = {s: v for s, v in expected.items() if v > 1e-9}
+        assert set(got) == set(expected), step
+        assert all(got[s] == pytest.approx(expected[s], abs=1e-6) for s in got), step
+    assert 1 < tracker.rescans < 300  # re-reads on window moves and trimmed logs, not on every call
+    graph = GridGraph(np.zeros((1, 300), dtype=np.bool_))
+    lazy = trd_penalties(graph, table, t0_s=now, horizon_s=20.0, speed=1.0, weight=2.0, tracker=tracker)
+    full = trd_penalties(graph, table, t0_s=tracker.window_start(now), horizon_s=20.0, speed=1.0, weight=2.0)
+    assert dict(lazy) == pytest.approx(dict(full))
+    with pytest.raises(ValueError, match="another table or horizon"):
+        trd_penalties(graph, OccupancyTable(), t0_s=now, horizon_s=20.0, speed=1.0, weight=1.0, tracker=tracker)
+    with pytest.raises(ValueError, match="quantum"):
+        DensityTracker(table, horizon_s=20.0, quantum_s=30.0)
+
+
+def test_penalties_are_computed_only_for_what_the_search_asks() -> None:
+    """plan_sipp reads the lazy penalties with .get: a huge busy map costs only what is reached."""
+    graph = GridGraph(np.zeros((1, 6), dtype=np.bool_))
+    table = OccupancyTable()
+    table.reserve_plan("o", "o", [(3, 10.0, 12.0)])
+    extra = trd_penalties(graph, table, t0_s=0.0, horizon_s=20.0, speed=1.0, weight=1.0)
+    assert dict(extra) == {3: pytest.approx(0.1)} and len(extra) == 1 and extra.density(4) == 0.0
+    with pytest.raises(KeyError):
+        extra[4]
+    plan = plan_sipp(graph, table, agent_id="me", start=0, goal=5, t_start_s=0.0, speed=1.0, extra_cost_s=extra)
+    assert plan is not None and plan.penalty_s == pytest.approx(0.1) and plan.arrival_s == 5.0
