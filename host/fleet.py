@@ -141,6 +141,7 @@ class FleetConfig:
     keep_finished_tasks: int = 200  # finished tasks in the core's book (older: the store's archive)
     archive_keep: int = 5000  # finished tasks the store's archive keeps (older ones: only counted)
     capacity: int = 0  # serving: docks for this many robots (those that join later too); 0 = the fleet
+    trd_weight: float | None = None  # eq (19)'s traffic-density term; None: 1.0 when serving, off in a batch
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -298,7 +299,7 @@ class FleetPhase:
         )  # fmt: skip
         params = MissionParams(
             missions_per_agent=0 if c.serve else c.missions_per_agent, speed_mps=c.speed_mps, slack_s=c.slack_s,
-            seed=c.seed,
+            seed=c.seed, trd_weight=(1.0 if c.serve else 0.0) if c.trd_weight is None else c.trd_weight,
             start_margin_s=max(1.0, c.delivery_s * c.time_scale),
         )  # fmt: skip
         radii = {a: c.agent_types[t].radius_m for a, t in self.type_of.items()}

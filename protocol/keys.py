@@ -107,11 +107,6 @@ class Keys:
     def fleet_command(self) -> str:
         return f"{self.prefix}/host/fleet/command"
 
-    @property
-    def operator_space(self) -> str:
-        """What an operator identity may query (access control): the task and fleet interfaces."""
-        return f"{self.prefix}/host/task/**"
-
     def alive_agent(self, agent_id: str) -> str:
         return f"{self.prefix}/alive/agent/{check_id('agent id', agent_id)}"
 

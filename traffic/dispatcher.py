@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from corridor.traffic.density import DensityTracker, lane_groups, trd_penalties
 from corridor.traffic.execution import match_on_plan
 from corridor.traffic.lanes import LaneGraph
 from corridor.traffic.motion import starting_now, trajectory_of
@@ -77,6 +78,8 @@ class MissionParams:
     attempts_per_retry: int = 16  # planning attempts per retry call (round robin)
     headway_s: float = 0.5  # between two agents' windows on one segment or two conflicting ones
     max_expansions: int = 200_000  # SIPP states expanded per attempt before it counts as failed
+    trd_weight: float = 0.0  # issue 11: eq (19)'s traffic-density term (traffic.density); 0 = off
+    trd_horizon_s: float = 60.0  # the density is the lane's share held by others over this horizon
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -152,7 +155,8 @@ class Dispatcher:
         self.serve = params.missions_per_agent == 0  # issue 11: goals come from tasks
         self.task_events: list[TaskProgress] = []  # drained by the controller
         self.pending: list[Dispatch] = []  # plans made on the side (make way), drained by the controller
-        self.extra_cost: Mapping[str, float] | None = None  # issue 11: TrD penalty per segment (s)
+        self._trd: DensityTracker | None = None  # follows the table's change log (TrD, eq 19)
+        self._trd_groups: Mapping[Any, Sequence[str]] | None = None
         self.resume_xy: dict[str, tuple[float, float]] = {}  # after a host restart: plan from where it stands
 
     # -- bookkeeping ---------------------------------------------------------------------------
@@ -248,6 +252,7 @@ class Dispatcher:
         plan = plan_sipp(
             self.lanes,
             self.table,
+            extra_cost_s=self._density_penalties(agent.agent_id, t_start_s),
             agent_id=agent.agent_id,
             start=start,
             goal=agent.goal,
@@ -286,6 +291,21 @@ class Dispatcher:
         agent.status = AgentStatus.MOVING
         agent.matched_index = 0
         return dispatch
+
+    def _density_penalties(self, agent_id: str, t_start_s: float) -> Mapping[str, float] | None:
+        """Eq (19)'s TrD term (`params.trd_weight` > 0): a penalty per segment entered, in seconds,
+        weight × the density of its lane over `trd_horizon_s` × its traversal time, so that among
+        routes of similar length the search takes the one fewer agents use (traffic.density)."""
+        p = self.params
+        if p.trd_weight <= 0:
+            return None
+        if self._trd is None or self._trd.table is not self.table:  # a restored table is a new one
+            self._trd = DensityTracker(self.table, horizon_s=p.trd_horizon_s)
+            self._trd_groups = self._trd_groups or lane_groups(self.lanes, by="lane")
+        return trd_penalties(
+            self.lanes, self.table, t0_s=t_start_s, horizon_s=p.trd_horizon_s, speed=p.speed_mps,
+            weight=p.trd_weight, groups=self._trd_groups, ignore_agent=agent_id, tracker=self._trd,
+        )  # fmt: skip
 
     def _next_mission(self, agent: _Agent, now_s: float) -> Dispatch | None:
         if self.serve:

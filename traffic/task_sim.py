@@ -146,12 +146,13 @@ def run_service(
     robot_radius_m: float = 0.25,
     step_s: float = 1.0,
     docks: Sequence[str] | None = None,
+    trd_weight: float = 0.0,
 ) -> ServiceRun:
     """Run the service for `duration_s` simulated seconds (module docstring)."""
     ids = [f"r{i + 1}" for i in range(n_agents)]
     core = TrafficController(
         layout=layout, agent_ids=ids, robot_radius_m=robot_radius_m, assignment=assignment,
-        params=MissionParams(missions_per_agent=0, speed_mps=speed_mps, seed=seed),
+        params=MissionParams(missions_per_agent=0, speed_mps=speed_mps, seed=seed, trd_weight=trd_weight),
     )  # fmt: skip
     fleet = PerfectFleet(core)
     latencies: list[float] = []

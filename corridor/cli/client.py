@@ -16,6 +16,9 @@ from typing import TYPE_CHECKING, TypeVar
 from corridor.cli.main import UsageError
 
 if TYPE_CHECKING:
+    import zenoh
+
+    from corridor.protocol.keys import Keys
     from corridor.protocol.messages import Message
 
 M = TypeVar("M", bound="Message")
@@ -26,25 +29,26 @@ class NoReply(RuntimeError):
 
 
 def add_client_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--zenoh", metavar="CONFIG", default=None, help="Zenoh JSON5 config (default: loopback peer)")
-    parser.add_argument("--port", type=int, default=7447, help="host port on loopback when no --zenoh")
-    parser.add_argument("--fleet", default="default", help="fleet name in the key space")
+    from corridor.cli.common import add_zenoh_client_arguments
+
+    add_zenoh_client_arguments(parser)
     parser.add_argument("--as", dest="operator", default="operator", help="the operator id the requests carry")
     parser.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the host's reply")
     parser.add_argument("--json", action="store_true", help="one JSON object on stdout")
 
 
-def check_client_arguments(args: argparse.Namespace) -> None:
-    from corridor.cli.checks import check_port, check_positive
+def check_client_arguments(args: argparse.Namespace) -> tuple[zenoh.Config, Keys]:
+    """The checked flags: the Zenoh config and the fleet's keys (UsageError: one line, exit 2)."""
+    from corridor.cli.checks import check_positive
+    from corridor.cli.common import zenoh_client_config
     from corridor.protocol.keys import KeyError_, check_id
 
-    check_port(args.port)
     check_positive(args.timeout, flag="--timeout")
     try:
-        check_id("fleet", args.fleet)
         check_id("operator id (--as)", args.operator)
     except KeyError_ as error:
         raise UsageError(str(error)) from None
+    return zenoh_client_config(args)
 
 
 def header(args: argparse.Namespace) -> dict[str, object]:
@@ -57,15 +61,10 @@ def ask(args: argparse.Namespace, key_of: str, request: Message, expect: type[M]
     the first reply as `expect`. Raises NoReply, UsageError (a config that does not load)."""
     from corridor.protocol.codec import decode, encode
     from corridor.protocol.errors import ProtocolError, TransportError
-    from corridor.protocol.keys import Keys
-    from corridor.protocol.transport import load_config, loopback_agent_config, open_bus
+    from corridor.protocol.transport import open_bus
 
-    check_client_arguments(args)
-    try:
-        config = load_config(args.zenoh) if args.zenoh else loopback_agent_config(args.port)
-    except TransportError as error:
-        raise UsageError(str(error)) from None
-    key = getattr(Keys(args.fleet), key_of)
+    config, keys = check_client_arguments(args)
+    key = getattr(keys, key_of)
 
     async def query() -> list[bytes]:
         async with open_bus(config) as bus:

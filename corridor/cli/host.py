@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import math
 import signal
 import sys
 from dataclasses import asdict
@@ -73,6 +74,11 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
         "--assignment", choices=("arrival", "first-idle"), default="arrival",
         help="serving: which idle agent takes a task -- earliest planned arrival on the occupancy table, "
         "or the agent idle the longest",
+    )  # fmt: skip
+    parser.add_argument(
+        "--trd-weight", type=float, default=None,
+        help="weight of the traffic-density term of eq (19) in the lane search (default: 1 when serving "
+        "tasks, 0 for --missions)",
     )  # fmt: skip
     parser.add_argument(
         "--capacity", type=int, default=0,
@@ -142,6 +148,9 @@ def host_config(args: argparse.Namespace, resolution_m: float) -> HostConfig:
     if args.missions is not None and args.missions < 0:
         raise UsageError(f"--missions must not be negative, got {args.missions}")
     places = load_places(args.places) if getattr(args, "places", None) else {}
+    trd = getattr(args, "trd_weight", None)
+    if trd is not None and not (math.isfinite(trd) and 0 <= trd <= 100):
+        raise UsageError(f"--trd-weight must be within [0, 100], got {trd}")
     if getattr(args, "capacity", 0) < 0:
         raise UsageError(f"--capacity must not be negative, got {args.capacity}")
     for flag in ("time_scale", "speed", "slack", "round_timeout", "startup_timeout", "mission_timeout"):
@@ -161,7 +170,7 @@ def host_config(args: argparse.Namespace, resolution_m: float) -> HostConfig:
         missions_per_agent=args.missions or 0, time_scale=args.time_scale, speed_mps=args.speed, slack_s=args.slack,
         agent_types=agent_types, timeout_s=args.mission_timeout, seed=args.seed,
         grace_s=args.grace, serve=args.missions is None, assignment=getattr(args, "assignment", "arrival"),
-        places=places, capacity=getattr(args, "capacity", 0),
+        places=places, capacity=getattr(args, "capacity", 0), trd_weight=getattr(args, "trd_weight", None),
     )  # fmt: skip
     try:
         check_id("fleet", args.fleet)

@@ -28,13 +28,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from corridor.protocol.codec import decode, encode
     from corridor.protocol.errors import ProtocolError
-    from corridor.protocol.keys import Keys
     from corridor.protocol.messages import HostStatus, ReservationsReply, ReservationsRequest, TaskList, TaskQuery
-    from corridor.protocol.transport import load_config, loopback_agent_config, open_bus
+    from corridor.protocol.transport import open_bus
 
-    check_client_arguments(args)
-    config = load_config(args.zenoh) if args.zenoh else loopback_agent_config(args.port)
-    keys = Keys(args.fleet)
+    config, keys = check_client_arguments(args)
 
     async def main() -> dict[str, Any]:
         result: dict[str, Any] = {"status": None, "reservations": None, "tasks": None}

@@ -143,12 +143,10 @@ def watch(args: argparse.Namespace) -> int:
 
     from corridor.protocol.codec import decode
     from corridor.protocol.errors import ProtocolError
-    from corridor.protocol.keys import Keys
     from corridor.protocol.messages import TaskEvent
-    from corridor.protocol.transport import load_config, loopback_agent_config, open_bus
+    from corridor.protocol.transport import open_bus
 
-    check_client_arguments(args)
-    config = load_config(args.zenoh) if args.zenoh else loopback_agent_config(args.port)
+    config, keys = check_client_arguments(args)
 
     async def main() -> int:
         stop = asyncio.Event()
@@ -157,7 +155,7 @@ def watch(args: argparse.Namespace) -> int:
             loop.add_signal_handler(sig, stop.set)
         seen = 0
         async with open_bus(config) as bus:
-            inbox = bus.subscribe(Keys(args.fleet).task_events, maxsize=4096)
+            inbox = bus.subscribe(keys.task_events, maxsize=4096)
             while not stop.is_set() and (args.count == 0 or seen < args.count):
                 try:
                     async with asyncio.timeout(0.5):
