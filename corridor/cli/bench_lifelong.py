@@ -11,7 +11,8 @@ tasks through the real task interface (`host/task/submit`): Poisson arrivals at 
 (`host/task/events`) for the latencies.
 
 Measured over `--duration` wall seconds (mission time = wall × `--time-scale`), one row per
-assignment rule (`--compare`: the chosen rule, then first-idle as the baseline, on the same seed):
+assignment rule and TrD weight (`--compare`: the chosen rule with TrD, then without, then
+first-idle without TrD as the baseline, on the same seed and task stream):
 - tasks submitted / refused / done / failed; throughput per sim-hour and per agent-hour;
 - task latency p50/p95 (queued → done) and assignment time p50/p99 (queued → assigned), sim s;
 - conflicts and the separation margin from the host's own validator; the host's loop lag p99;
@@ -44,7 +45,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resolution", type=float, default=None, help="metres per cell for image maps")
     parser.add_argument("--stops", type=int, default=2, help="stops per task")
     parser.add_argument("--assignment", choices=("arrival", "first-idle"), default="arrival")
-    parser.add_argument("--compare", action="store_true", help="also run first-idle as the baseline (same seed)")
+    parser.add_argument("--trd-weight", type=float, default=1.0, help="eq (19)'s traffic-density weight")
+    parser.add_argument(
+        "--compare", action="store_true",
+        help="also run the rule without TrD, and first-idle without TrD (the baseline), on the same seed",
+    )  # fmt: skip
     parser.add_argument("--time-scale", type=float, default=20.0, help="simulated seconds per wall second")
     parser.add_argument("--agents-per-process", type=int, default=50, help="agents per agent process")
     parser.add_argument("--state", metavar="DIR", default=None, help="the host's state directory (default: temp)")
@@ -97,7 +102,9 @@ async def _generate(bus: Any, keys: Any, docks: list[str], args: argparse.Namesp
         counts["submitted" if not reply.error else "refused"] += 1
 
 
-async def _row(args: argparse.Namespace, assignment: str, workspace: Any, state_dir: Path) -> dict[str, Any]:
+async def _row(
+    args: argparse.Namespace, assignment: str, trd_weight: float, workspace: Any, state_dir: Path
+) -> dict[str, Any]:
     from corridor.cli.bench_fleet import free_port
     from corridor.cli.up import stop_processes
     from corridor.host.config import HostConfig
@@ -115,7 +122,9 @@ async def _row(args: argparse.Namespace, assignment: str, workspace: Any, state_
         fleet="bench", expected_agents=args.agents,
         exploration=ExplorationConfig(n_agents=args.agents, steps=0, seed=args.seed),
         round_timeout_s=60.0, startup_timeout_s=180.0,
-        missions=FleetConfig(time_scale=args.time_scale, seed=args.seed, serve=True, assignment=assignment),
+        missions=FleetConfig(
+            time_scale=args.time_scale, seed=args.seed, serve=True, assignment=assignment, trd_weight=trd_weight
+        ),
         map_source="truth", state_dir=str(state_dir),
     )  # fmt: skip
     per = max(1, args.agents_per_process)
@@ -190,7 +199,8 @@ async def _row(args: argparse.Namespace, assignment: str, workspace: Any, state_
     sim_hours = elapsed * args.time_scale / 3600.0
     early = early or late
     return {
-        "map": args.map, "agents": args.agents, "assignment": assignment, "tasks_per_min": args.tasks_per_min,
+        "map": Path(args.map).name, "agents": args.agents, "assignment": assignment, "trd_weight": trd_weight,
+        "tasks_per_min": args.tasks_per_min,
         "wall_s": round(elapsed, 1), "sim_s": round(elapsed * args.time_scale, 1),
         "submitted": counts["submitted"], "refused": counts["refused"], "unanswered": counts["unanswered"],
         "done": finals["done"], "failed": finals["failed"],
@@ -217,24 +227,32 @@ def run(args: argparse.Namespace) -> int:
     if args.map == GENERATED:
         args.map, args.resolution = write_generated_warehouse(args.seed, args.agents), 1.0
     workspace = load_workspace_or_exit(args.map, args.resolution)
-    rules = [args.assignment] + (["first-idle"] if args.compare and args.assignment != "first-idle" else [])
+    if not (math.isfinite(args.trd_weight) and args.trd_weight >= 0):
+        raise UsageError(f"--trd-weight must be >= 0, got {args.trd_weight}")
+    rules = [(args.assignment, args.trd_weight)]
+    if args.compare:
+        rules += [(args.assignment, 0.0), ("first-idle", 0.0)]
     rows = []
-    for rule in rules:
+    for rule, weight in rules:
         print(
             f"bench lifelong: {args.agents} agents on {Path(args.map).name}, {args.tasks_per_min:g} tasks/min, "
-            f"{args.duration:g} s wall x{args.time_scale:g}, assignment {rule}", file=sys.stderr, flush=True,
+            f"{args.duration:g} s wall x{args.time_scale:g}, assignment {rule}, TrD weight {weight:g}",
+            file=sys.stderr, flush=True,
         )  # fmt: skip
         with tempfile.TemporaryDirectory(prefix="corridor-lifelong-") as temp:
-            state = Path(args.state) / rule if args.state else Path(temp) / "state"
-            row = asyncio.run(_row(args, rule, workspace, state))
+            state = Path(args.state) / f"{rule}-{weight:g}" if args.state else Path(temp) / "state"
+            row = asyncio.run(_row(args, rule, weight, workspace, state))
         rows.append(row)
         out = sys.stderr if args.json else sys.stdout
         for key, value in row.items():
             print(f"  {key:<24} {value:.3f}" if isinstance(value, float) else f"  {key:<24} {value}", file=out)
     result: dict[str, Any] = {"rows": rows}
-    if len(rows) == 2 and rows[1]["tasks_per_sim_hour"] > 0:
-        result["throughput_vs_first_idle"] = rows[0]["tasks_per_sim_hour"] / rows[1]["tasks_per_sim_hour"]
-        print(f"  throughput {rules[0]} / first-idle: {result['throughput_vs_first_idle']:.2f}x",
+    if len(rows) == 3 and rows[2]["tasks_per_sim_hour"] > 0:
+        base = rows[2]["tasks_per_sim_hour"]
+        result["throughput_vs_first_idle"] = rows[0]["tasks_per_sim_hour"] / base
+        result["throughput_without_trd_vs_first_idle"] = rows[1]["tasks_per_sim_hour"] / base
+        print(f"  throughput vs first-idle without TrD: {args.assignment} + TrD {result['throughput_vs_first_idle']:.2f}x,"
+              f" {args.assignment} alone {result['throughput_without_trd_vs_first_idle']:.2f}x",
               file=sys.stderr if args.json else sys.stdout)  # fmt: skip
     if args.json:
         emit_json(result)
