@@ -251,9 +251,9 @@ def run(args: argparse.Namespace) -> int:
         base = rows[2]["tasks_per_sim_hour"]
         result["throughput_vs_first_idle"] = rows[0]["tasks_per_sim_hour"] / base
         result["throughput_without_trd_vs_first_idle"] = rows[1]["tasks_per_sim_hour"] / base
-        print(f"  throughput vs first-idle without TrD: {args.assignment} + TrD {result['throughput_vs_first_idle']:.2f}x,"
-              f" {args.assignment} alone {result['throughput_without_trd_vs_first_idle']:.2f}x",
-              file=sys.stderr if args.json else sys.stdout)  # fmt: skip
+        with_trd, alone = result["throughput_vs_first_idle"], result["throughput_without_trd_vs_first_idle"]
+        print(f"  throughput vs first-idle without TrD: {args.assignment} + TrD {with_trd:.2f}x, "
+              f"{args.assignment} alone {alone:.2f}x", file=sys.stderr if args.json else sys.stdout)  # fmt: skip
     if args.json:
         emit_json(result)
     bad = [r for r in rows if r["failure"] or r["conflicts"] or r["min_separation_margin_m"] < 0]
