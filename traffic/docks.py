@@ -11,17 +11,38 @@ length of their shared boundary, so nobody may be there meanwhile) and the **bay
 the agent parks, in conflict with nothing). In: before → gate → bay; out: bay → gate → after.
 Measured before the gate existed: an agent leaving its dock came 0.476 m (< one diameter) from one
 passing on the lane, in windows the table saw as disjoint.
+
+The **way** of a dock is the straight line an agent drives in and out (`traffic.motion`): from the
+boundary of `before` and `after` through the gate's node to the bay, one lane width. A candidate is
+placed only where its way
+
+- keeps the agents' clearance from the obstacles, when the layout passes `way_fits` (exactly, to the
+  blocked cells: `way_keeps_margin`). `inside` (the AN polygon, drawn half a cell beyond the AN's
+  cell centres) alone let bays sit beside a shelf's end on 1 m-cell maps: measured on a generated
+  4 m-aisle warehouse, 5 bays whose way passed 0.17 m from a shelf, agents of radius 0.25 m
+  0.083 m inside it;
+- keeps one agent diameter (`LaneGraph.agent_diameter_m`) from every segment it is not in conflict
+  with: the lanes other than `before` and `after`, and the crossing legs of every junction
+  (`LaneGraph.crossing_legs`), so an agent waiting or crossing there never comes closer than the sum
+  of radii to one on the way, whatever the table's windows. Placing bays so (instead of giving the
+  gate more conflicts, which deadlocked hall runs) keeps the gate's zone to its two lane segments.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+import shapely
 from numpy.typing import NDArray
 
+from corridor.traffic.geometry import densify
 from corridor.traffic.lanes import LaneGraph, Segment
+from corridor.traffic.navarea import AreaOfNavigation
+from corridor.traffic.obstacle_margin import distance_to_obstacles
+from corridor.traffic.world import Workspace
 
 Points = NDArray[np.float64]
 
@@ -33,6 +54,25 @@ def _normal(points: Points) -> tuple[float, float]:
 
 
 DOCK_CLEARANCE_SHARE = 0.85  # a dock keeps this share of a lane width from every lane's centreline
+WAY_TOLERANCE_M = 1e-3  # as the lanes' clearance check (outermost lanes run on the AN's boundary)
+WAY_STEP_M = 0.05  # the way is checked at points this far apart
+
+
+def way_keeps_margin(an: AreaOfNavigation, radius_m: float) -> Callable[[Points], bool]:
+    """A `way_fits` for `add_docks`: whether every point of a polyline (densified to WAY_STEP_M)
+    keeps `radius_m` + e(x) from the AN's blocked cells (obstacles, unknown, the map's outside),
+    within WAY_TOLERANCE_M. The distance is exact, to the cells' squares
+    (`traffic.obstacle_margin.distance_to_obstacles` on the AN's grid): the AN's clearance field is
+    interpolated between cell centres and reads too much beside an obstacle's side on coarse cells
+    (1 m cells, 0.17 m from a shelf's end: 0.37 m)."""
+    blocked = Workspace(name="area of navigation (blocked cells)", occupied=~an.free, resolution_m=an.resolution_m)
+
+    def fits(points: Points) -> bool:
+        dense = densify(np.asarray(points, dtype=np.float64).reshape(-1, 2), step_m=WAY_STEP_M)
+        need = radius_m + an.error_points(dense) - WAY_TOLERANCE_M
+        return bool(np.all(distance_to_obstacles(blocked, dense) >= need))
+
+    return fits
 
 
 def _distance_to_polyline(points: Points, x: float, y: float) -> float:
@@ -55,13 +95,38 @@ def _exit_end(lanes: LaneGraph, before: str, after: str) -> int:
     return 0 if gaps[0] < gaps[1] else 1
 
 
-def add_docks(lanes: LaneGraph, *, count: int, inside: Any, spacing_m: float | None = None) -> list[str]:
+def _segment_geometry(lanes: LaneGraph) -> tuple[list[str], shapely.STRtree]:
+    """Every segment's drivable geometry (a lane's polyline, a junction's crossing legs), in an
+    STRtree, with the segment ids in the tree's order."""
+    ids: list[str] = []
+    geometry = []
+    for segment_id, segment in lanes.segments.items():
+        if segment.kind == "lane":
+            points = segment.polyline_m
+            geometry.append(shapely.LineString(points) if len(points) > 1 else shapely.Point(points[0]))
+        else:
+            legs = lanes.crossing_legs(segment_id)
+            geometry.append(shapely.MultiLineString(list(legs)) if legs else shapely.Point(segment.polyline_m[0]))
+        ids.append(segment_id)
+    return ids, shapely.STRtree(geometry)
+
+
+def add_docks(
+    lanes: LaneGraph,
+    *,
+    count: int,
+    inside: Any,
+    spacing_m: float | None = None,
+    way_fits: Callable[[Points], bool] | None = None,
+) -> list[str]:
     """Add up to `count` dock spurs to the lane graph (module docstring); returns their ids.
 
-    `inside(x, y) -> bool` says whether a point is in the area of navigation. Candidates are the
-    boundaries between consecutive segments of every corridor's outermost lanes, tried in a
-    deterministic order spread over the corridors; docks are at least `spacing_m` apart (default
-    two lane widths).
+    `inside(x, y) -> bool` says whether a point is in the area of navigation; `way_fits(points) ->
+    bool`, when given, whether a dock's way (a (2, 2) polyline) keeps the agents' clearance from the
+    obstacles (`way_keeps_margin`). Candidates are the boundaries between consecutive segments of
+    every corridor's outermost lanes, tried in a deterministic order spread over the corridors;
+    docks are at least `spacing_m` apart (default two lane widths), and their ways keep one agent
+    diameter from every segment but the two beside them (module docstring).
     """
     width = lanes.lane_width_m
     spacing = 2.0 * width if spacing_m is None else spacing_m
@@ -87,6 +152,7 @@ def add_docks(lanes: LaneGraph, *, count: int, inside: Any, spacing_m: float | N
     candidates.sort(key=lambda c: (c[0] % 7, c[0], c[1]))
     junctions = [(seg.polyline_m[0], seg.length_m / 2.0) for seg in lanes.segments.values() if seg.kind == "junction"]
     lane_points = {sid: seg.polyline_m for sid, seg in lanes.segments.items() if seg.kind == "lane"}
+    geometry_ids, geometry = _segment_geometry(lanes)  # before any dock: gates and bays are not in it
     docks: list[str] = []
     placed: list[tuple[float, float]] = []
     for _, before, after, (x, y) in candidates:
@@ -99,9 +165,16 @@ def add_docks(lanes: LaneGraph, *, count: int, inside: Any, spacing_m: float | N
             continue
         if any(_distance_to_polyline(pts, x, y) < DOCK_CLEARANCE_SHARE * width for pts in lane_points.values()):
             continue
+        bx, by = lanes.segments[before].polyline_m[[0, -1]][_exit_end(lanes, before, after)]
+        way = np.array([[bx, by], [x, y]], dtype=np.float64)
+        if way_fits is not None and not way_fits(way):
+            continue
+        reach = lanes.agent_diameter_m - WAY_TOLERANCE_M  # closer than one diameter (lanes w ≥ d apart are fine)
+        near = geometry.query(shapely.LineString(way), predicate="dwithin", distance=reach)
+        if any(geometry_ids[k] not in (before, after) for k in near.tolist()):
+            continue
         dock_id = f"dock:{len(docks)}"
         gate_id = f"gate:{len(docks)}"
-        bx, by = lanes.segments[before].polyline_m[[0, -1]][_exit_end(lanes, before, after)]
         gate = Segment(
             segment_id=gate_id, kind="junction", length_m=width,
             polyline_m=np.array([[(bx + x) / 2.0, (by + y) / 2.0]]), node=gate_id,

@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 
 from corridor.traffic.agent_types import AgentSpec
 from corridor.traffic.controller import Layout
+from corridor.traffic.docks import way_keeps_margin
 from corridor.traffic.geometry import densify
 from corridor.traffic.lanes import LaneGraph, build_lanes
 from corridor.traffic.map_error import MapErrorModel, MapQuality, ShrinkReport, envelope_type, navigation_areas
@@ -130,7 +131,7 @@ def build_typed_layout(
         segment_length_m=segment_length_m,
         lane_fits=lambda points: lane_keeps_margin(shared, points, radius),
     )
-    docks = add_docks(lanes, count=2 * n_agents + 2, inside=shared.contains)
+    docks = add_docks(lanes, count=2 * n_agents + 2, inside=shared.contains, way_fits=way_keeps_margin(shared, radius))
     if len(docks) < (n_agents + 1 if docks_required else 1):
         raise ValueError(f"the map has room for {len(docks)} docks, a fleet of {n_agents} needs {n_agents + 1}")
     per_type: dict[str, Planner] = {}

@@ -87,6 +87,7 @@ class LaneGraph:
 
     lane_width_m: float
     strategy: int
+    agent_diameter_m: float = 0.0  # the biggest agent's: what `conflicting` keeps apart
     segments: dict[str, Segment] = field(default_factory=dict)
     lanes: dict[str, Lane] = field(default_factory=dict)
     edge_lanes: dict[tuple[Hashable, Hashable], list[str]] = field(default_factory=dict)
@@ -94,6 +95,7 @@ class LaneGraph:
     _distance_cache: dict[str, dict[SegmentId, float]] = field(default_factory=dict)
     _conflicts: dict[str, tuple[str, ...]] = field(default_factory=dict)
     _midpoints: dict[str, tuple[float, float]] = field(default_factory=dict)
+    _legs: dict[str, tuple[Points, ...]] = field(default_factory=dict)
 
     # SegmentGraph -----------------------------------------------------------------------------
     def segment_ids(self) -> list[SegmentId]:
@@ -112,6 +114,13 @@ class LaneGraph:
     def conflicting(self, segment_id: SegmentId) -> tuple[SegmentId, ...]:
         """Segments too close to this one to be held at the same time (see `_geometric_conflicts`)."""
         return self._conflicts.get(str(segment_id), ())
+
+    def crossing_legs(self, junction_id: str) -> tuple[Points, ...]:
+        """The straight lines an agent crossing junction `junction_id` drives (`traffic.motion`:
+        lane end → node → lane start): (2, 2) arrays node → each lane end that touches it (or, for a
+        corridor too short for lanes, node → the neighbouring junction's node). Empty for a segment
+        that is no junction of the roadmap (a lane, a dock's gate or bay)."""
+        return self._legs.get(junction_id, ())
 
     def heuristic_s(self, goal: SegmentId, speed: float) -> dict[SegmentId, float]:
         """Least time from entering each segment to entering `goal` (reverse Dijkstra, metres
@@ -238,7 +247,7 @@ def build_lanes(
     if strategy not in (1, 2):
         raise LaneError(f"strategy must be 1 (fixed lanes) or 2 (lane changes), got {strategy}")
     w = lane_width(agent_diameter_m, navigation_error_m)
-    graph = LaneGraph(lane_width_m=w, strategy=strategy)
+    graph = LaneGraph(lane_width_m=w, strategy=strategy, agent_diameter_m=agent_diameter_m)
     n_lanes: dict[tuple[Hashable, Hashable], int] = {}
     for a, b, data in roadmap.edges(data=True):
         clearance = data.get("min_clearance_m")
@@ -359,7 +368,11 @@ def build_lanes(
                         if roomy and float(np.hypot(*(leave - enter))) <= 1.2 * w:
                             link(x.segment_ids[i], y.segment_ids[j])
     _size_junctions_by_their_crossings(graph)
-    graph._conflicts = _geometric_conflicts(graph, clearance_m=agent_diameter_m)
+    ends, hold_points = _crossings(graph)
+    for junction_id, points in ends.items():
+        node_xy = graph.segments[junction_id].polyline_m[0]
+        graph._legs[junction_id] = tuple(np.array([node_xy, end]) for end in points if np.hypot(*(end - node_xy)) > 0)
+    graph._conflicts = _geometric_conflicts(graph, ends, hold_points, clearance_m=agent_diameter_m)
     return graph
 
 
@@ -384,16 +397,12 @@ def _size_junctions_by_their_crossings(graph: LaneGraph) -> None:
             graph.segments[junction_id] = replace(junction, length_m=2.0 * leg)
 
 
-def _geometric_conflicts(graph: LaneGraph, *, clearance_m: float) -> dict[str, tuple[str, ...]]:
-    """Pairs of segments whose agents could come closer than `clearance_m` (one agent diameter):
-    where a jagged centreline folds its lanes onto each other, lanes of corridors meeting at an
-    acute angle, a junction whose crossing passes near the waiting point of a lane end. Left out:
-    consecutive segments of one lane (agents wait a lane width before the end, see
-    `LaneGraph.trajectory`) and a junction with the lane ends whose waiting point is clear of its
-    crossings. Symmetric."""
-    import shapely
-    from shapely import STRtree
-
+def _crossings(
+    graph: LaneGraph,
+) -> tuple[dict[str, list[NDArray[np.float64]]], dict[tuple[str, str], NDArray[np.float64]]]:
+    """Per junction, the far ends of its crossing legs (the lane ends touching it, or the node of a
+    junction it touches directly); per (junction, lane segment beside it), the lane's hold points
+    (where an agent waits before the junction, and where it starts or parks)."""
     ids = list(graph.segments)
     ends: dict[str, list[NDArray[np.float64]]] = {s: [] for s in ids if graph.segments[s].kind == "junction"}
     hold_points: dict[tuple[str, str], NDArray[np.float64]] = {}
@@ -426,6 +435,26 @@ def _geometric_conflicts(graph: LaneGraph, *, clearance_m: float) -> dict[str, t
         for other in graph._successors[junction]:
             if graph.segments[other].kind == "junction":
                 ends[junction].append(graph.segments[other].polyline_m[0])
+    return ends, hold_points
+
+
+def _geometric_conflicts(
+    graph: LaneGraph,
+    ends: Mapping[str, Sequence[NDArray[np.float64]]],
+    hold_points: Mapping[tuple[str, str], NDArray[np.float64]],
+    *,
+    clearance_m: float,
+) -> dict[str, tuple[str, ...]]:
+    """Pairs of segments whose agents could come closer than `clearance_m` (one agent diameter):
+    where a jagged centreline folds its lanes onto each other, lanes of corridors meeting at an
+    acute angle, a junction whose crossing passes near the waiting point of a lane end. Left out:
+    consecutive segments of one lane (agents wait a lane width before the end, see
+    `LaneGraph.trajectory`) and a junction with the lane ends whose waiting point is clear of its
+    crossings (`ends`, `hold_points`: `_crossings`). Symmetric."""
+    import shapely
+    from shapely import STRtree
+
+    ids = list(graph.segments)
     geometry = []
     for s in ids:
         segment = graph.segments[s]
