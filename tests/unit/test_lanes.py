@@ -297,6 +297,27 @@ def test_corridors_meeting_at_an_acute_angle_get_geometric_conflicts() -> None:
     assert plan is not None and all(not (s == first_2 and t_in < 50.0) for s, t_in, _ in plan.windows)
 
 
+def test_crossing_legs_run_from_the_node_to_every_lane_end_touching_it() -> None:
+    lanes = build_lanes(
+        _one_lane_with_pockets(), agent_diameter_m=DIAMETER_M, navigation_error_m=ERROR_M, segment_length_m=2.0
+    )
+    assert lanes.agent_diameter_m == DIAMETER_M
+    for junction in ("j:J1", "j:J2", "j:a1"):
+        node = lanes.segments[junction].polyline_m[0]
+        beside = {str(s) for s in lanes.successors(junction)} | {
+            str(s) for s in lanes.segment_ids() if junction in lanes.successors(s)
+        }
+        ends = [lanes.segments[s].polyline_m[[0, -1]] for s in beside]
+        legs = lanes.crossing_legs(junction)
+        assert len(legs) == len(beside) == (3 if junction != "j:a1" else 1)  # one two-way lane per corridor
+        for leg in legs:
+            assert leg.shape == (2, 2) and np.allclose(leg[0], node)
+            assert any(np.allclose(leg[1], end) for pair in ends for end in pair)
+            # the near end: the crossing stays inside the junction zone
+            assert float(np.hypot(*(leg[1] - node))) <= lanes.segments[junction].length_m / 2.0 + 1e-9
+    assert lanes.crossing_legs(lanes.lanes["J1-J2/0"].segment_ids[0]) == ()
+
+
 def test_a_dock_added_off_the_lane_is_planned_to() -> None:
     lanes = build_lanes(_straight(0.6), agent_diameter_m=DIAMETER_M, navigation_error_m=ERROR_M, segment_length_m=2.0)
     lane = lanes.lanes["A-B/0"].segment_ids
