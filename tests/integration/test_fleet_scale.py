@@ -73,17 +73,11 @@ def test_fifty_agents_on_the_warehouse_run_to_the_end_without_a_crash_or_conflic
     assert "times must be strictly increasing" not in err
     summary = json_summary(out)
     assert summary["agents"] == 50
-    failure = summary["failure"]
-    if failure is not None:
-        # Open defect, found by issue 14's check against the truth and reported, not hidden: on this
-        # 1 m-cell map a few agents pass shelf corners 0.03-0.09 m closer than their radius where a
-        # junction crossing cuts the corner. The run says so (exit 1, `failure` names it); nothing
-        # else may fail, and the overlap stays bounded.
-        assert host.returncode == 1 and "into a true obstacle" in failure, (failure, err[-3000:])
-        assert min(summary["min_obstacle_margin_m"].values()) > -0.15
-        summary = {**summary, "failure": None}
-    else:
-        assert host.returncode == 0, err[-3000:]
+    # was (issue 14's check against the truth): a few agents 0.03-0.09 m inside a shelf, where bays
+    # sat beside a shelf's end (the AN polygon reaches the obstacles' faces on 1 m cells); bays now
+    # keep their way radius + e(x) from the blocked cells (traffic.docks)
+    assert host.returncode == 0, (summary["failure"], err[-3000:])
+    assert min(summary["min_obstacle_margin_m"].values()) >= 0.0
     check_clean(summary, missions=50)
 
 

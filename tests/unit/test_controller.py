@@ -126,9 +126,10 @@ def test_a_backlog_in_the_host_is_not_lateness() -> None:
 
 @pytest.mark.xfail(
     strict=True,
-    reason="open defect (README, 'Known defects'): with the junction-cluster roadmap of issue 12 a bay's way in "
-    "passes 0.35 m from an agent waiting in a nearby junction; the gate conflicts only with its two lane "
-    "segments. Adding geometric conflicts to the gate deadlocked the hall runs; left for the next change.",
+    reason="open defect (README, 'Known defects'): r2, late again before its re-planned plan began, is taken to "
+    "be in its goal dock (Dispatcher._current_segment: no window holds the plan's first knot, 'now', so it returns "
+    "the last one) and re-planned from there: its plan jumps 44 m, and the straight line between its reports "
+    "passes 0.35 m from r1. The fix is in traffic/dispatcher.py (not this change's file).",
 )
 def test_a_really_late_agent_is_replanned_and_the_run_stays_conflict_free() -> None:
     controller, positions = core("hall", 6, 2, seed=1)

@@ -112,7 +112,8 @@ def test_the_exact_way_check_rejects_a_bay_beside_a_shelf_end_that_the_clearance
     occupied = np.zeros((12, 12), dtype=np.bool_)
     occupied[5:7, 6:10] = True  # a shelf: x in [6, 10], y in [5, 7]
     truth = Workspace(name="shelf", occupied=occupied, resolution_m=1.0)
-    an = area_from_workspace(truth, AgentType(radius_m=0.25, absolute_error_m=0.03, relative_error=0.0, corner_error_m=0.0))
+    kind = AgentType(radius_m=0.25, absolute_error_m=0.03, relative_error=0.0, corner_error_m=0.0)
+    an = area_from_workspace(truth, kind)
     way = np.array([[5.83, 7.53], [5.83, 5.5]])  # from a lane above the shelf down beside its end
     bay = way[-1:]
     assert float(distance_to_obstacles(truth, bay)[0]) == pytest.approx(0.17)
@@ -133,10 +134,8 @@ def test_fifty_agents_on_a_4m_aisle_warehouse_keep_the_true_obstacles_away() -> 
     typed = build_typed_layout(grid, resolution_m=1.0, specs=[SIM], n_agents=50, planners=False)
     ids = [f"r{i + 1}" for i in range(50)]
     poses = start_poses(truth, n_agents=50, seed=0, radius_m=SIM.radius_m)
-    run = run_fleet(
-        typed, type_of=dict.fromkeys(ids, "sim"), positions={a: (p.x_m, p.y_m) for a, p in zip(ids, poses, strict=True)},
-        missions_per_agent=1, truth=truth,
-    )  # fmt: skip
+    positions = {a: (p.x_m, p.y_m) for a, p in zip(ids, poses, strict=True)}
+    run = run_fleet(typed, type_of=dict.fromkeys(ids, "sim"), positions=positions, missions_per_agent=1, truth=truth)
     assert run.failure is None, run.failure
     assert run.missions_completed == 50 and run.conflicts == 0
     assert run.obstacle is not None and run.obstacle.min_margin_m >= 0.0

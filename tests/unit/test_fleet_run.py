@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from corridor.maps import load_workspace
 from corridor.traffic.agent_types import BUILTIN_TYPES, parse_mix
@@ -46,12 +45,11 @@ def test_mixed_fleet_on_the_true_map() -> None:
     assert run.min_separation_margin_m >= 0.0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="open defect (README, 'Known defects'): on this explored map the dispatcher of the final traffic core "
-    "leaves 4 of 5 agents stuck (a failed run, reported as such); the obstacle margin itself is not the failure.",
-)
 def test_explored_map_layout_keeps_the_true_obstacles_away() -> None:
+    # was: 4 of 6 agents deadlocked, waiting for each other on one-lane corridors (README, 'Known
+    # defects': waiting agents in one-lane aisles); two of its bays' ways ran closer than r + e(x) to
+    # unknown cells and are no longer placed (traffic.docks), and with the bays the goals changed.
+    # The deadlock itself is not fixed.
     workspace = load_workspace("hall")
     config = ExplorationConfig(steps=20)
     result = run_exploration(workspace, config)
