@@ -25,7 +25,9 @@ distance from the centreline to the nearest obstacle).
 5. Geometric conflicts (`LaneGraph.conflicting`): segments whose agents could come closer than
    one diameter although the table sees different segments (lanes of corridors meeting at an
    acute angle, a junction crossing passing a lane end's waiting point) are held exclusively
-   together by the planner and checked together by the validator.
+   together by the planner and checked together by the validator. A junction's crossings are
+   straight legs from its node to the lane ends touching it (`LaneGraph.crossing_legs`, what
+   `traffic.docks` keeps a bay's way in clear of).
 6. `LaneGraph.trajectory` turns a plan into timed positions with the one trajectory model,
    `traffic.motion.trajectory_of` (start mid-segment, wait before the exit, junctions through
    their node, lane change as a sideways step): on seeded random instances (12 agents, mixed

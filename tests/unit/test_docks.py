@@ -156,3 +156,39 @@ def test_lanes_and_crossing_legs_keep_the_clearance_on_the_4m_aisle_warehouse(se
         dense = densify(points, step_m=0.05)
         need = SIM.radius_m + an.error_points(dense) - WAY_TOLERANCE_M
         assert np.all(distance_to_obstacles(truth, dense) >= need), points.tolist()
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="open defect (README, 'Known defects'): traffic.controller.build_layout places docks without "
+    "`way_fits`; on the built-in warehouse one bay's way runs 0.195 m from an obstacle (radius 0.25 m).",
+)
+def test_the_core_layout_keeps_dock_ways_clear_of_the_true_obstacles() -> None:
+    from corridor.maps import load_workspace
+    from corridor.traffic.controller import build_layout
+
+    truth = load_workspace("warehouse")
+    core = build_layout(
+        np.where(truth.free, 1, -1).astype(np.int8), resolution_m=truth.resolution_m, robot_radius_m=0.25,
+        navigation_error_m=0.1, segment_length_m=1.0, n_agents=6,
+    )  # fmt: skip
+    for dock in core.docks:
+        (gate,) = core.lanes.successors(dock)
+        bay, middle = core.lanes.segments[dock].polyline_m[0], core.lanes.segments[str(gate)].polyline_m[0]
+        dense = densify(np.array([2 * middle - bay, bay]), step_m=0.05)
+        assert np.all(distance_to_obstacles(truth, dense) >= 0.25 + core.an.error_points(dense) - WAY_TOLERANCE_M), dock
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="open defect (README, 'Known defects'): on 1 m cells the safe roadmap's single lanes can pass closer "
+    "than the radius to a wall (floor_plan seed 1: -0.248 m); lane_fits checks only corridors of 2+ lanes.",
+)
+def test_lanes_of_a_1m_cell_floor_plan_keep_the_radius_from_the_true_walls() -> None:
+    truth = as_workspace(generate("floor_plan", seed=1), name="floor_plan-1", resolution_m=1.0)
+    grid = np.where(truth.free, 1, -1).astype(np.int8)
+    typed = build_typed_layout(grid, resolution_m=1.0, specs=[SIM], n_agents=4, planners=False, docks_required=False)
+    for segment in typed.lanes.segments.values():
+        if segment.kind == "lane":
+            dense = densify(segment.polyline_m, step_m=0.05)
+            assert np.all(distance_to_obstacles(truth, dense) >= SIM.radius_m), segment.segment_id
