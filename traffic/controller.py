@@ -64,7 +64,7 @@ from numpy.typing import NDArray
 
 from corridor.traffic.admission import ARRIVAL_UNSEEN, Limits, Report, check_arrival
 from corridor.traffic.dispatcher import FINAL, AgentStatus, Dispatch, Dispatcher, MissionParams
-from corridor.traffic.docks import add_docks
+from corridor.traffic.docks import add_docks, way_keeps_margin
 from corridor.traffic.events import (
     AgentDisconnected,
     AgentDismissed,
@@ -143,7 +143,9 @@ def build_layout(
         segment_length_m=segment_length_m,
         lane_fits=lambda points: _clear(an, points, robot_radius_m + navigation_error_m),
     )
-    docks = add_docks(lanes, count=2 * n_agents + 2, inside=an.contains)
+    docks = add_docks(
+        lanes, count=2 * n_agents + 2, inside=an.contains, way_fits=way_keeps_margin(an, robot_radius_m)
+    )
     if len(docks) < (n_agents + 1 if docks_required else 1):
         raise ValueError(f"the map has room for {len(docks)} docks, a fleet of {n_agents} needs {n_agents + 1}")
     return Layout(an=an, planner=planner, lanes=lanes, docks=tuple(docks))
