@@ -65,6 +65,7 @@ class AgentStatus(enum.StrEnum):
 
 
 FINAL = frozenset({AgentStatus.DONE, AgentStatus.LOST, AgentStatus.STUCK})
+UNJAM_TRIES = 3  # other docks tried per waiting agent to break a deadlock
 ACTIVE = frozenset({AgentStatus.MOVING, AgentStatus.WAITING})
 
 
@@ -151,6 +152,7 @@ class Dispatcher:
         self.events: list[str] = []
         self._reach_cache: dict[frozenset[str], dict[str, set[str]]] = {}
         self._retry_cursor = 0
+        self._unjam_cursor = 0
         self.disconnected: set[str] = set()  # issue 10: silent agents, holding their segment, not planned
         self.serve = params.missions_per_agent == 0  # issue 11: goals come from tasks
         self.task_events: list[TaskProgress] = []  # drained by the controller
@@ -604,11 +606,41 @@ class Dispatcher:
                 for a in active
             )
         ):
-            # nobody moves and nothing can change: every one of them waits for another (deadlock)
+            # nobody moves and nothing can change: every one of them waits for another (deadlock).
+            # First try to break the circle: a waiting agent takes another free dock as its goal
+            # (a detour when it serves a task: its stops stay), which moves it out of the others' way
+            unjammed = self._unjam(active, now_s)
+            if unjammed is not None:
+                sent.append(unjammed)
+                return sent
             for agent in active:
                 agent.status = AgentStatus.STUCK
                 self.events.append(f"{agent.agent_id}: deadlocked with {len(active) - 1} other waiting agent(s)")
         return sent
+
+    def _unjam(self, waiting: list[_Agent], now_s: float) -> Dispatch | None:
+        """A deadlock of waiting agents (see `retry`): the first agent, in a rotating order, that
+        can be planned to another free dock reachable from where it holds gets that dock as its
+        goal (UNJAM_TRIES docks each, seeded). None when no agent can move: they are stuck."""
+        if not waiting:
+            return None
+        start = self._unjam_cursor % len(waiting)
+        self._unjam_cursor += 1
+        for agent in waiting[start:] + waiting[:start]:
+            reachable = self._reachable(agent, agent.segment)
+            choices = [d for d in self._free_docks(agent) if d in reachable and d != agent.goal]
+            if not choices:
+                continue
+            previous = agent.goal
+            picks = self.rng.permutation(len(choices))[:UNJAM_TRIES]
+            for k in picks:
+                agent.goal = choices[int(k)]
+                dispatch = self._plan(agent, agent.segment, now_s + self.params.start_margin_s)
+                if dispatch is not None:
+                    self.events.append(f"{agent.agent_id}: deadlock broken: goes to {agent.goal} instead of {previous}")
+                    return dispatch
+            agent.goal = previous
+        return None
 
     def on_arrived(self, agent_id: str, plan_id: str, now_s: float) -> list[Dispatch]:
         """The agent reports it finished `plan_id` (parked at its goal)."""

@@ -75,3 +75,23 @@ def test_explored_map_layout_keeps_the_true_obstacles_away() -> None:
     run = run_fleet(layout, type_of=mix.assign(ids), positions=positions, missions_per_agent=1, truth=workspace)
     assert run.failure is None, run.failure
     assert run.obstacle is not None and run.obstacle.min_margin_m >= 0.0
+
+
+def test_a_deadlock_of_waiting_agents_is_broken_by_another_dock() -> None:
+    """Warehouse, 30 agents × 3 missions: before deadlocks were broken, seeds 1, 2 and 5 ended with
+    6-12 agents waiting for each other in one-lane aisles (all marked stuck)."""
+    workspace = load_workspace("warehouse")
+    layout = build_typed_layout(
+        ~workspace.occupied, resolution_m=workspace.resolution_m, specs=[BUILTIN_TYPES["sim"]], n_agents=30,
+        planners=False, docks_required=False,
+    )  # fmt: skip
+    ids = [f"r{i + 1}" for i in range(30)]
+    for seed in (1, 2, 5):
+        poses = start_poses(workspace, n_agents=30, seed=seed, radius_m=0.3)
+        positions = {a: (p.x_m, p.y_m) for a, p in zip(ids, poses, strict=True)}
+        run = run_fleet(
+            layout, type_of=dict.fromkeys(ids, "sim"), positions=positions, missions_per_agent=3, seed=seed,
+            truth=workspace,
+        )  # fmt: skip
+        assert run.agents_stuck == () and run.missions_completed == 90, (seed, run)
+        assert run.conflicts == 0 and run.min_separation_margin_m >= 0
