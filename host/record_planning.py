@@ -1,9 +1,9 @@
 """Rerun logging of single-agent planning (DESIGN §4): AN, roadmaps, routes, splines, clearance.
 
-Each function takes a `rr.RecordingStream` and the result objects of `traffic.navarea`,
-`traffic.roadmap` and `traffic.spline`. Geometry is in the grid frame, metres, as 3D primitives
-just above z = 0 (like `host.recorder`, which places `world/` in the map frame), grids as
-`rr.GridMap` (`host.recorder.grid_map`).
+Each function takes a `rr.RecordingStream` (or the recorder's `record_sinks.RecordingSinks`) and
+the result objects of `traffic.navarea`, `traffic.roadmap` and `traffic.spline`. Geometry is in
+the grid frame, metres, as 3D primitives just above z = 0 (like `host.recorder`, which places
+`world/` in the map frame), grids as `rr.GridMap` (`host.recorder.grid_map`).
 
 Entities:
     world/an/<type>              AN boundary rings (static); world/an/<type>/mask the AN cells
@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import networkx as nx
 import numpy as np
@@ -30,6 +31,9 @@ from corridor.traffic.navarea import AreaOfNavigation
 from corridor.traffic.roadmap import FastRoadmap, Route
 from corridor.traffic.spline import TimedPath
 from corridor.traffic.world import Workspace
+
+if TYPE_CHECKING:
+    from corridor.host.record_sinks import LogTarget
 
 MODE_COLOURS = {"safe": (40, 170, 60), "fast": (30, 110, 230)}
 AN_COLOUR = (120, 120, 120)
@@ -55,7 +59,7 @@ def _rings(an: AreaOfNavigation) -> Iterable[NDArray[np.float64]]:
             yield np.asarray(hole.coords)
 
 
-def log_area_of_navigation(rec: rr.RecordingStream, an: AreaOfNavigation) -> None:
+def log_area_of_navigation(rec: LogTarget, an: AreaOfNavigation) -> None:
     """world/an/<type>: the boundary rings of the AN, and its cells as a grid."""
     entity = f"world/an/{an.agent_type.name}"
     strips = [_xyz(ring, 0.01) for ring in _rings(an)]
@@ -64,7 +68,7 @@ def log_area_of_navigation(rec: rr.RecordingStream, an: AreaOfNavigation) -> Non
     rec.log(f"{entity}/mask", _grid(mask, an.resolution_m, "RvizMap", z_m=-0.012), static=True)
 
 
-def log_safe_roadmap(rec: rr.RecordingStream, roadmap: nx.Graph, *, entity: str = "world/roadmap/safe") -> None:
+def log_safe_roadmap(rec: LogTarget, roadmap: nx.Graph, *, entity: str = "world/roadmap/safe") -> None:
     """The centreline graph: edge polylines and nodes (junctions dark, ends light)."""
     strips = [_xyz(data["polyline"], 0.02) for _, _, data in roadmap.edges(data=True)]
     labels = [f"{u}-{v} {data['length_m']:.1f} m" for u, v, data in roadmap.edges(data=True)]
@@ -86,7 +90,7 @@ def log_safe_roadmap(rec: rr.RecordingStream, roadmap: nx.Graph, *, entity: str 
         )
 
 
-def log_fast_roadmap(rec: rr.RecordingStream, fast: FastRoadmap, *, entity: str = "world/roadmap/fast") -> None:
+def log_fast_roadmap(rec: LogTarget, fast: FastRoadmap, *, entity: str = "world/roadmap/fast") -> None:
     """The visibility graph: edges and vertices."""
     vertices = fast.vertices_m
     strips = [_xyz(vertices[[u, v]], 0.015) for u, v in fast.graph.edges]
@@ -99,7 +103,7 @@ def log_fast_roadmap(rec: rr.RecordingStream, fast: FastRoadmap, *, entity: str 
         )
 
 
-def log_route(rec: rr.RecordingStream, route: Route, *, prefix: str = "world/plan") -> None:
+def log_route(rec: LogTarget, route: Route, *, prefix: str = "world/plan") -> None:
     """world/plan/<mode>/route: the graph-like route and its configuration points."""
     colour = MODE_COLOURS.get(route.mode, (200, 200, 200))
     entity = f"{prefix}/{route.mode}/route"
@@ -116,9 +120,7 @@ def log_route(rec: rr.RecordingStream, route: Route, *, prefix: str = "world/pla
     )
 
 
-def log_timed_path(
-    rec: rr.RecordingStream, path: TimedPath, *, prefix: str = "world/plan", step_s: float = 0.5
-) -> None:
+def log_timed_path(rec: LogTarget, path: TimedPath, *, prefix: str = "world/plan", step_s: float = 0.5) -> None:
     """world/plan/<mode>/spline (static) and a point moving along it on the `sim_time` timeline."""
     colour = MODE_COLOURS.get(path.mode, (200, 200, 200))
     entity = f"{prefix}/{path.mode}/spline"
@@ -140,7 +142,7 @@ def log_timed_path(
 
 
 def log_clearance(
-    rec: rr.RecordingStream,
+    rec: LogTarget,
     an: AreaOfNavigation,
     *,
     entity: str = "world/clearance",
@@ -161,7 +163,7 @@ def log_clearance(
 
 
 def log_planning(
-    rec: rr.RecordingStream,
+    rec: LogTarget,
     an: AreaOfNavigation,
     *,
     safe_roadmap: nx.Graph | None = None,

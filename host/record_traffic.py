@@ -1,9 +1,10 @@
 """Rerun logging of the traffic layer (DESIGN §4): lanes, segments coloured by occupancy, and the
 reserved windows of every agent. Also the one agent palette every recording uses.
 
-Each function takes a `rr.RecordingStream` and the objects of `traffic.lanes` and
-`traffic.occupancy`. Geometry is in the grid frame, metres, as 3D primitives at small heights
-above z = 0 (like `host.recorder`, which places `world/` in the map frame).
+Each function takes a `rr.RecordingStream` (or the recorder's `record_sinks.RecordingSinks`) and
+the objects of `traffic.lanes` and `traffic.occupancy`. Geometry is in the grid frame, metres, as
+3D primitives at small heights above z = 0 (like `host.recorder`, which places `world/` in the
+map frame).
 
 Entities:
     world/lanes                  every lane's centre line (static), class = its direction
@@ -27,6 +28,7 @@ import math
 import re
 import zlib
 from collections.abc import Iterable
+from typing import TYPE_CHECKING
 
 import numpy as np
 import rerun as rr
@@ -34,6 +36,9 @@ from numpy.typing import NDArray
 
 from corridor.traffic.lanes import LaneGraph
 from corridor.traffic.occupancy import OccupancyTable, Reservation
+
+if TYPE_CHECKING:
+    from corridor.host.record_sinks import LogTarget
 
 # Segment states (class ids of world/segments): colours chosen apart from the agent palette.
 SEGMENT_CLASSES = {0: ("free", (170, 170, 170)), 1: ("reserved within the horizon", (250, 170, 30)),
@@ -82,7 +87,7 @@ def circle(centre: tuple[float, float], radius_m: float, z_m: float, n: int = 32
     )
 
 
-def log_legends(rec: rr.RecordingStream) -> None:
+def log_legends(rec: LogTarget) -> None:
     """Static annotation contexts: what the classes of world/segments and world/lanes mean."""
     rec.log(
         "world/segments",
@@ -98,7 +103,7 @@ def log_legends(rec: rr.RecordingStream) -> None:
     )  # fmt: skip
 
 
-def log_lanes(rec: rr.RecordingStream, lanes: LaneGraph, *, entity: str = "world/lanes") -> None:
+def log_lanes(rec: LogTarget, lanes: LaneGraph, *, entity: str = "world/lanes") -> None:
     """Static: the centre line of every lane, class (and colour) = its direction."""
     strips: list[NDArray[np.float64]] = []
     classes: list[int] = []
@@ -135,7 +140,7 @@ def segment_states(lanes: LaneGraph, table: OccupancyTable, t_s: float, *, horiz
 
 
 def log_occupancy(
-    rec: rr.RecordingStream,
+    rec: LogTarget,
     lanes: LaneGraph,
     table: OccupancyTable,
     *,
@@ -175,7 +180,7 @@ def log_occupancy(
 
 
 def log_reserved_windows(
-    rec: rr.RecordingStream,
+    rec: LogTarget,
     lanes: LaneGraph,
     reservations: Iterable[Reservation],
     *,

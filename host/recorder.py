@@ -1,7 +1,9 @@
 """The Rerun recording of a run (DESIGN §4): the host's entry point to rerun.
 
 One recording per run, saved to a `.rrd` file and/or streamed live (`serve_port`: a gRPC server on
-loopback a viewer connects to; `connect_url`: a running viewer). Every recording carries a default
+loopback a viewer connects to, with rerun's web viewer beside it on `web_port`; `connect_url`: a
+running viewer). A long run rotates its file (`rotation`: `<stem>.0001.rrd`, ... each viewable on
+its own; `host.record_sinks`). Every recording carries a default
 blueprint (`blueprint()`), so it opens readable: a top-down map of `world/` with the layers a user
 toggles in the blueprint panel, the reservations space-time chart, the metrics and the events log.
 
@@ -38,16 +40,13 @@ Durability: data is flushed to the file at least every `flush_every_s` seconds o
 each round and mission tick), so a process killed with SIGKILL leaves a file that `RrdReader`
 streams and the viewer opens; only its footer (the chunk index) is missing, and
 `rerun rrd optimize killed.rrd -o fixed.rrd` adds it. A clean close compacts the file (fewer,
-larger chunks) with `rerun rrd optimize`.
+larger chunks) with `rerun rrd optimize`; so does every rotation, on a worker thread.
 """
 
 from __future__ import annotations
 
+import logging
 import math
-import os
-import shutil
-import subprocess
-import sys
 import time
 import uuid
 from collections.abc import Mapping, Sequence
@@ -63,6 +62,7 @@ from numpy.typing import NDArray
 if TYPE_CHECKING:
     from corridor.host.fleet import Layout
 
+from corridor.host.record_sinks import DEFAULT_SERVE_MEMORY, RecorderError, RecordingSinks, Rotation, WebViewer
 from corridor.host.record_traffic import DIRECTION_COLOURS, DIRECTION_LABELS, SEGMENT_CLASSES, agent_colour
 from corridor.protocol.messages import AgentState
 from corridor.traffic.exploration import ExplorationResult, ScanRecord
@@ -75,7 +75,9 @@ from corridor.traffic.robot import Pose
 from corridor.traffic.sonar import sensor_directions_rad
 from corridor.traffic.world import Workspace
 
-__all__ = ["Recorder", "agent_colour", "blueprint", "grid_map", "record_exploration"]
+__all__ = ["Recorder", "RecorderError", "Rotation", "agent_colour", "blueprint", "grid_map", "record_exploration"]
+
+log = logging.getLogger(__name__)
 
 # Heights of the layers in the map view (metres): later ones are drawn over earlier ones.
 Z_TRUTH, Z_PF, Z_FREE = -0.03, -0.02, -0.01
@@ -186,30 +188,12 @@ def legend_markdown(agent_ids: Sequence[str] = ()) -> str:
     return "\n".join(lines)
 
 
-def _compact(path: str) -> None:
-    """Rewrite the file with fewer, larger chunks (`rerun rrd optimize`); keeps it if that fails."""
-    cli = Path(sys.executable).with_name("rerun")
-    binary = str(cli) if cli.exists() else shutil.which("rerun")
-    if binary is None:
-        return
-    tmp = f"{path}.compact.rrd"
-    env = dict(os.environ, RERUN_ANALYTICS="0")
-    try:
-        done = subprocess.run(
-            [binary, "rrd", "optimize", path, "-o", tmp], capture_output=True, timeout=120, env=env, check=False
-        )
-    except (OSError, subprocess.TimeoutExpired):
-        done = None
-    if done is not None and done.returncode == 0 and Path(tmp).stat().st_size > 0:
-        os.replace(tmp, path)
-    else:
-        Path(tmp).unlink(missing_ok=True)
-
-
 class Recorder:
-    """Writes one recording: to `path` (a `.rrd` file) and/or live (`serve_port`: a gRPC server on
-    127.0.0.1:port; `connect_url`: a viewer's `rerun+http://host:port/proxy`). Use as a context
-    manager or call `close()`. `timeline` is the one the viewer opens on."""
+    """Writes one recording: to `path` (a `.rrd` file, rotated by `rotation`) and/or live
+    (`serve_port`: a gRPC server on 127.0.0.1:port keeping up to `serve_memory` of history, with the
+    web viewer on 127.0.0.1:`web_port` when given; `connect_url`: a viewer's
+    `rerun+http://host:port/proxy`). Use as a context manager or call `close()`. `timeline` is the
+    one the viewer opens on. Raises RecorderError when a live sink cannot start."""
 
     def __init__(
         self,
@@ -220,35 +204,35 @@ class Recorder:
         timeline: str = "step",
         layout: str = "fleet",
         serve_port: int | None = None,
+        serve_memory: str = DEFAULT_SERVE_MEMORY,
+        web_port: int | None = None,
         connect_url: str | None = None,
         compact: bool = True,
+        rotation: Rotation | None = None,
     ) -> None:
         self.path = str(path) if path is not None else None
         self.pf = pf if pf is not None else PFParams()
         self.timeline = timeline
         self.layout = layout
         self.compact = compact
-        self.rec = rr.RecordingStream(
-            application_id,
-            recording_id=str(uuid.uuid4()),
-            batcher_config=rr.ChunkBatcherConfig(
+        if web_port is not None and serve_port is None:
+            raise RecorderError("the web viewer needs the live gRPC server (serve_port)")
+        self.rec = RecordingSinks(
+            application_id, str(uuid.uuid4()), path=path, rotation=rotation, serve_port=serve_port,
+            serve_memory=serve_memory, connect_url=connect_url, compact=compact,
+            batcher_config=lambda: rr.ChunkBatcherConfig(
                 flush_tick=timedelta(seconds=1.0), flush_num_bytes=4 << 20, flush_num_rows=1 << 16
             ),
-        )
-        sinks: list[rr.FileSink | rr.GrpcServerSink | rr.GrpcSink] = []
-        if self.path is not None:
-            Path(self.path).parent.mkdir(parents=True, exist_ok=True)
-            sinks.append(rr.FileSink(self.path))
-        self.serve_uri: str | None = None
-        if serve_port is not None:
-            server = rr.GrpcServerSink(bind_ip="127.0.0.1", port=serve_port)
-            self.serve_uri = server.uri
-            sinks.append(server)
-        if connect_url is not None:
-            sinks.append(rr.GrpcSink(connect_url))
-        if not sinks:
-            raise ValueError("a recorder needs a file path, a serve port or a viewer URL")
-        self.rec.set_sinks(*sinks)
+        )  # fmt: skip
+        self.serve_uri = self.rec.serve_uri
+        self.web: WebViewer | None = None
+        if web_port is not None:
+            assert self.serve_uri is not None
+            try:
+                self.web = WebViewer(self.serve_uri, web_port)
+            except RecorderError:
+                self.rec.disconnect()
+                raise
         self._resolution_m = 1.0
         self._origin_m = (0.0, 0.0)
         self._agents: set[str] = set()
@@ -256,6 +240,16 @@ class Recorder:
         self._last_free: NDArray[np.uint8] | None = None
         self._last_flush = time.monotonic()
         self._closed = False
+
+    @property
+    def web_url(self) -> str | None:
+        """The page to open in a browser for the live recording (None without a web viewer)."""
+        return self.web.url if self.web is not None else None
+
+    @property
+    def files(self) -> list[str]:
+        """Every file this recording wrote, in order (rotation: `<stem>.rrd`, `<stem>.0001.rrd`, ...)."""
+        return [str(p) for p in self.rec.files]
 
     def __enter__(self) -> Recorder:
         return self
@@ -267,17 +261,22 @@ class Recorder:
         if self._closed:
             return
         self._closed = True
-        self.rec.flush()
-        self.rec.disconnect()
-        if self.path is not None and self.compact:
-            _compact(self.path)
+        try:
+            self.rec.disconnect()
+        finally:
+            if self.web is not None:
+                self.web.close()
 
     def flush_if_due(self) -> None:
-        """Push the buffered data to the sinks when the last flush is FLUSH_EVERY_S old."""
+        """Push the buffered data to the sinks when the last flush is FLUSH_EVERY_S old, and start the
+        next file when the current one is due (`rotation`)."""
         now = time.monotonic()
         if now - self._last_flush >= FLUSH_EVERY_S:
             self.rec.flush()
             self._last_flush = now
+            started = self.rec.maybe_rotate()
+            if started is not None:
+                log.info("rerun: the recording goes on in %s", started)
 
     def _on_step(self, step: int) -> None:
         self.rec.reset_time()

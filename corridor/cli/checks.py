@@ -11,6 +11,8 @@ import errno
 import math
 import os
 import re
+import socket
+import urllib.parse
 from pathlib import Path
 
 from corridor.cli.main import UsageError
@@ -71,6 +73,57 @@ def check_endpoint(endpoint: str, *, flag: str) -> str:
     if not ENDPOINT.match(endpoint):
         raise UsageError(f"{flag} {endpoint!r} is not a Zenoh endpoint like tcp/127.0.0.1:7447")
     return endpoint
+
+
+def check_free_port(port: int, *, flag: str, host: str = "127.0.0.1") -> int:
+    """Nothing listens on host:port yet (bound and released again, as the server will bind it)."""
+    check_port(port, flag=flag)
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as servers do: TIME_WAIT is no conflict
+        try:
+            sock.bind((host, port))
+        except OSError as error:
+            if error.errno == errno.EADDRINUSE:
+                problem = "is in use (another viewer or host?); pick another port"
+            else:
+                problem = f"cannot be listened on: {os.strerror(error.errno or 0)}"
+            raise UsageError(f"{flag} {port}: {host}:{port} {problem}") from None
+    return port
+
+
+VIEWER_SCHEMES = {"rerun": 443, "rerun+http": 80, "rerun+https": 443}
+
+
+def check_viewer_url(url: str, *, flag: str, timeout_s: float = 3.0) -> str:
+    """A Rerun gRPC URL (`rerun+http://HOST:PORT/proxy`) with something listening at HOST:PORT."""
+    parsed = urllib.parse.urlsplit(url)
+    try:
+        port = parsed.port
+    except ValueError:
+        port = -1
+    if parsed.scheme not in VIEWER_SCHEMES or parsed.path != "/proxy" or not parsed.hostname or port == -1:
+        raise UsageError(f"{flag} must look like rerun+http://HOST:PORT/proxy, got {url!r}")
+    port = port if port is not None else VIEWER_SCHEMES[parsed.scheme]
+    try:
+        socket.create_connection((parsed.hostname, port), timeout=timeout_s).close()
+    except OSError as error:
+        reason = "connection refused" if isinstance(error, ConnectionRefusedError) else str(error) or "timed out"
+        raise UsageError(
+            f"{flag} {url}: no viewer listens at {parsed.hostname}:{port} ({reason}); start one first "
+            f"(`rerun --port {port}`, or on a machine without a display `rerun --serve-web --port {port}`)"
+        ) from None
+    return url
+
+
+MEMORY_LIMIT = re.compile(r"^\s*(\d+(\.\d+)?\s*(B|kB|MB|GB|TB|KiB|MiB|GiB|TiB)|\d+(\.\d+)?%)\s*$")
+
+
+def check_memory_limit(text: str, *, flag: str) -> str:
+    """A Rerun memory limit: bytes with a unit (512MiB, 2GB) or a share of the RAM (10%)."""
+    match = MEMORY_LIMIT.match(text)
+    if match is None or (text.strip().endswith("%") and float(text.strip()[:-1]) > 100):
+        raise UsageError(f"{flag} must be an amount like 512MiB, 2GB or 10% (of the RAM), got {text!r}")
+    return text
 
 
 FAULT_KINDS = ("delay",)

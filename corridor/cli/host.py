@@ -23,6 +23,7 @@ if TYPE_CHECKING:  # imported inside the functions at run time, to keep --help f
     import zenoh
 
     from corridor.host.config import HostConfig
+    from corridor.host.recorder import Recorder
     from corridor.host.service import HostSummary, RoundReport
 
 log = logging.getLogger(__name__)
@@ -37,22 +38,7 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--zenoh", metavar="CONFIG", default=None, help="Zenoh JSON5 config (default: loopback)")
     parser.add_argument("--port", type=int, default=7447, help="loopback listen port when no --zenoh (0: a free port)")
     parser.add_argument("--fleet", default="default", help="fleet name in the key space")
-    parser.add_argument("--record", metavar="FILE.rrd", default=None, help="write the Rerun recording here")
-    parser.add_argument(
-        "--rerun-serve",
-        metavar="PORT",
-        type=int,
-        default=None,
-        help="serve the recording live over gRPC on 127.0.0.1:PORT (`rerun rerun+http://127.0.0.1:PORT/proxy`; "
-        "default: %(default)s)",
-    )
-    parser.add_argument(
-        "--rerun-connect",
-        metavar="URL",
-        default=None,
-        help="stream the recording live to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy "
-        "(default: %(default)s)",
-    )
+    add_recording_arguments(parser)
     parser.add_argument(
         "--save-map", metavar="OUT.yaml", default=None,
         help="at the end, save the explored map as a ROS map_server YAML + PGM (map frame) (default: %(default)s)",
@@ -105,13 +91,111 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def add_recording_arguments(parser: argparse.ArgumentParser) -> None:
+    """The Rerun recording: the file (rotated on request) and live streaming (README "Live inspection")."""
+    parser.add_argument("--record", metavar="FILE.rrd", default=None, help="write the Rerun recording here")
+    parser.add_argument(
+        "--record-rotate-mb", metavar="MB", type=float, default=None,
+        help="rotate the recording: start its next file (host.0001.rrd, host.0002.rrd, ... for host.rrd; each opens "
+        "on its own) when the current one reaches MB megabytes (default: no rotation, one file)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--record-rotate-min", metavar="MIN", type=float, default=None,
+        help="rotate the recording when the current file is MIN minutes old (default: no rotation)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--record-keep", metavar="K", type=int, default=None,
+        help="with rotation, keep the K newest files of the recording and delete older ones (default: keep all)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--rerun-serve", metavar="PORT", type=int, nargs="?", const=9876, default=None,
+        help="serve the recording live: a gRPC server on 127.0.0.1:PORT (9876 when PORT is left out) for "
+        "`rerun rerun+http://127.0.0.1:PORT/proxy`, and the web viewer on --rerun-web-port; the URLs are printed "
+        "(default: not served)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--rerun-web-port", metavar="PORT", type=int, default=9090,
+        help="with --rerun-serve, the web viewer's port on 127.0.0.1 (0: no web viewer) (default: %(default)s)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--rerun-serve-memory", metavar="LIMIT", default="1GiB",
+        help="with --rerun-serve, the history kept for viewers that connect late, e.g. 512MiB or 10%% of the RAM; "
+        "the oldest is dropped first, static data never (default: %(default)s)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--rerun-connect", metavar="URL", default=None,
+        help="stream the recording live to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy "
+        "(default: none)",
+    )  # fmt: skip
+
+
 def check_live_recording_flags(args: argparse.Namespace) -> None:
-    if args.rerun_serve is not None and not 1 <= args.rerun_serve <= 65535:
-        raise UsageError(f"--rerun-serve must be a port in 1..65535, got {args.rerun_serve}")
-    url = args.rerun_connect
-    schemes = ("rerun://", "rerun+http://", "rerun+https://")
-    if url is not None and not (url.startswith(schemes) and url.endswith("/proxy")):
-        raise UsageError(f"--rerun-connect must look like rerun+http://HOST:PORT/proxy, got {url!r}")
+    """The recording flags: rotation needs a file; a port to serve on is free; a viewer to stream to listens."""
+    from corridor.cli.checks import check_free_port, check_memory_limit, check_port, check_positive, check_viewer_url
+
+    for flag in ("record_rotate_mb", "record_rotate_min"):
+        if getattr(args, flag) is not None:
+            check_positive(getattr(args, flag), flag="--" + flag.replace("_", "-"))
+            if not args.record:
+                raise UsageError(f"--{flag.replace('_', '-')} rotates the recording file: it needs --record FILE.rrd")
+    if args.record_keep is not None:
+        if args.record_rotate_mb is None and args.record_rotate_min is None:
+            raise UsageError("--record-keep needs rotation (--record-rotate-mb or --record-rotate-min)")
+        if args.record_keep < 1:
+            raise UsageError(f"--record-keep must be at least 1, got {args.record_keep}")
+    if args.rerun_serve is not None:
+        check_free_port(args.rerun_serve, flag="--rerun-serve")
+        check_memory_limit(args.rerun_serve_memory, flag="--rerun-serve-memory")
+        if args.rerun_web_port:
+            check_port(args.rerun_web_port, flag="--rerun-web-port")
+            if args.rerun_web_port == args.rerun_serve:
+                raise UsageError(f"--rerun-web-port {args.rerun_web_port} is the --rerun-serve port; pick another")
+            check_free_port(args.rerun_web_port, flag="--rerun-web-port")
+    if args.rerun_connect is not None:
+        check_viewer_url(args.rerun_connect, flag="--rerun-connect")
+
+
+def open_recorder(args: argparse.Namespace, config: HostConfig) -> Recorder | None:
+    """The host's Recorder for the recording flags (None without any), its live URLs printed."""
+    from corridor.host.recorder import Recorder, RecorderError, Rotation
+
+    if not (args.record or args.rerun_serve is not None or args.rerun_connect):
+        return None
+    rotation = Rotation(
+        max_bytes=int(args.record_rotate_mb * 1e6) if args.record_rotate_mb is not None else None,
+        max_age_s=args.record_rotate_min * 60.0 if args.record_rotate_min is not None else None,
+        keep=args.record_keep,
+    )  # fmt: skip
+    try:
+        recorder = Recorder(
+            args.record or None, pf=config.exploration.pf, timeline="step" if args.missions == 0 else "sim_time",
+            serve_port=args.rerun_serve, serve_memory=args.rerun_serve_memory,
+            web_port=args.rerun_web_port or None if args.rerun_serve is not None else None,
+            connect_url=args.rerun_connect, rotation=rotation,
+        )  # fmt: skip
+    except RecorderError as error:
+        raise UsageError(str(error)) from None
+    lines = []
+    if recorder.serve_uri is not None:
+        uri = recorder.serve_uri
+        lines.append(f"serving the recording live at {uri} (native viewer: `rerun {uri}`)")
+    if recorder.web_url is not None:
+        lines.append(f"web viewer: open {recorder.web_url}")
+    if rotation.enabled and recorder.files:
+        lines.append(f"recording to {recorder.files[0]}, rotated (the next file: {recorder.rec.next_path()})")
+    for line in lines:
+        print(f"rerun: {line}", file=sys.stderr, flush=True)
+    return recorder
+
+
+def close_recorder(recorder: Recorder) -> None:
+    recorder.close()
+    if len(recorder.files) > 1:
+        deleted = {str(p) for p in recorder.rec.deleted}
+        kept = [f for f in recorder.files if f not in deleted]
+        note = f" ({len(recorder.files) - len(kept)} older ones deleted)" if deleted else ""
+        print(f"rerun: the recording is in {len(recorder.files)} files, {kept[0]} .. {kept[-1]}{note}",
+              file=sys.stderr, flush=True)  # fmt: skip
 
 
 def load_places(path: str) -> dict[str, tuple[float, float]]:
@@ -205,7 +289,6 @@ async def serve_host(
     args: argparse.Namespace, zenoh_config: zenoh.Config, *, install_signals: bool = True
 ) -> HostSummary:
     """Run the host service to completion; returns its HostSummary."""
-    from corridor.host.recorder import Recorder
     from corridor.host.service import HostService
     from corridor.protocol.errors import TransportError
     from corridor.protocol.transport import open_bus
@@ -217,14 +300,7 @@ async def serve_host(
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-    recorder = None
-    if args.record or args.rerun_serve is not None or args.rerun_connect:
-        recorder = Recorder(
-            args.record or None, pf=config.exploration.pf, timeline="step" if args.missions == 0 else "sim_time",
-            serve_port=args.rerun_serve, connect_url=args.rerun_connect,
-        )  # fmt: skip
-        if recorder.serve_uri is not None:
-            print(f"rerun: serving the recording live at {recorder.serve_uri}", file=sys.stderr, flush=True)
+    recorder = open_recorder(args, config)
     try:
         async with open_bus(zenoh_config) as bus:
             service = HostService(
@@ -243,7 +319,7 @@ async def serve_host(
         raise UsageError(str(error)) from None
     finally:
         if recorder is not None:
-            recorder.close()
+            close_recorder(recorder)
 
 
 def save_explored_map(path: str, service: Any) -> None:

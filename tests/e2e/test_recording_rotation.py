@@ -1,0 +1,164 @@
+"""A long run's recording rotates its files (host.record_sinks): real Recorders write real files
+on a layout of every seeded map family, read back with rerun's own reader (`RrdReader`) and
+checked by `rerun rrd verify`.
+
+Each rotated file must open on its own: the blueprint, the static map and layout (truth, AN,
+roadmap, lanes, docks, legend) and the latest explored map, then its own stretch of the time
+series; together the files hold every tick, in order, none lost. `keep` deletes the oldest; a
+second run on the same name continues the numbering instead of overwriting.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import time
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import corridor.host.recorder as recorder_module
+from corridor.host.record_sinks import recording_files, rerun_cli, rotated_path
+from corridor.host.recorder import Recorder, Rotation
+from corridor.protocol.messages import AgentState
+from corridor.traffic import mapgen
+from corridor.traffic.controller import Layout, build_layout
+from corridor.traffic.occupancy import OccupancyTable
+from corridor.traffic.pfmap import PFParams
+from corridor.traffic.world import Workspace
+from tests.rrd import blueprint_views, entity_paths, entity_timelines, scalar_series
+
+# Small sites of every family (seeds whose maps have room for the docks of 2 agents).
+SITES = {
+    "floor_plan": (0, {"width_cells": 60, "height_cells": 40, "room_cells": 14, "corridor_cells": 5}),
+    "aisle_warehouse": (1, {"shelf_columns": 3, "shelf_rows": 3, "shelf_length": 6, "aisle_cells": 4,
+                            "margin_cells": 4}),
+    "cave": (2, {"width_cells": 48, "height_cells": 32}),
+    "random_grid": (2, {"width_cells": 32, "height_cells": 32, "density": 0.04}),
+}  # fmt: skip
+LAYOUT_ENTITIES = {"world/truth", "world/an/sim", "world/roadmap/safe", "world/lanes", "world/docks", "legend"}
+
+
+@cache
+def site(family: str) -> tuple[Workspace, Layout]:
+    seed, options = SITES[family]
+    workspace = mapgen.as_workspace(mapgen.generate(family, seed=seed, **options), name=f"{family}-{seed}")
+    grid = np.where(workspace.free, 1, -1).astype(np.int8)
+    layout = build_layout(
+        grid, resolution_m=workspace.resolution_m, robot_radius_m=0.25, navigation_error_m=0.1, segment_length_m=1.0,
+        n_agents=2,
+    )  # fmt: skip
+    return workspace, layout
+
+
+@pytest.fixture(autouse=True)
+def flush_at_every_tick(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The recorder flushes (and so checks rotation) at every tick, not every 2 wall seconds."""
+    monkeypatch.setattr(recorder_module, "FLUSH_EVERY_S", 0.0)
+
+
+def state(agent_id: str, k: int, t_s: float) -> AgentState:
+    return AgentState(
+        agent_id=agent_id, seq=k, stamp_ns=time.time_ns(), mode="executing", x_m=2.0 + 0.1 * k, y_m=2.0,
+        heading_rad=0.0, speed_mps=0.2, sim_time_s=t_s, plan_id="p1", progress=0.0, note="",
+    )  # fmt: skip
+
+
+def run_service(recorder: Recorder, family: str, ticks: int, *, pause_s: float = 0.0) -> None:
+    """What the host records: the map, the layout, then per tick agent states, a metric and the occupancy."""
+    workspace, layout = site(family)
+    recorder.log_truth(workspace)
+    free = np.where(workspace.free, 5.0, 0.0).astype(np.float32)  # an explored map: logged once, on step 0
+    recorder._on_step(0)
+    recorder.log_pf(free)
+    recorder.log_layout(layout)
+    table = OccupancyTable()
+    for k in range(ticks):
+        t_s = 0.5 * k
+        recorder.log_agent_state(state("r1", k, t_s))
+        recorder._on_sim_time(t_s)
+        recorder.log_metrics({"tick": float(k)})
+        recorder.log_occupancy(layout.lanes, table, now_s=t_s)  # flushes: the rotation point
+        if pause_s:
+            time.sleep(pause_s)
+
+
+def verify(path: Path) -> None:
+    binary = rerun_cli()
+    assert binary is not None
+    done = subprocess.run([binary, "rrd", "verify", str(path)], capture_output=True, text=True, check=False)
+    assert done.returncode == 0, (path, done.stderr[-2000:])
+
+
+@pytest.mark.parametrize("family", sorted(SITES))
+def test_every_rotated_file_holds_the_layout_and_its_own_series(tmp_path: Path, family: str) -> None:
+    base = tmp_path / "host.rrd"
+    ticks = 40
+    with Recorder(base, pf=PFParams(), timeline="sim_time", rotation=Rotation(max_bytes=1)) as recorder:
+        run_service(recorder, family, ticks)
+    files = [Path(f) for f in recorder.files]
+    assert len(files) >= 3, files  # 1 byte: a new file as soon as one holds more than its copied start
+    assert files == [rotated_path(base, i) for i in range(len(files))]
+    assert files[1].name == "host.0001.rrd" and recording_files(base) == files
+    seen: list[float] = []
+    for k, path in enumerate(files):
+        verify(path)  # footer written, compacted, readable
+        entities = entity_paths(path)
+        assert LAYOUT_ENTITIES <= entities, (path.name, LAYOUT_ENTITIES - entities)
+        assert {"world/pf", "world/agents/r1", "world/segments", "metrics/tick"} <= entities, path.name
+        assert entity_timelines(path, "world/truth") == {"static"} and entity_timelines(path, "world/lanes") == {
+            "static"
+        }
+        assert "3D" in blueprint_views(path).values(), path.name
+        ticks_here = scalar_series(path, "metrics/tick")
+        assert ticks_here == sorted(ticks_here) and ticks_here, (path.name, ticks_here)
+        if k > 0:  # the file starts with the latest value before it, then goes on
+            assert ticks_here[0] == seen[-1], (path.name, ticks_here[:3], seen[-1])
+            assert len(ticks_here) >= 2
+        seen.extend(ticks_here if k == 0 else ticks_here[1:])
+    assert seen == [float(k) for k in range(ticks)]  # every tick once, in order: nothing lost
+
+
+def test_keep_deletes_the_oldest_files_and_time_rotates(tmp_path: Path) -> None:
+    base = tmp_path / "service.rrd"
+    rotation = Rotation(max_age_s=0.15, keep=2)
+    with Recorder(base, pf=PFParams(), timeline="sim_time", rotation=rotation, compact=False) as recorder:
+        run_service(recorder, "cave", 12, pause_s=0.1)
+    written = [Path(f) for f in recorder.files]
+    assert len(written) >= 4, written
+    remaining = recording_files(base)
+    assert remaining == written[-2:]
+    assert sorted(recorder.rec.deleted) == sorted(written[:-2])
+    assert not any(p.exists() for p in written[:-2])
+    for path in remaining:
+        assert LAYOUT_ENTITIES <= entity_paths(path), path.name
+        assert scalar_series(path, "metrics/tick"), path.name
+    assert scalar_series(remaining[-1], "metrics/tick")[-1] == 11.0
+
+
+def test_a_second_run_continues_the_set_and_overwrites_nothing(tmp_path: Path) -> None:
+    base = tmp_path / "host.rrd"
+    with Recorder(base, pf=PFParams(), rotation=Rotation(max_bytes=1), compact=False) as first:
+        run_service(first, "random_grid", 10)
+    before = {p: p.read_bytes() for p in recording_files(base)}
+    assert len(before) >= 2
+    with Recorder(base, pf=PFParams(), rotation=Rotation(max_bytes=1), compact=False) as second:
+        run_service(second, "random_grid", 6)
+    assert Path(second.files[0]) == rotated_path(base, len(before))  # the next free number
+    assert all(path.read_bytes() == data for path, data in before.items())
+    assert LAYOUT_ENTITIES <= entity_paths(second.files[0])
+
+
+def test_without_rotation_there_is_one_file(tmp_path: Path) -> None:
+    base = tmp_path / "one.rrd"
+    with Recorder(base, pf=PFParams(), compact=False) as recorder:
+        run_service(recorder, "random_grid", 20)
+    assert recorder.files == [str(base)] and recording_files(base) == [base]
+    assert scalar_series(base, "metrics/tick") == [float(k) for k in range(20)]
+
+
+@pytest.mark.parametrize("bad", [{"max_bytes": 0}, {"max_age_s": -1.0}, {"keep": 0}])
+def test_bad_rotation_is_refused(bad: dict[str, float]) -> None:
+    with pytest.raises(ValueError):
+        Rotation(**bad)  # type: ignore[arg-type]
