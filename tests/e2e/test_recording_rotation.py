@@ -11,77 +11,22 @@ second run on the same name continues the numbering instead of overwriting.
 from __future__ import annotations
 
 import subprocess
-import time
-from functools import cache
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 import corridor.host.recorder as recorder_module
 from corridor.host.record_sinks import recording_files, rerun_cli, rotated_path
 from corridor.host.recorder import Recorder, Rotation
-from corridor.protocol.messages import AgentState
-from corridor.traffic import mapgen
-from corridor.traffic.controller import Layout, build_layout
-from corridor.traffic.occupancy import OccupancyTable
 from corridor.traffic.pfmap import PFParams
-from corridor.traffic.world import Workspace
+from tests.e2e.service_recording import LAYOUT_ENTITIES, SITES, run_service
 from tests.rrd import blueprint_views, entity_paths, entity_timelines, scalar_series
-
-# Small sites of every family (seeds whose maps have room for the docks of 2 agents).
-SITES = {
-    "floor_plan": (0, {"width_cells": 60, "height_cells": 40, "room_cells": 14, "corridor_cells": 5}),
-    "aisle_warehouse": (1, {"shelf_columns": 3, "shelf_rows": 3, "shelf_length": 6, "aisle_cells": 4,
-                            "margin_cells": 4}),
-    "cave": (2, {"width_cells": 48, "height_cells": 32}),
-    "random_grid": (2, {"width_cells": 32, "height_cells": 32, "density": 0.04}),
-}  # fmt: skip
-LAYOUT_ENTITIES = {"world/truth", "world/an/sim", "world/roadmap/safe", "world/lanes", "world/docks", "legend"}
-
-
-@cache
-def site(family: str) -> tuple[Workspace, Layout]:
-    seed, options = SITES[family]
-    workspace = mapgen.as_workspace(mapgen.generate(family, seed=seed, **options), name=f"{family}-{seed}")
-    grid = np.where(workspace.free, 1, -1).astype(np.int8)
-    layout = build_layout(
-        grid, resolution_m=workspace.resolution_m, robot_radius_m=0.25, navigation_error_m=0.1, segment_length_m=1.0,
-        n_agents=2,
-    )  # fmt: skip
-    return workspace, layout
 
 
 @pytest.fixture(autouse=True)
 def flush_at_every_tick(monkeypatch: pytest.MonkeyPatch) -> None:
     """The recorder flushes (and so checks rotation) at every tick, not every 2 wall seconds."""
     monkeypatch.setattr(recorder_module, "FLUSH_EVERY_S", 0.0)
-
-
-def state(agent_id: str, k: int, t_s: float) -> AgentState:
-    return AgentState(
-        agent_id=agent_id, seq=k, stamp_ns=time.time_ns(), mode="executing", x_m=2.0 + 0.1 * k, y_m=2.0,
-        heading_rad=0.0, speed_mps=0.2, sim_time_s=t_s, plan_id="p1", progress=0.0, note="",
-    )  # fmt: skip
-
-
-def run_service(recorder: Recorder, family: str, ticks: int, *, pause_s: float = 0.0) -> None:
-    """What the host records: the map, the layout, then per tick agent states, a metric and the occupancy."""
-    workspace, layout = site(family)
-    recorder.log_truth(workspace)
-    free = np.where(workspace.free, 5.0, 0.0).astype(np.float32)  # an explored map: logged once, on step 0
-    recorder._on_step(0)
-    recorder.log_pf(free)
-    recorder.log_layout(layout)
-    table = OccupancyTable()
-    for k in range(ticks):
-        t_s = 0.5 * k
-        recorder.log_agent_state(state("r1", k, t_s))
-        recorder._on_sim_time(t_s)
-        recorder.log_metrics({"tick": float(k)})
-        recorder.log_occupancy(layout.lanes, table, now_s=t_s)  # flushes: the rotation point
-        if pause_s:
-            time.sleep(pause_s)
 
 
 def verify(path: Path) -> None:
