@@ -22,8 +22,11 @@ it runs. `RecordingSinks` stands where `host.recorder` and `host.record_traffic`
   (`serve_port`; it keeps up to `serve_memory` of history for late viewers, oldest dropped first,
   static data never) and/or a gRPC client to a running viewer (`connect_url`). It is separate
   from the file stream so that rotating the file never restarts the server (a viewer stays
-  connected), and a live sink that fails mid-run (the viewer went away for good) is dropped with a
-  warning while the file recording goes on (the price: what is logged is serialised twice).
+  connected), and a live sink that fails mid-run is dropped with a warning while the file recording
+  goes on (the price: what is logged is serialised twice). A gRPC client whose viewer is closed
+  fails at its next flush ("connection severed") and never reconnects (rerun-sdk 0.41): without
+  this, closing the viewer would stop the host. A viewer that comes and goes should connect to the
+  server (`serve_port`) instead.
 
 Rerun's time is per thread and per stream: `set_time` is remembered per thread and applied again
 to a new file stream on that thread's next `log`.
@@ -259,6 +262,11 @@ class RecordingSinks:
 
     def _streams(self) -> list[rr.RecordingStream]:
         return [s for s in (self._file, self._live) if s is not None]
+
+    @property
+    def live(self) -> bool:
+        """Whether the recording still streams live (False without live sinks or once they failed)."""
+        return self._live is not None
 
     def next_path(self) -> Path | None:
         """The file a rotation would start now (None without a file)."""

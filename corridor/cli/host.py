@@ -144,12 +144,14 @@ def check_live_recording_flags(args: argparse.Namespace) -> None:
         if args.record_keep < 1:
             raise UsageError(f"--record-keep must be at least 1, got {args.record_keep}")
     if args.rerun_serve is not None:
-        check_free_port(args.rerun_serve, flag="--rerun-serve")
         check_memory_limit(args.rerun_serve_memory, flag="--rerun-serve-memory")
+        check_port(args.rerun_serve, flag="--rerun-serve")
         if args.rerun_web_port:
             check_port(args.rerun_web_port, flag="--rerun-web-port")
             if args.rerun_web_port == args.rerun_serve:
                 raise UsageError(f"--rerun-web-port {args.rerun_web_port} is the --rerun-serve port; pick another")
+        check_free_port(args.rerun_serve, flag="--rerun-serve")
+        if args.rerun_web_port:
             check_free_port(args.rerun_web_port, flag="--rerun-web-port")
     if args.rerun_connect is not None:
         check_viewer_url(args.rerun_connect, flag="--rerun-connect")

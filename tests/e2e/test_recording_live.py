@@ -8,6 +8,7 @@ loopback, and the CLI's clear errors for a port in use and a viewer that is not 
 
 from __future__ import annotations
 
+import logging
 import os
 import re
 import signal
@@ -145,6 +146,37 @@ def test_connect_streams_to_a_running_viewer(tmp_path: Path) -> None:
         warnings.simplefilter("ignore")  # the viewer's file may lack its footer
         assert LAYOUT_ENTITIES <= entity_paths(received)
     assert scalar_series(tmp_path / "host.rrd", "metrics/tick") == [float(k) for k in range(6)]  # and the file
+
+
+def test_a_viewer_that_goes_away_is_dropped_and_the_file_goes_on(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    port = pick_free_port()
+    viewer = rerun("--serve-grpc", "--bind", "127.0.0.1", "--port", str(port), log=tmp_path / "viewer.log")
+    try:
+        wait_listening(port, viewer)
+        with Recorder(tmp_path / "host.rrd", pf=PFParams(), connect_url=f"rerun+http://127.0.0.1:{port}/proxy",
+                      compact=False) as recorder:  # fmt: skip
+            layout = start_service(recorder, "cave")
+            ticks(recorder, layout, 0, 5)
+            assert recorder.rec.live
+            viewer.kill()  # the user closes the viewer
+            viewer.wait(timeout=10)
+            deadline = time.monotonic() + 30
+            k = 5
+            with caplog.at_level(logging.WARNING, logger="corridor.host.record_sinks"):
+                while recorder.rec.live and time.monotonic() < deadline:
+                    ticks(recorder, layout, k, 1)  # flushes: the severed stream fails there
+                    k += 1
+                    time.sleep(0.1)
+            assert not recorder.rec.live, "the failed live stream was not dropped"
+            ticks(recorder, layout, k, 5)  # the host goes on
+    finally:
+        if viewer.poll() is None:
+            viewer.kill()
+            viewer.wait()
+    assert any("live streaming" in r.message and "file recording goes on" in r.message for r in caplog.records)
+    assert scalar_series(tmp_path / "host.rrd", "metrics/tick") == [float(i) for i in range(k + 5)]
 
 
 def test_the_web_viewer_serves_on_loopback_and_stops_with_the_recorder() -> None:

@@ -14,6 +14,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
+from rerun.chunk import RrdReader
 
 import corridor.host.recorder as recorder_module
 from corridor.host.record_sinks import recording_files, rerun_cli, rotated_path
@@ -60,9 +61,12 @@ def test_every_rotated_file_holds_the_layout_and_its_own_series(tmp_path: Path, 
         assert ticks_here == sorted(ticks_here) and ticks_here, (path.name, ticks_here)
         if k > 0:  # the file starts with the latest value before it, then goes on
             assert ticks_here[0] == seen[-1], (path.name, ticks_here[:3], seen[-1])
-            assert len(ticks_here) >= 2
+        if k < len(files) - 1:  # rotated because it holds new data (the last may be opened at the very end)
+            assert len(ticks_here) >= (1 if k == 0 else 2), (path.name, ticks_here)
         seen.extend(ticks_here if k == 0 else ticks_here[1:])
     assert seen == [float(k) for k in range(ticks)]  # every tick once, in order: nothing lost
+    # one recording id: the viewer pools files of one recording id into one recording
+    assert len({entry.recording_id for path in files for entry in RrdReader(str(path)).recordings()}) == 1
 
 
 def test_keep_deletes_the_oldest_files_and_time_rotates(tmp_path: Path) -> None:
