@@ -110,7 +110,7 @@ def check_viewer_url(url: str, *, flag: str, timeout_s: float = 3.0) -> str:
         reason = "connection refused" if isinstance(error, ConnectionRefusedError) else str(error) or "timed out"
         raise UsageError(
             f"{flag} {url}: no viewer listens at {parsed.hostname}:{port} ({reason}); start one first "
-            f"(`rerun --port {port}`, or on a machine without a display `rerun --serve-web --port {port}`)"
+            f"(`rerun --port {port}`, or without a display `rerun --serve-web --bind 127.0.0.1 --port {port}`)"
         ) from None
     return url
 
