@@ -19,6 +19,14 @@ table carry the missions of all types. Each type's AN is checked for accessibili
 `navarea.accessibility`, its parts and the narrow gaps where free space continues but the AN
 does not), reported beside it.
 
+Lanes or grid (issue 11, `layout_kind`): "lanes" is the layout above; "grid" the cell layout of
+`traffic.grid_layout` on the shared AN (cells as segments, dock cells; for sites whose aisles are
+one robot wide, where lanes leave no room for docks); "auto" (default) takes
+`grid_layout.layout_choice` of the envelope type on the shared AN and its safe roadmap (grid when
+a one-cell aisle holds the robot and at least half of the roadmap's length has room for fewer than
+two lanes), and falls back to grid when the lane layout has too few docks for the fleet and the
+cells carry the robot. `TypedLayout.layout_kind` says which one was built.
+
 Error handling: `build_typed_layout` raises NavigationAreaError (no AN for a type, or none
 shared) or ValueError (too few docks for the fleet), naming what is missing.
 """
@@ -27,6 +35,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -34,11 +43,14 @@ from numpy.typing import NDArray
 from corridor.traffic.agent_types import AgentSpec
 from corridor.traffic.controller import Layout
 from corridor.traffic.geometry import densify
+from corridor.traffic.grid_layout import LayoutChoice, grid_lanes, grid_planner, layout_choice
 from corridor.traffic.lanes import LaneGraph, build_lanes
 from corridor.traffic.map_error import MapErrorModel, MapQuality, ShrinkReport, envelope_type, navigation_areas
 from corridor.traffic.missions import add_docks
 from corridor.traffic.navarea import Accessibility, AreaOfNavigation, accessibility
+from corridor.traffic.roadmap import Weights, build_fast_roadmap, build_safe_roadmap
 from corridor.traffic.single_agent import Planner, build_planner
+from corridor.traffic.spline import MotionLimits
 
 #: The quantile of e(x) along the safe roadmap that sizes the lanes (module docstring).
 LANE_ERROR_QUANTILE = 0.9
@@ -59,6 +71,8 @@ class TypedLayout:
     docks: tuple[str, ...]
     grid: NDArray[np.int8]  # the surely-free grid
     accessibility: dict[str, Accessibility]  # per type: the AN's parts and the narrow gaps between them
+    layout_kind: str = "lanes"  # "lanes" or "grid" (module docstring)
+    choice: LayoutChoice | None = None  # the figures of the rule, when layout_kind was "auto"
 
     @property
     def max_radius_m(self) -> float:
@@ -109,9 +123,14 @@ def build_typed_layout(
     model: MapErrorModel | None = None,
     planners: bool = True,
     docks_required: bool = True,
+    layout_kind: Literal["auto", "lanes", "grid"] = "auto",
 ) -> TypedLayout:
-    """The multi-type layout (module docstring); `planners=False` skips the per-type roadmaps;
-    `docks_required=False` accepts fewer docks than agents + 1 (at least one)."""
+    """The multi-type layout (module docstring); `planners=False` skips the per-type roadmaps (and,
+    on a grid layout, the shared fast roadmap's narrow-passage pass, `grid_layout.grid_planner`);
+    `docks_required=False` accepts fewer docks than agents + 1 (at least one); `layout_kind`
+    "lanes", "grid" or "auto" (module docstring)."""
+    if layout_kind not in ("auto", "lanes", "grid"):
+        raise ValueError(f"layout_kind must be 'auto', 'lanes' or 'grid', got {layout_kind!r}")
     by_name = {spec.name: spec for spec in specs}
     kinds = [spec.navigation_type() for spec in by_name.values()]
     envelope = envelope_type(kinds)
@@ -120,19 +139,44 @@ def build_typed_layout(
     shared = typed.areas[envelope.name]
     areas = {kind.name: typed.areas[kind.name] for kind in kinds}
     shrink = {kind.name: typed.reports[kind.name] for kind in kinds}
-    shared_planner = build_planner(shared)
-    lane_error = float(np.quantile(shared.error_points(roadmap_points(shared_planner)), LANE_ERROR_QUANTILE))
     radius = max(spec.radius_m for spec in by_name.values())
-    lanes = build_lanes(
-        shared_planner.safe_roadmap,
-        agent_diameter_m=2.0 * radius,
-        navigation_error_m=lane_error,
-        segment_length_m=segment_length_m,
-        lane_fits=lambda points: lane_keeps_margin(shared, points, radius),
-    )
-    docks = add_docks(lanes, count=2 * n_agents + 2, inside=shared.contains)
-    if len(docks) < (n_agents + 1 if docks_required else 1):
-        raise ValueError(f"the map has room for {len(docks)} docks, a fleet of {n_agents} needs {n_agents + 1}")
+    choice: LayoutChoice | None = None
+    lanes: LaneGraph | None = None
+    docks: tuple[str, ...] = ()
+    kind = layout_kind
+    safe_roadmap = None
+    if kind == "auto":
+        safe_roadmap = build_safe_roadmap(shared)
+        choice = layout_choice(grid, resolution_m=resolution_m, spec=envelope, an=shared, roadmap=safe_roadmap)
+        kind = choice.kind
+    if kind == "lanes":
+        if safe_roadmap is None:
+            shared_planner = build_planner(shared)
+        else:  # build_planner, with the safe roadmap the rule built already
+            fast = build_fast_roadmap(shared, safe_roadmap=safe_roadmap)
+            shared_planner = Planner(
+                an=shared, safe_roadmap=safe_roadmap, fast_roadmap=fast, weights=Weights(), limits=MotionLimits()
+            )
+        lane_error = float(np.quantile(shared.error_points(roadmap_points(shared_planner)), LANE_ERROR_QUANTILE))
+        lanes = build_lanes(
+            shared_planner.safe_roadmap,
+            agent_diameter_m=2.0 * radius,
+            navigation_error_m=lane_error,
+            segment_length_m=segment_length_m,
+            lane_fits=lambda points: lane_keeps_margin(shared, points, radius),
+        )
+        docks = tuple(add_docks(lanes, count=2 * n_agents + 2, inside=shared.contains))
+        if len(docks) < (n_agents + 1 if docks_required else 1):
+            message = f"the map has room for {len(docks)} docks, a fleet of {n_agents} needs {n_agents + 1}"
+            if layout_kind == "lanes" or choice is None or not choice.grid_fits:
+                raise ValueError(message)
+            kind = "grid"  # auto: the lanes have no room for the fleet's docks, the cells carry the robot
+    if kind == "grid":
+        lanes, docks = grid_lanes(shared, radius_m=radius, n_agents=n_agents, docks_required=docks_required)
+        shared_planner = grid_planner(shared, full=planners)
+        cells = np.array([lanes.midpoint(s) for s in lanes.segments], dtype=np.float64).reshape(-1, 2)
+        lane_error = float(np.quantile(shared.error_points(cells), LANE_ERROR_QUANTILE))
+    assert lanes is not None
     per_type: dict[str, Planner] = {}
     if planners:
         for name, an in areas.items():
@@ -146,9 +190,11 @@ def build_typed_layout(
         shared_planner=shared_planner,
         lanes=lanes,
         lane_error_m=lane_error,
-        docks=tuple(docks),
+        docks=docks,
         grid=typed.grid,
         accessibility={name: accessibility(an) for name, an in areas.items()},
+        layout_kind=kind,
+        choice=choice,
     )
 
 

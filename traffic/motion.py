@@ -8,7 +8,9 @@ positions (t_k, p_k), linear in between, that keep this contract by construction
   the lane centre lines (which keep radius + navigation error from the obstacles),
   through a junction's node point (from where it came in to the entry of the next lane), into a
   dock's node and back out; a lane change is a sideways step of one lane width at the end of the
-  segment it leaves. Nothing is smoothed off the lanes, so no sample leaves the lanes' corridor.
+  segment it leaves; a lane entered from a junction and left back into it (a step aside) is run
+  into and out of through its end at that junction. Nothing is smoothed off the lanes, so no
+  sample leaves the lanes' corridor.
 - **Timing.** Boundary k → k+1 is crossed exactly at t_out_k (= t_in_{k+1}). Inside a window the
   agent runs at `speed_mps` to the window's waiting point, waits, and runs on so that it reaches
   the exit at t_out. It never waits on a segment boundary (where an agent entering from another
@@ -92,7 +94,11 @@ def window_paths(lanes: LaneGraph, windows: Sequence[Window]) -> list[Points]:
             if k + 1 < len(windows):
                 following = lane_paths.get(k + 1)
                 if following is not None:
-                    pieces.append((float(following[0, 0]), float(following[0, 1])))
+                    # into the lane and straight back out to this junction: its path is oriented
+                    # to end here, so it is entered at that end too (not across the whole lane)
+                    back = k + 2 < len(windows) and str(windows[k + 2][0]) == str(segment_id)
+                    entry = following[-1] if back else following[0]
+                    pieces.append((float(entry[0]), float(entry[1])))
                 else:  # junction to junction: their shared boundary, on the way between the nodes
                     nx_, ny_ = _anchor(lanes, str(windows[k + 1][0]))
                     gap = math.hypot(nx_ - node[0], ny_ - node[1])
