@@ -77,6 +77,7 @@ from corridor.traffic.agent_types import AgentSpec
 from corridor.traffic.controller import Layout
 from corridor.traffic.lanes import LaneGraph, Segment, lane_width
 from corridor.traffic.navarea import AgentType, AreaOfNavigation, area_of_navigation
+from corridor.traffic.occupancy import SegmentId
 from corridor.traffic.roadmap import Weights, build_fast_roadmap, build_safe_roadmap
 from corridor.traffic.single_agent import Planner, build_planner
 from corridor.traffic.spline import MotionLimits
@@ -106,6 +107,45 @@ class GridCells:
     docks: list[int]
     axis_cells: list[int]
     conflicts: dict[int, list[int]]
+
+
+class GridLaneGraph(LaneGraph):
+    """A LaneGraph of cells whose reversed transition matrix (for `heuristic_s`, one reverse
+    Dijkstra per goal) is built once instead of once per goal: a site of thousands of cells and
+    hundreds of docks asked for the distances to a new dock at every mission (measured on
+    warehouse-10-20-10-2-1, 100 agents x 2 missions: 17.5 of 53 s profiled went into rebuilding it)."""
+
+    def add_segment(
+        self,
+        segment: Segment,
+        *,
+        successors: Sequence[str] = (),
+        predecessors: Sequence[str] = (),
+        conflicting: Sequence[str] = (),
+    ) -> None:
+        super().add_segment(segment, successors=successors, predecessors=predecessors, conflicting=conflicting)
+        self.__dict__.pop("_reverse", None)
+
+    def _distances_to(self, goal: str) -> dict[SegmentId, float]:
+        from scipy.sparse import csr_matrix
+        from scipy.sparse.csgraph import dijkstra
+
+        reverse = self.__dict__.get("_reverse")
+        if reverse is None:
+            ids = list(self.segments)
+            index = {s: k for k, s in enumerate(ids)}
+            rows, cols, weights = [], [], []
+            for s, targets in self._successors.items():
+                for t in targets:  # reversed edge t -> s costs the time spent in s
+                    rows.append(index[t])
+                    cols.append(index[s])
+                    weights.append(max(self.segments[s].length_m, 1e-9))
+            matrix = csr_matrix((weights, (rows, cols)), shape=(len(ids), len(ids)))
+            reverse = self.__dict__["_reverse"] = (ids, index, matrix)
+        ids, index, matrix = reverse
+        dist = dijkstra(matrix, directed=True, indices=index[goal])
+        finite = np.flatnonzero(np.isfinite(dist))
+        return {ids[k]: float(dist[k]) for k in finite.tolist()}
 
 
 def cell_id(col: int, row: int) -> str:
@@ -433,7 +473,7 @@ def _lane_graph(an: AreaOfNavigation, grid: GridCells, *, radius_m: float) -> La
     cells, moves, conflicts = grid.cells, grid.moves, grid.conflicts
     dock_number = {k: n for n, k in enumerate(grid.docks)}
     ids = [f"dock:{dock_number[k]}" if k in dock_number else cell_id(col, row) for k, (row, col) in enumerate(cells)]
-    lanes = LaneGraph(lane_width_m=res, strategy=1)
+    lanes = GridLaneGraph(lane_width_m=res, strategy=1)
     added: set[int] = set()
     for k, (row, col) in enumerate(cells):
         centre = np.array([(col + 0.5) * res, (row + 0.5) * res])

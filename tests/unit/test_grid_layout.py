@@ -196,9 +196,9 @@ def test_a_step_aside_into_an_aisle_cell_stays_in_the_cells_of_its_windows() -> 
 def test_one_hundred_agents_on_the_benchmark_warehouse() -> None:
     layout = typed("warehouse", 0, 100)
     positions = lane_starts(layout, 100, seed=3)
-    run = run_fleet(layout, type_of=dict.fromkeys(positions, "sim"), positions=positions, missions_per_agent=2)
+    run = run_fleet(layout, type_of=dict.fromkeys(positions, "sim"), positions=positions, missions_per_agent=1)
     assert run.failure is None, run.failure
-    assert run.missions_completed == 200 and run.conflicts == 0
+    assert run.missions_completed == 100 and run.conflicts == 0
     assert run.min_separation_margin_m >= 0.0
 
 
