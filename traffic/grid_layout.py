@@ -20,13 +20,14 @@ same occupancy table, dispatcher, trajectory model, validator and task interface
 - **Separation.** Every position of an agent lies on its cell's cross (centre to face
   midpoints). Crosses of cells that share only a corner are res/√2 apart, of cells further apart
   at least res; neighbouring cells touch at their shared face, which an agent crosses only at the
-  end of one window and the start of the next, so nobody else holds either cell then; with one
-  speed for all (the dispatcher plans one), an agent that entered a cell after another left its
-  neighbour is never nearer to it than res/√2 (worst case: both a quarter cell from the corner
-  they turn round). So with 2r ≤ res/√2 no two cells conflict (1 m cells: r ≤ 0.353 m; the
-  built-in types have 0.2-0.3 m), and the validator's separation check confirms it on every run
-  (tests). Bigger agents (up to r + e ≤ res/2, the AN's limit) get conflicts between all cells
-  whose centres are closer than 2r + res (conservative: a cross lies within res/2 of its centre).
+  end of one window and the start of the next, so nobody else holds either cell then, and with
+  one speed for all (the dispatcher plans one) an agent entering a cell is never nearer to the one
+  that left it before than res/√2 (worst case: at the same instant, through two faces at a right
+  angle; the table's headway adds to it). So with 2r ≤ res/√2 no two cells conflict (1 m cells:
+  r ≤ 0.353 m; the built-in types have 0.2-0.3 m) and the validator's separation check confirms
+  it on every test run. Bigger agents (up to r + e ≤ res/2, the AN's limit) get conflicts between
+  all cells whose centres are closer than 2r + res (conservative: a cross lies within res/2 of
+  its centre).
 - **Docks** (parking and task stops) are cells held to t = ∞ by a parked agent, so they are
   spurs, entered and left through one access neighbour, never a through route: first the dead
   ends (a cell with one move), then cells of open floor (their eight neighbours usable and joined
@@ -43,20 +44,26 @@ same occupancy table, dispatcher, trajectory model, validator and task interface
 
 The AN and the single-agent planner (`host/plan`, the recording): `single_agent.build_planner` on
 the AN works on one-cell aisles (measured on warehouse-10-20-10-2-1: safe and fast queries across
-the aisles succeed; the AN holds every free cell), but its fast roadmap takes 15-30 s there
+the aisles succeed; the AN holds every free cell), but its fast roadmap takes 27-35 s there
 (`visibility._add_narrow_vertices` checks every aisle centreline vertex against the AN polygon,
-which has a hole per shelf block). `planner=False` builds the safe roadmap (0.5 s) and the fast
-roadmap without that pass: safe queries work everywhere, fast ones only where the smoothed AN
-reaches (the open floor; through one-cell aisles they are Unreachable). For simulations and
-benchmarks that serve no `host/plan`.
+which has a hole per shelf block), against about 1 s for all the rest. `planner=False` builds the
+safe roadmap (0.5 s) and the fast roadmap without that pass: safe queries work everywhere, fast
+ones only where the smoothed AN reaches (the open floor; through one-cell aisles they are
+Unreachable). For simulations and benchmarks that serve no `host/plan`.
 
 Which layout a site gets (`choose_layout_kind`): grid when the cells carry a robot (a one-cell
 aisle is in the AN: r + e ≤ res/2 there) and at least `NARROW_SHARE_FOR_GRID` of the safe
-roadmap's length runs through corridors with room for fewer than two lanes (2 · clearance < 2w,
-w the lane width `fleet_types` would use): there the lane layout has a single two-way lane and no
-dock. Otherwise lanes. Measured: warehouse-10-20-10-2-1 (1 m cells) and seeded `aisle_warehouse`
-maps → grid; `hall`, `rooms`, `warehouse` (0.5 m cells: a one-cell aisle holds no robot) and the
-generated warehouse with two-cell aisles (`grid.warehouse_grid`) → lanes.
+roadmap's length runs where `lanes.build_lanes` would lay fewer than two lanes (⌊2 · clearance /
+w⌋ < 2 with its own clearance and the lane width `fleet_types` would use): one two-way lane and
+no dock. Otherwise lanes. Measured (types sim and large): warehouse-10-20-10-2-1, seeded
+`aisle_warehouse` maps, `random_grid` maps and random-32-32-10 (1 m cells: narrow share 0.95-1.0)
+→ grid, and so is `grid.warehouse_grid` with two-cell aisles (0.98: the skeleton of a two-cell
+aisle runs on one row of cell centres, so the lanes get one lane and 10-12 docks whatever the
+fleet); `aisle_warehouse` with 3- and 4-cell aisles (the maps of `bench fleet` and the 50-agent
+host test: 0.05-0.09), `cave`, `floor_plan` and den520d at 1 m (0.18-0.37), and `hall`, `rooms`,
+`warehouse` (0.5 m cells: a one-cell aisle holds no robot) → lanes. `fleet_types.
+build_typed_layout(layout_kind="auto")` also falls back to grid when the lanes it built have too
+few docks for the fleet and the cells carry the robot.
 
 Error handling: `build_grid_layout` raises ValueError when the map cannot carry the fleet (no
 usable cell, fewer docks than agents + 1, fewer start cells than agents), naming what is missing.

@@ -272,3 +272,23 @@ def test_the_traffic_core_runs_a_grid_layout_with_its_headway() -> None:
     summary = controller.summary(t)
     assert summary.missions_completed == 60 and summary.agents_unfinished == () and summary.agents_stuck == ()
     assert summary.conflicts == 0 and summary.min_separation_margin_m >= 0.0
+
+
+def test_a_site_of_aisles_only_gets_aisle_docks_that_keep_it_connected() -> None:
+    # margins of two cells: no dead end, no open floor; the docks are aisle cells that cut no part off
+    grid = free_of(aisle_warehouse(seed=0, shelf_columns=4, shelf_rows=8, margin_cells=2))
+    layout = build_typed_layout(grid, resolution_m=1.0, specs=[SIM], n_agents=20, planners=False)
+    assert layout.layout_kind == "grid" and len(layout.docks) == 21
+    lanes, docks = layout.lanes, set(layout.docks)
+    through = [s for s in lanes.segments if s not in docks]
+    seen, frontier = {through[0]}, [through[0]]
+    while frontier:
+        for nxt in lanes.successors(frontier.pop()):
+            if nxt not in seen and nxt not in docks:
+                seen.add(nxt)
+                frontier.append(nxt)
+    assert len(seen) == len(through)
+    positions = lane_starts(layout, 20, seed=6)
+    run = run_fleet(layout, type_of=dict.fromkeys(positions, "sim"), positions=positions, missions_per_agent=2)
+    assert run.failure is None, run.failure
+    assert run.conflicts == 0 and run.min_separation_margin_m >= 0.0
