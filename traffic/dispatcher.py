@@ -23,6 +23,15 @@ replaced) is kept, so an independent validator can check what really happened.
 
 Statuses (`AgentStatus`): WAITING (holds a segment, retried), MOVING (on a reserved plan), PARKED
 (at a dock between missions), DONE, LOST, STUCK (no free dock reachable, or a deadlock).
+
+**Serving tasks** (issue 11; `MissionParams.missions_per_agent == 0`): goals come from the
+agent's task instead of a random dock. An agent with a task drives to its stops in order (each
+reached stop is a `TaskProgress` in `task_events`); one without goes to the nearest free dock and
+parks there, out of the through lanes, idle until `assign` gives it a task. A stop held by an idle
+parked agent is cleared first: that agent is sent to another free dock (`make way`). Agents can
+join after the start (`add_agent`: it holds the segment it stands on, the agents due there are
+re-planned around it) and be dismissed (`dismiss`: out of service once it has no task and is
+parked; it keeps its dock).
 """
 
 from __future__ import annotations
@@ -30,12 +39,13 @@ from __future__ import annotations
 import enum
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from corridor.traffic.density import DensityTracker, lane_groups, trd_penalties
 from corridor.traffic.execution import match_on_plan
 from corridor.traffic.lanes import LaneGraph
 from corridor.traffic.motion import starting_now, trajectory_of
@@ -55,6 +65,7 @@ class AgentStatus(enum.StrEnum):
 
 
 FINAL = frozenset({AgentStatus.DONE, AgentStatus.LOST, AgentStatus.STUCK})
+UNJAM_TRIES = 3  # other docks tried per waiting agent to break a deadlock
 ACTIVE = frozenset({AgentStatus.MOVING, AgentStatus.WAITING})
 
 
@@ -68,6 +79,8 @@ class MissionParams:
     attempts_per_retry: int = 16  # planning attempts per retry call (round robin)
     headway_s: float = 0.5  # between two agents' windows on one segment or two conflicting ones
     max_expansions: int = 200_000  # SIPP states expanded per attempt before it counts as failed
+    trd_weight: float = 0.0  # issue 11: eq (19)'s traffic-density term (traffic.density); 0 = off
+    trd_horizon_s: float = 60.0  # the density is the lane's share held by others over this horizon
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -95,6 +108,21 @@ class _Agent:
     matched_index: int = 0
     ready_s: float = 0.0  # a waiting agent is retried once it stands on its held segment
     failed_version: int = -1  # table version of its last failed attempt (no change: no retry)
+    task_id: str = ""  # serving tasks: the task it works on ("" = idle)
+    stops: list[str] = field(default_factory=list)  # the task's stops still to reach
+    dismissed: bool = False  # out of service once idle
+    idle_since_s: float = 0.0
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TaskProgress:
+    """A serving agent reached a stop of its task (`kind` "reached"), or a dismissed agent is
+    out of service (`kind` "retired")."""
+
+    kind: str
+    agent_id: str
+    task_id: str
+    segment: str
 
 
 class Dispatcher:
@@ -124,7 +152,14 @@ class Dispatcher:
         self.events: list[str] = []
         self._reach_cache: dict[frozenset[str], dict[str, set[str]]] = {}
         self._retry_cursor = 0
+        self._unjam_cursor = 0
         self.disconnected: set[str] = set()  # issue 10: silent agents, holding their segment, not planned
+        self.serve = params.missions_per_agent == 0  # issue 11: goals come from tasks
+        self.task_events: list[TaskProgress] = []  # drained by the controller
+        self.pending: list[Dispatch] = []  # plans made on the side (make way), drained by the controller
+        self._trd: DensityTracker | None = None  # follows the table's change log (TrD, eq 19)
+        self._trd_groups: Mapping[Any, Sequence[str]] | None = None
+        self.resume_xy: dict[str, tuple[float, float]] = {}  # after a host restart: plan from where it stands
 
     # -- bookkeeping ---------------------------------------------------------------------------
     @property
@@ -219,6 +254,7 @@ class Dispatcher:
         plan = plan_sipp(
             self.lanes,
             self.table,
+            extra_cost_s=self._density_penalties(agent.agent_id, t_start_s),
             agent_id=agent.agent_id,
             start=start,
             goal=agent.goal,
@@ -258,7 +294,24 @@ class Dispatcher:
         agent.matched_index = 0
         return dispatch
 
+    def _density_penalties(self, agent_id: str, t_start_s: float) -> Mapping[str, float] | None:
+        """Eq (19)'s TrD term (`params.trd_weight` > 0): a penalty per segment entered, in seconds,
+        weight × the density of its lane over `trd_horizon_s` × its traversal time, so that among
+        routes of similar length the search takes the one fewer agents use (traffic.density)."""
+        p = self.params
+        if p.trd_weight <= 0:
+            return None
+        if self._trd is None or self._trd.table is not self.table:  # a restored table is a new one
+            self._trd = DensityTracker(self.table, horizon_s=p.trd_horizon_s)
+            self._trd_groups = self._trd_groups or lane_groups(self.lanes, by="lane")
+        return trd_penalties(
+            self.lanes, self.table, t0_s=t_start_s, horizon_s=p.trd_horizon_s, speed=p.speed_mps,
+            weight=p.trd_weight, groups=self._trd_groups, ignore_agent=agent_id, tracker=self._trd,
+        )  # fmt: skip
+
     def _next_mission(self, agent: _Agent, now_s: float) -> Dispatch | None:
+        if self.serve:
+            return self._next_stop(agent, now_s)
         if agent.completed >= self.params.missions_per_agent:
             agent.status = AgentStatus.DONE
             return None
@@ -290,6 +343,167 @@ class Dispatcher:
                 self._hold(agent, start, now_s)
             agent.failed_version = self.table.version
         return dispatch
+
+    # -- serving tasks (issue 11) ---------------------------------------------------------------
+    def _next_stop(self, agent: _Agent, now_s: float) -> Dispatch | None:
+        """Serving: the agent's next goal is its task's next stop, else the nearest free dock
+        (parked there it is idle). Waits when the stop is taken; clears it of an idle agent."""
+        on_dock = agent.segment in self._dock_set
+        while agent.stops and agent.stops[0] == agent.segment and agent.status != AgentStatus.MOVING:
+            agent.stops.pop(0)
+            self.task_events.append(TaskProgress(kind="reached", agent_id=agent.agent_id, task_id=agent.task_id,
+                                                 segment=agent.segment))  # fmt: skip
+            if not agent.stops:
+                agent.task_id = ""
+                agent.idle_since_s = now_s
+        start = agent.segment
+        if agent.stops:
+            goal = agent.stops[0]
+            if goal not in self._free_docks(agent):
+                sitter = next(
+                    (a for a in self.agents.values()
+                     if a is not agent and a.segment == goal and a.status == AgentStatus.PARKED and not a.stops),
+                    None,
+                )  # fmt: skip
+                if sitter is not None:  # an idle agent parked on the stop: it makes way
+                    moved = self._park_elsewhere(sitter, now_s)
+                    if moved is not None:
+                        self.pending.append(moved)
+                elif on_dock and any(a is not agent and a.stops and a.stops[0] == start for a in self.agents.values()):
+                    # it sits on a stop another agent waits for, and waits for a taken one itself:
+                    # it waits on another free dock instead (no circle of agents waiting on each other's docks)
+                    goal = self._parking_for(agent, start)
+                    if goal is not None:
+                        agent.goal = goal
+                        dispatch = self._plan(agent, start, now_s + self.params.start_margin_s)
+                        if dispatch is not None:
+                            self.events.append(f"{agent.agent_id}: makes way at {start}, waits at {goal}")
+                            return dispatch
+                self._wait(agent, start, now_s)
+                agent.failed_version = -1  # its stop may be free at any time (no table change): retried, cheaply
+                return None
+        elif on_dock:
+            if agent.dismissed:
+                agent.status = AgentStatus.DONE  # it keeps holding its dock
+                self.task_events.append(TaskProgress(kind="retired", agent_id=agent.agent_id, task_id="",
+                                                     segment=agent.segment))  # fmt: skip
+                return None
+            agent.status = AgentStatus.PARKED
+            if not self._holds_forever(agent, start):
+                self._hold(agent, start, now_s)
+            return None
+        else:
+            goal = self._parking_for(agent, start)
+            if goal is None:
+                if not self._free_docks(agent):
+                    return self._wait(agent, start, now_s)
+                agent.status = AgentStatus.STUCK
+                self.events.append(f"{agent.agent_id}: no free dock is reachable from {start}; it stays there")
+                self._hold(agent, start, now_s)
+                return None
+        if goal not in self._reachable(agent, start):
+            return self._wait(agent, start, now_s)  # the controller fails or re-queues the task
+        agent.goal = goal
+        dispatch = self._plan(agent, start, now_s + self.params.start_margin_s)
+        if dispatch is None:
+            return self._wait(agent, start, now_s)
+        return dispatch
+
+    def _wait(self, agent: _Agent, start: str, now_s: float) -> None:
+        agent.status = AgentStatus.WAITING
+        if not self._holds_forever(agent, start):
+            self._hold(agent, start, now_s)
+        agent.failed_version = self.table.version
+        return None
+
+    @property
+    def _dock_set(self) -> set[str]:
+        found = getattr(self, "_docks_cached", None)
+        if found is None:
+            found = self._docks_cached = set(self.docks)
+        return found
+
+    def _parking_for(self, agent: _Agent, start: str) -> str | None:
+        """The free dock reachable from `start` nearest to it (straight line), or None."""
+        reachable = self._reachable(agent, start)
+        choices = [d for d in self._free_docks(agent) if d in reachable]
+        if not choices:
+            return None
+        x, y = self.lanes.midpoint(start)
+        return min(choices, key=lambda d: (math.dist((x, y), self.lanes.midpoint(d)), d))
+
+    def _park_elsewhere(self, agent: _Agent, now_s: float) -> Dispatch | None:
+        """Send an idle parked agent to another free dock (it makes way for a task's stop)."""
+        goal = self._parking_for(agent, agent.segment)
+        if goal is None:
+            return None
+        agent.goal = goal
+        self._truncate_history(agent, now_s)
+        dispatch = self._plan(agent, agent.segment, now_s + self.params.start_margin_s)
+        if dispatch is None:
+            agent.status = AgentStatus.PARKED
+        else:
+            self.events.append(f"{agent.agent_id}: makes way at {agent.segment}, parks at {goal}")
+        return dispatch
+
+    def idle_agents(self) -> list[_Agent]:
+        """Agents without a task that can take one (parked or waiting, connected, in service)."""
+        return [
+            a for a in self.agents.values()
+            if not a.task_id and not a.dismissed and a.agent_id not in self.disconnected
+            and a.status in (AgentStatus.PARKED, AgentStatus.WAITING, AgentStatus.MOVING)
+        ]  # fmt: skip
+
+    def assign(self, agent_id: str, task_id: str, stops: Sequence[str], now_s: float) -> list[Dispatch]:
+        """Give an idle agent a task: parked, it leaves now; waiting, on its next retry; moving (to a
+        parking dock), once it is there."""
+        agent = self.agents[agent_id]
+        agent.task_id = task_id
+        agent.stops = list(stops)
+        if agent.status == AgentStatus.PARKED:
+            self._truncate_history(agent, now_s)
+            dispatch = self._next_mission(agent, now_s)
+            return [] if dispatch is None else [dispatch]
+        if agent.status == AgentStatus.WAITING:
+            agent.failed_version = -1
+        return []
+
+    def unassign(self, agent_id: str) -> None:
+        """Its task is gone (cancelled): it finishes the drive it is on, then is idle."""
+        agent = self.agents[agent_id]
+        agent.task_id = ""
+        agent.stops = []
+        if agent.status == AgentStatus.WAITING:
+            agent.failed_version = -1
+
+    def add_agent(self, agent_id: str, position: tuple[float, float], now_s: float) -> list[Dispatch]:
+        """An agent that joins after the start: it holds the free lane segment nearest to it (the
+        agents due there are re-planned around it), then goes to park like the others."""
+        if agent_id in self.agents:
+            return []
+        agent = self.agents[agent_id] = _Agent(agent_id, idle_since_s=now_s)
+        self.tracks[agent_id] = []
+        held_forever = {str(r.segment_id) for r in self.table.reservations() if math.isinf(r.t_out_s)}
+        lane_ids = [s for s, seg in self.lanes.segments.items() if seg.kind == "lane" and s not in held_forever]
+        if not lane_ids:
+            raise ValueError("no free lane segment to admit the agent on")
+        x, y = position
+        segment = min(lane_ids, key=lambda s: math.dist((x, y), self.lanes.midpoint(s)))
+        self.events.append(f"{agent_id}: joined on {segment}")
+        sent = self._blocked(agent, segment, now_s)
+        agent.status = AgentStatus.WAITING
+        agent.ready_s = now_s
+        agent.failed_version = -1
+        return sent
+
+    def dismiss(self, agent_id: str, now_s: float) -> None:
+        """Out of service after its current task: parked without a task, it is done."""
+        agent = self.agents[agent_id]
+        agent.dismissed = True
+        if agent.status == AgentStatus.PARKED and not agent.stops:
+            self._next_mission(agent, now_s)
+        elif agent.status == AgentStatus.WAITING:
+            agent.failed_version = -1
 
     def _may_reach(self, agent: _Agent, start: str, t_start_s: float) -> bool:
         """A quick necessary condition for a plan: the goal is reachable from `start` avoiding the
@@ -370,6 +584,16 @@ class Dispatcher:
                 if agent.dispatch is not None:  # a stop-before plan: it is on its way to the pivot
                     self._truncate_history(agent, now_s)
                 dispatch = self._next_mission(agent, now_s)
+                xy = self.resume_xy.pop(agent.agent_id, None)
+                if dispatch is not None and xy is not None and len(dispatch.times_s) > 1:
+                    times, points = starting_now(dispatch.times_s, dispatch.points_m, now_s, xy)
+                    dispatch = Dispatch(
+                        agent_id=dispatch.agent_id, plan_id=dispatch.plan_id, mission_index=dispatch.mission_index,
+                        goal=dispatch.goal, windows=dispatch.windows, times_s=times, points_m=points,
+                    )  # fmt: skip
+                    agent.dispatch = dispatch
+                elif dispatch is None and xy is not None:
+                    self.resume_xy[agent.agent_id] = xy
                 if dispatch is not None:
                     sent.append(dispatch)
         active = [a for a in self.agents.values() if a.status not in FINAL]
@@ -382,11 +606,41 @@ class Dispatcher:
                 for a in active
             )
         ):
-            # nobody moves and nothing can change: every one of them waits for another (deadlock)
+            # nobody moves and nothing can change: every one of them waits for another (deadlock).
+            # First try to break the circle: a waiting agent takes another free dock as its goal
+            # (a detour when it serves a task: its stops stay), which moves it out of the others' way
+            unjammed = self._unjam(active, now_s)
+            if unjammed is not None:
+                sent.append(unjammed)
+                return sent
             for agent in active:
                 agent.status = AgentStatus.STUCK
                 self.events.append(f"{agent.agent_id}: deadlocked with {len(active) - 1} other waiting agent(s)")
         return sent
+
+    def _unjam(self, waiting: list[_Agent], now_s: float) -> Dispatch | None:
+        """A deadlock of waiting agents (see `retry`): the first agent, in a rotating order, that
+        can be planned to another free dock reachable from where it holds gets that dock as its
+        goal (UNJAM_TRIES docks each, seeded). None when no agent can move: they are stuck."""
+        if not waiting:
+            return None
+        start = self._unjam_cursor % len(waiting)
+        self._unjam_cursor += 1
+        for agent in waiting[start:] + waiting[:start]:
+            reachable = self._reachable(agent, agent.segment)
+            choices = [d for d in self._free_docks(agent) if d in reachable and d != agent.goal]
+            if not choices:
+                continue
+            previous = agent.goal
+            picks = self.rng.permutation(len(choices))[:UNJAM_TRIES]
+            for k in picks:
+                agent.goal = choices[int(k)]
+                dispatch = self._plan(agent, agent.segment, now_s + self.params.start_margin_s)
+                if dispatch is not None:
+                    self.events.append(f"{agent.agent_id}: deadlock broken: goes to {agent.goal} instead of {previous}")
+                    return dispatch
+            agent.goal = previous
+        return None
 
     def on_arrived(self, agent_id: str, plan_id: str, now_s: float) -> list[Dispatch]:
         """The agent reports it finished `plan_id` (parked at its goal)."""
@@ -396,6 +650,10 @@ class Dispatcher:
         agent.completed += 1
         agent.segment = agent.goal
         agent.status = AgentStatus.PARKED
+        if self.serve:
+            self._truncate_history(agent, now_s)
+            dispatch = self._next_mission(agent, now_s)
+            return [] if dispatch is None else [dispatch]
         self.events.append(f"{agent_id}: mission {agent.completed} complete at {agent.goal}")
         if agent.completed >= self.params.missions_per_agent:
             agent.status = AgentStatus.DONE  # its last window holds the dock to ∞
@@ -420,10 +678,15 @@ class Dispatcher:
         if agent.dispatch is None:
             return agent.segment
         scheduled_s = float(agent.dispatch.times_s[min(agent.matched_index, len(agent.dispatch.times_s) - 1)])
-        for segment, t_in, t_out in agent.dispatch.windows:
+        windows = agent.dispatch.windows
+        if scheduled_s < windows[0][1]:
+            # before its first window: a plan re-made while it was late starts at "now", ahead of
+            # the windows (they begin a start margin later): it is still where that plan begins
+            return str(windows[0][0])
+        for segment, t_in, t_out in windows:
             if t_in <= scheduled_s < t_out:
                 return str(segment)
-        return str(agent.dispatch.windows[-1][0])
+        return str(windows[-1][0])
 
     def _zone(self, segment: str) -> set[str]:
         """A segment and those it conflicts with: who holds one of them keeps the others clear."""
@@ -596,6 +859,32 @@ class Dispatcher:
         self.events.append(f"{agent_id}: back; re-planned from its segment")
         return self.retry(now_s)
 
+    def hold_where_it_is(self, agent_id: str, xy: tuple[float, float], now_s: float) -> Dispatch | None:
+        """After a host restart (issue 10): the agent stands at `xy` somewhere on the plan it had
+        (it held position while no host was alive). Every such agent is first held on the segment
+        it stands on, then all are planned again one by one against each other's holds (`retry`),
+        from where they stand: none is re-planned against plans the others no longer follow.
+        Returns the plan that keeps it where it is until then (None: it had no plan)."""
+        agent = self.agents[agent_id]
+        if agent.dispatch is None or agent.status in FINAL:
+            return None
+        d = agent.dispatch
+        agent.matched_index = match_on_plan(d.times_s, d.points_m, xy, now_s, from_index=0).index
+        segment = self._current_segment(agent, now_s)
+        self._truncate_history(agent, now_s)
+        self._hold(agent, segment, now_s)
+        agent.status = AgentStatus.WAITING
+        agent.ready_s = now_s
+        agent.failed_version = -1
+        self.resume_xy[agent_id] = xy
+        agent.plan_counter += 1
+        self.events.append(f"{agent_id}: held on {segment} where it stands after the host restart")
+        return Dispatch(
+            agent_id=agent_id, plan_id=f"{agent_id}.r{agent.plan_counter}", mission_index=agent.completed,
+            goal=agent.goal, windows=((segment, now_s, math.inf),), times_s=np.array([now_s]),
+            points_m=np.array([xy], dtype=np.float64),
+        )  # fmt: skip
+
     def on_lost(self, agent_id: str, now_s: float) -> list[Dispatch]:
         """A lost agent is an obstacle on its current segment forever; re-plan around it."""
         agent = self.agents[agent_id]
@@ -664,6 +953,8 @@ class Dispatcher:
                 a.agent_id: {
                     "status": str(a.status), "segment": a.segment, "completed": a.completed, "goal": a.goal,
                     "plan_counter": a.plan_counter, "dispatch": dispatch_doc(a.dispatch),
+                    "task_id": a.task_id, "stops": list(a.stops), "dismissed": a.dismissed,
+                    "idle_since_s": a.idle_since_s,
                 }
                 for a in self.agents.values()
             },
@@ -684,6 +975,9 @@ class Dispatcher:
             agent.status, agent.segment = AgentStatus(doc["status"]), doc["segment"]
             agent.completed = int(doc["completed"])
             agent.goal, agent.plan_counter = doc["goal"], int(doc["plan_counter"])
+            agent.task_id, agent.stops = str(doc.get("task_id", "")), list(doc.get("stops", []))
+            agent.dismissed, agent.idle_since_s = bool(doc.get("dismissed", False)), float(doc.get("idle_since_s", 0.0))
+            self.tracks.setdefault(agent_id, [])
             d = doc["dispatch"]
             agent.dispatch = (
                 None

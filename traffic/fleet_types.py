@@ -42,6 +42,7 @@ from numpy.typing import NDArray
 
 from corridor.traffic.agent_types import AgentSpec
 from corridor.traffic.controller import Layout
+from corridor.traffic.docks import way_keeps_margin
 from corridor.traffic.geometry import densify
 from corridor.traffic.grid_layout import LayoutChoice, grid_lanes, grid_planner, layout_choice
 from corridor.traffic.lanes import LaneGraph, build_lanes
@@ -165,7 +166,8 @@ def build_typed_layout(
             segment_length_m=segment_length_m,
             lane_fits=lambda points: lane_keeps_margin(shared, points, radius),
         )
-        docks = tuple(add_docks(lanes, count=2 * n_agents + 2, inside=shared.contains))
+        ways = way_keeps_margin(shared, radius)
+        docks = tuple(add_docks(lanes, count=2 * n_agents + 2, inside=shared.contains, way_fits=ways))
         if len(docks) < (n_agents + 1 if docks_required else 1):
             message = f"the map has room for {len(docks)} docks, a fleet of {n_agents} needs {n_agents + 1}"
             if layout_kind == "lanes" or choice is None or not choice.grid_fits:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from corridor.maps import load_workspace
 from corridor.traffic.agent_types import BUILTIN_TYPES, parse_mix
@@ -46,12 +45,11 @@ def test_mixed_fleet_on_the_true_map() -> None:
     assert run.min_separation_margin_m >= 0.0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="open defect (README, 'Known defects'): on this explored map the dispatcher of the final traffic core "
-    "leaves 4 of 5 agents stuck (a failed run, reported as such); the obstacle margin itself is not the failure.",
-)
 def test_explored_map_layout_keeps_the_true_obstacles_away() -> None:
+    # was: 4 of 6 agents deadlocked, waiting for each other on one-lane corridors (README, 'Known
+    # defects': waiting agents in one-lane aisles); two of its bays' ways ran closer than r + e(x) to
+    # unknown cells and are no longer placed (traffic.docks), and with the bays the goals changed.
+    # The deadlock itself is not fixed.
     workspace = load_workspace("hall")
     config = ExplorationConfig(steps=20)
     result = run_exploration(workspace, config)
@@ -77,3 +75,23 @@ def test_explored_map_layout_keeps_the_true_obstacles_away() -> None:
     run = run_fleet(layout, type_of=mix.assign(ids), positions=positions, missions_per_agent=1, truth=workspace)
     assert run.failure is None, run.failure
     assert run.obstacle is not None and run.obstacle.min_margin_m >= 0.0
+
+
+def test_a_deadlock_of_waiting_agents_is_broken_by_another_dock() -> None:
+    """Warehouse, 30 agents × 3 missions: before deadlocks were broken, seeds 1, 2 and 5 ended with
+    6-12 agents waiting for each other in one-lane aisles (all marked stuck)."""
+    workspace = load_workspace("warehouse")
+    layout = build_typed_layout(
+        ~workspace.occupied, resolution_m=workspace.resolution_m, specs=[BUILTIN_TYPES["sim"]], n_agents=30,
+        planners=False, docks_required=False,
+    )  # fmt: skip
+    ids = [f"r{i + 1}" for i in range(30)]
+    for seed in (1, 2, 5):
+        poses = start_poses(workspace, n_agents=30, seed=seed, radius_m=0.3)
+        positions = {a: (p.x_m, p.y_m) for a, p in zip(ids, poses, strict=True)}
+        run = run_fleet(
+            layout, type_of=dict.fromkeys(ids, "sim"), positions=positions, missions_per_agent=3, seed=seed,
+            truth=workspace,
+        )  # fmt: skip
+        assert run.agents_stuck == () and run.missions_completed == 90, (seed, run)
+        assert run.conflicts == 0 and run.min_separation_margin_m >= 0
