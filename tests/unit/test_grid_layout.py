@@ -25,6 +25,7 @@ from corridor.traffic.fleet_types import TypedLayout, build_typed_layout
 from corridor.traffic.grid_layout import build_grid_layout, choose_layout_kind, layout_choice
 from corridor.traffic.mapgen import aisle_warehouse, cave, floor_plan, random_grid
 from corridor.traffic.motion import trajectory_of
+from corridor.traffic.task_sim import run_service
 
 SIM = BUILTIN_TYPES["sim"]
 
@@ -291,4 +292,16 @@ def test_a_site_of_aisles_only_gets_aisle_docks_that_keep_it_connected() -> None
     positions = lane_starts(layout, 20, seed=6)
     run = run_fleet(layout, type_of=dict.fromkeys(positions, "sim"), positions=positions, missions_per_agent=2)
     assert run.failure is None, run.failure
+    assert run.conflicts == 0 and run.min_separation_margin_m >= 0.0
+
+
+def test_the_task_service_runs_on_a_grid_layout() -> None:
+    """Serving mode (tasks of two dock stops, assignment by planned arrival, idle agents parked on
+    free docks) on the unchanged core, in-process (`task_sim.run_service`)."""
+    grid = free_of(aisle_warehouse(seed=3))
+    layout = build_grid_layout(grid, resolution_m=1.0, robot_radius_m=0.25, navigation_error_m=0.1, n_agents=30,
+                               planner=False)  # fmt: skip
+    run = run_service(layout, n_agents=30, rate_per_min=20.0, duration_s=300.0, seed=3)
+    assert run.failure is None, run.failure
+    assert run.done >= 30 and run.failed == 0 and run.refused == 0
     assert run.conflicts == 0 and run.min_separation_margin_m >= 0.0
