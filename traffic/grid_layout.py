@@ -44,9 +44,10 @@ same occupancy table, dispatcher, trajectory model, validator and task interface
 
 The AN and the single-agent planner (`host/plan`, the recording): `single_agent.build_planner` on
 the AN works on one-cell aisles (measured on warehouse-10-20-10-2-1: safe and fast queries across
-the aisles succeed; the AN holds every free cell), but its fast roadmap takes 27-35 s there
-(`visibility._add_narrow_vertices` checks every aisle centreline vertex against the AN polygon,
-which has a hole per shelf block), against about 1 s for all the rest. `planner=False` builds the
+the aisles succeed; the AN holds every free cell), but its fast roadmap is slow there: the whole
+layout took 15 s with it (35 s on a busy machine), 1.4 s without it (`visibility.
+_add_narrow_vertices` checks every aisle centreline vertex against the AN polygon, which has a
+hole per shelf block). `planner=False` builds the
 safe roadmap (0.5 s) and the fast roadmap without that pass: safe queries work everywhere, fast
 ones only where the smoothed AN reaches (the open floor; through one-cell aisles they are
 Unreachable). For simulations and benchmarks that serve no `host/plan`.
