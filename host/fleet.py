@@ -142,6 +142,7 @@ class FleetConfig:
     archive_keep: int = 5000  # finished tasks the store's archive keeps (older ones: only counted)
     capacity: int = 0  # serving: docks for this many robots (those that join later too); 0 = the fleet
     trd_weight: float | None = None  # eq (19)'s traffic-density term; None: 1.0 when serving, off in a batch
+    layout_kind: str = "auto"  # lanes | grid | auto (traffic.fleet_types: grid for one-robot-wide aisles)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -287,7 +288,7 @@ class FleetPhase:
         self.truth = truth
         self.typed = await asyncio.to_thread(
             build_typed_layout, grid, resolution_m=resolution_m, specs=specs,
-            n_agents=max(len(agent_ids), c.capacity),
+            n_agents=max(len(agent_ids), c.capacity), layout_kind=c.layout_kind,
             segment_length_m=c.segment_length_m, quality=quality, docks_required=c.docks_required,
         )  # fmt: skip
         self.layout = controller_layout(self.typed)

@@ -62,6 +62,11 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
         "or the agent idle the longest",
     )  # fmt: skip
     parser.add_argument(
+        "--layout", dest="layout_kind", choices=("auto", "lanes", "grid"), default="auto",
+        help="multi-lane corridors with dock bays, or grid cells as segments (sites whose aisles are one robot "
+        "wide); auto: chosen from the map",
+    )  # fmt: skip
+    parser.add_argument(
         "--trd-weight", type=float, default=None,
         help="weight of the traffic-density term of eq (19) in the lane search (default: 1 when serving "
         "tasks, 0 for --missions)",
@@ -257,6 +262,7 @@ def host_config(args: argparse.Namespace, resolution_m: float) -> HostConfig:
         agent_types=agent_types, timeout_s=args.mission_timeout, seed=args.seed,
         grace_s=args.grace, serve=args.missions is None, assignment=getattr(args, "assignment", "arrival"),
         places=places, capacity=getattr(args, "capacity", 0), trd_weight=getattr(args, "trd_weight", None),
+        layout_kind=getattr(args, "layout_kind", "auto"),
     )  # fmt: skip
     try:
         check_id("fleet", args.fleet)
