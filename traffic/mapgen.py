@@ -111,6 +111,23 @@ def aisle_warehouse(
     return largest_component_only(blocked)
 
 
+def movingai_warehouse(
+    *, shelf_columns: int = 10, shelf_rows: int = 20, shelf_length: int = 10, shelf_depth: int = 2, open_cells: int = 25
+) -> BoolGrid:
+    """MovingAI's warehouse-10-20-10-2-1 with its defaults (161 × 63, row 0 on top, True =
+    blocked), cell for cell as the benchmark's .map file: a wall round it, open strips 25 cells wide
+    left and right, 10 × 20 shelf blocks of 10 × 2 cells with aisles one cell wide between them."""
+    width = 2 * (open_cells + 1) + shelf_columns * (shelf_length + 1) - 1
+    height = 3 + 3 * shelf_rows
+    blocked = np.zeros((height, width), dtype=np.bool_)
+    blocked[0, :] = blocked[-1, :] = blocked[:, 0] = blocked[:, -1] = True
+    for row in range(shelf_rows):
+        for col in range(shelf_columns):
+            y0, x0 = 2 + 3 * row, open_cells + 1 + (shelf_length + 1) * col
+            blocked[y0 : y0 + shelf_depth, x0 : x0 + shelf_length] = True
+    return blocked
+
+
 def cave(
     *, seed: int, width_cells: int = 96, height_cells: int = 64, fill: float = 0.45, smoothing: int = 5
 ) -> BoolGrid:

@@ -41,7 +41,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--agents", type=int, default=6, help="agents in the fleet")
     parser.add_argument("--tasks-per-min", type=float, default=10.0, help="task arrivals per minute of mission time")
     parser.add_argument("--duration", type=float, default=60.0, help="wall seconds of service per row")
-    parser.add_argument("--map", default="hall", help="built-in map name, a map file, or gen-warehouse")
+    parser.add_argument(
+        "--map", default="hall",
+        help="built-in map name, a map file, gen-warehouse (3 m aisles, lanes) or warehouse-10-20-10-2-1 "
+        "(MovingAI's one-cell aisles: a grid layout)",
+    )  # fmt: skip
+    parser.add_argument("--layout", dest="layout_kind", choices=("auto", "lanes", "grid"), default="auto")
     parser.add_argument("--resolution", type=float, default=None, help="metres per cell for image maps")
     parser.add_argument("--stops", type=int, default=2, help="stops per task")
     parser.add_argument("--assignment", choices=("arrival", "first-idle"), default="arrival")
@@ -55,6 +60,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--state", metavar="DIR", default=None, help="the host's state directory (default: temp)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", action="store_true", help="one JSON object on stdout")
+
+
+GRID_WAREHOUSE = "warehouse-10-20-10-2-1"
+
+
+def write_movingai_warehouse() -> str:
+    """MovingAI warehouse-10-20-10-2-1 (traffic.mapgen.movingai_warehouse, one-cell aisles) as a
+    .map file in a temporary directory, for the host and the agent processes."""
+    from corridor.traffic.mapgen import movingai_warehouse, to_movingai
+
+    path = Path(tempfile.mkdtemp(prefix="corridor-bench-")) / f"{GRID_WAREHOUSE}.map"
+    path.write_text(to_movingai(movingai_warehouse()))
+    return str(path)
 
 
 def _percentile(values: list[float], q: float) -> float:
@@ -123,7 +141,8 @@ async def _row(
         exploration=ExplorationConfig(n_agents=args.agents, steps=0, seed=args.seed),
         round_timeout_s=60.0, startup_timeout_s=180.0,
         missions=FleetConfig(
-            time_scale=args.time_scale, seed=args.seed, serve=True, assignment=assignment, trd_weight=trd_weight
+            time_scale=args.time_scale, seed=args.seed, serve=True, assignment=assignment, trd_weight=trd_weight,
+            layout_kind=args.layout_kind,
         ),
         map_source="truth", state_dir=str(state_dir),
     )  # fmt: skip
@@ -226,6 +245,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--time-scale and --agents-per-process must be positive")
     if args.map == GENERATED:
         args.map, args.resolution = write_generated_warehouse(args.seed, args.agents), 1.0
+    elif args.map == GRID_WAREHOUSE:
+        args.map, args.resolution = write_movingai_warehouse(), 1.0
     workspace = load_workspace_or_exit(args.map, args.resolution)
     if not (math.isfinite(args.trd_weight) and args.trd_weight >= 0):
         raise UsageError(f"--trd-weight must be >= 0, got {args.trd_weight}")

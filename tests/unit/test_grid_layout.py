@@ -23,24 +23,17 @@ from corridor.traffic.events import MissionStarted, PlanToSend, StateArrived, Ti
 from corridor.traffic.fleet_run import run_fleet
 from corridor.traffic.fleet_types import TypedLayout, build_typed_layout
 from corridor.traffic.grid_layout import build_grid_layout, choose_layout_kind, layout_choice
-from corridor.traffic.mapgen import aisle_warehouse, cave, floor_plan, random_grid
+from corridor.traffic.mapgen import aisle_warehouse, cave, floor_plan, movingai_warehouse, random_grid
 from corridor.traffic.motion import trajectory_of
 from corridor.traffic.task_sim import run_service
 
 SIM = BUILTIN_TYPES["sim"]
 
 
-def movingai_warehouse() -> np.ndarray:
-    """MovingAI warehouse-10-20-10-2-1 (161 x 63, row 0 on top, True = blocked), cell for cell as
-    the benchmark's .map file: a wall round it, open strips 25 cells wide left and right, 10 x 20
-    shelf blocks of 10 x 2 cells with aisles one cell wide between them."""
-    blocked = np.zeros((63, 161), dtype=np.bool_)
-    blocked[0, :] = blocked[-1, :] = blocked[:, 0] = blocked[:, -1] = True
-    for row in range(20):
-        for col in range(10):
-            y0, x0 = 2 + 3 * row, 26 + 11 * col
-            blocked[y0 : y0 + 2, x0 : x0 + 10] = True
-    return blocked
+def test_the_generated_movingai_warehouse_has_the_benchmark_shape() -> None:
+    blocked = movingai_warehouse()
+    assert blocked.shape == (63, 161) and blocked[2:4, 26:36].all() and not blocked[4, 26:36].any()
+    assert not blocked[1:-1, 1:26].any() and blocked[:, 0].all() and blocked[-1, :].all()
 
 
 def free_of(blocked_top_first: np.ndarray) -> np.ndarray:
