@@ -506,26 +506,27 @@ class FleetPhase:
         return encode(TaskReply(**self._reply_base(), task_id=answer.task_id, error=answer.error[:1000]))
 
     async def _answer_cancel(self, payload: bytes | None) -> bytes:
-        try:
-            request = decode(payload or b"", expect=TaskCancel)
-        except ProtocolError as error:
-            return encode(TaskReply(**self._reply_base(), task_id="", error=f"bad request: {error}"[:1000]))
-        outputs: list[Output] = await self._on_core(
-            self._handle_now, TaskCancelled(task_id=request.task_id, now_s=self.now_s())
+        return await self._answer_command(
+            payload, TaskCancel, lambda r: TaskCancelled(task_id=r.task_id, now_s=self.now_s()), lambda r: r.task_id
         )
-        answer = next(o for o in outputs if isinstance(o, TaskAnswer))
-        return encode(TaskReply(**self._reply_base(), task_id=request.task_id, error=answer.error[:1000]))
 
     async def _answer_fleet(self, payload: bytes | None) -> bytes:
+        return await self._answer_command(
+            payload, FleetCommand, lambda r: AgentDismissed(agent_id=r.target, now_s=self.now_s()), lambda r: ""
+        )
+
+    async def _answer_command(
+        self, payload: bytes | None, expect: type[Any], to_input: Callable[[Any], Input], task_id: Callable[[Any], str]
+    ) -> bytes:
+        """A cancel or fleet command: decoded (a bad one is refused with why), handled and applied
+        on the core thread, answered with the core's TaskAnswer."""
         try:
-            request = decode(payload or b"", expect=FleetCommand)
+            request = decode(payload or b"", expect=expect)
         except ProtocolError as error:
             return encode(TaskReply(**self._reply_base(), task_id="", error=f"bad request: {error}"[:1000]))
-        outputs: list[Output] = await self._on_core(
-            self._handle_now, AgentDismissed(agent_id=request.target, now_s=self.now_s())
-        )
+        outputs: list[Output] = await self._on_core(self._handle_now, to_input(request))
         answer = next(o for o in outputs if isinstance(o, TaskAnswer))
-        return encode(TaskReply(**self._reply_base(), task_id="", error=answer.error[:1000]))
+        return encode(TaskReply(**self._reply_base(), task_id=task_id(request), error=answer.error[:1000]))
 
     async def _answer_tasks(self, payload: bytes | None) -> bytes:
         assert self.core is not None

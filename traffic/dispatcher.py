@@ -585,13 +585,8 @@ class Dispatcher:
                     self._truncate_history(agent, now_s)
                 dispatch = self._next_mission(agent, now_s)
                 xy = self.resume_xy.pop(agent.agent_id, None)
-                if dispatch is not None and xy is not None and len(dispatch.times_s) > 1:
-                    times, points = starting_now(dispatch.times_s, dispatch.points_m, now_s, xy)
-                    dispatch = Dispatch(
-                        agent_id=dispatch.agent_id, plan_id=dispatch.plan_id, mission_index=dispatch.mission_index,
-                        goal=dispatch.goal, windows=dispatch.windows, times_s=times, points_m=points,
-                    )  # fmt: skip
-                    agent.dispatch = dispatch
+                if dispatch is not None and xy is not None:
+                    dispatch = self._from_where_it_is(agent, dispatch, now_s, xy)
                 elif dispatch is None and xy is not None:
                     self.resume_xy[agent.agent_id] = xy
                 if dispatch is not None:
@@ -824,15 +819,20 @@ class Dispatcher:
             agent.ready_s = now_s
             agent.failed_version = self.table.version
             return sent
-        # start from where the agent really is, not from the segment's entry
-        if len(dispatch.times_s) > 1:
-            times, points = starting_now(dispatch.times_s, dispatch.points_m, now_s, position)
-            dispatch = Dispatch(
-                agent_id=dispatch.agent_id, plan_id=dispatch.plan_id, mission_index=dispatch.mission_index,
-                goal=dispatch.goal, windows=dispatch.windows, times_s=times, points_m=points,
-            )  # fmt: skip
-            agent.dispatch = dispatch
-        return [dispatch, *sent]
+        return [self._from_where_it_is(agent, dispatch, now_s, position), *sent]
+
+    def _from_where_it_is(
+        self, agent: _Agent, dispatch: Dispatch, now_s: float, position: tuple[float, float]
+    ) -> Dispatch:
+        """The plan started from where the agent really is (at now), not from its segment's entry."""
+        if len(dispatch.times_s) <= 1:
+            return dispatch
+        times, points = starting_now(dispatch.times_s, dispatch.points_m, now_s, position)
+        agent.dispatch = Dispatch(
+            agent_id=dispatch.agent_id, plan_id=dispatch.plan_id, mission_index=dispatch.mission_index,
+            goal=dispatch.goal, windows=dispatch.windows, times_s=times, points_m=points,
+        )  # fmt: skip
+        return agent.dispatch
 
     def on_disconnected(self, agent_id: str, now_s: float) -> list[Dispatch]:
         """Issue 10: the agent went silent; it holds its current segment (to ∞ for now, like a

@@ -83,6 +83,34 @@ def write_generated_warehouse(seed: int, agents: int) -> str:
     return str(path)
 
 
+async def spawn_agents(
+    args: argparse.Namespace, port: int, per: int, extra: list[str] | None = None
+) -> dict[str, asyncio.subprocess.Process]:
+    """`corridor agent --count` processes of `per` agents each (ids b1..bN, fleet `bench`) on the
+    benchmark's map, stopping when this process dies."""
+    processes: dict[str, asyncio.subprocess.Process] = {}
+    for first in range(1, args.agents + 1, per):
+        count = min(per, args.agents - first + 1)
+        command = [
+            sys.executable, "-m", "corridor.cli.main", "agent", "--id", "b", "--first", str(first),
+            "--count", str(count), "--fleet", "bench", "--port", str(port), "--map", args.map,
+            "--seed", str(args.seed), "--fleet-size", str(args.agents), "--exit-with-parent", *(extra or []),
+        ]  # fmt: skip
+        if args.resolution is not None:
+            command += ["--resolution", str(args.resolution)]
+        processes[f"b{first}"] = await asyncio.create_subprocess_exec(*command, stdin=asyncio.subprocess.DEVNULL)
+    return processes
+
+
+async def until_executing(service: Any, host: asyncio.Task[Any], *, timeout_s: float) -> None:
+    """Wait until the host's mission phase runs (RuntimeError if the host ended first)."""
+    async with asyncio.timeout(timeout_s):
+        while service.state.phase != "executing" or service.fleet is None or service.fleet.core is None:
+            if host.done():
+                raise RuntimeError(f"the host ended before its mission phase: {service.failure}")
+            await asyncio.sleep(0.1)
+
+
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.bind(("127.0.0.1", 0))
@@ -171,24 +199,9 @@ async def _bench(args: argparse.Namespace) -> dict[str, Any]:
         service = HostService(bus=bus, workspace=workspace, config=config)
         host = asyncio.create_task(service.run(stop))
         try:
-            for first in range(1, args.agents + 1, per):
-                count = min(per, args.agents - first + 1)
-                command = [
-                    sys.executable, "-m", "corridor.cli.main", "agent", "--id", "b", "--first", str(first),
-                    "--count", str(count), "--fleet", "bench", "--port", str(port), "--map", args.map,
-                    "--seed", str(args.seed), "--fleet-size", str(args.agents), "--state-rate-hz", str(args.rate_hz),
-                    "--state-when-idle", "--exit-with-parent",
-                ]  # fmt: skip
-                if args.resolution is not None:
-                    command += ["--resolution", str(args.resolution)]
-                processes[f"b{first}"] = await asyncio.create_subprocess_exec(
-                    *command, stdin=asyncio.subprocess.DEVNULL
-                )
-            async with asyncio.timeout(300.0):
-                while service.state.phase != "executing" or service.fleet is None or service.fleet.core is None:
-                    if host.done():
-                        raise RuntimeError(f"the host ended before its missions: {service.failure}")
-                    await asyncio.sleep(0.1)
+            extra = ["--state-rate-hz", str(args.rate_hz), "--state-when-idle"]
+            processes.update(await spawn_agents(args, port, per, extra))
+            await until_executing(service, host, timeout_s=300.0)
             fleet = service.fleet
             await asyncio.sleep(args.warmup)
             m = fleet.metrics

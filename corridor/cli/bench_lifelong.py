@@ -123,7 +123,7 @@ async def _generate(bus: Any, keys: Any, docks: list[str], args: argparse.Namesp
 async def _row(
     args: argparse.Namespace, assignment: str, trd_weight: float, workspace: Any, state_dir: Path
 ) -> dict[str, Any]:
-    from corridor.cli.bench_fleet import free_port
+    from corridor.cli.bench_fleet import free_port, spawn_agents, until_executing
     from corridor.cli.up import stop_processes
     from corridor.host.config import HostConfig
     from corridor.host.fleet import FleetConfig
@@ -158,23 +158,8 @@ async def _row(
         service = HostService(bus=bus, workspace=workspace, config=config)
         host = asyncio.create_task(service.run(stop))
         try:
-            for first in range(1, args.agents + 1, per):
-                count = min(per, args.agents - first + 1)
-                command = [
-                    sys.executable, "-m", "corridor.cli.main", "agent", "--id", "b", "--first", str(first),
-                    "--count", str(count), "--fleet", "bench", "--port", str(port), "--map", args.map,
-                    "--seed", str(args.seed), "--fleet-size", str(args.agents), "--exit-with-parent",
-                ]  # fmt: skip
-                if args.resolution is not None:
-                    command += ["--resolution", str(args.resolution)]
-                processes[f"b{first}"] = await asyncio.create_subprocess_exec(
-                    *command, stdin=asyncio.subprocess.DEVNULL
-                )
-            async with asyncio.timeout(600.0):
-                while service.state.phase != "executing" or service.fleet is None or service.fleet.core is None:
-                    if host.done():
-                        raise RuntimeError(f"the host ended before serving: {service.failure}")
-                    await asyncio.sleep(0.1)
+            processes.update(await spawn_agents(args, port, per))
+            await until_executing(service, host, timeout_s=600.0)
             fleet = service.fleet
             assert fleet.layout is not None
             part = main_part(fleet.layout)
