@@ -79,6 +79,15 @@ class AgentCounters:
     plans: list[str] = field(default_factory=list)
 
 
+def _motion_start_s(plan: PlanCommand) -> float:
+    """When the plan first leaves its first point (its last time when it never does)."""
+    x0, y0 = plan.xs_m[0], plan.ys_m[0]
+    for i in range(1, len(plan.times_s)):
+        if plan.xs_m[i] != x0 or plan.ys_m[i] != y0:
+            return plan.times_s[i - 1]
+    return plan.times_s[-1]
+
+
 class AgentRuntime:
     def __init__(
         self,
@@ -248,7 +257,11 @@ class AgentRuntime:
         log.info("%s: plan %s (%d samples)", self.agent_id, command.plan_id, len(command.times_s))
         self._plan = command
         self._plan_done_sent = False
-        self._time_offset_s = 0.0
+        # a plan that reaches us after its motion began (a slow link, a busy host): a robot cannot
+        # jump to where the plan already is, so it sets off from where the motion begins, late by
+        # the delay (the host measures the lateness and re-plans beyond its slack); standing still
+        # at the start (the plan's head, the delivery margin) can simply be cut short
+        self._time_offset_s = max(self._mission_time_s(command) - _motion_start_s(command), 0.0)
         self._hold_from_s = None
         self.counters.plans.append(command.plan_id)
 

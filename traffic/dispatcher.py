@@ -48,7 +48,7 @@ from numpy.typing import NDArray
 from corridor.traffic.density import DensityTracker, lane_groups, trd_penalties
 from corridor.traffic.execution import match_on_plan
 from corridor.traffic.lanes import LaneGraph
-from corridor.traffic.motion import starting_now, trajectory_of
+from corridor.traffic.motion import MERGE_TOL_S, trajectory_of
 from corridor.traffic.occupancy import OccupancyTable, Reservation, ReservationConflict, Window
 from corridor.traffic.planner import HeuristicCache, plan_sipp
 
@@ -824,10 +824,16 @@ class Dispatcher:
     def _from_where_it_is(
         self, agent: _Agent, dispatch: Dispatch, now_s: float, position: tuple[float, float]
     ) -> Dispatch:
-        """The plan started from where the agent really is (at now), not from its segment's entry."""
-        if len(dispatch.times_s) <= 1:
+        """The plan started from where the agent really is, not from its segment's entry: it waits
+        there from now until the plan sets off (the start margin: the time the plan needs to reach
+        it; an agent that gets it late cuts the wait short and never jumps ahead), then goes on to
+        the plan's second sample."""
+        keep = dispatch.times_s > now_s + MERGE_TOL_S
+        if keep.sum() < 2:
             return dispatch
-        times, points = starting_now(dispatch.times_s, dispatch.points_m, now_s, position)
+        times = np.concatenate([[now_s], dispatch.times_s[keep]])
+        points = np.vstack([np.array([position], dtype=np.float64), dispatch.points_m[keep]])
+        points[1] = position
         agent.dispatch = Dispatch(
             agent_id=dispatch.agent_id, plan_id=dispatch.plan_id, mission_index=dispatch.mission_index,
             goal=dispatch.goal, windows=dispatch.windows, times_s=times, points_m=points,

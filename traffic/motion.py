@@ -153,15 +153,3 @@ def max_speed(times_s: Points, points_m: Points) -> float:
     if len(times_s) < 2:
         return 0.0
     return float(np.max(np.hypot(*np.diff(points_m, axis=0).T) / np.diff(times_s)))
-
-
-def starting_now(
-    times_s: Points, points_m: Points, now_s: float, position: tuple[float, float]
-) -> tuple[Points, Points]:
-    """The trajectory with its first sample replaced by (now, position): a re-planned agent starts
-    from where it really is. Samples not after now + MERGE_TOL_S are dropped first."""
-    keep = times_s > now_s + MERGE_TOL_S
-    return (
-        np.concatenate([[now_s], times_s[keep]]),
-        np.vstack([np.array([position], dtype=np.float64), points_m[keep]]),
-    )
