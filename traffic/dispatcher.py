@@ -818,6 +818,7 @@ class Dispatcher:
             agent.status = AgentStatus.WAITING
             agent.ready_s = now_s
             agent.failed_version = self.table.version
+            self.resume_xy[agent_id] = position  # its next plan sets off from where it stands
             return sent
         return [self._from_where_it_is(agent, dispatch, now_s, position), *sent]
 
