@@ -51,6 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stops", type=int, default=2, help="stops per task")
     parser.add_argument("--assignment", choices=("arrival", "first-idle"), default="arrival")
     parser.add_argument("--trd-weight", type=float, default=1.0, help="eq (19)'s traffic-density weight")
+    parser.add_argument("--slack", type=float, default=3.0, help="lateness (sim s) that triggers a re-plan")
     parser.add_argument(
         "--compare", action="store_true",
         help="also run the rule without TrD, and first-idle without TrD (the baseline), on the same seed",
@@ -142,7 +143,7 @@ async def _row(
         round_timeout_s=60.0, startup_timeout_s=180.0,
         missions=FleetConfig(
             time_scale=args.time_scale, seed=args.seed, serve=True, assignment=assignment, trd_weight=trd_weight,
-            layout_kind=args.layout_kind,
+            layout_kind=args.layout_kind, slack_s=args.slack,
         ),
         map_source="truth", state_dir=str(state_dir),
     )  # fmt: skip

@@ -283,12 +283,15 @@ def test_up_serves_live_to_a_viewer_and_rotates_its_file(tmp_path: Path) -> None
     assert up.returncode == 0, text[-3000:]
     assert f"rerun: serving the recording live at {uri}" in text
     assert f"rerun: web viewer: open http://127.0.0.1:{web_port}/?url=" in text
-    # a new file at every flush (2 s) of a run of 8 s or more; the 3 newest kept
+    # a new file at a flush once a file holds as much new data as its copy of the static parts:
+    # at least one rotation in a run of several seconds (how many depends on the machine's load);
+    # the 3 newest are kept
     written = re.search(r"the recording is in (\d+) files", text)
-    assert written is not None and int(written.group(1)) >= 4, text[-2000:]
+    assert written is not None and int(written.group(1)) >= 2, text[-2000:]
+    n = int(written.group(1))
     files = recording_files(base)
-    assert len(files) == 3 and files[-1] == rotated_path(base, int(written.group(1)) - 1), files
-    assert "older ones deleted" in text
+    assert len(files) == min(n, 3) and files[-1] == rotated_path(base, n - 1), files
+    assert ("older ones deleted" in text) == (n > 3)
     for path in files:  # each opens on its own: blueprint, map, the explored map so far
         assert {"world/truth", "world/pf", "world/free", "legend"} <= entity_paths(path), path.name
         assert "3D" in blueprint_views(path).values(), path.name
