@@ -53,11 +53,7 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--time-scale", type=float, default=10.0, help="simulated seconds per wall second (10)")
     parser.add_argument("--speed", type=float, default=1.0, help="agent speed on the lanes, m/s (1)")
-    parser.add_argument(
-        "--slack", type=float, default=None,
-        help="lateness (sim s) that triggers a re-plan (default: 0.5, the headway, when serving tasks; 3 for "
-        "--missions)",
-    )  # fmt: skip
+    parser.add_argument("--slack", type=float, default=3.0, help="lateness (sim s) that triggers a re-plan (3)")
     parser.add_argument("--mission-timeout", type=float, default=300.0, help="wall seconds for the missions (300)")
     parser.add_argument("--state", metavar="DIR", default=None, help="persist host state here; resume if present")
     parser.add_argument(
@@ -209,12 +205,6 @@ def close_recorder(recorder: Recorder) -> None:
               file=sys.stderr, flush=True)  # fmt: skip
 
 
-# serving: a robot late by more than the 0.5 s headway is re-planned (with whoever it blocks) at
-# once; beyond the headway it would be in the next robot's window. Measured (bench lifelong,
-# warehouse-10-20-10-2-1, 30 agents, x5): slack 3 s gave 4 conflicts, 0.5 s none.
-SERVING_SLACK_S = 0.5
-
-
 def load_places(path: str) -> dict[str, tuple[float, float]]:
     """--places: {"name": [x_m, y_m]} (UsageError naming the file and the problem)."""
     import json
@@ -255,8 +245,7 @@ def host_config(args: argparse.Namespace, resolution_m: float) -> HostConfig:
     if getattr(args, "capacity", 0) < 0:
         raise UsageError(f"--capacity must not be negative, got {args.capacity}")
     for flag in ("time_scale", "speed", "slack", "round_timeout", "startup_timeout", "mission_timeout"):
-        if getattr(args, flag) is not None:
-            check_positive(getattr(args, flag), flag="--" + flag.replace("_", "-"))
+        check_positive(getattr(args, flag), flag="--" + flag.replace("_", "-"))
     check_non_negative(args.min_round, flag="--min-round")
     check_port(args.port, allow_zero=True)
     check_live_recording_flags(args)
@@ -269,8 +258,7 @@ def host_config(args: argparse.Namespace, resolution_m: float) -> HostConfig:
     except AgentTypeError as error:
         raise UsageError(str(error)) from None
     missions = FleetConfig(
-        missions_per_agent=args.missions or 0, time_scale=args.time_scale, speed_mps=args.speed,
-        slack_s=(SERVING_SLACK_S if args.missions is None else 3.0) if args.slack is None else args.slack,
+        missions_per_agent=args.missions or 0, time_scale=args.time_scale, speed_mps=args.speed, slack_s=args.slack,
         agent_types=agent_types, timeout_s=args.mission_timeout, seed=args.seed,
         grace_s=args.grace, serve=args.missions is None, assignment=getattr(args, "assignment", "arrival"),
         places=places, capacity=getattr(args, "capacity", 0), trd_weight=getattr(args, "trd_weight", None),
