@@ -438,10 +438,7 @@ class FleetPhase:
                     log.warning("dropped a state from %s: %s (t %.1f, at %.1f, %.1f)", sender, reason,
                                 state.sim_time_s, state.x_m, state.y_m)  # fmt: skip
                 return None
-        verdict = self.state_gate.admit(sender, state.incarnation, state.seq, received.received_ns)
-        if verdict != ACCEPTED:
-            if self._drop(f"{verdict}_state", sender):
-                log.warning("dropped a state from %s: %s (seq %d)", sender, verdict, state.seq)
+        if not self._passes_gate(state, sender, received):
             return None
         admitted.incarnation = state.incarnation
         admitted.previous = Report(t_s=state.sim_time_s, x_m=state.x_m, y_m=state.y_m)
@@ -452,6 +449,15 @@ class FleetPhase:
             plan_id=state.plan_id,
         )  # fmt: skip
         return arrived, state.stamp_ns
+
+    def _passes_gate(self, state: AgentState, sender: str, received: Received) -> bool:
+        """The sequence gate (one life, seq newer); a refused state is counted and logged."""
+        verdict = self.state_gate.admit(sender, state.incarnation, state.seq, received.received_ns)
+        if verdict != ACCEPTED:
+            if self._drop(f"{verdict}_state", sender):
+                log.warning("dropped a state from %s: %s (seq %d)", sender, verdict, state.seq)
+            return False
+        return True
 
     def _decode_join(
         self, state: AgentState, sender: str, received: Received, now_s: float
@@ -468,10 +474,7 @@ class FleetPhase:
             if self._drop(reason, sender):
                 log.warning("dropped a state from %s joining at (%.1f, %.1f): %s", sender, state.x_m, state.y_m, reason)
             return None
-        verdict = self.state_gate.admit(sender, state.incarnation, state.seq, received.received_ns)
-        if verdict != ACCEPTED:
-            if self._drop(f"{verdict}_state", sender):
-                log.warning("dropped a state from %s: %s (seq %d)", sender, verdict, state.seq)
+        if not self._passes_gate(state, sender, received):
             return None
         joined = AgentJoined(
             agent_id=sender, x_m=state.x_m, y_m=state.y_m, agent_type=state.agent_type or self.config.default_type,
