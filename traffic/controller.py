@@ -163,10 +163,11 @@ VERDICT_KEEP_S = 60.0  # ... and what ended longer ago than this before it is dr
 
 
 def _clear(an: AreaOfNavigation, points: Points, clearance_m: float) -> bool:
-    """Whether every point of the polyline (densified to 0.25 m) keeps `clearance_m` from the
-    obstacles (the AN's clearance field; its polygon is drawn on cells and is up to half a cell
-    more conservative), within LANE_TOLERANCE_M."""
-    dense = densify(points, step_m=0.25)
+    """Whether every point of the polyline (densified to 0.05 m) keeps `clearance_m` from the
+    obstacles, within LANE_TOLERANCE_M: the AN's exact clearance (the distance to the non-free
+    cells' squares; the field interpolated between cell centres read up to half a cell too much
+    beside a wall on 1 m cells)."""
+    dense = densify(points, step_m=0.05)
     return float(np.min(an.clearance_points(dense))) >= clearance_m - LANE_TOLERANCE_M
 
 

@@ -43,7 +43,6 @@ from numpy.typing import NDArray
 from corridor.traffic.agent_types import AgentSpec
 from corridor.traffic.controller import Layout
 from corridor.traffic.docks import way_keeps_margin
-from corridor.traffic.geometry import densify
 from corridor.traffic.grid_layout import LayoutChoice, grid_lanes, grid_planner, layout_choice
 from corridor.traffic.lanes import LaneGraph, build_lanes
 from corridor.traffic.map_error import MapErrorModel, MapQuality, ShrinkReport, envelope_type, navigation_areas
@@ -95,11 +94,11 @@ LANE_TOLERANCE_M = 1e-3
 
 
 def lane_keeps_margin(an: AreaOfNavigation, points: NDArray[np.float64], radius_m: float) -> bool:
-    """Whether every point of a lane line (densified to 0.25 m) keeps r + e(x) from the obstacles,
-    on the AN's clearance field (its polygon is drawn on cells, up to half a cell more cautious)."""
-    dense = densify(np.asarray(points, dtype=np.float64), step_m=0.25)
-    need = radius_m + an.error_points(dense) - LANE_TOLERANCE_M
-    return bool(np.all(an.clearance_points(dense) >= need))
+    """Whether a lane line (or a crossing leg) keeps r + e(x) from the AN's non-free cells, exactly
+    (`AreaOfNavigation.keeps_margin`: the distance to the cells' squares every 0.05 m, within
+    1 mm: outermost lanes run on the AN's boundary). Was: the clearance field interpolated between
+    cell centres every 0.25 m, which passed lanes 0.002 m from a wall on 1 m cells."""
+    return an.keeps_margin(np.asarray(points, dtype=np.float64), radius_m)
 
 
 def roadmap_points(planner: Planner) -> NDArray[np.float64]:

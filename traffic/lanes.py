@@ -98,6 +98,8 @@ class LaneGraph:
     _conflicts: dict[str, tuple[str, ...]] = field(default_factory=dict)
     _midpoints: dict[str, tuple[float, float]] = field(default_factory=dict)
     _legs: dict[str, tuple[Points, ...]] = field(default_factory=dict)
+    # what `lane_fits` refused (`build_lanes`): places where the map cannot carry the agents
+    unfit: list[str] = field(default_factory=list)
 
     # SegmentGraph -----------------------------------------------------------------------------
     def segment_ids(self) -> list[SegmentId]:
@@ -240,6 +242,10 @@ def build_lanes(
     `lane_fits(points) -> bool`, when given, says whether a lane line keeps the agents' clearance
     (radius + navigation error) from the obstacles; a corridor gets fewer lanes until its outermost
     ones do (the roadmap's `min_clearance_m` is the least over sampled points of the centreline).
+    A corridor whose single lane does not fit gets no lane, and a junction crossing leg that does
+    not fit loses its transitions (the lane end and the junction are not joined): the map cannot
+    carry the agents there, and `LaneGraph.unfit` says where. (The safe roadmap's centrelines keep
+    r + e(x) by construction, `traffic.skeleton`; this is the check for any other roadmap.)
 
     Error handling: raises LaneError for non-positive sizes, an unknown strategy, or a roadmap
     node/edge without the attributes named in the module docstring.
@@ -303,6 +309,10 @@ def build_lanes(
             graph.edge_lanes[(u, v)] = []
             continue
         n = n_lanes[key]
+        if n == 1 and lane_fits is not None and not lane_fits(sub_polyline(polyline, s0, s1)):
+            graph.edge_lanes[(u, v)] = []
+            graph.unfit.append(f"corridor {u}-{v}: its one lane keeps no clearance from the obstacles{_near(polyline)}")
+            continue
         m = max(1, math.ceil((s1 - s0) / segment_length_m - 1e-9))
         lane_ids: list[str] = []
         for k in range(n):
@@ -371,11 +381,51 @@ def build_lanes(
                             link(x.segment_ids[i], y.segment_ids[j])
     _size_junctions_by_their_crossings(graph)
     ends, hold_points = _crossings(graph)
+    if lane_fits is not None and _unlink_unfit_legs(graph, ends, lane_fits):
+        ends, hold_points = _crossings(graph)
     for junction_id, points in ends.items():
-        node_xy = graph.segments[junction_id].polyline_m[0]
-        graph._legs[junction_id] = tuple(np.array([node_xy, end]) for end in points if np.hypot(*(end - node_xy)) > 0)
+        graph._legs[junction_id] = _legs_of(graph, junction_id, points)
     graph._conflicts = _geometric_conflicts(graph, ends, hold_points, clearance_m=agent_diameter_m)
     return graph
+
+
+def _legs_of(graph: LaneGraph, junction_id: str, ends: Sequence[Points]) -> tuple[Points, ...]:
+    node_xy = graph.segments[junction_id].polyline_m[0]
+    return tuple(np.array([node_xy, end]) for end in ends if np.hypot(*(end - node_xy)) > 0)
+
+
+def _unlink_unfit_legs(
+    graph: LaneGraph, ends: Mapping[str, Sequence[Points]], lane_fits: Callable[[Points], bool]
+) -> bool:
+    """Removes the transitions between a junction and the lane end (or the junction) a crossing
+    leg runs to, where the leg does not fit; True when any was removed."""
+    removed = False
+    for junction_id, points in ends.items():
+        for leg in _legs_of(graph, junction_id, points):
+            if lane_fits(leg):
+                continue
+            end = leg[1]
+            for other, segment in graph.segments.items():
+                if other == junction_id or not _ends_at(segment, end):
+                    continue
+                for a, b in ((junction_id, other), (other, junction_id)):
+                    if b in graph._successors.get(a, []):
+                        graph._successors[a].remove(b)
+                        removed = True
+            where = f"({end[0]:.2f}, {end[1]:.2f})"
+            graph.unfit.append(f"junction {junction_id}: the crossing to {where} is too close to an obstacle")
+    return removed
+
+
+def _ends_at(segment: Segment, point: Points) -> bool:
+    """Whether a lane segment ends at the point, or a junction's node is it."""
+    ends = segment.polyline_m[[0, -1]] if segment.kind == "lane" else segment.polyline_m[:1]
+    return bool(np.min(np.hypot(*(ends - point).T)) < 1e-9)
+
+
+def _near(polyline: Points) -> str:
+    mid = point_at_arc(polyline, polyline_length(polyline) / 2.0)
+    return f" (around ({mid[0]:.2f}, {mid[1]:.2f}))"
 
 
 def _size_junctions_by_their_crossings(graph: LaneGraph) -> None:
@@ -408,11 +458,15 @@ def _crossings(
     ids = list(graph.segments)
     ends: dict[str, list[NDArray[np.float64]]] = {s: [] for s in ids if graph.segments[s].kind == "junction"}
     hold_points: dict[tuple[str, str], NDArray[np.float64]] = {}
+    predecessors: dict[str, set[str]] = {}
+    for source, targets in graph._successors.items():
+        for target in targets:
+            predecessors.setdefault(target, set()).add(source)
     for s in ids:
         segment = graph.segments[s]
         if segment.kind != "lane":
             continue
-        for junction in set(graph._successors[s]) | {t for t in ids if s in graph._successors.get(t, ())}:
+        for junction in sorted(set(graph._successors[s]) | predecessors.get(s, set())):
             if graph.segments[junction].kind != "junction":
                 continue
             node_xy = graph.segments[junction].polyline_m[0]

@@ -43,7 +43,8 @@ where d(NA_i, NA_i+1) > 2r fails — and are reported as `NarrowGap`s.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import shapely
@@ -51,7 +52,7 @@ from numpy.typing import NDArray
 from scipy import ndimage
 from shapely.geometry import MultiPolygon, Point, Polygon
 
-from corridor.traffic.geometry import polygon_parts
+from corridor.traffic.geometry import densify, polygon_parts
 from corridor.traffic.world import GridExtent, Workspace
 
 BoolGrid = NDArray[np.bool_]
@@ -65,6 +66,10 @@ OBSTACLE = -1
 POLYGON_TOLERANCE_CELLS = 0.3
 #: Tolerance (cells) of the free-space boundary simplification used to find corners.
 CORNER_TOLERANCE_CELLS = 1.0
+#: `keeps_margin`: lines are checked at points this far apart, and may come this much closer
+#: (outermost lanes run on the AN's boundary).
+MARGIN_STEP_M = 0.05
+MARGIN_TOLERANCE_M = 1e-3
 
 
 class NavigationAreaError(ValueError):
@@ -149,7 +154,8 @@ class AreaOfNavigation(GridExtent):
     `mask[row, col]` is True on cells whose centre is in the AN (row 0 at the bottom);
     `geometry` the same region as a shapely (Multi)Polygon in world metres; `components` its parts,
     largest first; `clearance_grid_m` the distance of each cell centre to the nearest non-free
-    cell; `inner_distance_grid_m` the distance of each AN cell to the nearest non-AN cell.
+    cell (what the mask is decided on); `inner_distance_grid_m` the distance of each AN cell to
+    the nearest non-AN cell. `clearance_points` is exact anywhere (module docstring).
     """
 
     agent_type: AgentType
@@ -164,6 +170,8 @@ class AreaOfNavigation(GridExtent):
     corner_weight_grid: FloatGrid
     inner_distance_grid_m: FloatGrid
     corners_m: NDArray[np.float64]
+    # the exact distance to the non-free cells (`CellDistance`), built on first use
+    derived: dict[str, Any] = field(default_factory=dict, init=False, repr=False)
 
     @property
     def grid_shape(self) -> tuple[int, int]:
@@ -192,16 +200,28 @@ class AreaOfNavigation(GridExtent):
         return float(self.clearance_points(np.array([[x_m, y_m]]))[0])
 
     def clearance_points(self, points_m: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Vectorised `clearance_m`: bilinear interpolation of the clearance grid."""
+        """Vectorised `clearance_m`: the exact distance to the nearest non-free cell's square, or
+        to the map's edge (0 inside a non-free cell and outside the map), as
+        `traffic.obstacle_margin.distance_to_obstacles` measures the truth. Not the grid
+        interpolated between cell centres: beside an obstacle's side on 1 m cells that read up to
+        half a cell too much (0.479 m at a point 0.002 m from a wall)."""
+        found = self.derived.get("cell-distance")
+        if not isinstance(found, CellDistance):
+            found = self.derived["cell-distance"] = CellDistance(np.logical_not(self.free), self.resolution_m)
+        return found(points_m)
+
+    def margin_points(self, points_m: NDArray[np.float64], radius_m: float | None = None) -> NDArray[np.float64]:
+        """Exact clearance minus what the AN keeps there, r + e(x) (`radius_m`: r, default the
+        type's): negative where an agent centred on the point would reach into the error disc."""
+        radius = self.agent_type.radius_m if radius_m is None else radius_m
+        return self.clearance_points(points_m) - radius - self.error_points(points_m)
+
+    def keeps_margin(self, points_m: NDArray[np.float64], radius_m: float | None = None) -> bool:
+        """Whether the polyline through `points_m` (checked every MARGIN_STEP_M) keeps r + e(x)
+        from every non-free cell, within MARGIN_TOLERANCE_M: what an agent driving along it needs."""
         pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 2)
-        cols = pts[:, 0] / self.resolution_m - 0.5
-        rows = pts[:, 1] / self.resolution_m - 0.5
-        values: NDArray[np.float64] = ndimage.map_coordinates(
-            self.clearance_grid_m, [rows, cols], order=1, mode="constant", cval=0.0
-        )
-        outside = (pts[:, 0] < 0) | (pts[:, 1] < 0) | (pts[:, 0] >= self.width_m) | (pts[:, 1] >= self.height_m)
-        values[outside] = 0.0
-        return np.maximum(values, 0.0)
+        dense = densify(pts, step_m=MARGIN_STEP_M) if len(pts) > 1 else pts
+        return bool(np.all(self.margin_points(dense, radius_m) >= -MARGIN_TOLERANCE_M))
 
     def error_points(self, points_m: NDArray[np.float64]) -> NDArray[np.float64]:
         """e(x) at world points (the value of the cell holding each point; outside: the map's max)."""
@@ -227,6 +247,59 @@ class AreaOfNavigation(GridExtent):
 
     def cell_centre(self, col: int, row: int) -> tuple[float, float]:
         return (col + 0.5) * self.resolution_m, (row + 0.5) * self.resolution_m
+
+
+class CellDistance:
+    """Exact distance (metres) from points to the union of a grid's blocked cells, each a closed
+    square, and the grid's outside (0 inside either).
+
+    The blocked cells that border free space (and a ring of cells around the grid, for its
+    outside) go into a KD-tree of their centres. A square lies within half a diagonal of its
+    centre, so once the nearest of a point's k nearest squares is d away, a square whose centre is
+    further than d + √½ cells cannot be nearer: the k nearest centres are enough where the k-th is
+    further than that (the rest are searched by radius)."""
+
+    NEAREST = 8
+
+    def __init__(self, blocked: BoolGrid, resolution_m: float) -> None:
+        from scipy.spatial import cKDTree
+
+        padded = np.pad(np.asarray(blocked, dtype=np.bool_), 1, constant_values=True)
+        border = padded & ndimage.binary_dilation(~padded, structure=np.ones((3, 3), dtype=np.bool_))
+        rows, cols = np.nonzero(border)
+        self._centres = np.stack([cols - 0.5, rows - 0.5], axis=1).astype(np.float64)  # cells, unpadded
+        self._tree = cKDTree(self._centres)
+        self._blocked = np.asarray(blocked, dtype=np.bool_)
+        self._resolution = float(resolution_m)
+
+    def __call__(self, points_m: NDArray[np.float64]) -> NDArray[np.float64]:
+        pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 2) / self._resolution
+        out = np.zeros(len(pts))
+        if not len(pts):
+            return out
+        cols, rows = np.floor(pts[:, 0]).astype(np.int64), np.floor(pts[:, 1]).astype(np.int64)
+        height, width = self._blocked.shape
+        inside = (cols >= 0) & (rows >= 0) & (cols < width) & (rows < height)
+        inside[inside] = ~self._blocked[rows[inside], cols[inside]]
+        query = pts[inside]
+        if not len(query):
+            return out
+        k = min(self.NEAREST, len(self._centres))
+        centre_distance, index = self._tree.query(query, k=k)
+        index = np.asarray(index).reshape(len(query), k)
+        best = self._square_distance(query[:, None, :], self._centres[index]).min(axis=1)
+        reach = best + math.sqrt(0.5)
+        unsure = np.nonzero(np.asarray(centre_distance).reshape(len(query), k)[:, -1] < reach)[0]
+        if k < len(self._centres) and len(unsure):
+            for i, near in zip(unsure.tolist(), self._tree.query_ball_point(query[unsure], reach[unsure]), strict=True):
+                best[i] = self._square_distance(query[i][None, :], self._centres[near]).min()
+        out[inside] = best * self._resolution
+        return out
+
+    @staticmethod
+    def _square_distance(points: NDArray[np.float64], centres: NDArray[np.float64]) -> NDArray[np.float64]:
+        gap = np.maximum(np.abs(points - centres) - 0.5, 0.0)
+        return np.asarray(np.hypot(gap[..., 0], gap[..., 1]), dtype=np.float64)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

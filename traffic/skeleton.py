@@ -35,14 +35,13 @@ from collections.abc import Sequence
 
 import networkx as nx
 import numpy as np
-import shapely
 from numpy.typing import NDArray
 from scipy import ndimage
 from shapely.geometry import LineString
 
 from corridor.traffic.geometry import densify, polyline_length
 from corridor.traffic.legsearch import EdgeKey, Points, _inner_distance, _oriented, _safe_legs
-from corridor.traffic.navarea import AreaOfNavigation
+from corridor.traffic.navarea import MARGIN_STEP_M, MARGIN_TOLERANCE_M, AreaOfNavigation
 
 #: Safe roadmap: simplification of the centreline polylines, in cells.
 SAFE_SIMPLIFY_CELLS = 0.5
@@ -243,12 +242,11 @@ def _to_simple_graph(multigraph: nx.MultiGraph, an: AreaOfNavigation) -> nx.Grap
     next_id = len(mapping)
 
     def add(u: int, v: int, points: Points, least: float) -> None:
-        simplified = points
-        for tolerance in (SAFE_SIMPLIFY_CELLS * res, 0.5 * SAFE_SIMPLIFY_CELLS * res):
-            candidate = np.asarray(shapely.simplify(LineString(points), tolerance).coords)
-            if len(candidate) >= 2 and an.covers_line(candidate):
-                simplified = candidate
-                break
+        chain = _safe_chain(an, points)
+        if chain is None:  # no line through this passage keeps r + e(x): the type cannot pass
+            graph.graph.setdefault("narrow_passages", []).append(_narrowest(an, points))
+            return
+        simplified = _simplify_safe(an, chain, SAFE_SIMPLIFY_CELLS * res)
         clear = min(least, polyline_clearance(an, simplified))
         graph.add_edge(
             u,
@@ -282,9 +280,135 @@ def _to_simple_graph(multigraph: nx.MultiGraph, an: AreaOfNavigation) -> nx.Grap
                 add(s, e, piece, float(an.clearance_points(piece).min()))
         else:
             add(u, v, points, least)
+    if graph.graph.get("narrow_passages"):
+        graph = _without_isolated_nodes(graph)
     for node in graph.nodes:
         graph.nodes[node]["kind"] = "end" if graph.degree(node) <= 1 else "junction"
     return graph
+
+
+def _without_isolated_nodes(graph: nx.Graph) -> nx.Graph:
+    """The graph without the nodes a dropped edge left alone, relabelled 0..N-1 in order (edge
+    attr "u" follows)."""
+    keep = [n for n in sorted(graph.nodes) if graph.degree(n) > 0]
+    if not keep:
+        return graph
+    mapping = {n: k for k, n in enumerate(keep)}
+    out = nx.Graph(**graph.graph)
+    for n in keep:
+        out.add_node(mapping[n], **graph.nodes[n])
+    for a, b, data in graph.edges(data=True):
+        out.add_edge(mapping[a], mapping[b], **{**data, "u": mapping[data["u"]]})
+    return out
+
+
+def _step_margins(an: AreaOfNavigation, points: Points) -> NDArray[np.float64]:
+    """Per step of a polyline, the least margin (exact clearance − r − e(x)) along it."""
+    starts, ends = points[:-1], points[1:]
+    counts = np.maximum(1, np.ceil(np.hypot(*(ends - starts).T) / MARGIN_STEP_M).astype(np.int64)) + 1
+    owner = np.repeat(np.arange(len(starts)), counts)
+    offsets = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+    t = offsets / np.repeat(counts - 1, counts)
+    dense = starts[owner] + t[:, None] * (ends - starts)[owner]
+    least = np.full(len(starts), np.inf)
+    np.minimum.at(least, owner, an.margin_points(dense))
+    return least
+
+
+def _safe_chain(an: AreaOfNavigation, points: Points) -> Points | None:
+    """The skeleton chain with every step keeping r + e(x) from the non-free cells exactly
+    (`AreaOfNavigation.keeps_margin`). A diagonal step between cell centres passes the corner its
+    two cells share (through it, where both other cells are blocked: 0 m from a shelf corner on
+    1 m cells); such a step goes through the AN's cells instead (`_detour`). None when a step has
+    no such way round: the AN's cells touch there, but no line through keeps the margin."""
+    if len(points) < 2:
+        return points
+    bad = np.nonzero(_step_margins(an, points) < -MARGIN_TOLERANCE_M)[0]
+    if not len(bad):
+        return points
+    out: list[Points] = [points[:1]]
+    previous = 0
+    for step in bad.tolist():
+        out.append(points[previous + 1 : step + 1])
+        detour = _detour(an, points[step], points[step + 1])
+        if detour is None:
+            return None
+        out.append(detour[1:-1])
+        previous = step
+    out.append(points[previous + 1 :])
+    return np.vstack(out)
+
+
+def _detour(an: AreaOfNavigation, a: Points, b: Points) -> Points | None:
+    """The shortest 4-connected path of AN cell centres from a's cell to b's, within a cell of
+    the box the two span, if it keeps the margin (steps between 4-neighbours in the AN do, but
+    for e(x) changing between the cells); None otherwise."""
+    res = an.resolution_m
+    ca = (int(a[1] // res), int(a[0] // res))
+    cb = (int(b[1] // res), int(b[0] // res))
+    r0, r1 = max(min(ca[0], cb[0]) - 1, 0), min(max(ca[0], cb[0]) + 1, an.height_cells - 1)
+    c0, c1 = max(min(ca[1], cb[1]) - 1, 0), min(max(ca[1], cb[1]) + 1, an.width_cells - 1)
+    if not (an.mask[ca] and an.mask[cb]):
+        return None
+    parent: dict[tuple[int, int], tuple[int, int]] = {ca: ca}
+    frontier = [ca]
+    while frontier and cb not in parent:
+        following: list[tuple[int, int]] = []
+        for row, col in frontier:
+            for dr, dc in ((0, 1), (1, 0), (0, -1), (-1, 0)):
+                cell = (row + dr, col + dc)
+                if r0 <= cell[0] <= r1 and c0 <= cell[1] <= c1 and cell not in parent and an.mask[cell]:
+                    parent[cell] = (row, col)
+                    following.append(cell)
+        frontier = following
+    if cb not in parent:
+        return None
+    cells = [cb]
+    while cells[-1] != ca:
+        cells.append(parent[cells[-1]])
+    middle = np.array([[(col + 0.5) * res, (row + 0.5) * res] for row, col in cells[::-1][1:-1]]).reshape(-1, 2)
+    path = np.vstack([a[None, :], middle, b[None, :]])
+    return path if bool(np.all(_step_margins(an, path) >= -MARGIN_TOLERANCE_M)) else None
+
+
+def _simplify_safe(an: AreaOfNavigation, points: Points, tolerance_m: float) -> Points:
+    """Douglas-Peucker of a chain whose every chord stays inside the AN polygon and keeps the
+    margin (`AreaOfNavigation.keeps_margin`): a chord within the tolerance that cuts a corner closer
+    than r + e(x) is split further. (The AN polygon alone admits such chords on coarse cells: it
+    reaches an obstacle's face where the cells beside it are in the AN; measured on a 1 m-cell
+    floor plan, a simplified centreline 0.006 m from a wall's corner.)"""
+    if len(points) <= 2:
+        return points
+    keep = np.zeros(len(points), dtype=np.bool_)
+    keep[[0, -1]] = True
+    stack = [(0, len(points) - 1)]
+    while stack:
+        i, j = stack.pop()
+        if j - i < 2:
+            continue
+        a, b = points[i], points[j]
+        inner = points[i + 1 : j]
+        d = b - a
+        norm = math.hypot(*d)
+        if norm > 1e-12:
+            deviation = np.abs(d[0] * (inner[:, 1] - a[1]) - d[1] * (inner[:, 0] - a[0])) / norm
+        else:
+            deviation = np.hypot(*(inner - a).T)
+        k = int(np.argmax(deviation))
+        chord = points[[i, j]]
+        if deviation[k] <= tolerance_m and an.covers_line(chord) and an.keeps_margin(chord):
+            continue
+        split = i + 1 + k if deviation[k] > tolerance_m else (i + j) // 2
+        keep[split] = True
+        stack.extend(((i, split), (split, j)))
+    return points[keep]
+
+
+def _narrowest(an: AreaOfNavigation, points: Points) -> tuple[float, float]:
+    """Where along a chain the margin is least (a dropped passage's location, for reports)."""
+    dense = densify(points, step_m=MARGIN_STEP_M) if len(points) > 1 else points
+    x, y = dense[int(np.argmin(an.margin_points(dense)))]
+    return float(x), float(y)
 
 
 def polyline_clearance(an: AreaOfNavigation, polyline: Points, *, step_m: float | None = None) -> float:

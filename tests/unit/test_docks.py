@@ -105,10 +105,9 @@ def test_dock_ways_keep_a_diameter_from_every_segment_the_gate_does_not_conflict
                 assert line.distance(shape) >= lanes.agent_diameter_m - WAY_TOLERANCE_M, (gate, segment_id)
 
 
-def test_the_exact_way_check_rejects_a_bay_beside_a_shelf_end_that_the_clearance_field_admits() -> None:
+def test_the_exact_way_check_rejects_a_bay_beside_a_shelf_end_that_the_an_polygon_admits() -> None:
     # The measured case of the 4 m-aisle warehouse: 1 m cells, a bay 0.17 m from a shelf's end face
-    # at a cell-centre row. The AN's clearance field (bilinear between cell centres) reads more than
-    # r + e there; the true distance is 0.17 m < r.
+    # at a cell-centre row. The AN polygon holds it; the true distance is 0.17 m < r.
     occupied = np.zeros((12, 12), dtype=np.bool_)
     occupied[5:7, 6:10] = True  # a shelf: x in [6, 10], y in [5, 7]
     truth = Workspace(name="shelf", occupied=occupied, resolution_m=1.0)
@@ -118,7 +117,9 @@ def test_the_exact_way_check_rejects_a_bay_beside_a_shelf_end_that_the_clearance
     bay = way[-1:]
     assert float(distance_to_obstacles(truth, bay)[0]) == pytest.approx(0.17)
     assert an.contains(5.83, 5.5)  # the AN polygon reaches the obstacle's face on 1 m cells
-    assert float(an.clearance_points(bay)[0]) >= 0.25 + float(an.error_points(bay)[0])
+    # the AN's clearance is exact (the field interpolated between cell centres read >= r + e here)
+    assert float(an.clearance_points(bay)[0]) == pytest.approx(0.17)
+    assert not an.keeps_margin(way, 0.25)
     assert not way_keeps_margin(an, 0.25)(way)
     assert way_keeps_margin(an, 0.25)(way - np.array([0.5, 0.0]))  # 0.67 m from the face: clear
 
