@@ -37,10 +37,16 @@ CASES = [
 ]
 
 
+# the default 1-cell aisles (1 m at 1 m cells), smaller
+WAREHOUSE_1CELL = dict(shelf_columns=4, shelf_rows=8)
+
+
 @cache
 def workspace(family: str, seed: int) -> Workspace:
     if family == "warehouse-4m":
         blocked = aisle_warehouse(seed=seed, **WAREHOUSE_4M)
+    elif family == "warehouse-1cell":
+        blocked = aisle_warehouse(seed=seed, **WAREHOUSE_1CELL)
     elif family == "floor_plan":
         blocked = generate(family, seed=seed, width_cells=80, height_cells=60)
     else:
@@ -143,20 +149,37 @@ def test_fifty_agents_on_a_4m_aisle_warehouse_keep_the_true_obstacles_away() -> 
     assert run.min_separation_margin_m >= 0.0
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_lanes_and_crossing_legs_keep_the_clearance_on_the_4m_aisle_warehouse(seed: int) -> None:
-    # Everything else an agent drives there (lane lines, lane changes' sideways steps lie between
-    # them, junction crossings through the node): radius + e(x) from the true shelves, so the
-    # junction crossings were not where agents touched shelf corners; the bays were.
-    typed, truth = layout("warehouse-4m", seed), workspace("warehouse-4m", seed)
+@pytest.mark.parametrize(("family", "seed"), [*CASES, ("warehouse-1cell", 1)])
+def test_lanes_and_crossing_legs_keep_the_clearance_from_the_true_obstacles(family: str, seed: int) -> None:
+    # Everything else an agent drives (lane lines, lane changes' sideways steps lie between them,
+    # junction crossings through the node): radius + e(x) from the true obstacles. Was (README,
+    # 'Known defects'): single lanes 0.234 m (floor_plan seed 2) and 0.25 m (through a shelf corner
+    # of the 1-cell-aisle warehouse) inside the radius, a crossing leg of cave seed 1 0.242 m.
+    typed, truth = layout(family, seed), workspace(family, seed)
     an, lanes = typed.shared_an, typed.lanes
+    assert not lanes.unfit
     pieces = [s.polyline_m for s in lanes.segments.values() if s.kind == "lane"]
-    pieces += [leg for s in lanes.segment_ids() for leg in lanes.crossing_legs(str(s))]
+    legs = [leg for s in lanes.segment_ids() for leg in lanes.crossing_legs(str(s))]
     assert any(len(lanes.crossing_legs(str(s))) >= 3 for s in lanes.segment_ids())
-    for points in pieces:
+    for points in pieces + legs:
         dense = densify(points, step_m=0.05)
         need = SIM.radius_m + an.error_points(dense) - WAY_TOLERANCE_M
         assert np.all(distance_to_obstacles(truth, dense) >= need), points.tolist()
+
+
+@pytest.mark.parametrize(("family", "seed"), [("warehouse-1cell", 1), ("cave", 1)])
+def test_fleets_on_1m_cell_maps_keep_the_true_obstacles_away(family: str, seed: int) -> None:
+    # was: the 1-cell-aisle warehouse seed 1, 4 agents: "r1 came 0.250 m into a true obstacle";
+    # cave seed 1, 6 agents: 0.019 m
+    typed, truth = layout(family, seed), workspace(family, seed)
+    n = min(6, len(typed.docks) - 1)
+    ids = [f"r{i + 1}" for i in range(n)]
+    poses = start_poses(truth, n_agents=n, seed=0, radius_m=SIM.radius_m)
+    positions = {a: (p.x_m, p.y_m) for a, p in zip(ids, poses, strict=True)}
+    run = run_fleet(typed, type_of=dict.fromkeys(ids, "sim"), positions=positions, missions_per_agent=1, truth=truth)
+    assert run.failure is None, run.failure
+    assert run.missions_completed == n and run.conflicts == 0
+    assert run.obstacle is not None and run.obstacle.min_margin_m >= 0.0
 
 
 def test_the_core_layout_keeps_dock_ways_clear_of_the_true_obstacles() -> None:
@@ -173,18 +196,3 @@ def test_the_core_layout_keeps_dock_ways_clear_of_the_true_obstacles() -> None:
         bay, middle = core.lanes.segments[dock].polyline_m[0], core.lanes.segments[str(gate)].polyline_m[0]
         dense = densify(np.array([2 * middle - bay, bay]), step_m=0.05)
         assert np.all(distance_to_obstacles(truth, dense) >= 0.25 + core.an.error_points(dense) - WAY_TOLERANCE_M), dock
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="open defect (README, 'Known defects'): on 1 m cells the safe roadmap's single lanes can pass closer "
-    "than the radius to a wall (floor_plan seed 1: -0.248 m); lane_fits checks only corridors of 2+ lanes.",
-)
-def test_lanes_of_a_1m_cell_floor_plan_keep_the_radius_from_the_true_walls() -> None:
-    truth = as_workspace(generate("floor_plan", seed=1), name="floor_plan-1", resolution_m=1.0)
-    grid = np.where(truth.free, 1, -1).astype(np.int8)
-    typed = build_typed_layout(grid, resolution_m=1.0, specs=[SIM], n_agents=4, planners=False, docks_required=False)
-    for segment in typed.lanes.segments.values():
-        if segment.kind == "lane":
-            dense = densify(segment.polyline_m, step_m=0.05)
-            assert np.all(distance_to_obstacles(truth, dense) >= SIM.radius_m), segment.segment_id

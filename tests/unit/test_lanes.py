@@ -375,3 +375,41 @@ def test_seeded_instances_on_real_roadmaps_keep_separation(name: str, strategy: 
         )
         assert conflicts == []
     assert solved >= 4
+
+
+def test_lanes_and_crossings_that_do_not_fit_are_left_out_and_named() -> None:
+    # A roadmap not drawn on the AN (the safe roadmap keeps r + e(x) by construction): a one-lane
+    # corridor through a block, and a crossing (J's node → the lane's end) past a post the lane
+    # itself is clear of.
+    from corridor.traffic.navarea import AgentType, area_of_navigation
+
+    free = np.ones((50, 100), dtype=np.bool_)  # 10 m × 5 m of 0.1 m cells
+    free[20:30, 45:55] = False  # a block x in [4.5, 5.5], y in [2, 3]
+    free[22:23, 21:22] = False  # a post x in [2.1, 2.2], y in [2.2, 2.3]
+    an = area_of_navigation(
+        free, resolution_m=0.1, agent_type=AgentType(radius_m=0.1, absolute_error_m=0.02, relative_error=0.0)
+    )
+    graph = nx.Graph()
+    for name, xy in [("J", (2.0, 2.0)), ("K", (8.0, 3.6)), ("A", (1.0, 2.5)), ("B", (9.0, 2.5))]:
+        graph.add_node(name, xy=xy, kind="end")
+    bend = np.array([[2.0, 2.0], [2.0, 3.6], [8.0, 3.6]])  # up from J, then along y = 3.6 to K
+    graph.add_edge("J", "K", polyline=bend, length_m=7.6, min_clearance_m=0.6, u="J")
+    _edge(graph, "A", "B", 0.6)  # straight through the block
+    lanes = build_lanes(
+        graph, agent_diameter_m=DIAMETER_M, navigation_error_m=ERROR_M, segment_length_m=2.0,
+        lane_fits=lambda points: an.keeps_margin(points, 0.1),
+    )  # fmt: skip
+    assert lanes.edge_lanes[("A", "B")] == []
+    assert "j:B" not in lanes.successors("j:A") and "j:A" not in lanes.successors("j:B")
+    assert len(lanes.edge_lanes[("J", "K")]) == 1  # the lane itself keeps the margin ...
+    first, *_, last = lanes.lanes[lanes.edge_lanes[("J", "K")][0]].segment_ids
+    assert an.keeps_margin(lanes.segments[first].polyline_m, 0.1)
+    assert lanes.successors("j:J") == [] and "j:J" not in lanes.successors(first)  # ... not J's crossing
+    assert lanes.crossing_legs("j:J") == ()
+    assert "j:K" in lanes.successors(last) and lanes.crossing_legs("j:K")
+    assert len(lanes.unfit) == 2
+    assert any(line.startswith("corridor A-B") for line in lanes.unfit)
+    assert any(line.startswith("junction j:J") for line in lanes.unfit)
+    # without the check, both are built
+    unchecked = build_lanes(graph, agent_diameter_m=DIAMETER_M, navigation_error_m=ERROR_M, segment_length_m=2.0)
+    assert unchecked.edge_lanes[("A", "B")] and unchecked.successors("j:J") and not unchecked.unfit

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from corridor.maps import load_workspace
+from corridor.traffic.mapgen import as_workspace, generate
 from corridor.traffic.navarea import (
     AgentType,
     NavigationAreaError,
@@ -16,6 +17,7 @@ from corridor.traffic.navarea import (
     area_from_workspace,
     area_of_navigation,
 )
+from corridor.traffic.obstacle_margin import distance_to_obstacles
 from corridor.traffic.random_map import random_workspace
 from corridor.traffic.world import Workspace
 
@@ -57,6 +59,28 @@ def test_clearance_is_distance_to_the_nearest_wall() -> None:
     # Cell centre (2.05, 3.05): the left wall's face is at x = 0.1, so 1.95 m.
     assert an.clearance_m(2.05, 3.05) == pytest.approx(1.95, abs=1e-9)
     assert an.clearance_m(-1.0, 3.0) == 0.0
+
+
+@pytest.mark.parametrize(("family", "seed"), [("cave", 1), ("floor_plan", 2), ("random_grid", 1)])
+def test_clearance_is_exact_to_the_blocked_cells_squares(family: str, seed: int) -> None:
+    # on 1 m cells, where the grid interpolated between cell centres read up to half a cell too much
+    options = {"width_cells": 80, "height_cells": 60} if family == "floor_plan" else {}
+    truth = as_workspace(generate(family, seed=seed, **options), name=family, resolution_m=1.0)
+    an = area_of_navigation(truth.free, resolution_m=1.0, agent_type=AgentType(radius_m=0.25))
+    points = np.random.default_rng(seed).random((20_000, 2)) * [truth.width_m + 2, truth.height_m + 2] - 1
+    assert np.allclose(an.clearance_points(points), distance_to_obstacles(truth, points), atol=1e-9)
+
+
+def test_clearance_and_margin_beside_a_wall_on_1m_cells() -> None:
+    wall = np.zeros((4, 6), dtype=np.bool_)
+    wall[:, 3] = True  # a wall x in [3, 4] across a 6 m × 4 m map of 1 m cells
+    kind = AgentType(radius_m=0.25, absolute_error_m=0.1, relative_error=0.0, corner_error_m=0.0)
+    an = area_of_navigation(~wall, resolution_m=1.0, agent_type=kind)
+    points = np.array([[2.998, 1.2], [2.5, 1.5], [3.5, 1.5], [4.2, 2.0], [-1.0, 1.0], [2.5, 3.9]])
+    assert an.clearance_points(points) == pytest.approx([0.002, 0.5, 0.0, 0.2, 0.0, 0.1])
+    assert an.margin_points(points[1:2])[0] == pytest.approx(0.5 - 0.35)
+    assert an.keeps_margin(np.array([[0.5, 0.5], [1.5, 3.5]]))  # 0.5 m from the map's edge at its ends
+    assert not an.keeps_margin(np.array([[2.5, 0.5], [2.9, 3.5]]))  # 0.1 m from the wall at its end
 
 
 def test_unknown_is_never_free() -> None:

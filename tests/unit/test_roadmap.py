@@ -12,7 +12,11 @@ import shapely
 from shapely.geometry import LineString, Point, box
 
 from corridor.maps import load_workspace
+from corridor.traffic.agent_types import BUILTIN_TYPES
+from corridor.traffic.geometry import densify
+from corridor.traffic.mapgen import as_workspace, generate
 from corridor.traffic.navarea import AgentType, AreaOfNavigation, area_from_workspace, area_of_navigation
+from corridor.traffic.obstacle_margin import distance_to_obstacles
 from corridor.traffic.random_map import random_workspace
 from corridor.traffic.roadmap import (
     FastRoadmap,
@@ -27,6 +31,7 @@ from corridor.traffic.roadmap import (
     plan_fast,
     plan_safe,
 )
+from corridor.traffic.world import Workspace
 
 RES = 0.1
 PLAIN = AgentType(radius_m=0.4, absolute_error_m=0.1, relative_error=0.0, corner_error_m=0.0)
@@ -110,6 +115,73 @@ def test_loop_around_an_obstacle() -> None:
     assert len(cycles) == 1
     ring = shapely.Polygon([roadmap.nodes[n]["xy"] for n in cycles[0]])
     assert ring.contains(Point(8.0, 6.0))
+
+
+# ---------------------------------------------------------------------------------------------
+# The margin on coarse cells (1 m cells: the AN's cells beside a wall reach its face)
+
+ONE_METRE = AgentType(radius_m=0.25, absolute_error_m=0.03, relative_error=0.0, corner_error_m=0.0)
+
+
+def one_metre_an(blocked_top_first: np.ndarray) -> tuple[Workspace, AreaOfNavigation]:
+    truth = as_workspace(blocked_top_first, name="map", resolution_m=1.0)
+    sim = BUILTIN_TYPES["sim"].navigation_type()
+    return truth, area_of_navigation(truth.free, resolution_m=1.0, agent_type=sim)
+
+
+@pytest.mark.parametrize(
+    ("family", "seed", "options"),
+    [
+        ("random_grid", 1, {}),
+        ("random_grid", 2, {}),
+        ("aisle_warehouse", 1, {"shelf_columns": 3, "shelf_rows": 5}),
+        ("floor_plan", 2, {"width_cells": 80, "height_cells": 60}),
+        ("cave", 1, {}),
+    ],
+)
+def test_safe_roadmap_on_1m_cells_keeps_the_margin_from_the_true_obstacles(
+    family: str, seed: int, options: dict[str, Any]
+) -> None:
+    # was: centrelines through shelf and wall corners (diagonal steps between cell centres, and
+    # simplified chords the AN polygon admits): random_grid seed 1 and the 1-cell-aisle warehouse
+    # 0.25 m inside the radius
+    truth, an = one_metre_an(generate(family, seed=seed, **options))
+    roadmap = build_safe_roadmap(an)
+    assert roadmap.number_of_edges() > 0
+    for _, _, data in roadmap.edges(data=True):
+        dense = densify(data["polyline"], step_m=0.05)
+        need = an.agent_type.radius_m + an.error_points(dense) - 1e-3
+        assert np.all(distance_to_obstacles(truth, dense) >= need), data["polyline"].tolist()
+        assert an.keeps_margin(data["polyline"])
+        assert data["min_clearance_m"] <= float(an.clearance_points(dense).min()) + 1e-9
+
+
+def test_the_corner_of_a_one_cell_corridor_is_turned_through_its_cell() -> None:
+    blocked = np.ones((8, 12), dtype=np.bool_)
+    blocked[1:7, 2] = False  # an L of 1 m cells: up the column x in [2, 3] ...
+    blocked[6, 2:11] = False  # ... and along the row y in [1, 2] (row 6 from the top)
+    truth, an = one_metre_an(blocked)
+    an = area_of_navigation(truth.free, resolution_m=1.0, agent_type=ONE_METRE)
+    # the diagonal between the cells beside the corner cell passes through the wall's corner
+    assert an.clearance_points(np.array([[3.0, 2.0]]))[0] == 0.0
+    roadmap = build_safe_roadmap(an)
+    assert roadmap.number_of_edges() == 1
+    ((_, _, data),) = roadmap.edges(data=True)
+    assert an.keeps_margin(data["polyline"])
+    assert np.any(np.all(np.isclose(data["polyline"], [2.5, 1.5]), axis=1))  # through the corner cell
+
+
+def test_a_passage_of_cells_touching_at_a_corner_is_no_edge() -> None:
+    free = np.zeros((7, 12), dtype=np.bool_)
+    free[1:6, 1:5] = free[1:6, 7:11] = True  # two rooms (x in [1, 5] and [7, 11])
+    free[2, 5] = free[3, 6] = True  # joined by two cells that touch only at (6, 3)
+    an = area_of_navigation(free, resolution_m=1.0, agent_type=ONE_METRE)
+    assert an.mask[2, 5] and an.mask[3, 6]  # both in the AN: half a cell from every wall
+    roadmap = build_safe_roadmap(an)
+    assert nx.number_connected_components(roadmap) == 2  # no line keeps r + e(x) through the gap
+    ((x, y),) = roadmap.graph["narrow_passages"]
+    assert math.hypot(x - 6.0, y - 3.0) < 0.5
+    assert sorted(roadmap.nodes) == list(range(roadmap.number_of_nodes()))
 
 
 # ---------------------------------------------------------------------------------------------
