@@ -35,6 +35,13 @@ meeting the condition. Its polygon (`geometry`, world metres) is the
 marching-squares contour of the mask at 0.5 (cell centres of the mask lie ≥ 0.35 cells inside),
 simplified by 0.3 cells so every mask cell centre stays inside it. `contains` uses the polygon.
 
+Between cell centres, what an agent driving a line needs is checked exactly: `clearance_points`
+is the distance to the nearest non-free cell's square (`CellDistance`), `keeps_margin` whether a
+polyline keeps r + e(x) from them. The polygon alone does not say so on coarse cells: beside a wall
+whose neighbouring cells are in the mask it reaches the wall's face (1 m cells, r = 0.25 m: a line
+0.002 m from a wall lies inside it), and the clearance grid interpolated between cell centres read
+0.479 m there.
+
 Accessibility (§3.2 definition): the AN's connected components; free-space regions whose AN falls
 apart into several components are joined only through gaps narrower than 2(r + e) — the places
 where d(NA_i, NA_i+1) > 2r fails — and are reported as `NarrowGap`s.

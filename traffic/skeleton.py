@@ -23,9 +23,22 @@ pruned repeatedly, and nodes left with degree 2 are merged away.
     graph attrs: "_corridor_legs", "_corridor_lines" cache the search structures (filled by
                  `build_safe_roadmap`). Edge attributes may change between queries (densities are
                  read per query); to change the topology, build a new graph.
+                 "narrow_passages": list[tuple[float, float]], present when an edge was dropped
+                 (below): where the AN's cells connect but no line keeps the margin
 
 Every node sits on a skeleton cell (the cluster cell nearest the cluster's mean) and every edge
 runs through the cells of its cluster(s) to it, so edge polylines stay inside the AN.
+
+**Every edge keeps r + e(x)** from the non-free cells, exactly (`AreaOfNavigation.keeps_margin`,
+the distance to the cells' squares): what the lanes along it need. The AN's cell centres do; the
+lines between them need not, on coarse cells: a diagonal step between two cell centres passes the
+corner the cells share (on 1 m cells, through a shelf corner: 0.25 m inside an agent of radius
+0.25 m), and a simplified chord the AN polygon holds can cut a wall's corner (0.006 m from it on
+a 1 m-cell floor plan). So a chain's step that does not keep the margin goes round through the
+AN's cells (4-neighbours), the simplification (Douglas-Peucker, 0.5 cells) keeps only chords
+that keep it, and an edge with a step that cannot go round (two cells that touch only at a
+corner) is dropped: the type cannot pass there. Graph attr "narrow_passages" lists where
+(world metres), and nodes left without an edge are dropped with it.
 """
 
 from __future__ import annotations
@@ -412,6 +425,7 @@ def _narrowest(an: AreaOfNavigation, points: Points) -> tuple[float, float]:
 
 
 def polyline_clearance(an: AreaOfNavigation, polyline: Points, *, step_m: float | None = None) -> float:
-    """Least clearance (distance to obstacles) along a polyline, sampled every half cell."""
-    dense = densify(polyline, step_m=0.5 * an.resolution_m if step_m is None else step_m)
+    """Least clearance (exact distance to obstacles) along a polyline, sampled every half cell or
+    MARGIN_STEP_M, whichever is less."""
+    dense = densify(polyline, step_m=min(0.5 * an.resolution_m, MARGIN_STEP_M) if step_m is None else step_m)
     return float(an.clearance_points(dense).min())
