@@ -9,9 +9,10 @@ distance from the centreline to the nearest obstacle).
 2. A corridor holds n = max(1, ⌊2 · min_clearance / w⌋) parallel lanes, offset from the
    centreline by (k − (n − 1)/2) · w, fewer where the outermost ones do not keep the agents'
    clearance (`lane_fits`); a single lane and every crossing leg are checked too, and what does
-   not fit is left out (`LaneGraph.unfit`: the map cannot carry the agents there). With n ≥ 2 lanes are one-way: the right-hand half runs
-   u → v, the left-hand half v → u (an odd middle lane stays two-way); a single lane is two-way
-   and head-on meetings on it are resolved by the reservations (one agent waits).
+   not fit is left out (`LaneGraph.unfit`: the map cannot carry the agents there). With n ≥ 2
+   lanes are one-way: the right-hand half runs u → v, the left-hand half v → u (an odd middle
+   lane stays two-way); a single lane is two-way and head-on meetings on it are resolved by the
+   reservations (one agent waits).
 3. Every node is a junction zone, one exclusive segment of length 2·r_j with
    r_j = max(w, widest incident corridor / 2); corridors are trimmed by r_j at both ends, each
    lane line is the trimmed centreline offset with round joins (inner corners cut, not folded),

@@ -223,6 +223,24 @@ class AreaOfNavigation(GridExtent):
         radius = self.agent_type.radius_m if radius_m is None else radius_m
         return self.clearance_points(points_m) - radius - self.error_points(points_m)
 
+    def segment_margins(
+        self, a_m: NDArray[np.float64], b_m: NDArray[np.float64], radius_m: float | None = None
+    ) -> NDArray[np.float64]:
+        """The least `margin_points` along each straight segment a[i] → b[i] ((N, 2) each),
+        checked every MARGIN_STEP_M: vectorised `keeps_margin` for many lines at once."""
+        starts = np.asarray(a_m, dtype=np.float64).reshape(-1, 2)
+        ends = np.asarray(b_m, dtype=np.float64).reshape(-1, 2)
+        least = np.full(len(starts), np.inf)
+        if not len(starts):
+            return least
+        counts = np.maximum(1, np.ceil(np.hypot(*(ends - starts).T) / MARGIN_STEP_M).astype(np.int64)) + 1
+        owner = np.repeat(np.arange(len(starts)), counts)
+        offsets = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+        t = offsets / np.repeat(counts - 1, counts)
+        dense = starts[owner] + t[:, None] * (ends - starts)[owner]
+        np.minimum.at(least, owner, self.margin_points(dense, radius_m))
+        return least
+
     def keeps_margin(self, points_m: NDArray[np.float64], radius_m: float | None = None) -> bool:
         """Whether the polyline through `points_m` (checked every MARGIN_STEP_M) keeps r + e(x)
         from every non-free cell, within MARGIN_TOLERANCE_M: what an agent driving along it needs."""

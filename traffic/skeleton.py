@@ -317,15 +317,7 @@ def _without_isolated_nodes(graph: nx.Graph) -> nx.Graph:
 
 def _step_margins(an: AreaOfNavigation, points: Points) -> NDArray[np.float64]:
     """Per step of a polyline, the least margin (exact clearance − r − e(x)) along it."""
-    starts, ends = points[:-1], points[1:]
-    counts = np.maximum(1, np.ceil(np.hypot(*(ends - starts).T) / MARGIN_STEP_M).astype(np.int64)) + 1
-    owner = np.repeat(np.arange(len(starts)), counts)
-    offsets = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
-    t = offsets / np.repeat(counts - 1, counts)
-    dense = starts[owner] + t[:, None] * (ends - starts)[owner]
-    least = np.full(len(starts), np.inf)
-    np.minimum.at(least, owner, an.margin_points(dense))
-    return least
+    return an.segment_margins(points[:-1], points[1:])
 
 
 def _safe_chain(an: AreaOfNavigation, points: Points) -> Points | None:
