@@ -59,7 +59,7 @@ from numpy.typing import NDArray
 from scipy import ndimage
 from shapely.geometry import MultiPolygon, Point, Polygon
 
-from corridor.traffic.geometry import densify, polygon_parts
+from corridor.traffic.geometry import polygon_parts
 from corridor.traffic.world import GridExtent, Workspace
 
 BoolGrid = NDArray[np.bool_]
@@ -233,20 +233,51 @@ class AreaOfNavigation(GridExtent):
         least = np.full(len(starts), np.inf)
         if not len(starts):
             return least
-        counts = np.maximum(1, np.ceil(np.hypot(*(ends - starts).T) / MARGIN_STEP_M).astype(np.int64)) + 1
-        owner = np.repeat(np.arange(len(starts)), counts)
-        offsets = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
-        t = offsets / np.repeat(counts - 1, counts)
-        dense = starts[owner] + t[:, None] * (ends - starts)[owner]
+        owner, dense = _sample_segments(starts, ends, MARGIN_STEP_M)
         np.minimum.at(least, owner, self.margin_points(dense, radius_m))
         return least
+
+    def segments_keep_margin(
+        self, a_m: NDArray[np.float64], b_m: NDArray[np.float64], radius_m: float | None = None
+    ) -> NDArray[np.bool_]:
+        """Which segments a[i] → b[i] keep r + e(x) (`segment_margins` ≥ −MARGIN_TOLERANCE_M).
+        Screened first every half cell h: the distance changes by at most h/2 between a sample
+        and the points around it, and e(x) is at most its largest value over the sample's cell and
+        the 8 around it, so a segment that keeps h/2 more than that at every sample keeps the
+        margin everywhere; only the others are checked every MARGIN_STEP_M."""
+        starts = np.asarray(a_m, dtype=np.float64).reshape(-1, 2)
+        ends = np.asarray(b_m, dtype=np.float64).reshape(-1, 2)
+        result = np.zeros(len(starts), dtype=np.bool_)
+        if not len(starts):
+            return result
+        radius = self.agent_type.radius_m if radius_m is None else radius_m
+        step = 0.5 * self.resolution_m
+        owner, dense = _sample_segments(starts, ends, step)
+        cols = np.clip(np.floor(dense[:, 0] / self.resolution_m).astype(np.int64), 0, self.width_cells - 1)
+        rows = np.clip(np.floor(dense[:, 1] / self.resolution_m).astype(np.int64), 0, self.height_cells - 1)
+        need = radius + self._error_around()[rows, cols] + 0.5 * step
+        spare = np.full(len(starts), np.inf)
+        np.minimum.at(spare, owner, self.clearance_points(dense) - need)
+        result[spare >= 0.0] = True
+        unsure = np.nonzero(~result)[0]
+        if len(unsure):
+            result[unsure] = self.segment_margins(starts[unsure], ends[unsure], radius_m) >= -MARGIN_TOLERANCE_M
+        return result
+
+    def _error_around(self) -> FloatGrid:
+        """e(x)'s largest value over each cell and its 8 neighbours (memoised)."""
+        found = self.derived.get("error-around")
+        if not isinstance(found, np.ndarray):
+            found = self.derived["error-around"] = ndimage.maximum_filter(self.error_grid_m, size=3, mode="nearest")
+        return found
 
     def keeps_margin(self, points_m: NDArray[np.float64], radius_m: float | None = None) -> bool:
         """Whether the polyline through `points_m` (checked every MARGIN_STEP_M) keeps r + e(x)
         from every non-free cell, within MARGIN_TOLERANCE_M: what an agent driving along it needs."""
         pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 2)
-        dense = densify(pts, step_m=MARGIN_STEP_M) if len(pts) > 1 else pts
-        return bool(np.all(self.margin_points(dense, radius_m) >= -MARGIN_TOLERANCE_M))
+        if len(pts) < 2:
+            return bool(np.all(self.margin_points(pts, radius_m) >= -MARGIN_TOLERANCE_M))
+        return bool(np.all(self.segments_keep_margin(pts[:-1], pts[1:], radius_m)))
 
     def error_points(self, points_m: NDArray[np.float64]) -> NDArray[np.float64]:
         """e(x) at world points (the value of the cell holding each point; outside: the map's max)."""
@@ -274,6 +305,17 @@ class AreaOfNavigation(GridExtent):
         return (col + 0.5) * self.resolution_m, (row + 0.5) * self.resolution_m
 
 
+def _sample_segments(
+    starts: NDArray[np.float64], ends: NDArray[np.float64], step_m: float
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Points along each segment, both ends included, at most `step_m` apart: (owner, points)."""
+    counts = np.maximum(1, np.ceil(np.hypot(*(ends - starts).T) / step_m).astype(np.int64)) + 1
+    owner = np.repeat(np.arange(len(starts)), counts)
+    offsets = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+    t = offsets / np.repeat(counts - 1, counts)
+    return owner, starts[owner] + t[:, None] * (ends - starts)[owner]
+
+
 class CellDistance:
     """Exact distance (metres) from points to the union of a grid's blocked cells, each a closed
     square, and the grid's outside (0 inside either).
@@ -282,7 +324,7 @@ class CellDistance:
     outside) go into a KD-tree of their centres. A square lies within half a diagonal of its
     centre, so once the nearest of a point's k nearest squares is d away, a square whose centre is
     further than d + √½ cells cannot be nearer: the k nearest centres are enough where the k-th is
-    further than that (the rest are searched by radius)."""
+    further than that (for the other points, k grows fourfold until it is)."""
 
     NEAREST = 8
 
@@ -309,15 +351,19 @@ class CellDistance:
         query = pts[inside]
         if not len(query):
             return out
-        k = min(self.NEAREST, len(self._centres))
-        centre_distance, index = self._tree.query(query, k=k)
-        index = np.asarray(index).reshape(len(query), k)
-        best = self._square_distance(query[:, None, :], self._centres[index]).min(axis=1)
-        reach = best + math.sqrt(0.5)
-        unsure = np.nonzero(np.asarray(centre_distance).reshape(len(query), k)[:, -1] < reach)[0]
-        if k < len(self._centres) and len(unsure):
-            for i, near in zip(unsure.tolist(), self._tree.query_ball_point(query[unsure], reach[unsure]), strict=True):
-                best[i] = self._square_distance(query[i][None, :], self._centres[near]).min()
+        best = np.full(len(query), np.inf)
+        todo = np.arange(len(query))
+        k = self.NEAREST
+        while len(todo):
+            k = min(k, len(self._centres))
+            centre_distance, index = self._tree.query(query[todo], k=k)
+            index = np.asarray(index).reshape(len(todo), k)
+            best[todo] = self._square_distance(query[todo, None, :], self._centres[index]).min(axis=1)
+            if k == len(self._centres):
+                break
+            farthest = np.asarray(centre_distance).reshape(len(todo), k)[:, -1]
+            todo = todo[farthest < best[todo] + math.sqrt(0.5)]  # a square further down may be nearer
+            k *= 4
         out[inside] = best * self._resolution
         return out
 
