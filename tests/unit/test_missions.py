@@ -122,10 +122,10 @@ def test_late_agent_is_replanned_and_the_run_stays_conflict_free() -> None:
     delayed = {"done": False}
 
     def delay(now: float, current: dict[str, Dispatch]) -> list[Dispatch]:
-        if delayed["done"] or now < 8.0:
-            return []
-        delayed["done"] = True
         d = current["r2"]
+        if delayed["done"] or now < d.times_s[0] + 8.0:  # 8 s into the plan it is on (a first
+            return []  # mission may end at a dock beside its start)
+        delayed["done"] = True
         where = position(d, now - 6.0)  # r2 is 6 s behind its schedule
         assert dispatcher.lateness_s("r2", where, now) == pytest.approx(6.0, abs=0.6)
         replanned = dispatcher.on_late("r2", where, now)
