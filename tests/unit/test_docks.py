@@ -37,7 +37,7 @@ CASES = [
 ]
 
 
-# the default 1-cell aisles (1 m at 1 m cells), smaller
+# the default 1-cell aisles (1 m at 1 m cells), smaller; its lane layout ("auto" takes the grid)
 WAREHOUSE_1CELL = dict(shelf_columns=4, shelf_rows=8)
 
 
@@ -58,8 +58,9 @@ def workspace(family: str, seed: int) -> Workspace:
 def layout(family: str, seed: int, n_agents: int = 6) -> TypedLayout:
     grid = np.where(workspace(family, seed).free, 1, -1).astype(np.int8)
     return build_typed_layout(
-        grid, resolution_m=1.0, specs=[SIM], n_agents=n_agents, planners=False, docks_required=False
-    )
+        grid, resolution_m=1.0, specs=[SIM], n_agents=n_agents, planners=False, docks_required=False,
+        layout_kind="lanes",
+    )  # fmt: skip
 
 
 def ways(typed: TypedLayout) -> list[tuple[str, str, str, np.ndarray]]:
