@@ -458,6 +458,8 @@ def _crossings(
     """Per junction, the far ends of its crossing legs (the lane ends touching it, or the node of a
     junction it touches directly); per (junction, lane segment beside it), the lane's hold points
     (where an agent waits before the junction, and where it starts or parks)."""
+    from corridor.traffic.motion import HOLD_BACK_SHARE as hold_back_share
+
     ids = list(graph.segments)
     ends: dict[str, list[NDArray[np.float64]]] = {s: [] for s in ids if graph.segments[s].kind == "junction"}
     hold_points: dict[tuple[str, str], NDArray[np.float64]] = {}
@@ -487,9 +489,16 @@ def _crossings(
             near_end = line if at_v_end else line[::-1]
             ends[junction].append(near_end[-1])
             length = polyline_length(near_end)
-            hold_points[(junction, s)] = np.array(
-                [point_at_arc(near_end, max(0.0, length - graph.lane_width_m)), point_at_arc(near_end, length / 2.0)]
-            )  # where an agent waits before the junction, and where it starts or parks
+            # where an agent waits before the junction, and where it starts or parks; and where it
+            # waits in a step aside into the lane and back (`traffic.motion`: in at this end, round
+            # the lane's inner vertices and back out, waiting HOLD_BACK_SHARE before the way out;
+            # measured: 0.29 m from a junction, 0.449 m from an agent crossing it, on a floor plan)
+            before = point_at_arc(near_end, max(0.0, length - graph.lane_width_m))
+            holds = [before, point_at_arc(near_end, length / 2.0)]
+            if s in graph._successors[junction] and junction in graph._successors[s]:
+                aside = np.vstack([near_end[-1:], near_end[1:]])
+                holds.append(point_at_arc(aside, (1.0 - hold_back_share) * polyline_length(aside)))
+            hold_points[(junction, s)] = np.array(holds)
     for junction in ends:  # corridors too short for lanes: the crossing runs node to node
         for other in graph._successors[junction]:
             if graph.segments[other].kind == "junction":
