@@ -290,11 +290,15 @@ def test_corridors_meeting_at_an_acute_angle_get_geometric_conflicts() -> None:
     last_1 = lanes.lanes["J-E1/0"].segment_ids[-1]
     assert first_2 in lanes.conflicting(first_1) and first_1 in lanes.conflicting(first_2)
     assert all(not str(s).startswith("J-E2") for s in lanes.conflicting(last_1))  # 1.5 m apart there
+    # an agent stepping aside into either first segment waits at its end by the junction, beside
+    # the crossing to the other corridor: the junction is held with them too
+    assert "j:J" in lanes.conflicting(first_1) and "j:J" in lanes.conflicting(first_2)
     # The planner treats them as one: two agents never hold both at once.
     table = OccupancyTable()
-    table.reserve_plan("x", "x", [(first_1, 0.0, 50.0)])
+    table.reserve_plan("x", "x", [(first_1, 10.0, 50.0)])
     plan = plan_sipp(lanes, table, agent_id="a", start="j:J", goal="j:E2", t_start_s=0.0, speed=1.0)
-    assert plan is not None and all(not (s == first_2 and t_in < 50.0) for s, t_in, _ in plan.windows)
+    assert plan is not None
+    assert all(t_out <= 10.0 or t_in >= 50.0 for s, t_in, t_out in plan.windows if s in (first_2, "j:J"))
 
 
 def test_crossing_legs_run_from_the_node_to_every_lane_end_touching_it() -> None:
