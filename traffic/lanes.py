@@ -7,9 +7,12 @@ distance from the centreline to the nearest obstacle).
 
 1. Lane width (the paper's static width): w = biggest agent's diameter + 2 × navigation error.
 2. A corridor holds n = max(1, ⌊2 · min_clearance / w⌋) parallel lanes, offset from the
-   centreline by (k − (n − 1)/2) · w. With n ≥ 2 lanes are one-way: the right-hand half runs
-   u → v, the left-hand half v → u (an odd middle lane stays two-way); a single lane is two-way
-   and head-on meetings on it are resolved by the reservations (one agent waits).
+   centreline by (k − (n − 1)/2) · w, fewer where the outermost ones do not keep the agents'
+   clearance (`lane_fits`); a single lane and every crossing leg are checked too, and what does
+   not fit is left out (`LaneGraph.unfit`: the map cannot carry the agents there). With n ≥ 2
+   lanes are one-way: the right-hand half runs u → v, the left-hand half v → u (an odd middle
+   lane stays two-way); a single lane is two-way and head-on meetings on it are resolved by the
+   reservations (one agent waits).
 3. Every node is a junction zone, one exclusive segment of length 2·r_j with
    r_j = max(w, widest incident corridor / 2); corridors are trimmed by r_j at both ends, each
    lane line is the trimmed centreline offset with round joins (inner corners cut, not folded),
@@ -98,6 +101,8 @@ class LaneGraph:
     _conflicts: dict[str, tuple[str, ...]] = field(default_factory=dict)
     _midpoints: dict[str, tuple[float, float]] = field(default_factory=dict)
     _legs: dict[str, tuple[Points, ...]] = field(default_factory=dict)
+    # what `lane_fits` refused (`build_lanes`): places where the map cannot carry the agents
+    unfit: list[str] = field(default_factory=list)
 
     # SegmentGraph -----------------------------------------------------------------------------
     def segment_ids(self) -> list[SegmentId]:
@@ -240,6 +245,10 @@ def build_lanes(
     `lane_fits(points) -> bool`, when given, says whether a lane line keeps the agents' clearance
     (radius + navigation error) from the obstacles; a corridor gets fewer lanes until its outermost
     ones do (the roadmap's `min_clearance_m` is the least over sampled points of the centreline).
+    A corridor whose single lane does not fit gets no lane, and a junction crossing leg that does
+    not fit loses its transitions (the lane end and the junction are not joined): the map cannot
+    carry the agents there, and `LaneGraph.unfit` says where. (The safe roadmap's centrelines keep
+    r + e(x) by construction, `traffic.skeleton`; this is the check for any other roadmap.)
 
     Error handling: raises LaneError for non-positive sizes, an unknown strategy, or a roadmap
     node/edge without the attributes named in the module docstring.
@@ -303,6 +312,10 @@ def build_lanes(
             graph.edge_lanes[(u, v)] = []
             continue
         n = n_lanes[key]
+        if n == 1 and lane_fits is not None and not lane_fits(sub_polyline(polyline, s0, s1)):
+            graph.edge_lanes[(u, v)] = []
+            graph.unfit.append(f"corridor {u}-{v}: its one lane keeps no clearance from the obstacles{_near(polyline)}")
+            continue
         m = max(1, math.ceil((s1 - s0) / segment_length_m - 1e-9))
         lane_ids: list[str] = []
         for k in range(n):
@@ -371,11 +384,51 @@ def build_lanes(
                             link(x.segment_ids[i], y.segment_ids[j])
     _size_junctions_by_their_crossings(graph)
     ends, hold_points = _crossings(graph)
+    if lane_fits is not None and _unlink_unfit_legs(graph, ends, lane_fits):
+        ends, hold_points = _crossings(graph)
     for junction_id, points in ends.items():
-        node_xy = graph.segments[junction_id].polyline_m[0]
-        graph._legs[junction_id] = tuple(np.array([node_xy, end]) for end in points if np.hypot(*(end - node_xy)) > 0)
+        graph._legs[junction_id] = _legs_of(graph, junction_id, points)
     graph._conflicts = _geometric_conflicts(graph, ends, hold_points, clearance_m=agent_diameter_m)
     return graph
+
+
+def _legs_of(graph: LaneGraph, junction_id: str, ends: Sequence[Points]) -> tuple[Points, ...]:
+    node_xy = graph.segments[junction_id].polyline_m[0]
+    return tuple(np.array([node_xy, end]) for end in ends if np.hypot(*(end - node_xy)) > 0)
+
+
+def _unlink_unfit_legs(
+    graph: LaneGraph, ends: Mapping[str, Sequence[Points]], lane_fits: Callable[[Points], bool]
+) -> bool:
+    """Removes the transitions between a junction and the lane end (or the junction) a crossing
+    leg runs to, where the leg does not fit; True when any was removed."""
+    removed = False
+    for junction_id, points in ends.items():
+        for leg in _legs_of(graph, junction_id, points):
+            if lane_fits(leg):
+                continue
+            end = leg[1]
+            for other, segment in graph.segments.items():
+                if other == junction_id or not _ends_at(segment, end):
+                    continue
+                for a, b in ((junction_id, other), (other, junction_id)):
+                    if b in graph._successors.get(a, []):
+                        graph._successors[a].remove(b)
+                        removed = True
+            where = f"({end[0]:.2f}, {end[1]:.2f})"
+            graph.unfit.append(f"junction {junction_id}: the crossing to {where} is too close to an obstacle")
+    return removed
+
+
+def _ends_at(segment: Segment, point: Points) -> bool:
+    """Whether a lane segment ends at the point, or a junction's node is it."""
+    ends = segment.polyline_m[[0, -1]] if segment.kind == "lane" else segment.polyline_m[:1]
+    return bool(np.min(np.hypot(*(ends - point).T)) < 1e-9)
+
+
+def _near(polyline: Points) -> str:
+    mid = point_at_arc(polyline, polyline_length(polyline) / 2.0)
+    return f" (around ({mid[0]:.2f}, {mid[1]:.2f}))"
 
 
 def _size_junctions_by_their_crossings(graph: LaneGraph) -> None:
@@ -405,14 +458,20 @@ def _crossings(
     """Per junction, the far ends of its crossing legs (the lane ends touching it, or the node of a
     junction it touches directly); per (junction, lane segment beside it), the lane's hold points
     (where an agent waits before the junction, and where it starts or parks)."""
+    from corridor.traffic.motion import HOLD_BACK_SHARE as hold_back_share
+
     ids = list(graph.segments)
     ends: dict[str, list[NDArray[np.float64]]] = {s: [] for s in ids if graph.segments[s].kind == "junction"}
     hold_points: dict[tuple[str, str], NDArray[np.float64]] = {}
+    predecessors: dict[str, set[str]] = {}
+    for source, targets in graph._successors.items():
+        for target in targets:
+            predecessors.setdefault(target, set()).add(source)
     for s in ids:
         segment = graph.segments[s]
         if segment.kind != "lane":
             continue
-        for junction in set(graph._successors[s]) | {t for t in ids if s in graph._successors.get(t, ())}:
+        for junction in sorted(set(graph._successors[s]) | predecessors.get(s, set())):
             if graph.segments[junction].kind != "junction":
                 continue
             node_xy = graph.segments[junction].polyline_m[0]
@@ -430,9 +489,16 @@ def _crossings(
             near_end = line if at_v_end else line[::-1]
             ends[junction].append(near_end[-1])
             length = polyline_length(near_end)
-            hold_points[(junction, s)] = np.array(
-                [point_at_arc(near_end, max(0.0, length - graph.lane_width_m)), point_at_arc(near_end, length / 2.0)]
-            )  # where an agent waits before the junction, and where it starts or parks
+            # where an agent waits before the junction, and where it starts or parks; and where it
+            # waits in a step aside into the lane and back (`traffic.motion`: in at this end, round
+            # the lane's inner vertices and back out, waiting HOLD_BACK_SHARE before the way out;
+            # measured: 0.29 m from a junction, 0.449 m from an agent crossing it, on a floor plan)
+            before = point_at_arc(near_end, max(0.0, length - graph.lane_width_m))
+            holds = [before, point_at_arc(near_end, length / 2.0)]
+            if s in graph._successors[junction] and junction in graph._successors[s]:
+                aside = np.vstack([near_end[-1:], near_end[1:]])
+                holds.append(point_at_arc(aside, (1.0 - hold_back_share) * polyline_length(aside)))
+            hold_points[(junction, s)] = np.array(holds)
     for junction in ends:  # corridors too short for lanes: the crossing runs node to node
         for other in graph._successors[junction]:
             if graph.segments[other].kind == "junction":
