@@ -47,6 +47,8 @@ from corridor.protocol.keys import Keys
 from corridor.protocol.messages import AgentState, Message, MoveCommand, PlanCommand, Scan, StopCommand
 from corridor.protocol.sequence import MAX_SKEW_NS
 from corridor.protocol.transport import Bus, LivelinessEvent, Received
+from corridor.traffic.execution import match_on_plan
+from corridor.traffic.motion import motion_start_s
 from corridor.traffic.robot import MoveOrder, Pose, SimRobot
 
 log = logging.getLogger(__name__)
@@ -55,6 +57,7 @@ MAX_STEP_JUMP = 8  # rounds a move may skip at once (an agent re-admitted after 
 MAX_ROUNDS_PER_S = 100.0  # the fastest the host runs rounds: a long silence allows a larger jump
 IDLE_BEACON_AFTER_S = 3.0  # no plan and no command for this long: say where we are (a service admits us)
 IDLE_BEACON_PERIOD_S = 1.0
+ON_PLAN_M = 0.05  # a robot this close to a new plan's path is on it (goes on from there)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -81,11 +84,7 @@ class AgentCounters:
 
 def _motion_start_s(plan: PlanCommand) -> float:
     """When the plan first leaves its first point (its last time when it never does)."""
-    x0, y0 = plan.xs_m[0], plan.ys_m[0]
-    for i in range(1, len(plan.times_s)):
-        if plan.xs_m[i] != x0 or plan.ys_m[i] != y0:
-            return plan.times_s[i - 1]
-    return plan.times_s[-1]
+    return motion_start_s(plan.times_s, tuple(zip(plan.xs_m, plan.ys_m, strict=True)))
 
 
 class AgentRuntime:
@@ -255,15 +254,39 @@ class AgentRuntime:
         if self._plan is not None and command.plan_id == self._plan.plan_id:
             return  # a repeat of the plan we follow
         log.info("%s: plan %s (%d samples)", self.agent_id, command.plan_id, len(command.times_s))
+        offset_s = self._start_offset_s(command)
         self._plan = command
         self._plan_done_sent = False
-        # a plan that reaches us after its motion began (a slow link, a busy host): a robot cannot
-        # jump to where the plan already is, so it sets off from where the motion begins, late by
-        # the delay (the host measures the lateness and re-plans beyond its slack); standing still
-        # at the start (the plan's head, the delivery margin) can simply be cut short
-        self._time_offset_s = max(self._mission_time_s(command) - _motion_start_s(command), 0.0)
+        self._time_offset_s = offset_s
         self._hold_from_s = None
         self.counters.plans.append(command.plan_id)
+
+    def _where_now(self) -> tuple[float, float]:
+        """Where the robot is at this instant: on the plan it follows (its pose is only updated at
+        each state tick, up to a tick of mission time ago), else its pose."""
+        old = self._plan
+        if old is None or self._frozen_until_s is not None or self._hold_from_s is not None:
+            return self.pose.x_m, self.pose.y_m
+        x, y, _, _ = self._position_on_plan(old, self._mission_time_s(old) - self._time_offset_s)
+        return x, y
+
+    def _start_offset_s(self, plan: PlanCommand) -> float:
+        """How late the robot is on a plan that just reached it. A robot cannot jump to where a
+        plan already is: if it stands on the plan (a re-plan keeps the way driven so far, or
+        starts where the robot stood), it goes on from there, late by however far behind that
+        point's time it is (never ahead); off the plan it sets off from where the motion begins,
+        late by the delay (the host measures the lateness and re-plans beyond its slack). Standing
+        still at the start (the plan's head, the delivery margin) can simply be cut short."""
+        now_s = self._mission_time_s(plan)
+        if now_s <= _motion_start_s(plan):
+            return 0.0
+        times = np.asarray(plan.times_s, dtype=np.float64)
+        points = np.column_stack([plan.xs_m, plan.ys_m]).astype(np.float64)
+        here = self._where_now()
+        match = match_on_plan(times, points, here, now_s, window=len(times))
+        if match.distance_m <= ON_PLAN_M:
+            return max(match.lateness_s, 0.0)
+        return now_s - _motion_start_s(plan)
 
     # -- the host's presence and incarnation --------------------------------------------------
     @property

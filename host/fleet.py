@@ -122,7 +122,7 @@ class FleetConfig:
     missions_per_agent: int = 0
     time_scale: float = 10.0  # simulated seconds per wall second
     speed_mps: float = 1.0
-    slack_s: float = 3.0
+    slack_s: float = 0.5  # late beyond it: re-planned; up to it: covered by the table's headway
     # the agent types the host knows (built-ins + --agent-types); an agent announcing none is `default_type`.
     # Their AN, lanes and docks come from each type's radius and sonar error model (traffic.fleet_types).
     agent_types: Mapping[str, AgentSpec] = field(default_factory=lambda: dict(BUILTIN_TYPES))
@@ -250,6 +250,7 @@ class FleetPhase:
         self.state_gate = gate if gate is not None else SequenceGate()
         self._admitted: dict[str, _Admitted] = {}
         self._refused_joins: set[str] = set()  # agents refused when they tried to join (told to stop)
+        self._turnaround_s = 0.0  # the core thread's longest turn since the last tick (mission s)
         self.on_retired: Callable[[str], None] | None = None  # the service marks them as leaving
         self.on_resumed: Callable[[], None] | None = None  # the service declares its token then
         self._poses: dict[str, tuple[float, float]] = {}  # last reported position before the run
@@ -574,6 +575,7 @@ class FleetPhase:
         the outputs. Returns whether the mission is finished."""
         core = self.core
         assert core is not None
+        began_s = self.now_s()
         outputs: list[Output] = []
         if extra is not None:
             outputs += core.handle(extra)
@@ -587,8 +589,10 @@ class FleetPhase:
         if tick:
             now = self.now_s()
             outputs += self._presence(now)
-            outputs += core.handle(Tick(now_s=now))
+            outputs += core.handle(Tick(now_s=now, turnaround_s=self._turnaround_s))
+            self._turnaround_s = 0.0
         self._apply(outputs)
+        self._turnaround_s = max(self._turnaround_s, self.now_s() - began_s)
         done_ns = time.time_ns()
         latency = self.metrics.state_latency_ms
         for stamp in stamps:

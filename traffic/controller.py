@@ -97,6 +97,7 @@ from corridor.traffic.events import (
 from corridor.traffic.execution import executed_motion, min_separation
 from corridor.traffic.geometry import densify
 from corridor.traffic.lanes import LaneGraph, build_lanes
+from corridor.traffic.motion import motion_start_s
 from corridor.traffic.navarea import AgentType, AreaOfNavigation, area_of_navigation
 from corridor.traffic.occupancy import OccupancyTable
 from corridor.traffic.planner import plan_sipp
@@ -226,13 +227,14 @@ class TrafficController:
         self.expire_after_s = expire_after_s
         self.dispatcher = Dispatcher(
             lanes=layout.lanes,
-            table=OccupancyTable(headway_s=params.headway_s),
+            table=OccupancyTable(headway_s=params.table_headway_s),
             docks=layout.docks,
             agent_ids=agent_ids,
             params=params,
         )
         self.reported: dict[str, ReportedTrack] = {}
         self._stale_reports: dict[str, int] = {}  # reports on an older plan since the current was sent
+        self._start_seen: dict[str, str] = {}  # agent → the plan whose start lateness was observed
         self.refused: dict[tuple[str, str], int] = {}  # (reason, agent) → "parked" claims not credited
         self.arrival_limits = Limits(max_speed_mps=max(5.0, 3.0 * params.speed_mps))
         self.plans: dict[str, tuple[Points, Points]] = {}  # every plan sent, for the executed motion
@@ -266,6 +268,7 @@ class TrafficController:
         if isinstance(event, StateArrived):
             self._on_state(event, out)
         elif isinstance(event, Tick):
+            self.dispatcher.observe_turnaround(event.turnaround_s)
             self._on_tick(event.now_s, out)
         elif isinstance(event, AgentLost):
             self._on_lost(event, out)
@@ -519,7 +522,7 @@ class TrafficController:
         if self.assignment == "first-idle":
             return min(pairs, key=lambda p: (p[0].serial, p[1].idle_since_s, p[1].agent_id))
         speed = self.params.speed_mps
-        t0 = now_s + self.params.start_margin_s
+        t0 = now_s + d.start_margin_s
 
         def rough(pair: tuple[Task, Any]) -> float:
             task, a = pair
@@ -603,6 +606,13 @@ class TrafficController:
                     out.append(PlanToSend(dispatch=agent.dispatch))
             return
         self._stale_reports.pop(state.agent_id, None)
+        dispatch = agent.dispatch
+        if (
+            dispatch is not None and self._start_seen.get(state.agent_id) != dispatch.plan_id
+            and state.t_s >= motion_start_s(dispatch.times_s, dispatch.points_m)
+        ):  # fmt: skip
+            self._start_seen[state.agent_id] = dispatch.plan_id
+            d.observe_start(lateness)  # a plan that reached its robot late: the margin was short
         if state.mode == "parked":
             before = d.missions_completed
             self._send(d.on_arrived(state.agent_id, state.plan_id, state.now_s), out)

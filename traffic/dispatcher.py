@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -66,6 +67,9 @@ class AgentStatus(enum.StrEnum):
 
 FINAL = frozenset({AgentStatus.DONE, AgentStatus.LOST, AgentStatus.STUCK})
 UNJAM_TRIES = 3  # other docks tried per waiting agent to break a deadlock
+START_SAMPLES = 32  # plans whose start lateness sets the start margin (`Dispatcher.start_margin_s`)
+START_HEADROOM = 1.25  # the margin is this times the latest plans' worst start lateness
+MAX_START_MARGIN_S = 60.0
 ACTIVE = frozenset({AgentStatus.MOVING, AgentStatus.WAITING})
 
 
@@ -73,11 +77,18 @@ ACTIVE = frozenset({AgentStatus.MOVING, AgentStatus.WAITING})
 class MissionParams:
     missions_per_agent: int = 3
     speed_mps: float = 1.0
-    slack_s: float = 3.0  # late beyond this → re-plan
-    start_margin_s: float = 1.0  # a new plan starts this long after it is made (delivery time)
+    slack_s: float = 0.5  # late beyond this → re-plan; up to it the table's headway still covers it
+    start_margin_s: float = 1.0  # a new plan starts at least this long after it is made (delivery)
     seed: int = 0
     attempts_per_retry: int = 16  # planning attempts per retry call (round robin)
     headway_s: float = 0.5  # between two agents' windows on one segment or two conflicting ones
+
+    @property
+    def table_headway_s(self) -> float:
+        """The occupancy table's gap between two agents' windows: the bodies' headway plus the
+        slack, so an agent late by up to the slack still leaves before the next one is due (a late
+        leader on an exclusive segment is otherwise in its follower's window at once)."""
+        return self.headway_s + self.slack_s
     max_expansions: int = 200_000  # SIPP states expanded per attempt before it counts as failed
     trd_weight: float = 0.0  # issue 11: eq (19)'s traffic-density term (traffic.density); 0 = off
     trd_horizon_s: float = 60.0  # the density is the lane's share held by others over this horizon
@@ -160,8 +171,34 @@ class Dispatcher:
         self._trd: DensityTracker | None = None  # follows the table's change log (TrD, eq 19)
         self._trd_groups: Mapping[Any, Sequence[str]] | None = None
         self.resume_xy: dict[str, tuple[float, float]] = {}  # after a host restart: plan from where it stands
+        self._start_needed: deque[float] = deque(maxlen=START_SAMPLES)  # see `start_margin_s`
+        self._turnaround: deque[float] = deque(maxlen=START_SAMPLES)
 
     # -- bookkeeping ---------------------------------------------------------------------------
+    @property
+    def start_margin_s(self) -> float:
+        """How long after it is made a new plan starts. A plan that reaches its robot after its
+        motion began makes the robot late from its first metre, so the margin is measured, not
+        assumed: `MissionParams.start_margin_s` (the link) plus `START_HEADROOM` times the
+        shell's worst recent turn-around (`observe_turnaround`: its backlog, the core, the
+        store), and at least `START_HEADROOM` times what recent late plans needed
+        (`observe_start`), all in mission time (a busy host at 20x is 20x later), at most
+        `MAX_START_MARGIN_S`; over the last `START_SAMPLES` samples of each."""
+        base = self.params.start_margin_s + START_HEADROOM * max(self._turnaround, default=0.0)
+        needed = START_HEADROOM * max(self._start_needed, default=0.0)
+        return min(max(base, needed), MAX_START_MARGIN_S)
+
+    def observe_turnaround(self, seconds: float) -> None:
+        """How long the shell took to act on an input (mission s; 0: not measured)."""
+        if math.isfinite(seconds) and seconds > 0.0:
+            self._turnaround.append(seconds)
+
+    def observe_start(self, lateness_s: float) -> None:
+        """An agent's lateness on its first report after its plan's motion began: a late one
+        needed the margin in use plus its lateness."""
+        if math.isfinite(lateness_s) and lateness_s > MERGE_TOL_S:
+            self._start_needed.append(self.start_margin_s + lateness_s)
+
     @property
     def missions_completed(self) -> int:
         return sum(a.completed for a in self.agents.values())
@@ -336,7 +373,7 @@ class Dispatcher:
                 self._hold(agent, start, now_s)
                 return None
             agent.goal = choices[int(self.rng.integers(len(choices)))]
-        dispatch = self._plan(agent, start, now_s + self.params.start_margin_s)
+        dispatch = self._plan(agent, start, now_s + self.start_margin_s)
         if dispatch is None:
             agent.status = AgentStatus.WAITING
             if not self._holds_forever(agent, start):
@@ -375,7 +412,7 @@ class Dispatcher:
                     goal = self._parking_for(agent, start)
                     if goal is not None:
                         agent.goal = goal
-                        dispatch = self._plan(agent, start, now_s + self.params.start_margin_s)
+                        dispatch = self._plan(agent, start, now_s + self.start_margin_s)
                         if dispatch is not None:
                             self.events.append(f"{agent.agent_id}: makes way at {start}, waits at {goal}")
                             return dispatch
@@ -404,7 +441,7 @@ class Dispatcher:
         if goal not in self._reachable(agent, start):
             return self._wait(agent, start, now_s)  # the controller fails or re-queues the task
         agent.goal = goal
-        dispatch = self._plan(agent, start, now_s + self.params.start_margin_s)
+        dispatch = self._plan(agent, start, now_s + self.start_margin_s)
         if dispatch is None:
             return self._wait(agent, start, now_s)
         return dispatch
@@ -439,7 +476,7 @@ class Dispatcher:
             return None
         agent.goal = goal
         self._truncate_history(agent, now_s)
-        dispatch = self._plan(agent, agent.segment, now_s + self.params.start_margin_s)
+        dispatch = self._plan(agent, agent.segment, now_s + self.start_margin_s)
         if dispatch is None:
             agent.status = AgentStatus.PARKED
         else:
@@ -630,7 +667,7 @@ class Dispatcher:
             picks = self.rng.permutation(len(choices))[:UNJAM_TRIES]
             for k in picks:
                 agent.goal = choices[int(k)]
-                dispatch = self._plan(agent, agent.segment, now_s + self.params.start_margin_s)
+                dispatch = self._plan(agent, agent.segment, now_s + self.start_margin_s)
                 if dispatch is not None:
                     self.events.append(f"{agent.agent_id}: deadlock broken: goes to {agent.goal} instead of {previous}")
                     return dispatch
@@ -812,7 +849,7 @@ class Dispatcher:
         self.events.append(f"{agent_id}: late on {segment}, re-planning")
         self._truncate_history(agent, now_s)
         sent = self._blocked(agent, segment, now_s)
-        dispatch = self._plan(agent, segment, now_s + self.params.start_margin_s)
+        dispatch = self._plan(agent, segment, now_s + self.start_margin_s)
         self.replans += 1
         if dispatch is None:  # it keeps holding its segment (see _blocked) and is retried
             agent.status = AgentStatus.WAITING

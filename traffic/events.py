@@ -81,9 +81,12 @@ class AgentReconnected:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Tick:
-    """Time passes: waiting agents are retried, past windows expire."""
+    """Time passes: waiting agents are retried, past windows expire. `turnaround_s`: the longest
+    the shell took since the last tick (mission s), from taking an input to sending the plans it
+    made (its thread's backlog, the core, the store): new plans start at least that much later."""
 
     now_s: float
+    turnaround_s: float = 0.0
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

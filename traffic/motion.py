@@ -153,3 +153,14 @@ def max_speed(times_s: Points, points_m: Points) -> float:
     if len(times_s) < 2:
         return 0.0
     return float(np.max(np.hypot(*np.diff(points_m, axis=0).T) / np.diff(times_s)))
+
+
+def motion_start_s(times_s: Sequence[float] | Points, points_m: Sequence[Sequence[float]] | Points) -> float:
+    """When a timed path first leaves its first point (its last time when it never does): a plan
+    stands still at its head until then (the start margin), so a robot that gets it late may cut
+    that wait short, and from then on it is late by its delay."""
+    x0, y0 = float(points_m[0][0]), float(points_m[0][1])
+    for i in range(1, len(times_s)):
+        if float(points_m[i][0]) != x0 or float(points_m[i][1]) != y0:
+            return float(times_s[i - 1])
+    return float(times_s[-1])
