@@ -47,7 +47,7 @@ from corridor.protocol.keys import Keys
 from corridor.protocol.messages import AgentState, Message, MoveCommand, PlanCommand, Scan, StopCommand
 from corridor.protocol.sequence import MAX_SKEW_NS
 from corridor.protocol.transport import Bus, LivelinessEvent, Received
-from corridor.traffic.execution import match_on_plan
+from corridor.traffic.execution import start_offset_s
 from corridor.traffic.motion import motion_start_s
 from corridor.traffic.robot import MoveOrder, Pose, SimRobot
 
@@ -57,7 +57,6 @@ MAX_STEP_JUMP = 8  # rounds a move may skip at once (an agent re-admitted after 
 MAX_ROUNDS_PER_S = 100.0  # the fastest the host runs rounds: a long silence allows a larger jump
 IDLE_BEACON_AFTER_S = 3.0  # no plan and no command for this long: say where we are (a service admits us)
 IDLE_BEACON_PERIOD_S = 1.0
-ON_PLAN_M = 0.05  # a robot this close to a new plan's path is on it (goes on from there)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -271,22 +270,10 @@ class AgentRuntime:
         return x, y
 
     def _start_offset_s(self, plan: PlanCommand) -> float:
-        """How late the robot is on a plan that just reached it. A robot cannot jump to where a
-        plan already is: if it stands on the plan (a re-plan keeps the way driven so far, or
-        starts where the robot stood), it goes on from there, late by however far behind that
-        point's time it is (never ahead); off the plan it sets off from where the motion begins,
-        late by the delay (the host measures the lateness and re-plans beyond its slack). Standing
-        still at the start (the plan's head, the delivery margin) can simply be cut short."""
-        now_s = self._mission_time_s(plan)
-        if now_s <= _motion_start_s(plan):
-            return 0.0
+        """How late the robot is on a plan that just reached it (`traffic.execution.start_offset_s`)."""
         times = np.asarray(plan.times_s, dtype=np.float64)
         points = np.column_stack([plan.xs_m, plan.ys_m]).astype(np.float64)
-        here = self._where_now()
-        match = match_on_plan(times, points, here, now_s, window=len(times))
-        if match.distance_m <= ON_PLAN_M:
-            return max(match.lateness_s, 0.0)
-        return now_s - _motion_start_s(plan)
+        return start_offset_s(times, points, self._where_now(), self._mission_time_s(plan), _motion_start_s(plan))
 
     # -- the host's presence and incarnation --------------------------------------------------
     @property

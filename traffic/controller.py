@@ -22,7 +22,12 @@ modules it calls: `traffic.dispatcher` for the plan lifecycle, `traffic.occupanc
 - **Agent lost**: it becomes an obstacle on its segment and the plans through it are re-planned.
 - **Headway**: the table keeps `MissionParams.headway_s` (0.5 s) between two agents' windows on a
   segment or on two segments in conflict: at an exact hand-over, lane ends of one junction can be
-  0.495 m apart (measured on the warehouse, one diameter is 0.5 m).
+  0.495 m apart (measured on the warehouse, one diameter is 0.5 m). On top of it the table keeps
+  the slack (`MissionParams.table_headway_s`): an agent late by up to the slack, not re-planned,
+  is still out of a segment before the next agent is due on it.
+- **Start margin**: a plan starts `Dispatcher.start_margin_s` after it is made, measured: the
+  shell's turn-around (`Tick.turnaround_s`) and the lateness of agents on their first report after
+  a plan's motion began (a plan that reached its robot late) raise it.
 - **Tick**: waiting agents are retried; windows that ended more than `expire_after_s` ago leave
   the table (the dispatcher keeps them as executed history), and the table's change log is cut to
   what a mirror could still ask for.

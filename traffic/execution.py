@@ -162,3 +162,26 @@ def executed_motion(
 
 def _at(times: FloatArray, points: FloatArray, t: float) -> FloatArray:
     return np.array([np.interp(t, times, points[:, 0]), np.interp(t, times, points[:, 1])])
+
+
+ON_PLAN_M = 0.05  # a robot this close to a new plan's path is on it (it goes on from there)
+
+
+def start_offset_s(
+    times_s: FloatArray, points_m: FloatArray, here_m: tuple[float, float], now_s: float, motion_start_s: float
+) -> float:
+    """How late a robot is on a plan that just reached it at mission time `now_s`, standing at
+    `here_m` (where it is at this instant); it then follows the plan at `t − offset`.
+
+    A robot cannot jump to where a plan already is. If it stands on the plan's path (a re-plan
+    that keeps the way driven so far, or one that starts where the robot stood), it goes on from
+    there, late by however far behind that point's time it is, never ahead. Off the path it sets
+    off from where the motion begins, late by the delay. Standing still at the head (the
+    delivery margin) is simply cut short: a plan that arrives before its motion begins is on
+    time. The host measures the lateness and re-plans beyond its slack."""
+    if now_s <= motion_start_s:
+        return 0.0
+    match = match_on_plan(times_s, points_m, here_m, now_s, window=len(times_s))
+    if match.distance_m <= ON_PLAN_M:
+        return max(match.lateness_s, 0.0)
+    return now_s - motion_start_s

@@ -32,6 +32,8 @@ from corridor.traffic.events import (
     TaskSubmitted,
     Tick,
 )
+from corridor.traffic.execution import start_offset_s
+from corridor.traffic.motion import motion_start_s
 from corridor.traffic.tasks import TaskState
 
 
@@ -133,6 +135,66 @@ class PerfectFleet:
         return out
 
 
+class DelayedFleet(PerfectFleet):
+    """Perfect agents behind a slow link: every plan reaches its agent a seeded random delay in
+    [0, `max_delay_s`] (mission s) after the core made it. Until then the agent follows the plan
+    it had; when it arrives, it goes on as the agent process does (`start_offset_s`: on the new
+    plan's path, from where it is; else from the plan's motion start, late by the delay). The
+    yardstick for lateness that the host's margins must absorb (a busy host at time scale 20)."""
+
+    def __init__(self, core: TrafficController, *, max_delay_s: float, seed: int = 0) -> None:
+        super().__init__(core)
+        self.max_delay_s = max_delay_s
+        self.rng = np.random.default_rng(seed)
+        self.offsets: dict[str, float] = {}
+        self.in_flight: list[tuple[float, PlanToSend]] = []
+        self.now_s = 0.0
+
+    def handle(self, event: object) -> list[object]:
+        out = list(self.core.handle(event))  # type: ignore[arg-type]
+        for o in out:
+            if isinstance(o, PlanToSend):
+                self.in_flight.append((self.now_s + float(self.rng.uniform(0.0, self.max_delay_s)), o))
+        self.outputs += out
+        return out
+
+    def _deliver(self, t: float) -> None:
+        waiting: list[tuple[float, PlanToSend]] = []
+        for arrives_s, sent in self.in_flight:
+            d = sent.dispatch
+            if arrives_s > t:
+                waiting.append((arrives_s, sent))
+                continue
+            old = self.plans.get(d.agent_id)
+            if old is not None and old.dispatch.plan_id == d.plan_id:
+                continue  # a repeat of the plan it follows
+            head = (float(d.points_m[0, 0]), float(d.points_m[0, 1]))
+            here = self.position(d.agent_id, t) if old is not None else head
+            start = motion_start_s(d.times_s, d.points_m)
+            self.offsets[d.agent_id] = start_offset_s(d.times_s, d.points_m, here, t, start)
+            self.plans[d.agent_id] = sent
+        self.in_flight = waiting
+
+    def position(self, agent_id: str, t: float) -> tuple[float, float]:
+        return super().position(agent_id, t - self.offsets.get(agent_id, 0.0))
+
+    def step(self, t: float, *, silent: frozenset[str] = frozenset()) -> list[object]:
+        self.now_s = t
+        self._deliver(t)
+        out: list[object] = []
+        for agent_id, sent in list(self.plans.items()):
+            if agent_id in silent:
+                continue
+            d = sent.dispatch
+            x, y = self.position(agent_id, t)
+            mode = "parked" if t - self.offsets.get(agent_id, 0.0) >= float(d.times_s[-1]) else "executing"
+            out += self.handle(
+                StateArrived(agent_id=agent_id, t_s=t, now_s=t, x_m=x, y_m=y, mode=mode, plan_id=d.plan_id)
+            )
+        out += self.handle(Tick(now_s=t))
+        return out
+
+
 def run_service(
     layout: Layout,
     *,
@@ -147,6 +209,7 @@ def run_service(
     step_s: float = 1.0,
     docks: Sequence[str] | None = None,
     trd_weight: float = 0.0,
+    delivery_delay_s: float = 0.0,
 ) -> ServiceRun:
     """Run the service for `duration_s` simulated seconds (module docstring)."""
     ids = [f"r{i + 1}" for i in range(n_agents)]
@@ -154,7 +217,7 @@ def run_service(
         layout=layout, agent_ids=ids, robot_radius_m=robot_radius_m, assignment=assignment,
         params=MissionParams(missions_per_agent=0, speed_mps=speed_mps, seed=seed, trd_weight=trd_weight),
     )  # fmt: skip
-    fleet = PerfectFleet(core)
+    fleet = DelayedFleet(core, max_delay_s=delivery_delay_s, seed=seed) if delivery_delay_s > 0 else PerfectFleet(core)
     latencies: list[float] = []
     refused = 0
     rng = np.random.default_rng(seed + 1)

@@ -51,7 +51,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stops", type=int, default=2, help="stops per task")
     parser.add_argument("--assignment", choices=("arrival", "first-idle"), default="arrival")
     parser.add_argument("--trd-weight", type=float, default=1.0, help="eq (19)'s traffic-density weight")
-    parser.add_argument("--slack", type=float, default=0.5, help="lateness (sim s) that triggers a re-plan; the table keeps it between windows on top of the headway")
+    parser.add_argument(
+        "--slack", type=float, default=0.5,
+        help="lateness (sim s) that triggers a re-plan; the table keeps it between windows on top of the headway",
+    )  # fmt: skip
     parser.add_argument(
         "--compare", action="store_true",
         help="also run the rule without TrD, and first-idle without TrD (the baseline), on the same seed",

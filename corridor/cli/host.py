@@ -53,7 +53,11 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--time-scale", type=float, default=10.0, help="simulated seconds per wall second (10)")
     parser.add_argument("--speed", type=float, default=1.0, help="agent speed on the lanes, m/s (1)")
-    parser.add_argument("--slack", type=float, default=0.5, help="lateness (sim s) that triggers a re-plan; the table keeps it between windows on top of the 0.5 s headway, so a robot late by less is still safe (0.5)")
+    parser.add_argument(
+        "--slack", type=float, default=0.5,
+        help="lateness (sim s) that triggers a re-plan; the table keeps it between windows on top of the 0.5 s "
+        "headway, so a robot late by less is still safe",
+    )  # fmt: skip
     parser.add_argument("--mission-timeout", type=float, default=300.0, help="wall seconds for the missions (300)")
     parser.add_argument("--state", metavar="DIR", default=None, help="persist host state here; resume if present")
     parser.add_argument(

@@ -1,0 +1,105 @@
+"""Plans that reach their robots late (a busy host at time scale 20, a slow link), issue 9/11.
+
+Measured cause of the service rows' conflicts with real processes: a re-plan keeps the way an
+agent has driven (its prefix), so its motion began long ago; the agent took the whole prefix for
+delay and drove it again from the start (a jump back, then a robot late by tens of seconds), and
+a robot late by up to the 3 s slack was inside its follower's window 0.5 s behind. Now a robot on
+the new plan's path goes on from where it is, the table keeps the slack between windows on top
+of the headway, and the start margin follows the host's measured turn-around and late starts.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from corridor.traffic.controller import TrafficController
+from corridor.traffic.dispatcher import MAX_START_MARGIN_S, START_HEADROOM, MissionParams
+from corridor.traffic.execution import start_offset_s
+from corridor.traffic.mapgen import aisle_warehouse, as_workspace
+from corridor.traffic.task_sim import run_service
+
+from .test_agent_presence import runtime
+from .test_tasks import hall_layout
+
+TIMES = np.array([0.0, 2.0, 12.0])
+POINTS = np.array([[0.0, 0.0], [0.0, 0.0], [10.0, 0.0]])  # waits 2 s at the head, then 1 m/s
+
+
+def test_a_robot_on_a_kept_prefix_goes_on_from_where_it_is() -> None:
+    # at t = 9 the robot stands at x = 4 (scheduled at t = 6): late by 3 s, not by 9 - 2 = 7
+    assert start_offset_s(TIMES, POINTS, (4.0, 0.0), 9.0, 2.0) == pytest.approx(3.0)
+    # on time on the prefix: no delay at all
+    assert start_offset_s(TIMES, POINTS, (7.0, 0.0), 9.0, 2.0) == pytest.approx(0.0)
+
+
+def test_a_robot_off_the_path_sets_off_late_by_the_delay_and_a_plan_in_time_is_on_time() -> None:
+    assert start_offset_s(TIMES, POINTS, (3.0, 5.0), 9.0, 2.0) == pytest.approx(7.0)
+    assert start_offset_s(TIMES, POINTS, (0.0, 0.0), 1.5, 2.0) == 0.0  # the head's wait is cut short
+    assert start_offset_s(TIMES, POINTS, (0.0, 0.0), 3.0, 2.0) == pytest.approx(1.0)  # at the head, 1 s late
+
+
+def test_the_agent_process_does_not_jump_back_on_a_replan_that_keeps_its_prefix() -> None:
+    from corridor.protocol.messages import PlanCommand
+
+    agent, _ = runtime()
+    epoch = time.time_ns() - int(9.0e9 / 10.0)  # mission time 9 s now, at time scale 10
+    x0, y0 = agent.pose.x_m, agent.pose.y_m
+
+    def plan(plan_id: str, end_x: float, end_t: float) -> PlanCommand:
+        return PlanCommand(
+            agent_id="r1", seq=1, stamp_ns=epoch, incarnation=epoch, plan_id=plan_id, mission_index=0,
+            epoch_ns=epoch, time_scale=10.0, times_s=(0.0, 2.0, end_t), xs_m=(x0, x0, x0 + end_x),
+            ys_m=(y0, y0, y0), segment_ids=(), t_in_s=(), t_out_s=(),
+        )  # fmt: skip
+
+    agent._on_plan(plan("p1", 1.0, 12.0))  # reached it at t = 9: 7 s after its motion began
+    assert agent._time_offset_s == pytest.approx(7.0, abs=0.05)
+    agent._state_tick()
+    at = agent.pose.x_m - x0
+    agent._on_plan(plan("p2", 2.0, 22.0))  # the same way, longer: the host's re-plan with the prefix
+    agent._state_tick()
+    assert agent.pose.x_m - x0 == pytest.approx(at, abs=0.05)  # no jump back to the plan's start
+    assert agent._time_offset_s == pytest.approx(7.0, abs=0.1)  # as late as it was, not 9 s
+
+
+def test_the_start_margin_follows_the_turnaround_and_late_starts() -> None:
+    core = TrafficController(
+        layout=hall_layout(), agent_ids=["r1"], robot_radius_m=0.25,
+        params=MissionParams(missions_per_agent=0, start_margin_s=1.0, slack_s=0.5),
+    )  # fmt: skip
+    d = core.dispatcher
+    assert d.table.headway_s == pytest.approx(0.5 + 0.5)  # the slack on top of the bodies' headway
+    assert d.start_margin_s == 1.0
+    d.observe_turnaround(2.0)
+    assert d.start_margin_s == pytest.approx(1.0 + START_HEADROOM * 2.0)
+    d.observe_start(4.0)  # a plan made with a 3.5 s margin arrived 4 s after its motion began
+    assert d.start_margin_s == pytest.approx(START_HEADROOM * (3.5 + 4.0))
+    d.observe_turnaround(math.inf)
+    d.observe_start(1e9)
+    assert d.start_margin_s == MAX_START_MARGIN_S
+
+
+@pytest.mark.parametrize(
+    "family", ["hall", "aisle_warehouse"],
+)
+def test_a_service_whose_plans_arrive_up_to_3_s_late_has_no_conflict(family: str) -> None:
+    if family == "hall":
+        layout, n = hall_layout(), 6
+    else:
+        from corridor.traffic.controller import build_layout
+
+        blocked = aisle_warehouse(seed=2, aisle_cells=4, shelf_columns=4, shelf_rows=3)
+        workspace = as_workspace(blocked, name="aisles-2", resolution_m=1.0)
+        free = np.where(workspace.free, 1, -1).astype(np.int8)
+        layout = build_layout(
+            free, resolution_m=1.0, robot_radius_m=0.25, navigation_error_m=0.1, segment_length_m=1.0,
+            n_agents=8, docks_required=False,
+        )  # fmt: skip
+        n = min(8, max(1, len(layout.docks) - 1))
+    run = run_service(layout, n_agents=n, rate_per_min=12.0, duration_s=600.0, seed=1, delivery_delay_s=3.0)
+    assert run.done > 0
+    assert run.conflicts == 0 and run.min_separation_margin_m >= 0.0, run
