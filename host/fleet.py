@@ -88,6 +88,7 @@ from corridor.traffic.events import (
     ReservationsAnswer,
     ReservationsQuery,
     Resumed,
+    RollingVerdict,
     StateArrived,
     StateChanged,
     TaskAnswer,
@@ -593,6 +594,8 @@ class FleetPhase:
             self._turnaround_s = 0.0
         self._apply(outputs)
         self._turnaround_s = max(self._turnaround_s, self.now_s() - began_s)
+        if tick:  # after the plans are out: the validator is the core's longest computation
+            self._apply(core.handle(RollingVerdict(now_s=self.now_s())))
         done_ns = time.time_ns()
         latency = self.metrics.state_latency_ms
         for stamp in stamps:

@@ -88,6 +88,7 @@ from corridor.traffic.events import (
     ReservationsAnswer,
     ReservationsQuery,
     Resumed,
+    RollingVerdict,
     StateArrived,
     StateChanged,
     TaskAnswer,
@@ -275,6 +276,9 @@ class TrafficController:
         elif isinstance(event, Tick):
             self.dispatcher.observe_turnaround(event.turnaround_s)
             self._on_tick(event.now_s, out)
+        elif isinstance(event, RollingVerdict):
+            if self.started and self.serving and event.now_s - self._verdict_at_s >= VERDICT_EVERY_S:
+                self._rolling_verdict(event.now_s, out)
         elif isinstance(event, AgentLost):
             self._on_lost(event, out)
         elif isinstance(event, AgentDisconnected):
@@ -698,8 +702,6 @@ class TrafficController:
         table.trim_log(table.version)
         if sent or table.version != before:
             out.append(StateChanged())
-        if self.serving and now_s - self._verdict_at_s >= VERDICT_EVERY_S:
-            self._rolling_verdict(now_s, out)
 
     # -- the rolling verdict (serving) -----------------------------------------------------------
     def _verdict_now(self, now_s: float) -> tuple[list[Conflict], float]:

@@ -68,6 +68,7 @@ class AgentStatus(enum.StrEnum):
 FINAL = frozenset({AgentStatus.DONE, AgentStatus.LOST, AgentStatus.STUCK})
 UNJAM_TRIES = 3  # other docks tried per waiting agent to break a deadlock
 START_SAMPLES = 32  # plans whose start lateness sets the start margin (`Dispatcher.start_margin_s`)
+TURNAROUND_SAMPLES = 150  # ticks whose turn-around sets the start margin (30 s of the host's 0.2 s ticks)
 START_HEADROOM = 1.25  # the margin is this times the latest plans' worst start lateness
 MAX_START_MARGIN_S = 60.0
 ACTIVE = frozenset({AgentStatus.MOVING, AgentStatus.WAITING})
@@ -172,7 +173,7 @@ class Dispatcher:
         self._trd_groups: Mapping[Any, Sequence[str]] | None = None
         self.resume_xy: dict[str, tuple[float, float]] = {}  # after a host restart: plan from where it stands
         self._start_needed: deque[float] = deque(maxlen=START_SAMPLES)  # see `start_margin_s`
-        self._turnaround: deque[float] = deque(maxlen=START_SAMPLES)
+        self._turnaround: deque[float] = deque(maxlen=TURNAROUND_SAMPLES)
 
     # -- bookkeeping ---------------------------------------------------------------------------
     @property
@@ -183,7 +184,7 @@ class Dispatcher:
         shell's worst recent turn-around (`observe_turnaround`: its backlog, the core, the
         store), and at least `START_HEADROOM` times what recent late plans needed
         (`observe_start`), all in mission time (a busy host at 20x is 20x later), at most
-        `MAX_START_MARGIN_S`; over the last `START_SAMPLES` samples of each."""
+        `MAX_START_MARGIN_S`; over the last `TURNAROUND_SAMPLES` and `START_SAMPLES` samples."""
         base = self.params.start_margin_s + START_HEADROOM * max(self._turnaround, default=0.0)
         needed = START_HEADROOM * max(self._start_needed, default=0.0)
         return min(max(base, needed), MAX_START_MARGIN_S)
@@ -1010,6 +1011,7 @@ class Dispatcher:
             else {},
             "replans": self.replans,
             "rng": self.rng.bit_generator.state,
+            "start_margin": {"turnaround_s": list(self._turnaround), "needed_s": list(self._start_needed)},
         }  # fmt: skip
 
     def restore(self, document: Mapping[str, Any]) -> None:
@@ -1043,3 +1045,6 @@ class Dispatcher:
         }
         self.replans = int(document["replans"])
         self.rng.bit_generator.state = document["rng"]
+        margin = document.get("start_margin", {})  # a restarted host starts with what it measured
+        self._turnaround.extend(float(x) for x in margin.get("turnaround_s", ()))
+        self._start_needed.extend(float(x) for x in margin.get("needed_s", ()))

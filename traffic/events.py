@@ -10,7 +10,8 @@ Inputs                                   Outputs
     AgentLost(agent_id, now_s)               HistoryAppended(rows)      (persist: append only)
     AgentDisconnected(agent_id, now_s)       (its segment held, the agents due there re-planned)
     AgentReconnected(agent_id, now_s)        (re-planned from where it last reported)
-    Tick(now_s)                              StateChanged()             (persist: a snapshot is due)
+    Tick(now_s, turnaround_s)                StateChanged()             (persist: a snapshot is due)
+    RollingVerdict(now_s)                    (serving: the validator on the recent past, when due)
     ReservationsQuery(t_from_s, agent_id)    ReservationsAnswer(version, rows)
                                              MissionFinished(now_s)
   serving tasks (issue 11):
@@ -90,6 +91,15 @@ class Tick:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class RollingVerdict:
+    """Serving: run the validator on the recent past if it is due (every `VERDICT_EVERY_S`). Its
+    own input, fed after the tick's plans are out: it is the core's longest computation, and
+    plans that wait behind it reach their robots late."""
+
+    now_s: float
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class ReservationsQuery:
     t_from_s: float
     agent_id: str | None = None
@@ -149,8 +159,8 @@ class AgentDismissed:
 
 
 Input = (
-    MissionStarted | StateArrived | AgentLost | AgentDisconnected | AgentReconnected | Tick | ReservationsQuery
-    | TaskSubmitted | TaskCancelled | TaskQuery | AgentJoined | AgentDismissed | Resumed
+    MissionStarted | StateArrived | AgentLost | AgentDisconnected | AgentReconnected | Tick | RollingVerdict
+    | ReservationsQuery    | TaskSubmitted | TaskCancelled | TaskQuery | AgentJoined | AgentDismissed | Resumed
 )  # fmt: skip
 
 

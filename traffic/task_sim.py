@@ -26,6 +26,7 @@ from corridor.traffic.dispatcher import MissionParams
 from corridor.traffic.events import (
     MissionStarted,
     PlanToSend,
+    RollingVerdict,
     StateArrived,
     TaskAnswer,
     TaskChanged,
@@ -132,6 +133,7 @@ class PerfectFleet:
                 StateArrived(agent_id=agent_id, t_s=t, now_s=t, x_m=x, y_m=y, mode=mode, plan_id=d.plan_id)
             )
         out += self.handle(Tick(now_s=t))
+        out += self.handle(RollingVerdict(now_s=t))
         return out
 
 
@@ -192,6 +194,7 @@ class DelayedFleet(PerfectFleet):
                 StateArrived(agent_id=agent_id, t_s=t, now_s=t, x_m=x, y_m=y, mode=mode, plan_id=d.plan_id)
             )
         out += self.handle(Tick(now_s=t))
+        out += self.handle(RollingVerdict(now_s=t))
         return out
 
 
