@@ -133,6 +133,7 @@ class FleetConfig:
     tick_s: float = 0.2  # wall seconds between monitor ticks
     grace_s: float = 15.0  # wall seconds a disconnected agent's windows are held before it is a wreck
     delivery_s: float = 0.2  # wall seconds a new plan is given to reach its agent (start margin)
+    plan_cost_s: float = 0.005  # wall seconds per agent planned in one go: the first turn's estimated turn-around
     docks_required: bool = True  # False: a fleet larger than the map's docks (waiting agents; benchmarks)
     until_stopped: bool = False  # keep serving after the missions are over, until stopped (benchmarks)
     seed: int = 0
@@ -727,6 +728,10 @@ class FleetPhase:
                 self.on_resumed()
         else:
             self.epoch_ns = time.time_ns()
+            # the first turn plans every agent at once, before any turn-around was measured (a
+            # restarted host has its own, in the snapshot): its plans start later by an estimate
+            first_turn_s = len(core.dispatcher.agents) * self.config.plan_cost_s * self.config.time_scale
+            await self._on_core(core.handle, Tick(now_s=self.now_s(), turnaround_s=first_turn_s))
             await self._on_core(self._work, [], False, MissionStarted(positions=dict(positions), now_s=self.now_s()))
         if self.config.serve:  # the task interface, once the mission clock runs
             self.bus.serve(self.keys.task_submit, self._answer_submit)
