@@ -85,6 +85,7 @@ from corridor.traffic.events import (
     Note,
     Output,
     PlanToSend,
+    PlanWithheld,
     ReservationsAnswer,
     ReservationsQuery,
     Resumed,
@@ -102,6 +103,7 @@ from corridor.traffic.events import (
 )
 from corridor.traffic.fleet_types import TypedLayout, build_typed_layout, controller_layout
 from corridor.traffic.map_error import MapQuality
+from corridor.traffic.motion import motion_start_s
 from corridor.traffic.obstacle_margin import obstacle_margins
 from corridor.traffic.occupancy import Reservation
 from corridor.traffic.roadmap import PlanningError
@@ -134,6 +136,7 @@ class FleetConfig:
     grace_s: float = 15.0  # wall seconds a disconnected agent's windows are held before it is a wreck
     delivery_s: float = 0.2  # wall seconds a new plan is given to reach its agent (start margin)
     plan_cost_s: float = 0.005  # wall seconds per agent planned in one go: the first turn's estimated turn-around
+    link_s: float = 0.05  # wall seconds a plan from rest must have before its motion begins when sent
     docks_required: bool = True  # False: a fleet larger than the map's docks (waiting agents; benchmarks)
     until_stopped: bool = False  # keep serving after the missions are over, until stopped (benchmarks)
     seed: int = 0
@@ -658,8 +661,14 @@ class FleetPhase:
         if self.store is not None and (changed or history):
             document = {"epoch_ns": self.epoch_ns, **self.core.export()} if changed else None
             self.store.save_mission(MISSION_DOC, document, history)
+        withheld: list[Input] = []
         for output in outputs:
             if isinstance(output, PlanToSend):
+                late_s = self._late_on_arrival_s(output.dispatch)
+                if late_s > 0.0:
+                    withheld.append(PlanWithheld(agent_id=output.dispatch.agent_id, plan_id=output.dispatch.plan_id,
+                                                 late_s=late_s, now_s=self.now_s()))  # fmt: skip
+                    continue
                 self._send(output.dispatch)
             elif isinstance(output, Note):
                 self._note(output)
@@ -667,6 +676,20 @@ class FleetPhase:
                 self._task_event(output)
             elif isinstance(output, AgentRetired):
                 self._retire(output)
+        for event in withheld:  # held where they stand (a plan without motion: never late), re-planned
+            self._apply(self.core.handle(event))
+
+    def _late_on_arrival_s(self, d: Dispatch) -> float:
+        """How late a plan from rest would reach its agent if sent now (≤ 0: in time): its motion
+        must not have begun when it arrives, `link_s` (wall) from now. A turn that took longer than
+        the start margin (a burst of plans, a busy machine at 20x) would make that robot late from
+        its first metre, where the table no longer covers it: such a plan is not sent."""
+        if not d.from_rest:
+            return 0.0
+        start_s = motion_start_s(d.times_s, d.points_m)
+        if start_s >= float(d.times_s[-1]):
+            return 0.0  # no motion: a hold
+        return self.now_s() + self.config.link_s * self.config.time_scale - start_s
 
     def _send(self, d: Dispatch) -> None:
         command = PlanCommand(

@@ -85,6 +85,7 @@ from corridor.traffic.events import (
     Note,
     Output,
     PlanToSend,
+    PlanWithheld,
     ReservationsAnswer,
     ReservationsQuery,
     Resumed,
@@ -241,6 +242,7 @@ class TrafficController:
         self.reported: dict[str, ReportedTrack] = {}
         self._stale_reports: dict[str, int] = {}  # reports on an older plan since the current was sent
         self._start_seen: dict[str, str] = {}  # agent → the plan whose start lateness was observed
+        self.withheld = 0  # plans the shell held back (they would have reached their robots late)
         self.refused: dict[tuple[str, str], int] = {}  # (reason, agent) → "parked" claims not credited
         self.arrival_limits = Limits(max_speed_mps=max(5.0, 3.0 * params.speed_mps))
         self.plans: dict[str, tuple[Points, Points]] = {}  # every plan sent, for the executed motion
@@ -276,6 +278,8 @@ class TrafficController:
         elif isinstance(event, Tick):
             self.dispatcher.observe_turnaround(event.turnaround_s)
             self._on_tick(event.now_s, out)
+        elif isinstance(event, PlanWithheld):
+            self._on_withheld(event, out)
         elif isinstance(event, RollingVerdict):
             if self.started and self.serving and event.now_s - self._verdict_at_s >= VERDICT_EVERY_S:
                 self._rolling_verdict(event.now_s, out)
@@ -637,6 +641,22 @@ class TrafficController:
             out.append(Note(text=text, level="WARN", t_s=state.now_s, progress=True))
             self._send(replanned, out)
             out.append(StateChanged())
+
+    def _on_withheld(self, event: PlanWithheld, out: list[Output]) -> None:
+        """A plan that would have reached its robot late was not sent: the margin learns from it,
+        the agent is held where it stands and planned again (`Dispatcher.withhold`)."""
+        d = self.dispatcher
+        if event.agent_id not in d.agents:
+            return
+        d.observe_start(event.late_s)
+        hold = d.withhold(event.agent_id, event.plan_id, event.now_s)
+        if hold is None:
+            return
+        self.withheld += 1
+        text = f"{event.agent_id}: {event.plan_id} would have arrived {event.late_s:.1f} s late: held, planned again"
+        out.append(Note(text=text, level="INFO", t_s=event.now_s))
+        self._send([hold], out)
+        out.append(StateChanged())
 
     def _on_resumed(self, event: Resumed, out: list[Output]) -> None:
         """A restarted host: every agent with a plan is held where it reports it stands, then all are

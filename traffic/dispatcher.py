@@ -106,6 +106,9 @@ class Dispatch:
     windows: tuple[Window, ...]
     times_s: Points
     points_m: Points
+    # the agent stands where the plan begins (it was waiting or parked, no kept prefix): a plan
+    # that would reach it late can be held back and made again (`withhold`)
+    from_rest: bool = False
 
 
 @dataclass(slots=True)
@@ -304,6 +307,7 @@ class Dispatcher:
         if plan is None:
             return None
         windows = tuple(prefix) + tuple(plan.windows)
+        from_rest = not prefix and agent.status in (AgentStatus.WAITING, AgentStatus.PARKED)
         agent.plan_counter += 1
         plan_id = f"{agent.agent_id}.m{agent.completed}.p{agent.plan_counter}"
         previous = self.table.reservations(agent_id=agent.agent_id)
@@ -326,6 +330,7 @@ class Dispatcher:
             windows=windows,
             times_s=times,
             points_m=points,
+            from_rest=from_rest,
         )
         agent.dispatch = dispatch
         agent.status = AgentStatus.MOVING
@@ -904,7 +909,22 @@ class Dispatcher:
         self.events.append(f"{agent_id}: back; re-planned from its segment")
         return self.retry(now_s)
 
-    def hold_where_it_is(self, agent_id: str, xy: tuple[float, float], now_s: float) -> Dispatch | None:
+    def withhold(self, agent_id: str, plan_id: str, now_s: float) -> Dispatch | None:
+        """The shell did not send `plan_id`: it would have reached the agent after its motion began
+        (the host's turn took longer than the start margin). The agent still stands where that plan
+        begins (`Dispatch.from_rest`), so it is held there and planned again by `retry`, with the
+        margin the late plan raised. Returns the plan that keeps it there (None: not that plan, or
+        not one from rest: it must be sent as it is)."""
+        agent = self.agents[agent_id]
+        d = agent.dispatch
+        if d is None or d.plan_id != plan_id or not d.from_rest or agent.status in FINAL:
+            return None
+        head = (float(d.points_m[0, 0]), float(d.points_m[0, 1]))
+        return self.hold_where_it_is(agent_id, head, now_s, why="its plan would have reached it late")
+
+    def hold_where_it_is(
+        self, agent_id: str, xy: tuple[float, float], now_s: float, *, why: str = "after the host restart"
+    ) -> Dispatch | None:
         """After a host restart (issue 10): the agent stands at `xy` somewhere on the plan it had
         (it held position while no host was alive). Every such agent is first held on the segment
         it stands on, then all are planned again one by one against each other's holds (`retry`),
@@ -923,7 +943,7 @@ class Dispatcher:
         agent.failed_version = -1
         self.resume_xy[agent_id] = xy
         agent.plan_counter += 1
-        self.events.append(f"{agent_id}: held on {segment} where it stands after the host restart")
+        self.events.append(f"{agent_id}: held on {segment} where it stands {why}")
         return Dispatch(
             agent_id=agent_id, plan_id=f"{agent_id}.r{agent.plan_counter}", mission_index=agent.completed,
             goal=agent.goal, windows=((segment, now_s, math.inf),), times_s=np.array([now_s]),

@@ -12,6 +12,7 @@ Inputs                                   Outputs
     AgentReconnected(agent_id, now_s)        (re-planned from where it last reported)
     Tick(now_s, turnaround_s)                StateChanged()             (persist: a snapshot is due)
     RollingVerdict(now_s)                    (serving: the validator on the recent past, when due)
+    PlanWithheld(agent_id, plan_id, late_s)  (a plan from rest not sent: it would arrive late)
     ReservationsQuery(t_from_s, agent_id)    ReservationsAnswer(version, rows)
                                              MissionFinished(now_s)
   serving tasks (issue 11):
@@ -91,6 +92,17 @@ class Tick:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class PlanWithheld:
+    """The shell did not send a plan from rest: at its turn's end it would reach its agent `late_s`
+    after its motion began. The core holds the agent where it stands and plans it again."""
+
+    agent_id: str
+    plan_id: str
+    late_s: float
+    now_s: float
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class RollingVerdict:
     """Serving: run the validator on the recent past if it is due (every `VERDICT_EVERY_S`). Its
     own input, fed after the tick's plans are out: it is the core's longest computation, and
@@ -160,7 +172,8 @@ class AgentDismissed:
 
 Input = (
     MissionStarted | StateArrived | AgentLost | AgentDisconnected | AgentReconnected | Tick | RollingVerdict
-    | ReservationsQuery    | TaskSubmitted | TaskCancelled | TaskQuery | AgentJoined | AgentDismissed | Resumed
+    | PlanWithheld | ReservationsQuery | TaskSubmitted | TaskCancelled | TaskQuery | AgentJoined | AgentDismissed
+    | Resumed
 )  # fmt: skip
 
 

@@ -103,3 +103,29 @@ def test_a_service_whose_plans_arrive_up_to_3_s_late_has_no_conflict(family: str
     run = run_service(layout, n_agents=n, rate_per_min=12.0, duration_s=600.0, seed=1, delivery_delay_s=3.0)
     assert run.done > 0
     assert run.conflicts == 0 and run.min_separation_margin_m >= 0.0, run
+
+
+def test_a_plan_from_rest_held_back_by_the_shell_is_made_again_with_a_larger_margin() -> None:
+    from corridor.traffic.events import MissionStarted, PlanToSend, PlanWithheld, Tick
+    from corridor.traffic.motion import motion_start_s
+    from corridor.traffic.task_sim import start_positions
+
+    layout = hall_layout()
+    core = TrafficController(
+        layout=layout, agent_ids=["r1", "r2"], robot_radius_m=0.25, params=MissionParams(missions_per_agent=1, seed=3)
+    )  # fmt: skip
+    positions = {f"r{i}": xy for i, xy in enumerate(start_positions(layout, 2, 3).values(), start=1)}
+    first = [o.dispatch for o in core.handle(MissionStarted(positions=positions, now_s=0.0)) if isinstance(o, PlanToSend)]
+    assert first and all(d.from_rest for d in first)
+    d = first[0]
+    start = motion_start_s(d.times_s, d.points_m)
+    out = core.handle(PlanWithheld(agent_id=d.agent_id, plan_id=d.plan_id, late_s=2.0, now_s=start + 1.0))
+    holds = [o.dispatch for o in out if isinstance(o, PlanToSend)]
+    assert len(holds) == 1 and len(holds[0].times_s) == 1  # stand still where it is
+    assert np.allclose(holds[0].points_m[0], d.points_m[0])
+    assert core.dispatcher.start_margin_s >= START_HEADROOM * 2.0
+    again = [o.dispatch for o in core.handle(Tick(now_s=start + 1.5)) if isinstance(o, PlanToSend)]
+    assert [a.agent_id for a in again] == [d.agent_id]
+    assert motion_start_s(again[0].times_s, again[0].points_m) >= start + 1.5 + core.dispatcher.params.start_margin_s
+    # a plan that is not from rest (or not the agent's current one) is never held back
+    assert core.dispatcher.withhold(d.agent_id, d.plan_id, start + 2.0) is None
