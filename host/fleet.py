@@ -256,6 +256,7 @@ class FleetPhase:
         self._admitted: dict[str, _Admitted] = {}
         self._refused_joins: set[str] = set()  # agents refused when they tried to join (told to stop)
         self._turnaround_s = 0.0  # the core thread's longest turn since the last tick (mission s)
+        self._sent_plans: dict[str, str] = {}  # agent → the last plan sent to it
         self.on_retired: Callable[[str], None] | None = None  # the service marks them as leaving
         self.on_resumed: Callable[[], None] | None = None  # the service declares its token then
         self._poses: dict[str, tuple[float, float]] = {}  # last reported position before the run
@@ -664,7 +665,7 @@ class FleetPhase:
         withheld: list[Input] = []
         for output in outputs:
             if isinstance(output, PlanToSend):
-                late_s = self._late_on_arrival_s(output.dispatch)
+                late_s = 0.0 if output.as_is else self._late_on_arrival_s(output.dispatch)
                 if late_s > 0.0:
                     withheld.append(PlanWithheld(agent_id=output.dispatch.agent_id, plan_id=output.dispatch.plan_id,
                                                  late_s=late_s, now_s=self.now_s()))  # fmt: skip
@@ -684,8 +685,8 @@ class FleetPhase:
         must not have begun when it arrives, `link_s` (wall) from now. A turn that took longer than
         the start margin (a burst of plans, a busy machine at 20x) would make that robot late from
         its first metre, where the table no longer covers it: such a plan is not sent."""
-        if not d.from_rest:
-            return 0.0
+        if not d.from_rest or self._sent_plans.get(d.agent_id) == d.plan_id:
+            return 0.0  # moving on its way, or a plan sent before (sent again: it may be on it)
         start_s = motion_start_s(d.times_s, d.points_m)
         if start_s >= float(d.times_s[-1]):
             return 0.0  # no motion: a hold
@@ -702,6 +703,7 @@ class FleetPhase:
             t_out_s=tuple(float(w[2]) for w in d.windows),
         )  # fmt: skip
         self.bus.put(self.keys.agent_cmd(d.agent_id), encode(command))  # congestion BLOCK: core thread only
+        self._sent_plans[d.agent_id] = d.plan_id
         if self.recorder is not None and self.core is not None and self.layout is not None:
             self.recorder.log_dispatch(d, now_s=self.now_s())
             self.recorder.log_reservations(
@@ -745,7 +747,7 @@ class FleetPhase:
                 log.warning("resumed without a report from %s: their plans are sent again as they were",
                             ", ".join(missing))  # fmt: skip
             await self._on_core(self._work, [], False, Resumed(positions=positions, now_s=self.now_s()))
-            await self._on_core(self._apply, [PlanToSend(dispatch=d) for d in core.current_plans()
+            await self._on_core(self._apply, [PlanToSend(dispatch=d, as_is=True) for d in core.current_plans()
                                               if d.agent_id in missing])  # fmt: skip
             if self.on_resumed is not None:
                 self.on_resumed()

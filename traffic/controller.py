@@ -160,6 +160,7 @@ def build_layout(
 
 
 LANE_TOLERANCE_M = 1e-3  # outermost lanes run on the AN's boundary
+WITHHOLD_AT_HEAD_M = 0.3  # a plan is held back only from an agent this close to where it begins
 RESEND_AFTER = 20  # reports on an older plan (2 s at 10 Hz) before the current plan is sent again
 ASSIGN_SHORTLIST = 4  # agents whose arrival is planned on the table, per task (nearest by lane time)
 ASSIGN_PER_TICK = 16  # tasks assigned per tick at most (a burst is spread over ticks)
@@ -649,8 +650,18 @@ class TrafficController:
         if event.agent_id not in d.agents:
             return
         d.observe_start(event.late_s)
-        hold = d.withhold(event.agent_id, event.plan_id, event.now_s)
+        agent = d.agents[event.agent_id]
+        plan = agent.dispatch
+        if plan is None or plan.plan_id != event.plan_id:
+            return  # replaced since: the newer one went its own way
+        track = self.reported.get(event.agent_id)
+        head = plan.points_m[0]
+        here = (track.x_m[-1], track.y_m[-1]) if track is not None and track.x_m else (float(head[0]), float(head[1]))
+        # held back only if the agent really stands where the plan begins (its last report)
+        at_head = math.hypot(here[0] - float(head[0]), here[1] - float(head[1])) <= WITHHOLD_AT_HEAD_M
+        hold = d.withhold(event.agent_id, event.plan_id, event.now_s) if at_head else None
         if hold is None:
+            out.append(PlanToSend(dispatch=plan, as_is=True))
             return
         self.withheld += 1
         text = f"{event.agent_id}: {event.plan_id} would have arrived {event.late_s:.1f} s late: held, planned again"

@@ -181,6 +181,7 @@ Input = (
 @dataclass(frozen=True, slots=True, kw_only=True)
 class PlanToSend:
     dispatch: Dispatch
+    as_is: bool = False  # send it even if it arrives late (the core refused to hold it back)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -115,7 +115,8 @@ def test_a_plan_from_rest_held_back_by_the_shell_is_made_again_with_a_larger_mar
         layout=layout, agent_ids=["r1", "r2"], robot_radius_m=0.25, params=MissionParams(missions_per_agent=1, seed=3)
     )  # fmt: skip
     positions = {f"r{i}": xy for i, xy in enumerate(start_positions(layout, 2, 3).values(), start=1)}
-    first = [o.dispatch for o in core.handle(MissionStarted(positions=positions, now_s=0.0)) if isinstance(o, PlanToSend)]
+    started = core.handle(MissionStarted(positions=positions, now_s=0.0))
+    first = [o.dispatch for o in started if isinstance(o, PlanToSend)]
     assert first and all(d.from_rest for d in first)
     d = first[0]
     start = motion_start_s(d.times_s, d.points_m)
@@ -129,3 +130,21 @@ def test_a_plan_from_rest_held_back_by_the_shell_is_made_again_with_a_larger_mar
     assert motion_start_s(again[0].times_s, again[0].points_m) >= start + 1.5 + core.dispatcher.params.start_margin_s
     # a plan that is not from rest (or not the agent's current one) is never held back
     assert core.dispatcher.withhold(d.agent_id, d.plan_id, start + 2.0) is None
+
+
+def test_a_plan_is_held_back_only_from_an_agent_that_stands_where_it_begins() -> None:
+    from corridor.traffic.events import MissionStarted, PlanToSend, PlanWithheld, StateArrived
+    from corridor.traffic.task_sim import start_positions
+
+    layout = hall_layout()
+    core = TrafficController(
+        layout=layout, agent_ids=["r1"], robot_radius_m=0.25, params=MissionParams(missions_per_agent=1, seed=3)
+    )  # fmt: skip
+    positions = {"r1": next(iter(start_positions(layout, 1, 3).values()))}
+    (d,) = [o.dispatch for o in core.handle(MissionStarted(positions=positions, now_s=0.0)) if isinstance(o, PlanToSend)]
+    far = (float(d.points_m[0, 0]) + 2.0, float(d.points_m[0, 1]))  # its last report: 2 m away
+    core.handle(StateArrived(agent_id="r1", t_s=0.5, now_s=0.5, x_m=far[0], y_m=far[1], mode="idle", plan_id=""))
+    out = core.handle(PlanWithheld(agent_id="r1", plan_id=d.plan_id, late_s=1.0, now_s=30.0))
+    sent = [o for o in out if isinstance(o, PlanToSend)]
+    assert len(sent) == 1 and sent[0].as_is and sent[0].dispatch.plan_id == d.plan_id  # sent as it is
+    assert core.withheld == 0
