@@ -141,7 +141,8 @@ def test_a_plan_is_held_back_only_from_an_agent_that_stands_where_it_begins() ->
         layout=layout, agent_ids=["r1"], robot_radius_m=0.25, params=MissionParams(missions_per_agent=1, seed=3)
     )  # fmt: skip
     positions = {"r1": next(iter(start_positions(layout, 1, 3).values()))}
-    (d,) = [o.dispatch for o in core.handle(MissionStarted(positions=positions, now_s=0.0)) if isinstance(o, PlanToSend)]
+    started = core.handle(MissionStarted(positions=positions, now_s=0.0))
+    (d,) = [o.dispatch for o in started if isinstance(o, PlanToSend)]
     far = (float(d.points_m[0, 0]) + 2.0, float(d.points_m[0, 1]))  # its last report: 2 m away
     core.handle(StateArrived(agent_id="r1", t_s=0.5, now_s=0.5, x_m=far[0], y_m=far[1], mode="idle", plan_id=""))
     out = core.handle(PlanWithheld(agent_id="r1", plan_id=d.plan_id, late_s=1.0, now_s=30.0))
