@@ -176,6 +176,8 @@ class FleetSummary:
     min_obstacle_margin_m: dict[str, float] | None = None  # per type, vs the true map (simulation)
     serving: bool = False
     tasks: dict[str, int] = field(default_factory=dict)  # serving: tasks ever, by state
+    plans_withheld: int = 0  # plans from rest not sent: they would have reached their robots late
+    start_margin_s: float = 0.0  # the start margin at the end (measured: turn-around, late starts)
 
 
 @dataclass(slots=True)
@@ -877,6 +879,8 @@ class FleetPhase:
             an_parts={} if self.typed is None else {n: len(a.components) for n, a in self.typed.accessibility.items()},
             lane_width_m=self.layout.lanes.lane_width_m if self.layout is not None else 0.0,
             min_obstacle_margin_m=margins, serving=self.config.serve, tasks=dict(s.tasks),
+            plans_withheld=self.core.withheld if self.core is not None else 0,
+            start_margin_s=round(self.core.dispatcher.start_margin_s, 3) if self.core is not None else 0.0,
         )  # fmt: skip
 
     def close(self) -> None:

@@ -94,6 +94,8 @@ class HostSummary:
     agents_unfinished: tuple[str, ...] = ()
     mission_sim_s: float = 0.0  # mission clock at the end of the mission phase
     tasks: dict[str, int] = field(default_factory=dict)  # serving (issue 11): tasks ever, by state
+    plans_withheld: int = 0  # plans not sent because they would have reached their robots late
+    start_margin_s: float = 0.0  # mission s: how long after it is made a plan starts (measured)
 
 
 @dataclass(slots=True)
@@ -550,6 +552,8 @@ class HostService:
             conflicts=fleet.conflicts if fleet else 0,
             min_separation_margin_m=fleet.min_separation_margin_m if fleet else None,
             replans=fleet.replans if fleet else 0,
+            plans_withheld=fleet.plans_withheld if fleet else 0,
+            start_margin_s=fleet.start_margin_s if fleet else 0.0,
             resumed=fleet.resumed if fleet else False,
             bad_states=fleet.bad_states if fleet else 0,
             agents_stuck=fleet.agents_stuck if fleet else (),

@@ -218,6 +218,7 @@ async def _row(
         "assign_p50_s": _percentile(assign_time, 50), "assign_p99_s": _percentile(assign_time, 99),
         "conflicts": summary.conflicts, "min_separation_margin_m": summary.min_separation_margin_m,
         "agents_stuck": list(summary.agents_stuck), "agents_lost": list(summary.agents_lost),
+        "replans": summary.replans, "plans_withheld": summary.plans_withheld, "start_margin_s": summary.start_margin_s,
         "loop_lag_p99_ms": _percentile(lag_ms, 99), "failure": summary.failure,
         "rss_mb_at_25pct": round(early[0], 1), "rss_mb_end": round(late[0], 1),
         "state_mb_at_25pct": round(early[1], 2), "state_mb_end": round(late[1], 2),

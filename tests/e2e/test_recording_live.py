@@ -261,7 +261,7 @@ def test_up_serves_live_to_a_viewer_and_rotates_its_file(tmp_path: Path) -> None
     command = [sys.executable, "-m", "corridor.cli.main", "up", "--agents", "2", "--missions", "1",
                "--time-scale", "20", "--min-round", "0.2", "--record", str(base), "--record-rotate-min", "0.01",
                "--record-keep", "3", "--rerun-serve", str(serve_port), "--rerun-web-port", str(web_port)]  # fmt: skip
-    up = subprocess.Popen(command, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=RERUN_ENV)
+    up = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=RERUN_ENV)
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(iter(up.stderr.readline, "")), daemon=True)  # type: ignore[union-attr]
     reader.start()
@@ -273,7 +273,7 @@ def test_up_serves_live_to_a_viewer_and_rotates_its_file(tmp_path: Path) -> None
             assert time.monotonic() < deadline, "".join(lines)[-3000:]
             time.sleep(0.2)
         with saving_viewer(uri, received):
-            stdout, _ = up.communicate(timeout=300)
+            up.wait(timeout=300)  # not communicate(): the reader thread owns stderr (a race that closed it)
     finally:
         if up.poll() is None:
             up.kill()
