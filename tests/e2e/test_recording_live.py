@@ -261,7 +261,9 @@ def test_up_serves_live_to_a_viewer_and_rotates_its_file(tmp_path: Path) -> None
     command = [sys.executable, "-m", "corridor.cli.main", "up", "--agents", "2", "--missions", "1",
                "--time-scale", "20", "--min-round", "0.2", "--record", str(base), "--record-rotate-min", "0.01",
                "--record-keep", "3", "--rerun-serve", str(serve_port), "--rerun-web-port", str(web_port)]  # fmt: skip
-    up = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=RERUN_ENV)
+    up = subprocess.Popen(
+        command, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=RERUN_ENV
+    )  # fmt: skip
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(iter(up.stderr.readline, "")), daemon=True)  # type: ignore[union-attr]
     reader.start()
@@ -279,6 +281,7 @@ def test_up_serves_live_to_a_viewer_and_rotates_its_file(tmp_path: Path) -> None
             up.kill()
             up.wait()
     reader.join(timeout=10)
+    up.stderr.close()  # type: ignore[union-attr]
     text = "".join(lines)
     assert up.returncode == 0, text[-3000:]
     assert f"rerun: serving the recording live at {uri}" in text
