@@ -622,11 +622,11 @@ class TrafficController:
         self._stale_reports.pop(state.agent_id, None)
         dispatch = agent.dispatch
         if (
-            dispatch is not None and self._start_seen.get(state.agent_id) != dispatch.plan_id
+            dispatch is not None and dispatch.from_rest and self._start_seen.get(state.agent_id) != dispatch.plan_id
             and state.t_s >= motion_start_s(dispatch.times_s, dispatch.points_m)
         ):  # fmt: skip
             self._start_seen[state.agent_id] = dispatch.plan_id
-            d.observe_start(lateness)  # a plan that reached its robot late: the margin was short
+            d.observe_start(lateness, dispatch.start_margin_s)  # it reached its robot late: the margin was short
         if state.mode == "parked":
             before = d.missions_completed
             self._send(d.on_arrived(state.agent_id, state.plan_id, state.now_s), out)
@@ -649,11 +649,11 @@ class TrafficController:
         d = self.dispatcher
         if event.agent_id not in d.agents:
             return
-        d.observe_start(event.late_s)
         agent = d.agents[event.agent_id]
         plan = agent.dispatch
         if plan is None or plan.plan_id != event.plan_id:
             return  # replaced since: the newer one went its own way
+        d.observe_start(event.late_s, plan.start_margin_s)
         track = self.reported.get(event.agent_id)
         head = plan.points_m[0]
         here = (track.x_m[-1], track.y_m[-1]) if track is not None and track.x_m else (float(head[0]), float(head[1]))

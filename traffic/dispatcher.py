@@ -109,6 +109,7 @@ class Dispatch:
     # the agent stands where the plan begins (it was waiting or parked, no kept prefix): a plan
     # that would reach it late can be held back and made again (`withhold`)
     from_rest: bool = False
+    start_margin_s: float = 0.0  # the start margin it was made with
 
 
 @dataclass(slots=True)
@@ -197,11 +198,12 @@ class Dispatcher:
         if math.isfinite(seconds) and seconds > 0.0:
             self._turnaround.append(seconds)
 
-    def observe_start(self, lateness_s: float) -> None:
-        """An agent's lateness on its first report after its plan's motion began: a late one
-        needed the margin in use plus its lateness."""
-        if math.isfinite(lateness_s) and lateness_s > MERGE_TOL_S:
-            self._start_needed.append(self.start_margin_s + lateness_s)
+    def observe_start(self, lateness_s: float, margin_s: float) -> None:
+        """An agent's lateness on its first report after its plan's motion began (or a plan held
+        back as late): it needed the margin it was made with (`Dispatch.start_margin_s`, not the
+        one in use now: several late plans of one turn must not compound) plus its lateness."""
+        if math.isfinite(lateness_s) and lateness_s > MERGE_TOL_S and math.isfinite(margin_s):
+            self._start_needed.append(margin_s + lateness_s)
 
     @property
     def missions_completed(self) -> int:
@@ -331,6 +333,7 @@ class Dispatcher:
             times_s=times,
             points_m=points,
             from_rest=from_rest,
+            start_margin_s=self.start_margin_s,
         )
         agent.dispatch = dispatch
         agent.status = AgentStatus.MOVING

@@ -76,10 +76,11 @@ def test_the_start_margin_follows_the_turnaround_and_late_starts() -> None:
     assert d.start_margin_s == 1.0
     d.observe_turnaround(2.0)
     assert d.start_margin_s == pytest.approx(1.0 + START_HEADROOM * 2.0)
-    d.observe_start(4.0)  # a plan made with a 3.5 s margin arrived 4 s after its motion began
+    d.observe_start(4.0, 3.5)  # a plan made with a 3.5 s margin arrived 4 s after its motion began
+    d.observe_start(4.0, 3.5)  # another of the same turn: no compounding
     assert d.start_margin_s == pytest.approx(START_HEADROOM * (3.5 + 4.0))
     d.observe_turnaround(math.inf)
-    d.observe_start(1e9)
+    d.observe_start(1e9, 1.0)
     assert d.start_margin_s == MAX_START_MARGIN_S
 
 
