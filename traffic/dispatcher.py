@@ -39,7 +39,7 @@ from __future__ import annotations
 import enum
 import math
 from collections import deque
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -48,6 +48,7 @@ from numpy.typing import NDArray
 
 from corridor.traffic.density import DensityTracker, lane_groups, trd_penalties
 from corridor.traffic.execution import match_on_plan
+from corridor.traffic.gridlock import GridlockMap, Holds
 from corridor.traffic.lanes import LaneGraph
 from corridor.traffic.motion import MERGE_TOL_S, trajectory_of
 from corridor.traffic.occupancy import OccupancyTable, Reservation, ReservationConflict, Window
@@ -67,6 +68,8 @@ class AgentStatus(enum.StrEnum):
 
 FINAL = frozenset({AgentStatus.DONE, AgentStatus.LOST, AgentStatus.STUCK})
 UNJAM_TRIES = 3  # other docks tried per waiting agent to break a deadlock
+ASIDE_PLACES = 48  # waiting places looked at per agent to break a gridlock (nearest first)
+ASIDE_TRIES = 3  # of which planned at most (the best ones)
 START_SAMPLES = 32  # plans whose start lateness sets the start margin (`Dispatcher.start_margin_s`)
 TURNAROUND_SAMPLES = 150  # ticks whose turn-around sets the start margin (30 s of the host's 0.2 s ticks)
 START_HEADROOM = 1.25  # the margin is this times the latest plans' worst start lateness
@@ -127,6 +130,7 @@ class _Agent:
     stops: list[str] = field(default_factory=list)  # the task's stops still to reach
     dismissed: bool = False  # out of service once idle
     idle_since_s: float = 0.0
+    aside: bool = False  # its plan goes to a waiting place (gridlock: step aside, vacate), not a mission
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -168,6 +172,7 @@ class Dispatcher:
         self._reach_cache: dict[frozenset[str], dict[str, set[str]]] = {}
         self._retry_cursor = 0
         self._unjam_cursor = 0
+        self._gridlock_map: GridlockMap | None = None
         self.disconnected: set[str] = set()  # issue 10: silent agents, holding their segment, not planned
         self.serve = params.missions_per_agent == 0  # issue 11: goals come from tasks
         self.task_events: list[TaskProgress] = []  # drained by the controller
@@ -358,9 +363,13 @@ class Dispatcher:
         if agent.completed >= self.params.missions_per_agent:
             agent.status = AgentStatus.DONE
             return None
+        if agent.aside:  # a step aside cut short (re-planned around a late agent): it is dropped
+            agent.aside = False
+            agent.goal = ""
         start = agent.segment
         reachable: set[str] | None = None
-        needs_goal = agent.status != AgentStatus.WAITING or not agent.goal
+        # a mission is a drive to another dock: a goal it stands on is none (it waits there for one)
+        needs_goal = agent.status != AgentStatus.WAITING or not agent.goal or agent.goal == start
         if not needs_goal:
             reachable = self._reachable(agent, start)
             needs_goal = agent.goal not in reachable
@@ -391,6 +400,7 @@ class Dispatcher:
     def _next_stop(self, agent: _Agent, now_s: float) -> Dispatch | None:
         """Serving: the agent's next goal is its task's next stop, else the nearest free dock
         (parked there it is idle). Waits when the stop is taken; clears it of an idle agent."""
+        agent.aside = False
         on_dock = agent.segment in self._dock_set
         while agent.stops and agent.stops[0] == agent.segment and agent.status != AgentStatus.MOVING:
             agent.stops.pop(0)
@@ -647,7 +657,7 @@ class Dispatcher:
             # nobody moves and nothing can change: every one of them waits for another (deadlock).
             # First try to break the circle: a waiting agent takes another free dock as its goal
             # (a detour when it serves a task: its stops stay), which moves it out of the others' way
-            unjammed = self._unjam(active, now_s)
+            unjammed = self._unjam(active, now_s) or self._break_gridlock(active, now_s)
             if unjammed is not None:
                 sent.append(unjammed)
                 return sent
@@ -680,11 +690,127 @@ class Dispatcher:
             agent.goal = previous
         return None
 
+    # -- gridlocks (issue 9) ------------------------------------------------------------------
+    def _holds(self) -> Holds:
+        """Every hold to ∞ now in the table; those of waiting agents still have to move."""
+        by_segment = {str(r.segment_id): r.agent_id for r in self.table.reservations() if math.isinf(r.t_out_s)}
+        needs_move = frozenset(
+            s for s, a in by_segment.items() if a in self.agents and self.agents[a].status == AgentStatus.WAITING
+        )
+        return Holds(by_segment=by_segment, needs_move=needs_move)
+
+    def _break_gridlock(self, waiting: list[_Agent], now_s: float) -> Dispatch | None:
+        """Nobody moves and no other dock helps (`_unjam`): the fleet stands still, so only the holds
+        to ∞ are left and `traffic.gridlock` tells from the lane graph alone what is wrong.
+
+        - Some holder is boxed in or some free dock walled off (badness > 0): the holder whose
+          leaving would help most (ties: in a rotating order) steps aside to the nearest lane
+          segment where its hold lowers the badness (a waiting one, or a done one on a lane).
+        - Every way is open (badness 0): the fleet lacks docks (more agents than docks, all held).
+          An agent on a dock vacates it to the nearest lane segment that keeps every way open: a
+          done agent first (it needs no dock again), else the waiting one with the most missions
+          done; the dock is then free for one that has none.
+
+        The step is an ordinary plan (SIPP, reserved), marked `aside`: its arrival is no mission.
+        None when nothing helps: the agents are stuck."""
+        if self._gridlock_map is None:
+            self._gridlock_map = GridlockMap(self.lanes, self.docks)
+        gmap = self._gridlock_map
+        holds = self._holds()
+        bad = gmap.badness(holds)
+        holders = {a.agent_id: s for s, a_id in holds.by_segment.items() if (a := self.agents.get(a_id)) is not None}
+        order = sorted(holders)
+        shift = self._unjam_cursor % max(len(order), 1)
+        order = order[shift:] + order[:shift]
+        movable = [
+            self.agents[a] for a in order
+            if self.agents[a].status in (AgentStatus.WAITING, AgentStatus.DONE, AgentStatus.PARKED)
+            and a not in self.disconnected
+        ]  # fmt: skip
+        if bad > 0:
+            gains: list[tuple[int, int, _Agent]] = []
+            for k, agent in enumerate(movable):
+                seg = holders[agent.agent_id]
+                without = Holds(
+                    by_segment={s: a for s, a in holds.by_segment.items() if s != seg},
+                    needs_move=holds.needs_move - {seg},
+                )
+                left = gmap.badness(without)
+                if left < bad:
+                    gains.append((left, k, agent))
+            for _, _, agent in sorted(gains, key=lambda g: (g[0], g[1]))[:ASIDE_TRIES]:
+                dispatch = self._step_aside(agent, holds, holders[agent.agent_id], below=bad, now_s=now_s)
+                if dispatch is not None:
+                    return dispatch
+        docks = self._dock_set
+        on_docks = [a for a in movable if holders[a.agent_id] in docks]
+        on_docks.sort(key=lambda a: (a.status != AgentStatus.DONE, a.status != AgentStatus.PARKED, -a.completed))
+        for agent in on_docks[:ASIDE_TRIES]:
+            dispatch = self._step_aside(agent, holds, holders[agent.agent_id], below=bad + 1, now_s=now_s)
+            if dispatch is not None:
+                return dispatch
+        return None
+
+    def _step_aside(self, agent: _Agent, holds: Holds, segment: str, *, below: int, now_s: float) -> Dispatch | None:
+        """Plan `agent` from `segment` to the nearest waiting place whose badness is under `below`
+        (the best ones first, `ASIDE_TRIES` plans at most). On success it is MOVING, `aside`."""
+        gmap = self._gridlock_map
+        assert gmap is not None
+        refused: Callable[[str], bool] = self._dock_set.__contains__  # places it may not take
+        if agent.status == AgentStatus.DONE:  # it stays there for good: it must wall no dock in, ever
+            forever = {s: a for s, a in holds.by_segment.items() if s != segment and self.agents[a].status in FINAL}
+
+            def refused(s: str) -> bool:
+                return s in self._dock_set or gmap.badness(Holds(by_segment={**forever, s: agent.agent_id},
+                                                                  needs_move=frozenset())) > 0  # fmt: skip
+
+        places = []
+        for rank, (place, badness) in enumerate(
+            gmap.waiting_places(holds, segment, limit=ASIDE_PLACES, keep=lambda s: not refused(s))
+        ):
+            if badness < below:
+                places.append((badness, rank, place))
+                if badness == 0:
+                    break
+        if not places:
+            return None
+        before = (agent.status, agent.goal, agent.segment)
+        for _, _, place in sorted(places)[:ASIDE_TRIES]:
+            agent.goal = place
+            agent.segment = segment
+            previous = agent.dispatch
+            dispatch = self._plan(agent, segment, now_s + self.start_margin_s)
+            if dispatch is not None:
+                agent.dispatch = previous  # what it drove of its previous plan is history
+                self._truncate_history(agent, now_s)
+                agent.dispatch = dispatch
+                agent.aside = True
+                self._unjam_cursor += 1
+                self.replans += 1
+                self.events.append(f"{agent.agent_id}: gridlock: steps aside from {segment} to {place} ({before[0]})")
+                return dispatch
+        agent.status, agent.goal, agent.segment = before
+        return None
+
     def on_arrived(self, agent_id: str, plan_id: str, now_s: float) -> list[Dispatch]:
         """The agent reports it finished `plan_id` (parked at its goal)."""
         agent = self.agents[agent_id]
         if agent.status != AgentStatus.MOVING or agent.dispatch is None or agent.dispatch.plan_id != plan_id:
             return []
+        if agent.aside:  # a waiting place (gridlock), no mission: it waits there or, done, stays
+            agent.aside = False
+            agent.segment = agent.goal
+            agent.goal = ""
+            if not self.serve and agent.completed >= self.params.missions_per_agent:
+                agent.status = AgentStatus.DONE  # its last window holds the place to ∞
+                return []
+            agent.status = AgentStatus.WAITING
+            agent.ready_s = now_s
+            agent.failed_version = -1
+            self._truncate_history(agent, now_s)
+            self._hold(agent, agent.segment, now_s)
+            dispatch = self._next_mission(agent, now_s)
+            return [] if dispatch is None else [dispatch]
         agent.completed += 1
         agent.segment = agent.goal
         agent.status = AgentStatus.PARKED
@@ -1019,7 +1145,7 @@ class Dispatcher:
                     "status": str(a.status), "segment": a.segment, "completed": a.completed, "goal": a.goal,
                     "plan_counter": a.plan_counter, "dispatch": dispatch_doc(a.dispatch),
                     "task_id": a.task_id, "stops": list(a.stops), "dismissed": a.dismissed,
-                    "idle_since_s": a.idle_since_s,
+                    "idle_since_s": a.idle_since_s, "aside": a.aside,
                 }
                 for a in self.agents.values()
             },
@@ -1043,6 +1169,7 @@ class Dispatcher:
             agent.goal, agent.plan_counter = doc["goal"], int(doc["plan_counter"])
             agent.task_id, agent.stops = str(doc.get("task_id", "")), list(doc.get("stops", []))
             agent.dismissed, agent.idle_since_s = bool(doc.get("dismissed", False)), float(doc.get("idle_since_s", 0.0))
+            agent.aside = bool(doc.get("aside", False))
             self.tracks.setdefault(agent_id, [])
             d = doc["dispatch"]
             agent.dispatch = (
