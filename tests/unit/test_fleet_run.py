@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from corridor.maps import load_workspace
 from corridor.traffic.agent_types import BUILTIN_TYPES, parse_mix
@@ -10,6 +11,7 @@ from corridor.traffic.exploration import ExplorationConfig, run_exploration
 from corridor.traffic.fleet_run import run_fleet
 from corridor.traffic.fleet_types import build_typed_layout, lane_keeps_margin
 from corridor.traffic.map_error import map_quality
+from corridor.traffic.mapgen import aisle_warehouse
 from corridor.traffic.pfmap import project_free
 from corridor.traffic.robot import start_poses
 
@@ -95,3 +97,43 @@ def test_a_deadlock_of_waiting_agents_is_broken_by_another_dock() -> None:
         )  # fmt: skip
         assert run.agents_stuck == () and run.missions_completed == 90, (seed, run)
         assert run.conflicts == 0 and run.min_separation_margin_m >= 0
+
+
+@pytest.mark.parametrize("seed", [4, 7])
+def test_a_gridlock_of_more_agents_than_docks_is_broken_by_stepping_aside(seed: int) -> None:
+    """Warehouse, 40 agents × 3 missions on 36 docks: before gridlocks were broken every seed 1-7
+    ended with all 40 agents waiting (20-36 missions done): no free dock left, agents without one
+    waiting on one-way lanes in front of the last free docks, done agents holding docks forever."""
+    workspace = load_workspace("warehouse")
+    layout = build_typed_layout(
+        ~workspace.occupied, resolution_m=workspace.resolution_m, specs=[BUILTIN_TYPES["sim"]], n_agents=40,
+        planners=False, docks_required=False,
+    )  # fmt: skip
+    assert len(layout.docks) < 40  # the case: more agents than docks
+    ids = [f"r{i + 1}" for i in range(40)]
+    poses = start_poses(workspace, n_agents=40, seed=seed, radius_m=0.3)
+    positions = {a: (p.x_m, p.y_m) for a, p in zip(ids, poses, strict=True)}
+    run = run_fleet(
+        layout, type_of=dict.fromkeys(ids, "sim"), positions=positions, missions_per_agent=3, seed=seed,
+        truth=workspace,
+    )  # fmt: skip
+    assert run.failure is None, (seed, run.failure)
+    assert run.agents_stuck == () and run.missions_completed == 120, (seed, run)
+    assert run.replans > 0  # it did step aside (a step is a re-plan)
+    assert run.conflicts == 0 and run.min_separation_margin_m >= 0
+
+
+def test_a_gridlock_on_one_cell_aisles_is_broken() -> None:
+    """A generated one-cell-aisle warehouse (grid layout, 21 docks) with 24 agents × 3 missions:
+    before, every map seed 0-2 ended with all agents stuck after 18-21 missions."""
+    grid = np.ascontiguousarray(~aisle_warehouse(seed=1, shelf_columns=4, shelf_rows=8, margin_cells=2)[::-1])
+    layout = build_typed_layout(
+        grid, resolution_m=1.0, specs=[BUILTIN_TYPES["sim"]], n_agents=20, planners=False, docks_required=False
+    )
+    assert layout.layout_kind == "grid" and len(layout.docks) < 24
+    lanes = [s for s, seg in layout.lanes.segments.items() if seg.kind == "lane"]
+    picks = np.random.default_rng(1).choice(len(lanes), size=24, replace=False)
+    positions = {f"r{i + 1}": layout.lanes.midpoint(lanes[int(k)]) for i, k in enumerate(picks)}
+    run = run_fleet(layout, type_of=dict.fromkeys(positions, "sim"), positions=positions, missions_per_agent=3, seed=1)
+    assert run.failure is None, run.failure
+    assert run.missions_completed == 72 and run.conflicts == 0 and run.min_separation_margin_m >= 0
