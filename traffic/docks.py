@@ -130,60 +130,86 @@ def add_docks(
     """
     width = lanes.lane_width_m
     spacing = 2.0 * width if spacing_m is None else spacing_m
-    candidates: list[tuple[int, str, str, tuple[float, float]]] = []
-    for lane_id in sorted(lanes.lanes):
-        lane = lanes.lanes[lane_id]
-        siblings = [lanes.lanes[i] for i in lanes.edge_lanes.get(lane.edge, [])]
-        if lane.direction == "both" or not siblings:
-            continue
-        if abs(lane.offset_m) < max(abs(s.offset_m) for s in siblings) - 1e-9:
-            continue  # only the outermost lanes on either side
-        order = list(lane.segment_ids) if lane.direction == "forward" else list(reversed(lane.segment_ids))
-        for position, (before, after) in enumerate(zip(order, order[1:], strict=False)):
-            seg = lanes.segments[before]
-            path = seg.polyline_m if lane.direction == "forward" else seg.polyline_m[::-1]
-            nx_, ny_ = _normal(path)
-            side = 1.0 if lane.offset_m > 0 else -1.0  # outward: away from the centreline
-            if lane.direction == "backward":
-                side = -side
-            x = float(path[-1, 0] + side * nx_ * width)
-            y = float(path[-1, 1] + side * ny_ * width)
-            candidates.append((position, before, after, (x, y)))
-    candidates.sort(key=lambda c: (c[0] % 7, c[0], c[1]))
+    one_way, two_way = _candidates(lanes)
     junctions = [(seg.polyline_m[0], seg.length_m / 2.0) for seg in lanes.segments.values() if seg.kind == "junction"]
     lane_points = {sid: seg.polyline_m for sid, seg in lanes.segments.items() if seg.kind == "lane"}
     geometry_ids, geometry = _segment_geometry(lanes)  # before any dock: gates and bays are not in it
     docks: list[str] = []
     placed: list[tuple[float, float]] = []
-    for _, before, after, (x, y) in candidates:
-        if len(docks) >= count:
-            break
-        if not inside(x, y) or any(math.hypot(x - px, y - py) < spacing for px, py in placed):
-            continue
-        # clear of junction crossings, and of every lane's centreline (its own lane's included)
-        if any(math.hypot(x - node[0], y - node[1]) < r_j + width for node, r_j in junctions):
-            continue
-        if any(_distance_to_polyline(pts, x, y) < DOCK_CLEARANCE_SHARE * width for pts in lane_points.values()):
-            continue
-        bx, by = lanes.segments[before].polyline_m[[0, -1]][_exit_end(lanes, before, after)]
-        way = np.array([[bx, by], [x, y]], dtype=np.float64)
-        if way_fits is not None and not way_fits(way):
-            continue
-        reach = lanes.agent_diameter_m - WAY_TOLERANCE_M  # closer than one diameter (lanes w ≥ d apart are fine)
-        near = geometry.query(shapely.LineString(way), predicate="dwithin", distance=reach)
-        if any(geometry_ids[k] not in (before, after) for k in near.tolist()):
-            continue
-        dock_id = f"dock:{len(docks)}"
-        gate_id = f"gate:{len(docks)}"
-        gate = Segment(
-            segment_id=gate_id, kind="junction", length_m=width,
-            polyline_m=np.array([[(bx + x) / 2.0, (by + y) / 2.0]]), node=gate_id,
-        )  # fmt: skip
-        lanes.add_segment(gate, successors=[after], predecessors=[before], conflicting=[before, after])
-        bay = Segment(
-            segment_id=dock_id, kind="junction", length_m=width / 2.0, polyline_m=np.array([[x, y]]), node=dock_id
-        )
-        lanes.add_segment(bay, successors=[gate_id], predecessors=[gate_id])
-        docks.append(dock_id)
-        placed.append((x, y))
+    # the spurs beside one-way lanes first (the layouts of maps with room for them stay as they
+    # were), then those beside single two-way lanes where the fleet still lacks docks
+    for both_ways, candidates in ((False, one_way), (True, two_way)):
+        for before, after, (x, y) in candidates:
+            if len(docks) >= count:
+                break
+            if not inside(x, y) or any(math.hypot(x - px, y - py) < spacing for px, py in placed):
+                continue
+            # clear of junction crossings, and of every lane's centreline (its own lane's included)
+            if any(math.hypot(x - node[0], y - node[1]) < r_j + width for node, r_j in junctions):
+                continue
+            if any(_distance_to_polyline(pts, x, y) < DOCK_CLEARANCE_SHARE * width for pts in lane_points.values()):
+                continue
+            bx, by = lanes.segments[before].polyline_m[[0, -1]][_exit_end(lanes, before, after)]
+            way = np.array([[bx, by], [x, y]], dtype=np.float64)
+            if way_fits is not None and not way_fits(way):
+                continue
+            reach = lanes.agent_diameter_m - WAY_TOLERANCE_M  # closer than one diameter (lanes w ≥ d apart are fine)
+            near = geometry.query(shapely.LineString(way), predicate="dwithin", distance=reach)
+            if any(geometry_ids[k] not in (before, after) for k in near.tolist()):
+                continue
+            dock_id = f"dock:{len(docks)}"
+            gate_id = f"gate:{len(docks)}"
+            gate = Segment(
+                segment_id=gate_id, kind="junction", length_m=width,
+                polyline_m=np.array([[(bx + x) / 2.0, (by + y) / 2.0]]), node=gate_id,
+            )  # fmt: skip
+            ways_in, ways_out = ([before, after], [after, before]) if both_ways else ([before], [after])
+            lanes.add_segment(gate, successors=ways_out, predecessors=ways_in, conflicting=[before, after])
+            bay = Segment(
+                segment_id=dock_id, kind="junction", length_m=width / 2.0, polyline_m=np.array([[x, y]]), node=dock_id
+            )
+            lanes.add_segment(bay, successors=[gate_id], predecessors=[gate_id])
+            docks.append(dock_id)
+            placed.append((x, y))
     return docks
+
+
+Candidate = tuple[str, str, tuple[float, float]]  # before, after, the bay's position
+
+
+def _candidates(lanes: LaneGraph) -> tuple[list[Candidate], list[Candidate]]:
+    """The bays' candidate positions, in a deterministic order spread over the corridors: beside
+    the outermost one-way lanes (outwards, one lane width from the boundary of two consecutive
+    segments), and on both sides of corridors that hold a single two-way lane."""
+    width = lanes.lane_width_m
+    one_way: list[tuple[int, str, str, tuple[float, float]]] = []
+    two_way: list[tuple[int, str, str, tuple[float, float]]] = []
+    for lane_id in sorted(lanes.lanes):
+        lane = lanes.lanes[lane_id]
+        siblings = [lanes.lanes[i] for i in lanes.edge_lanes.get(lane.edge, [])]
+        if not siblings:
+            continue
+        if lane.direction == "both":
+            if len(siblings) > 1:
+                continue  # the middle lane of an odd number of lanes: a spur would cross the others
+            sides = (1.0, -1.0)
+        elif abs(lane.offset_m) < max(abs(s.offset_m) for s in siblings) - 1e-9:
+            continue  # only the outermost lanes on either side
+        else:
+            side = 1.0 if lane.offset_m > 0 else -1.0  # outward: away from the centreline
+            sides = (-side,) if lane.direction == "backward" else (side,)
+        order = list(lane.segment_ids) if lane.direction != "backward" else list(reversed(lane.segment_ids))
+        for position, (before, after) in enumerate(zip(order, order[1:], strict=False)):
+            seg = lanes.segments[before]
+            path = seg.polyline_m if lane.direction != "backward" else seg.polyline_m[::-1]
+            nx_, ny_ = _normal(path)
+            for side in sides:
+                x = float(path[-1, 0] + side * nx_ * width)
+                y = float(path[-1, 1] + side * ny_ * width)
+                (two_way if lane.direction == "both" else one_way).append((position, before, after, (x, y)))
+
+    def spread(found: list[tuple[int, str, str, tuple[float, float]]]) -> list[Candidate]:
+        found.sort(key=lambda c: (c[0] % 7, c[0], c[1]))
+        return [(before, after, xy) for _, before, after, xy in found]
+
+    return spread(one_way), spread(two_way)

@@ -193,6 +193,7 @@ def _row(
         min_separation_margin_m=_finite(run.min_separation_margin_m),
         min_obstacle_margin_m={name: _finite(per_type.get(name, math.inf)) for name in mix.type_names},
         agents_stuck=list(run.agents_stuck), replans=run.replans,
+        agents_moved_m={a: round(d, 2) for a, d in run.moved_m.items()}, agents_unplaced=list(run.unplaced),
     )  # fmt: skip
     truth_areas = areas_per_type(
         ~workspace.occupied, resolution_m=workspace.resolution_m,
@@ -208,6 +209,10 @@ def _finite(value: float) -> float | None:
     return round(value, 3) if math.isfinite(value) else None
 
 
+def _moved(row: dict[str, Any]) -> str:
+    return " ".join(f"{a}@{d}m" for a, d in row.get("agents_moved_m", {}).items())
+
+
 def _print_row(row: dict[str, Any]) -> None:
     head = f"{row['family']:<9} {row['budget']:<4} {row['mix']:<3} steps {row['steps']:>3} cov {row['coverage']:.3f}"
     if "an_m2" not in row:
@@ -220,8 +225,10 @@ def _print_row(row: dict[str, Any]) -> None:
         for k, p in row["plans"].items()
     )
     print(
-        f"{head}  AN m² {an}  missions {row['missions_completed']}/{row['missions']}  conflicts {row['conflicts']}"
+        f"{head}  AN m² {an} ({sum(row['an_parts'].values())} parts)  docks {row['docks']}"
+        f"  missions {row['missions_completed']}/{row['missions']}  conflicts {row['conflicts']}"
         f"  sep {row['min_separation_margin_m']}  obstacle {margins}  path m explored/true {plans}"
+        + (f"  started elsewhere {moved}" if (moved := _moved(row)) else "")
         + (f"  FAILED {row['failure']}" if row["failure"] else ""),
         file=sys.stderr,
     )

@@ -69,8 +69,9 @@ def ways(typed: TypedLayout) -> list[tuple[str, str, str, np.ndarray]]:
     found = []
     for dock in typed.docks:
         (gate,) = lanes.successors(dock)
-        before = next(s for s in lanes.segment_ids() if gate in lanes.successors(s) and s != dock)
-        after = next(s for s in lanes.successors(gate) if s != dock)
+        before, after = lanes.conflicting(gate)  # the lane segments beside it (both ways on a two-way lane)
+        assert set(lanes.successors(gate)) - {dock} <= {before, after}
+        assert after in lanes.successors(gate) and gate in lanes.successors(before)
         a, b = lanes.segments[str(before)].polyline_m, lanes.segments[str(after)].polyline_m
         boundary = min((a[0], a[-1]), key=lambda end: min(np.hypot(*(end - b[0])), np.hypot(*(end - b[-1]))))
         found.append((str(gate), str(before), str(after), np.array([boundary, lanes.segments[dock].polyline_m[0]])))
