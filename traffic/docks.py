@@ -3,7 +3,17 @@
 A dock is a spur beside the outermost lane of a corridor, one lane width further out, reachable only
 from the lane segment before it and left only into the segment after it (in the lane's direction).
 No transition passes through a dock, so a parked agent (which holds its dock to t = ∞) never blocks
-through traffic.
+through traffic. Beside a corridor of a single two-way lane a spur goes on either side, entered from
+and left into both segments beside it. The spurs beside one-way lanes are placed first (maps with
+room for them keep the layout they had); those beside two-way lanes only while docks are missing:
+measured on the explored floor plans of `corridor bench navigation`, where most corridors hold one
+two-way lane, the one-way spurs alone gave 3, 0 and 6 docks for a fleet of 6 (it needs 7), 14 with
+both.
+
+Docks are counted per part of the lane graph (`LaneGraph.parts`; an explored map's AN can fall into
+rooms the map knows the doors of too poorly): a dock alone in its part does not count towards the
+number asked for, since no mission can leave it (on the fully explored floor plan, seed 3, with two
+types: 14 docks in 9 parts, 6 of them alone, too few for the fleet; counted so, 22).
 
 A dock is two segments: the **gate** (`gate:N`, between the lane and the bay, one lane width long,
 in conflict with the lane segments before and after it: the way in and out passes within a body's
@@ -31,6 +41,7 @@ placed only where its way
 from __future__ import annotations
 
 import math
+from collections import Counter
 from collections.abc import Callable
 from typing import Any
 
@@ -124,9 +135,11 @@ def add_docks(
     `inside(x, y) -> bool` says whether a point is in the area of navigation; `way_fits(points) ->
     bool`, when given, whether a dock's way (a (2, 2) polyline) keeps the agents' clearance from the
     obstacles (`way_keeps_margin`). Candidates are the boundaries between consecutive segments of
-    every corridor's outermost lanes, tried in a deterministic order spread over the corridors;
-    docks are at least `spacing_m` apart (default two lane widths), and their ways keep one agent
-    diameter from every segment but the two beside them (module docstring).
+    every corridor's outermost one-way lanes, then of its single two-way lane (both sides), tried in
+    a deterministic order spread over the corridors; docks are at least `spacing_m` apart (default
+    two lane widths), and their ways keep one agent diameter from every segment but the two beside
+    them. Placing stops when `count` docks lie in parts of the lane graph holding two or more (a
+    lone dock in its part is added but not counted: module docstring).
     """
     width = lanes.lane_width_m
     spacing = 2.0 * width if spacing_m is None else spacing_m
@@ -134,14 +147,16 @@ def add_docks(
     junctions = [(seg.polyline_m[0], seg.length_m / 2.0) for seg in lanes.segments.values() if seg.kind == "junction"]
     lane_points = {sid: seg.polyline_m for sid, seg in lanes.segments.items() if seg.kind == "lane"}
     geometry_ids, geometry = _segment_geometry(lanes)  # before any dock: gates and bays are not in it
+    part_of = lanes.parts()
+    in_part: Counter[int] = Counter()
     docks: list[str] = []
     placed: list[tuple[float, float]] = []
     # the spurs beside one-way lanes first (the layouts of maps with room for them stay as they
     # were), then those beside single two-way lanes where the fleet still lacks docks
     for both_ways, candidates in ((False, one_way), (True, two_way)):
         for before, after, (x, y) in candidates:
-            if len(docks) >= count:
-                break
+            if sum(n for n in in_part.values() if n >= 2) >= count:
+                break  # a lone dock in its part of the lanes does not count: no mission can leave it
             if not inside(x, y) or any(math.hypot(x - px, y - py) < spacing for px, py in placed):
                 continue
             # clear of junction crossings, and of every lane's centreline (its own lane's included)
@@ -171,6 +186,7 @@ def add_docks(
             lanes.add_segment(bay, successors=[gate_id], predecessors=[gate_id])
             docks.append(dock_id)
             placed.append((x, y))
+            in_part[part_of[before]] += 1
     return docks
 
 
@@ -192,7 +208,7 @@ def _candidates(lanes: LaneGraph) -> tuple[list[Candidate], list[Candidate]]:
         if lane.direction == "both":
             if len(siblings) > 1:
                 continue  # the middle lane of an odd number of lanes: a spur would cross the others
-            sides = (1.0, -1.0)
+            sides: tuple[float, ...] = (1.0, -1.0)
         elif abs(lane.offset_m) < max(abs(s.offset_m) for s in siblings) - 1e-9:
             continue  # only the outermost lanes on either side
         else:

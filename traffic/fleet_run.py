@@ -9,7 +9,7 @@ obstacles (when a ground truth is given).
 
 **Where agents start.** Every agent starts on the free lane segment nearest to where it stands (in
 agent-id order, as `Dispatcher.start` picks), if the part of the lane graph that segment lies in
-(`lane_parts`: its strongly connected parts) has a dock to spare for it: a part with k docks
+(`LaneGraph.parts`: its strongly connected parts) has a dock to spare for it: a part with k docks
 carries k − 1 agents (each needs a dock of its own to park at and a free one to drive to). On an
 explored map the area of navigation can fall into parts (rooms whose doors the map knows too
 poorly), and the lanes with it; an agent whose own part has no dock to spare starts on the nearest
@@ -29,7 +29,6 @@ from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
-import networkx as nx
 import numpy as np
 from numpy.typing import NDArray
 
@@ -84,23 +83,13 @@ class Placement:
     unplaced: tuple[str, ...]
 
 
-def lane_parts(lanes: LaneGraph) -> dict[str, int]:
-    """Segment → the index of its strongly connected part of the lane graph (the biggest first):
-    an agent can drive from every segment of a part to every other and back."""
-    graph = nx.DiGraph()
-    graph.add_nodes_from(lanes.segments)
-    graph.add_edges_from((s, t) for s in lanes.segments for t in lanes.successor_ids(s))
-    parts = sorted(nx.strongly_connected_components(graph), key=lambda p: (-len(p), min(p)))
-    return {segment: k for k, part in enumerate(parts) for segment in part}
-
-
 def place_agents(lanes: LaneGraph, docks: Sequence[str], positions: Mapping[str, tuple[float, float]]) -> Placement:
     """Each agent's start segment (module docstring). First every agent whose nearest free
     segment lies in a part with a dock to spare, in agent-id order; then the others, each in the
     nearest part where it has two docks to itself (crowded parts deadlock: four agents in a part
     of five docks on a dead-end corridor waited for each other), else in the nearest with a dock
     to spare."""
-    part_of = lane_parts(lanes)
+    part_of = lanes.parts()
     docks_in = Counter(part_of[d] for d in docks)
     carried: Counter[int] = Counter()
     lane_ids = [s for s, seg in lanes.segments.items() if seg.kind == "lane"]
@@ -130,8 +119,9 @@ def place_agents(lanes: LaneGraph, docks: Sequence[str], positions: Mapping[str,
     unplaced: list[str] = []
     for agent_id in away:
         distance = distances(agent_id)
-        for room in (lambda p: docks_in[p] // 2, lambda p: docks_in[p] - 1):
-            roomy = np.array([carried[p] < room(p) for p in parts.tolist()], dtype=np.bool_)
+        for two_to_itself in (True, False):
+            room = {p: n // 2 if two_to_itself else n - 1 for p, n in docks_in.items()}
+            roomy = np.array([carried[p] < room.get(p, 0) for p in parts.tolist()], dtype=np.bool_)
             elsewhere = np.where(roomy, distance, np.inf)
             if np.isfinite(elsewhere).any():
                 nearest = int(np.argmin(elsewhere))

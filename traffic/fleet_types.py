@@ -4,7 +4,7 @@
                          ──► one planner per type (both roadmaps, the type's motion limits)
                          ──► the shared AN of the envelope type (biggest radius, largest errors)
                          ──► lanes on its safe roadmap, width = biggest diameter + 2·e_lane
-                         ──► docks beside the outermost lanes, inside the shared AN
+                         ──► docks beside the outermost lanes (or single two-way lanes), inside the shared AN
 
 e_lane is the navigation error e(x) of the envelope type along its safe roadmap, where the lanes
 run: its `LANE_ERROR_QUANTILE` quantile over the roadmap's points (the paper's static lane width,

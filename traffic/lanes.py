@@ -197,6 +197,16 @@ class LaneGraph:
             found.append(list(lane.segment_ids) if forward else list(reversed(lane.segment_ids)))
         return found
 
+    def parts(self) -> dict[str, int]:
+        """Segment → the index of its strongly connected part (the biggest part first, ties by the
+        smallest segment id): from every segment of a part an agent can drive to every other and
+        back. A roadmap in several pieces (an area of navigation in several parts) gives several."""
+        graph = nx.DiGraph()
+        graph.add_nodes_from(self.segments)
+        graph.add_edges_from((s, t) for s, targets in self._successors.items() for t in targets)
+        found = sorted(nx.strongly_connected_components(graph), key=lambda part: (-len(part), min(part)))
+        return {segment: k for k, part in enumerate(found) for segment in part}
+
     def midpoint(self, segment_id: SegmentId) -> tuple[float, float]:
         found = self._midpoints.get(str(segment_id))
         if found is None:

@@ -13,7 +13,11 @@ named in each row's `ran`):
               type's sonar model, on the surely-free cells), shared lanes and docks
     missions  traffic.fleet_run.run_fleet: --missions per agent by perfect agents on the same
               Dispatcher the host runs, checked by the validator; min separation margin; min
-              obstacle margin per type of every executed pose against the TRUE map
+              obstacle margin per type of every executed pose against the TRUE map. An agent whose
+              part of the explored AN (and lanes) has no dock to spare starts in a part that has
+              one: `agents_moved_m` says how far from where exploration left it (printed as
+              "started elsewhere"); one no part has room for is not placed (`agents_unplaced`),
+              its missions stay undone and the row fails
     plans     per type, a far-apart pair in the explored AN planned (fast mode, the type's motion
               limits) on the explored AN and on the true map's AN: length and time, both
 

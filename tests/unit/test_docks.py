@@ -24,7 +24,7 @@ from corridor.traffic.world import Workspace
 SIM = BUILTIN_TYPES["sim"]
 
 # the 4 m-aisle warehouse of tests/integration/test_fleet_scale.py, smaller; and the map families
-# (random_grid has no corridor of two lanes, so no dock: `add_docks` places none there)
+# (random_grid has no corridor of two lanes: its bays lie beside single two-way lanes)
 WAREHOUSE_4M = dict(shelf_columns=4, shelf_rows=5, shelf_length=6, shelf_depth=2, aisle_cells=4, margin_cells=4)
 CASES = [
     ("warehouse-4m", 0),
@@ -34,6 +34,8 @@ CASES = [
     ("cave", 1),
     ("cave", 2),
     ("cave", 3),
+    ("random_grid", 1),
+    ("random_grid", 2),
 ]
 
 
@@ -169,7 +171,7 @@ def test_lanes_and_crossing_legs_keep_the_clearance_from_the_true_obstacles(fami
         assert np.all(distance_to_obstacles(truth, dense) >= need), points.tolist()
 
 
-@pytest.mark.parametrize(("family", "seed"), [("warehouse-1cell", 1), ("cave", 1)])
+@pytest.mark.parametrize(("family", "seed"), [("warehouse-1cell", 1), ("cave", 1), ("random_grid", 1)])
 def test_fleets_on_1m_cell_maps_keep_the_true_obstacles_away(family: str, seed: int) -> None:
     # was: the 1-cell-aisle warehouse seed 1, 4 agents: "r1 came 0.250 m into a true obstacle";
     # cave seed 1, 6 agents: 0.019 m
@@ -198,3 +200,28 @@ def test_the_core_layout_keeps_dock_ways_clear_of_the_true_obstacles() -> None:
         bay, middle = core.lanes.segments[dock].polyline_m[0], core.lanes.segments[str(gate)].polyline_m[0]
         dense = densify(np.array([2 * middle - bay, bay]), step_m=0.05)
         assert np.all(distance_to_obstacles(truth, dense) >= 0.25 + core.an.error_points(dense) - WAY_TOLERANCE_M), dock
+
+
+def test_bays_beside_a_single_two_way_lane_are_entered_and_left_both_ways() -> None:
+    # random_grid's corridors hold one two-way lane each: its bays are reached from either side
+    typed = layout("random_grid", 1)
+    lanes = typed.lanes
+    assert len(typed.docks) >= 7
+    for dock in typed.docks:
+        (gate,) = lanes.successors(dock)
+        before, after = lanes.conflicting(gate)
+        assert lanes.segments[before].direction == "both"
+        assert set(lanes.successors(gate)) == {dock, before, after}
+        assert gate in lanes.successors(before) and gate in lanes.successors(after)
+
+
+@pytest.mark.parametrize(("family", "seed"), [("warehouse-4m", 0), ("cave", 1)])
+def test_maps_with_room_beside_one_way_lanes_get_no_two_way_bays(family: str, seed: int) -> None:
+    # the one-way candidates come first: the layouts that had enough of them stay as they were
+    typed = layout(family, seed)
+    lanes = typed.lanes
+    assert len(typed.docks) == 14
+    for dock in typed.docks:
+        (gate,) = lanes.successors(dock)
+        before, _ = lanes.conflicting(gate)
+        assert lanes.segments[before].direction != "both"

@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+from collections import Counter
+
 import numpy as np
 
 from corridor.maps import load_workspace
 from corridor.traffic.agent_types import BUILTIN_TYPES, parse_mix
 from corridor.traffic.exploration import ExplorationConfig, run_exploration
-from corridor.traffic.fleet_run import run_fleet
-from corridor.traffic.fleet_types import build_typed_layout, lane_keeps_margin
+from corridor.traffic.fleet_run import place_agents, run_fleet
+from corridor.traffic.fleet_types import TypedLayout, build_typed_layout, lane_keeps_margin
 from corridor.traffic.map_error import map_quality
 from corridor.traffic.pfmap import project_free
 from corridor.traffic.robot import start_poses
+from corridor.traffic.world import Workspace
 
 
 def test_mixed_fleet_on_the_true_map() -> None:
@@ -95,3 +98,59 @@ def test_a_deadlock_of_waiting_agents_is_broken_by_another_dock() -> None:
         )  # fmt: skip
         assert run.agents_stuck == () and run.missions_completed == 90, (seed, run)
         assert run.conflicts == 0 and run.min_separation_margin_m >= 0
+
+
+def _explored_floor_plan(steps: int = 20) -> tuple[Workspace, TypedLayout, dict[str, tuple[float, float]]]:
+    """The `floor` row of `corridor bench navigation` (seed 0, `few`): its AN falls into parts."""
+    from corridor.traffic.mapgen import as_workspace, floor_plan
+
+    workspace = as_workspace(floor_plan(seed=0, door_cells=(3, 5)), name="floor-0", resolution_m=0.5)
+    config = ExplorationConfig(n_agents=6, steps=steps, seed=0)
+    result = run_exploration(workspace, config)
+    snapshot = result.snapshot
+    grid = project_free(snapshot, threshold=config.pf.free_threshold, obstacle_share_max=config.pf.obstacle_share_max)
+    quality = map_quality(
+        visited=snapshot.visited, obstacle_evidence=snapshot.obstacle_evidence, eta=config.pf.eta,
+        radius_cells=config.pf.association_radius_cells,
+    )  # fmt: skip
+    layout = build_typed_layout(
+        grid, resolution_m=workspace.resolution_m, specs=[BUILTIN_TYPES["sim"]], n_agents=6, quality=quality,
+        planners=False,
+    )  # fmt: skip
+    positions = {a: (t[-1].x_m, t[-1].y_m) for a, t in result.trajectories.items()}
+    return workspace, layout, positions
+
+
+def test_agents_on_an_explored_map_in_parts_start_where_the_lanes_have_docks() -> None:
+    # was: "the map has room for 3 docks, a fleet of 6 needs 7" (bays only beside one-way lanes);
+    # and on the fully explored map, 14 docks in 3 of 41 parts: 0/12 missions, every agent stuck
+    workspace, layout, positions = _explored_floor_plan()
+    part_of = layout.lanes.parts()
+    docks_in = Counter(part_of[d] for d in layout.docks)
+    assert len(set(part_of.values())) > 1 and len(docks_in) > 1
+    placement = place_agents(layout.lanes, layout.docks, positions)
+    assert set(placement.segments) == set(positions) and not placement.unplaced
+    carried = Counter(part_of[s] for s in placement.segments.values())
+    assert all(n <= docks_in[part] - 1 for part, n in carried.items())
+    assert placement.moved_m and all(d > 0 for d in placement.moved_m.values())
+    ids = sorted(positions)
+    run = run_fleet(
+        layout, type_of=dict.fromkeys(ids, "sim"), positions=positions, missions_per_agent=2, truth=workspace
+    )
+    assert run.failure is None, run.failure
+    assert run.missions_completed == 12 and run.conflicts == 0 and run.moved_m == placement.moved_m
+    assert run.obstacle is not None and run.obstacle.min_margin_m >= 0.0
+
+
+def test_agents_no_part_has_room_for_are_not_placed_and_the_run_fails() -> None:
+    workspace, layout, positions = _explored_floor_plan()
+    part_of = layout.lanes.parts()
+    room = sum(n - 1 for n in Counter(part_of[d] for d in layout.docks).values())
+    x, y = positions["r1"]
+    crowd = {f"r{k + 1}": (x, y) for k in range(room + 3)}
+    placement = place_agents(layout.lanes, layout.docks, crowd)
+    assert len(placement.segments) == room and len(placement.unplaced) == 3
+    run = run_fleet(layout, type_of=dict.fromkeys(crowd, "sim"), positions=crowd, missions_per_agent=1, truth=workspace)
+    assert run.unplaced == placement.unplaced
+    assert run.missions == room + 3 and run.missions_completed <= room
+    assert run.failure is not None and "not placed" in run.failure and placement.unplaced[0] in run.failure
