@@ -118,7 +118,8 @@ def test_a_map_that_cannot_carry_the_fleet_says_so() -> None:
 def test_the_lanes_flag_keeps_the_lane_layout_and_its_error() -> None:
     blocked = aisle_warehouse(seed=0, shelf_columns=4, shelf_rows=8, margin_cells=4)
     grid = free_of(blocked)
-    with pytest.raises(ValueError, match="the map has room for 0 docks, a fleet of 20 needs 21"):
+    # bays beside two-way lanes only (16 measured; was 0 before those): still too few for 20 agents
+    with pytest.raises(ValueError, match=r"the map has room for 1?\d docks, a fleet of 20 needs 21"):
         build_typed_layout(grid, resolution_m=1.0, specs=[SIM], n_agents=20, planners=False, layout_kind="lanes")
     auto = build_typed_layout(grid, resolution_m=1.0, specs=[SIM], n_agents=20, planners=False)
     assert auto.layout_kind == "grid" and len(auto.docks) >= 21
