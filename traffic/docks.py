@@ -3,7 +3,17 @@
 A dock is a spur beside the outermost lane of a corridor, one lane width further out, reachable only
 from the lane segment before it and left only into the segment after it (in the lane's direction).
 No transition passes through a dock, so a parked agent (which holds its dock to t = ∞) never blocks
-through traffic.
+through traffic. Beside a corridor of a single two-way lane a spur goes on either side, entered from
+and left into both segments beside it. The spurs beside one-way lanes are placed first (maps with
+room for them keep the layout they had); those beside two-way lanes only while docks are missing:
+measured on the explored floor plans of `corridor bench navigation`, where most corridors hold one
+two-way lane, the one-way spurs alone gave 3, 0 and 6 docks for a fleet of 6 (it needs 7), 14 with
+both.
+
+Docks are counted per part of the lane graph (`LaneGraph.parts`; an explored map's AN can fall into
+rooms the map knows the doors of too poorly): a dock alone in its part does not count towards the
+number asked for, since no mission can leave it (on the fully explored floor plan, seed 3, with two
+types: 14 docks in 9 parts, 6 of them alone, too few for the fleet; counted so, 22).
 
 A dock is two segments: the **gate** (`gate:N`, between the lane and the bay, one lane width long,
 in conflict with the lane segments before and after it: the way in and out passes within a body's
@@ -31,6 +41,7 @@ placed only where its way
 from __future__ import annotations
 
 import math
+from collections import Counter
 from collections.abc import Callable
 from typing import Any
 
@@ -124,66 +135,97 @@ def add_docks(
     `inside(x, y) -> bool` says whether a point is in the area of navigation; `way_fits(points) ->
     bool`, when given, whether a dock's way (a (2, 2) polyline) keeps the agents' clearance from the
     obstacles (`way_keeps_margin`). Candidates are the boundaries between consecutive segments of
-    every corridor's outermost lanes, tried in a deterministic order spread over the corridors;
-    docks are at least `spacing_m` apart (default two lane widths), and their ways keep one agent
-    diameter from every segment but the two beside them (module docstring).
+    every corridor's outermost one-way lanes, then of its single two-way lane (both sides), tried in
+    a deterministic order spread over the corridors; docks are at least `spacing_m` apart (default
+    two lane widths), and their ways keep one agent diameter from every segment but the two beside
+    them. Placing stops when `count` docks lie in parts of the lane graph holding two or more (a
+    lone dock in its part is added but not counted: module docstring).
     """
     width = lanes.lane_width_m
     spacing = 2.0 * width if spacing_m is None else spacing_m
-    candidates: list[tuple[int, str, str, tuple[float, float]]] = []
-    for lane_id in sorted(lanes.lanes):
-        lane = lanes.lanes[lane_id]
-        siblings = [lanes.lanes[i] for i in lanes.edge_lanes.get(lane.edge, [])]
-        if lane.direction == "both" or not siblings:
-            continue
-        if abs(lane.offset_m) < max(abs(s.offset_m) for s in siblings) - 1e-9:
-            continue  # only the outermost lanes on either side
-        order = list(lane.segment_ids) if lane.direction == "forward" else list(reversed(lane.segment_ids))
-        for position, (before, after) in enumerate(zip(order, order[1:], strict=False)):
-            seg = lanes.segments[before]
-            path = seg.polyline_m if lane.direction == "forward" else seg.polyline_m[::-1]
-            nx_, ny_ = _normal(path)
-            side = 1.0 if lane.offset_m > 0 else -1.0  # outward: away from the centreline
-            if lane.direction == "backward":
-                side = -side
-            x = float(path[-1, 0] + side * nx_ * width)
-            y = float(path[-1, 1] + side * ny_ * width)
-            candidates.append((position, before, after, (x, y)))
-    candidates.sort(key=lambda c: (c[0] % 7, c[0], c[1]))
+    one_way, two_way = _candidates(lanes)
     junctions = [(seg.polyline_m[0], seg.length_m / 2.0) for seg in lanes.segments.values() if seg.kind == "junction"]
     lane_points = {sid: seg.polyline_m for sid, seg in lanes.segments.items() if seg.kind == "lane"}
     geometry_ids, geometry = _segment_geometry(lanes)  # before any dock: gates and bays are not in it
+    part_of = lanes.parts()
+    in_part: Counter[int] = Counter()
     docks: list[str] = []
     placed: list[tuple[float, float]] = []
-    for _, before, after, (x, y) in candidates:
-        if len(docks) >= count:
-            break
-        if not inside(x, y) or any(math.hypot(x - px, y - py) < spacing for px, py in placed):
-            continue
-        # clear of junction crossings, and of every lane's centreline (its own lane's included)
-        if any(math.hypot(x - node[0], y - node[1]) < r_j + width for node, r_j in junctions):
-            continue
-        if any(_distance_to_polyline(pts, x, y) < DOCK_CLEARANCE_SHARE * width for pts in lane_points.values()):
-            continue
-        bx, by = lanes.segments[before].polyline_m[[0, -1]][_exit_end(lanes, before, after)]
-        way = np.array([[bx, by], [x, y]], dtype=np.float64)
-        if way_fits is not None and not way_fits(way):
-            continue
-        reach = lanes.agent_diameter_m - WAY_TOLERANCE_M  # closer than one diameter (lanes w ≥ d apart are fine)
-        near = geometry.query(shapely.LineString(way), predicate="dwithin", distance=reach)
-        if any(geometry_ids[k] not in (before, after) for k in near.tolist()):
-            continue
-        dock_id = f"dock:{len(docks)}"
-        gate_id = f"gate:{len(docks)}"
-        gate = Segment(
-            segment_id=gate_id, kind="junction", length_m=width,
-            polyline_m=np.array([[(bx + x) / 2.0, (by + y) / 2.0]]), node=gate_id,
-        )  # fmt: skip
-        lanes.add_segment(gate, successors=[after], predecessors=[before], conflicting=[before, after])
-        bay = Segment(
-            segment_id=dock_id, kind="junction", length_m=width / 2.0, polyline_m=np.array([[x, y]]), node=dock_id
-        )
-        lanes.add_segment(bay, successors=[gate_id], predecessors=[gate_id])
-        docks.append(dock_id)
-        placed.append((x, y))
+    # the spurs beside one-way lanes first (the layouts of maps with room for them stay as they
+    # were), then those beside single two-way lanes where the fleet still lacks docks
+    for both_ways, candidates in ((False, one_way), (True, two_way)):
+        for before, after, (x, y) in candidates:
+            if sum(n for n in in_part.values() if n >= 2) >= count:
+                break  # a lone dock in its part of the lanes does not count: no mission can leave it
+            if not inside(x, y) or any(math.hypot(x - px, y - py) < spacing for px, py in placed):
+                continue
+            # clear of junction crossings, and of every lane's centreline (its own lane's included)
+            if any(math.hypot(x - node[0], y - node[1]) < r_j + width for node, r_j in junctions):
+                continue
+            if any(_distance_to_polyline(pts, x, y) < DOCK_CLEARANCE_SHARE * width for pts in lane_points.values()):
+                continue
+            bx, by = lanes.segments[before].polyline_m[[0, -1]][_exit_end(lanes, before, after)]
+            way = np.array([[bx, by], [x, y]], dtype=np.float64)
+            if way_fits is not None and not way_fits(way):
+                continue
+            reach = lanes.agent_diameter_m - WAY_TOLERANCE_M  # closer than one diameter (lanes w ≥ d apart are fine)
+            near = geometry.query(shapely.LineString(way), predicate="dwithin", distance=reach)
+            if any(geometry_ids[k] not in (before, after) for k in near.tolist()):
+                continue
+            dock_id = f"dock:{len(docks)}"
+            gate_id = f"gate:{len(docks)}"
+            gate = Segment(
+                segment_id=gate_id, kind="junction", length_m=width,
+                polyline_m=np.array([[(bx + x) / 2.0, (by + y) / 2.0]]), node=gate_id,
+            )  # fmt: skip
+            ways_in, ways_out = ([before, after], [after, before]) if both_ways else ([before], [after])
+            lanes.add_segment(gate, successors=ways_out, predecessors=ways_in, conflicting=[before, after])
+            bay = Segment(
+                segment_id=dock_id, kind="junction", length_m=width / 2.0, polyline_m=np.array([[x, y]]), node=dock_id
+            )
+            lanes.add_segment(bay, successors=[gate_id], predecessors=[gate_id])
+            docks.append(dock_id)
+            placed.append((x, y))
+            in_part[part_of[before]] += 1
     return docks
+
+
+Candidate = tuple[str, str, tuple[float, float]]  # before, after, the bay's position
+
+
+def _candidates(lanes: LaneGraph) -> tuple[list[Candidate], list[Candidate]]:
+    """The bays' candidate positions, in a deterministic order spread over the corridors: beside
+    the outermost one-way lanes (outwards, one lane width from the boundary of two consecutive
+    segments), and on both sides of corridors that hold a single two-way lane."""
+    width = lanes.lane_width_m
+    one_way: list[tuple[int, str, str, tuple[float, float]]] = []
+    two_way: list[tuple[int, str, str, tuple[float, float]]] = []
+    for lane_id in sorted(lanes.lanes):
+        lane = lanes.lanes[lane_id]
+        siblings = [lanes.lanes[i] for i in lanes.edge_lanes.get(lane.edge, [])]
+        if not siblings:
+            continue
+        if lane.direction == "both":
+            if len(siblings) > 1:
+                continue  # the middle lane of an odd number of lanes: a spur would cross the others
+            sides: tuple[float, ...] = (1.0, -1.0)
+        elif abs(lane.offset_m) < max(abs(s.offset_m) for s in siblings) - 1e-9:
+            continue  # only the outermost lanes on either side
+        else:
+            side = 1.0 if lane.offset_m > 0 else -1.0  # outward: away from the centreline
+            sides = (-side,) if lane.direction == "backward" else (side,)
+        order = list(lane.segment_ids) if lane.direction != "backward" else list(reversed(lane.segment_ids))
+        for position, (before, after) in enumerate(zip(order, order[1:], strict=False)):
+            seg = lanes.segments[before]
+            path = seg.polyline_m if lane.direction != "backward" else seg.polyline_m[::-1]
+            nx_, ny_ = _normal(path)
+            for side in sides:
+                x = float(path[-1, 0] + side * nx_ * width)
+                y = float(path[-1, 1] + side * ny_ * width)
+                (two_way if lane.direction == "both" else one_way).append((position, before, after, (x, y)))
+
+    def spread(found: list[tuple[int, str, str, tuple[float, float]]]) -> list[Candidate]:
+        found.sort(key=lambda c: (c[0] % 7, c[0], c[1]))
+        return [(before, after, xy) for _, before, after, xy in found]
+
+    return spread(one_way), spread(two_way)
