@@ -659,14 +659,14 @@ class TrafficController:
         here = (track.x_m[-1], track.y_m[-1]) if track is not None and track.x_m else (float(head[0]), float(head[1]))
         # held back only if the agent really stands where the plan begins (its last report)
         at_head = math.hypot(here[0] - float(head[0]), here[1] - float(head[1])) <= WITHHOLD_AT_HEAD_M
-        hold = d.withhold(event.agent_id, event.plan_id, event.now_s) if at_head else None
-        if hold is None:
+        again = d.withhold(event.agent_id, event.plan_id, event.now_s) if at_head else None
+        if again is None:
             out.append(PlanToSend(dispatch=plan, as_is=True))
             return
         self.withheld += 1
-        text = f"{event.agent_id}: {event.plan_id} would have arrived {event.late_s:.1f} s late: held, planned again"
+        text = f"{event.agent_id}: {event.plan_id} would have arrived {event.late_s:.1f} s late: planned again"
         out.append(Note(text=text, level="INFO", t_s=event.now_s))
-        self._send([hold], out)
+        self._send(again, out)
         out.append(StateChanged())
 
     def _on_resumed(self, event: Resumed, out: list[Output]) -> None:

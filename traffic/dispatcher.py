@@ -40,7 +40,7 @@ import enum
 import math
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -1007,10 +1007,7 @@ class Dispatcher:
         times = np.concatenate([[now_s], dispatch.times_s[keep]])
         points = np.vstack([np.array([position], dtype=np.float64), dispatch.points_m[keep]])
         points[1] = position
-        agent.dispatch = Dispatch(
-            agent_id=dispatch.agent_id, plan_id=dispatch.plan_id, mission_index=dispatch.mission_index,
-            goal=dispatch.goal, windows=dispatch.windows, times_s=times, points_m=points,
-        )  # fmt: skip
+        agent.dispatch = replace(dispatch, times_s=times, points_m=points)
         return agent.dispatch
 
     def on_disconnected(self, agent_id: str, now_s: float) -> list[Dispatch]:
@@ -1038,18 +1035,25 @@ class Dispatcher:
         self.events.append(f"{agent_id}: back; re-planned from its segment")
         return self.retry(now_s)
 
-    def withhold(self, agent_id: str, plan_id: str, now_s: float) -> Dispatch | None:
+    def withhold(self, agent_id: str, plan_id: str, now_s: float) -> list[Dispatch] | None:
         """The shell did not send `plan_id`: it would have reached the agent after its motion began
         (the host's turn took longer than the start margin). The agent still stands where that plan
-        begins (`Dispatch.from_rest`), so it is held there and planned again by `retry`, with the
-        margin the late plan raised. Returns the plan that keeps it there (None: not that plan, or
-        not one from rest: it must be sent as it is)."""
+        begins (`Dispatch.from_rest`): exactly a late agent, which has not left yet. It keeps its
+        segment, the agents due there after now are re-planned around it, and it is planned again
+        from where it stands with the margin the late plan raised (`on_late`; a plan that cannot be
+        made now is retried). Returns the plans to send (None: not that plan, or not one from rest:
+        it must be sent as it is)."""
         agent = self.agents[agent_id]
         d = agent.dispatch
-        if d is None or d.plan_id != plan_id or not d.from_rest or agent.status in FINAL:
+        if d is None or d.plan_id != plan_id or not d.from_rest or agent.status != AgentStatus.MOVING:
             return None
         head = (float(d.points_m[0, 0]), float(d.points_m[0, 1]))
-        return self.hold_where_it_is(agent_id, head, now_s, why="its plan would have reached it late")
+        self.events.append(f"{agent_id}: {plan_id} held back (it would have reached it late)")
+        sent = self.on_late(agent_id, head, now_s)
+        if agent.dispatch is not None and agent.dispatch is not d:  # its new plan: still from rest
+            agent.dispatch = replace(agent.dispatch, from_rest=True)
+            sent = [agent.dispatch if s.agent_id == agent_id else s for s in sent]
+        return sent
 
     def hold_where_it_is(
         self, agent_id: str, xy: tuple[float, float], now_s: float, *, why: str = "after the host restart"

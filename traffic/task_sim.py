@@ -26,6 +26,7 @@ from corridor.traffic.dispatcher import MissionParams
 from corridor.traffic.events import (
     MissionStarted,
     PlanToSend,
+    PlanWithheld,
     RollingVerdict,
     StateArrived,
     TaskAnswer,
@@ -144,8 +145,9 @@ class DelayedFleet(PerfectFleet):
     plan's path, from where it is; else from the plan's motion start, late by the delay). The
     yardstick for lateness that the host's margins must absorb (a busy host at time scale 20)."""
 
-    def __init__(self, core: TrafficController, *, max_delay_s: float, seed: int = 0) -> None:
+    def __init__(self, core: TrafficController, *, max_delay_s: float, seed: int = 0, withhold: bool = False) -> None:
         super().__init__(core)
+        self.withhold = withhold  # plans from rest that would arrive late are held back (as the host does)
         self.max_delay_s = max_delay_s
         self.rng = np.random.default_rng(seed)
         self.offsets: dict[str, float] = {}
@@ -154,10 +156,19 @@ class DelayedFleet(PerfectFleet):
 
     def handle(self, event: object) -> list[object]:
         out = list(self.core.handle(event))  # type: ignore[arg-type]
-        for o in out:
-            if isinstance(o, PlanToSend):
-                self.in_flight.append((self.now_s + float(self.rng.uniform(0.0, self.max_delay_s)), o))
         self.outputs += out
+        for o in list(out):
+            if not isinstance(o, PlanToSend):
+                continue
+            arrives_s = self.now_s + float(self.rng.uniform(0.0, self.max_delay_s))
+            d = o.dispatch
+            late_s = arrives_s - motion_start_s(d.times_s, d.points_m)
+            if self.withhold and d.from_rest and not o.as_is and late_s > 0 and d.times_s[-1] > d.times_s[0]:
+                # the host's rule: a plan from rest that would arrive after its motion began stays back
+                held = PlanWithheld(agent_id=d.agent_id, plan_id=d.plan_id, late_s=late_s, now_s=self.now_s)
+                out += self.handle(held)
+                continue
+            self.in_flight.append((arrives_s, o))
         return out
 
     def _deliver(self, t: float) -> None:
@@ -213,6 +224,7 @@ def run_service(
     docks: Sequence[str] | None = None,
     trd_weight: float = 0.0,
     delivery_delay_s: float = 0.0,
+    withhold: bool = False,
 ) -> ServiceRun:
     """Run the service for `duration_s` simulated seconds (module docstring)."""
     ids = [f"r{i + 1}" for i in range(n_agents)]
@@ -220,7 +232,10 @@ def run_service(
         layout=layout, agent_ids=ids, robot_radius_m=robot_radius_m, assignment=assignment,
         params=MissionParams(missions_per_agent=0, speed_mps=speed_mps, seed=seed, trd_weight=trd_weight),
     )  # fmt: skip
-    fleet = DelayedFleet(core, max_delay_s=delivery_delay_s, seed=seed) if delivery_delay_s > 0 else PerfectFleet(core)
+    fleet: PerfectFleet = (
+        DelayedFleet(core, max_delay_s=delivery_delay_s, seed=seed, withhold=withhold)
+        if delivery_delay_s > 0 else PerfectFleet(core)
+    )  # fmt: skip
     latencies: list[float] = []
     refused = 0
     rng = np.random.default_rng(seed + 1)

@@ -85,11 +85,23 @@ def test_the_start_margin_follows_the_turnaround_and_late_starts() -> None:
 
 
 @pytest.mark.parametrize(
-    "family", ["hall", "aisle_warehouse"],
+    ("family", "withhold"), [("hall", False), ("aisle_warehouse", False), ("warehouse", True)],
 )
-def test_a_service_whose_plans_arrive_up_to_3_s_late_has_no_conflict(family: str) -> None:
+def test_a_service_whose_plans_arrive_up_to_3_s_late_has_no_conflict(family: str, withhold: bool) -> None:
+    """`withhold`: plans from rest that would arrive late are held back, as the host does (a held
+    agent whose segment was not kept had 3 conflicts at distance 0 on the warehouse)."""
     if family == "hall":
         layout, n = hall_layout(), 6
+    elif family == "warehouse":
+        from corridor.maps import load_workspace
+        from corridor.traffic.controller import build_layout
+
+        workspace = load_workspace("warehouse")
+        layout = build_layout(
+            np.where(workspace.free, 1, -1).astype(np.int8), resolution_m=workspace.resolution_m,
+            robot_radius_m=0.25, navigation_error_m=0.1, segment_length_m=1.0, n_agents=30,
+        )  # fmt: skip
+        n = 30
     else:
         from corridor.traffic.controller import build_layout
 
@@ -101,13 +113,17 @@ def test_a_service_whose_plans_arrive_up_to_3_s_late_has_no_conflict(family: str
             n_agents=8, docks_required=False,
         )  # fmt: skip
         n = min(8, max(1, len(layout.docks) - 1))
-    run = run_service(layout, n_agents=n, rate_per_min=12.0, duration_s=600.0, seed=1, delivery_delay_s=3.0)
+    duration = 300.0 if family == "warehouse" else 600.0
+    run = run_service(
+        layout, n_agents=n, rate_per_min=12.0 if n < 30 else 30.0, duration_s=duration, seed=1, delivery_delay_s=3.0,
+        withhold=withhold,
+    )  # fmt: skip
     assert run.done > 0
     assert run.conflicts == 0 and run.min_separation_margin_m >= 0.0, run
 
 
 def test_a_plan_from_rest_held_back_by_the_shell_is_made_again_with_a_larger_margin() -> None:
-    from corridor.traffic.events import MissionStarted, PlanToSend, PlanWithheld, Tick
+    from corridor.traffic.events import MissionStarted, PlanToSend, PlanWithheld
     from corridor.traffic.motion import motion_start_s
     from corridor.traffic.task_sim import start_positions
 
@@ -121,16 +137,20 @@ def test_a_plan_from_rest_held_back_by_the_shell_is_made_again_with_a_larger_mar
     assert first and all(d.from_rest for d in first)
     d = first[0]
     start = motion_start_s(d.times_s, d.points_m)
-    out = core.handle(PlanWithheld(agent_id=d.agent_id, plan_id=d.plan_id, late_s=2.0, now_s=start + 1.0))
-    holds = [o.dispatch for o in out if isinstance(o, PlanToSend)]
-    assert len(holds) == 1 and len(holds[0].times_s) == 1  # stand still where it is
-    assert np.allclose(holds[0].points_m[0], d.points_m[0])
-    assert core.dispatcher.start_margin_s >= START_HEADROOM * 2.0
-    again = [o.dispatch for o in core.handle(Tick(now_s=start + 1.5)) if isinstance(o, PlanToSend)]
-    assert [a.agent_id for a in again] == [d.agent_id]
-    assert motion_start_s(again[0].times_s, again[0].points_m) >= start + 1.5 + core.dispatcher.params.start_margin_s
-    # a plan that is not from rest (or not the agent's current one) is never held back
-    assert core.dispatcher.withhold(d.agent_id, d.plan_id, start + 2.0) is None
+    now = start + 1.0
+    out = core.handle(PlanWithheld(agent_id=d.agent_id, plan_id=d.plan_id, late_s=2.0, now_s=now))
+    margin = core.dispatcher.start_margin_s
+    assert margin >= START_HEADROOM * 2.0
+    again = [o.dispatch for o in out if isinstance(o, PlanToSend) and o.dispatch.agent_id == d.agent_id]
+    assert len(again) == 1 and again[0].plan_id != d.plan_id and again[0].from_rest  # made again, checked again
+    assert np.allclose(again[0].points_m[0], d.points_m[0])  # from where it stands
+    assert motion_start_s(again[0].times_s, again[0].points_m) >= now + margin - 1e-6
+    # it kept its segment: nobody else holds it from now until its new plan leaves it
+    segment = again[0].windows[0][0]
+    others = [r for r in core.dispatcher.table.reservations(agent_id=None) if r.segment_id == segment]
+    assert all(r.agent_id == d.agent_id or r.t_in_s >= again[0].windows[0][2] for r in others if r.t_out_s > now)
+    # the plan it replaced (or one not from rest) is never held back again
+    assert core.dispatcher.withhold(d.agent_id, d.plan_id, now + 1.0) is None
 
 
 def test_a_plan_is_held_back_only_from_an_agent_that_stands_where_it_begins() -> None:
