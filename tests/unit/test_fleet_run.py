@@ -54,7 +54,7 @@ def test_explored_map_layout_keeps_the_true_obstacles_away() -> None:
     # was: 4 of 6 agents deadlocked, waiting for each other on one-lane corridors (README, 'Known
     # defects': waiting agents in one-lane aisles); two of its bays' ways ran closer than r + e(x) to
     # unknown cells and are no longer placed (traffic.docks), and with the bays the goals changed.
-    # The deadlock itself is not fixed.
+    # Gridlocks of waiting agents are now broken (traffic.gridlock, the tests below).
     workspace = load_workspace("hall")
     config = ExplorationConfig(steps=20)
     result = run_exploration(workspace, config)
