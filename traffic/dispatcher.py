@@ -205,10 +205,13 @@ class Dispatcher:
 
     def observe_start(self, lateness_s: float, margin_s: float) -> None:
         """An agent's lateness on its first report after its plan's motion began (or a plan held
-        back as late): it needed the margin it was made with (`Dispatch.start_margin_s`, not the
-        one in use now: several late plans of one turn must not compound) plus its lateness."""
-        if math.isfinite(lateness_s) and lateness_s > MERGE_TOL_S and math.isfinite(margin_s):
-            self._start_needed.append(margin_s + lateness_s)
+        back as late): a late one needed the margin it was made with (`Dispatch.start_margin_s`,
+        not the one in use now: several late plans of one turn must not compound) plus its
+        lateness; one in time needed nothing more (so a spike leaves the window after
+        `START_SAMPLES` plans in time)."""
+        if not (math.isfinite(lateness_s) and math.isfinite(margin_s)):
+            return
+        self._start_needed.append(margin_s + lateness_s if lateness_s > MERGE_TOL_S else 0.0)
 
     @property
     def missions_completed(self) -> int:

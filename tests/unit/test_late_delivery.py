@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from corridor.traffic.controller import TrafficController
-from corridor.traffic.dispatcher import MAX_START_MARGIN_S, START_HEADROOM, MissionParams
+from corridor.traffic.dispatcher import MAX_START_MARGIN_S, START_HEADROOM, START_SAMPLES, MissionParams
 from corridor.traffic.execution import start_offset_s
 from corridor.traffic.mapgen import aisle_warehouse, as_workspace
 from corridor.traffic.task_sim import run_service
@@ -82,6 +82,9 @@ def test_the_start_margin_follows_the_turnaround_and_late_starts() -> None:
     d.observe_turnaround(math.inf)
     d.observe_start(1e9, 1.0)
     assert d.start_margin_s == MAX_START_MARGIN_S
+    for _ in range(START_SAMPLES):  # plans in time: the spike leaves the window
+        d.observe_start(0.0, MAX_START_MARGIN_S)
+    assert d.start_margin_s == pytest.approx(1.0 + START_HEADROOM * 2.0)
 
 
 @pytest.mark.parametrize(
