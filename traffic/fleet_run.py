@@ -88,7 +88,8 @@ def place_agents(lanes: LaneGraph, docks: Sequence[str], positions: Mapping[str,
     segment lies in a part with a dock to spare, in agent-id order; then the others, each in the
     nearest part where it has two docks to itself (crowded parts deadlock: four agents in a part
     of five docks on a dead-end corridor waited for each other), else in the nearest with a dock
-    to spare."""
+    to spare; past the room of every part, in the nearest part with docks at all (a fleet larger
+    than the docks waits, and the dispatcher breaks its gridlocks). Unplaced: no part has a dock."""
     part_of = lanes.parts()
     docks_in = Counter(part_of[d] for d in docks)
     carried: Counter[int] = Counter()
@@ -128,8 +129,16 @@ def place_agents(lanes: LaneGraph, docks: Sequence[str], positions: Mapping[str,
                 moved[agent_id] = float(distance[nearest])
                 take(agent_id, nearest)
                 break
-        else:
-            unplaced.append(agent_id)
+        else:  # no part has room: more agents than docks; they wait where docks are (gridlocks are broken)
+            with_docks = np.array([docks_in.get(p, 0) > 0 for p in parts.tolist()], dtype=np.bool_)
+            anywhere = np.where(with_docks, distance, np.inf)
+            if np.isfinite(anywhere).any():
+                nearest = int(np.argmin(anywhere))
+                if distance[nearest] > float(np.min(distance)) + 1e-9:
+                    moved[agent_id] = float(distance[nearest])
+                take(agent_id, nearest)
+            else:
+                unplaced.append(agent_id)
     return Placement(segments=segments, moved_m=moved, unplaced=tuple(unplaced))
 
 

@@ -184,15 +184,21 @@ def test_agents_on_an_explored_map_in_parts_start_where_the_lanes_have_docks() -
     assert run.obstacle is not None and run.obstacle.min_margin_m >= 0.0
 
 
-def test_agents_no_part_has_room_for_are_not_placed_and_the_run_fails() -> None:
+def test_a_fleet_past_the_docks_room_waits_where_docks_are_and_without_docks_it_is_not_placed() -> None:
     workspace, layout, positions = _explored_floor_plan()
     part_of = layout.lanes.parts()
-    room = sum(n - 1 for n in Counter(part_of[d] for d in layout.docks).values())
+    docks_in = Counter(part_of[d] for d in layout.docks)
+    room = sum(n - 1 for n in docks_in.values())
     x, y = positions["r1"]
     crowd = {f"r{k + 1}": (x, y) for k in range(room + 3)}
     placement = place_agents(layout.lanes, layout.docks, crowd)
-    assert len(placement.segments) == room and len(placement.unplaced) == 3
+    # more agents than the parts have room for: all placed, each where docks are (they wait; the
+    # dispatcher breaks gridlocks), none on a segment of a part without docks
+    assert len(placement.segments) == room + 3 and not placement.unplaced
+    assert all(docks_in[part_of[s]] > 0 for s in placement.segments.values())
     run = run_fleet(layout, type_of=dict.fromkeys(crowd, "sim"), positions=crowd, missions_per_agent=1, truth=workspace)
-    assert run.unplaced == placement.unplaced
-    assert run.missions == room + 3 and run.missions_completed <= room
-    assert run.failure is not None and "not placed" in run.failure and placement.unplaced[0] in run.failure
+    assert run.conflicts == 0 and run.min_separation_margin_m >= 0
+    assert run.missions_completed > 0  # the crowd may end stuck (it did: 8/12, 4 stuck): then the run says so
+    assert (run.failure is None) == (run.missions_completed == room + 3), run.failure
+    # no dock anywhere: nobody can be placed
+    assert set(place_agents(layout.lanes, [], positions).unplaced) == set(positions)
