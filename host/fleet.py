@@ -119,6 +119,7 @@ MAP_DOC = "map"
 BATCH_MAX = 2048  # states handed to the core in one call
 LAG_PROBE_S = 0.005
 
+SLOW_TURN_S = 0.25  # wall seconds: a core turn this long is logged (its plans' margin grows with it)
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class FleetConfig:
@@ -600,7 +601,12 @@ class FleetPhase:
             outputs += core.handle(Tick(now_s=now, turnaround_s=self._turnaround_s))
             self._turnaround_s = 0.0
         self._apply(outputs)
-        self._turnaround_s = max(self._turnaround_s, self.now_s() - began_s)
+        turn_s = self.now_s() - began_s
+        self._turnaround_s = max(self._turnaround_s, turn_s)
+        if turn_s > SLOW_TURN_S * self.config.time_scale:
+            plans = sum(1 for o in outputs if isinstance(o, PlanToSend))
+            log.info("slow core turn: %.0f ms (%d states, %d plans, tick %s): new plans start later",
+                     turn_s / self.config.time_scale * 1e3, len(batch), plans, tick)  # fmt: skip
         if tick:  # after the plans are out: the validator is the core's longest computation
             self._apply(core.handle(RollingVerdict(now_s=self.now_s())))
         done_ns = time.time_ns()
