@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections import Counter
+from typing import Any
 
 import numpy as np
 import pytest
@@ -50,13 +51,19 @@ def test_mixed_fleet_on_the_true_map() -> None:
     assert run.min_separation_margin_m >= 0.0
 
 
-def test_explored_map_layout_keeps_the_true_obstacles_away() -> None:
-    # was: 4 of 6 agents deadlocked, waiting for each other on one-lane corridors (README, 'Known
-    # defects': waiting agents in one-lane aisles); two of its bays' ways ran closer than r + e(x) to
-    # unknown cells and are no longer placed (traffic.docks), and with the bays the goals changed.
-    # Gridlocks of waiting agents are now broken (traffic.gridlock, the tests below).
-    workspace = load_workspace("hall")
-    config = ExplorationConfig(steps=20)
+def _run_from_start_poses(workspace: Workspace, layout: TypedLayout, n: int, seed: int) -> Any:
+    """`n` agents of type sim from seeded start poses, 3 missions each, in process."""
+    ids = [f"r{i + 1}" for i in range(n)]
+    poses = start_poses(workspace, n_agents=n, seed=seed, radius_m=0.3)
+    positions = {a: (p.x_m, p.y_m) for a, p in zip(ids, poses, strict=True)}
+    return run_fleet(
+        layout, type_of=dict.fromkeys(ids, "sim"), positions=positions, missions_per_agent=3, seed=seed,
+        truth=workspace,
+    )  # fmt: skip
+
+
+def _explore(workspace: Workspace, config: ExplorationConfig) -> tuple[Any, Any, Any]:
+    """Exploration in process, then the host's projected free grid and the map quality."""
     result = run_exploration(workspace, config)
     snapshot = result.snapshot
     grid = project_free(snapshot, threshold=config.pf.free_threshold, obstacle_share_max=config.pf.obstacle_share_max)
@@ -64,6 +71,16 @@ def test_explored_map_layout_keeps_the_true_obstacles_away() -> None:
         visited=snapshot.visited, obstacle_evidence=snapshot.obstacle_evidence, eta=config.pf.eta,
         radius_cells=config.pf.association_radius_cells,
     )  # fmt: skip
+    return result, grid, quality
+
+
+def test_explored_map_layout_keeps_the_true_obstacles_away() -> None:
+    # was: 4 of 6 agents deadlocked, waiting for each other on one-lane corridors (README, 'Known
+    # defects': waiting agents in one-lane aisles); two of its bays' ways ran closer than r + e(x) to
+    # unknown cells and are no longer placed (traffic.docks), and with the bays the goals changed.
+    # Gridlocks of waiting agents are now broken (traffic.gridlock, the tests below).
+    workspace = load_workspace("hall")
+    result, grid, quality = _explore(workspace, ExplorationConfig(steps=20))
     mix = parse_mix("small:4,large:2")
     ids = [f"r{i + 1}" for i in range(6)]
     layout = build_typed_layout(
@@ -90,14 +107,8 @@ def test_a_deadlock_of_waiting_agents_is_broken_by_another_dock() -> None:
         ~workspace.occupied, resolution_m=workspace.resolution_m, specs=[BUILTIN_TYPES["sim"]], n_agents=30,
         planners=False, docks_required=False,
     )  # fmt: skip
-    ids = [f"r{i + 1}" for i in range(30)]
     for seed in (1, 2, 5):
-        poses = start_poses(workspace, n_agents=30, seed=seed, radius_m=0.3)
-        positions = {a: (p.x_m, p.y_m) for a, p in zip(ids, poses, strict=True)}
-        run = run_fleet(
-            layout, type_of=dict.fromkeys(ids, "sim"), positions=positions, missions_per_agent=3, seed=seed,
-            truth=workspace,
-        )  # fmt: skip
+        run = _run_from_start_poses(workspace, layout, 30, seed)
         assert run.agents_stuck == () and run.missions_completed == 90, (seed, run)
         assert run.conflicts == 0 and run.min_separation_margin_m >= 0
 
@@ -113,13 +124,7 @@ def test_a_gridlock_of_more_agents_than_docks_is_broken_by_stepping_aside(seed: 
         planners=False, docks_required=False,
     )  # fmt: skip
     assert len(layout.docks) < 40  # the case: more agents than docks
-    ids = [f"r{i + 1}" for i in range(40)]
-    poses = start_poses(workspace, n_agents=40, seed=seed, radius_m=0.3)
-    positions = {a: (p.x_m, p.y_m) for a, p in zip(ids, poses, strict=True)}
-    run = run_fleet(
-        layout, type_of=dict.fromkeys(ids, "sim"), positions=positions, missions_per_agent=3, seed=seed,
-        truth=workspace,
-    )  # fmt: skip
+    run = _run_from_start_poses(workspace, layout, 40, seed)
     assert run.failure is None, (seed, run.failure)
     assert run.agents_stuck == () and run.missions_completed == 120, (seed, run)
     assert run.replans > 0  # it did step aside (a step is a re-plan)
@@ -147,14 +152,7 @@ def _explored_floor_plan(steps: int = 20) -> tuple[Workspace, TypedLayout, dict[
     from corridor.traffic.mapgen import as_workspace, floor_plan
 
     workspace = as_workspace(floor_plan(seed=0, door_cells=(3, 5)), name="floor-0", resolution_m=0.5)
-    config = ExplorationConfig(n_agents=6, steps=steps, seed=0)
-    result = run_exploration(workspace, config)
-    snapshot = result.snapshot
-    grid = project_free(snapshot, threshold=config.pf.free_threshold, obstacle_share_max=config.pf.obstacle_share_max)
-    quality = map_quality(
-        visited=snapshot.visited, obstacle_evidence=snapshot.obstacle_evidence, eta=config.pf.eta,
-        radius_cells=config.pf.association_radius_cells,
-    )  # fmt: skip
+    result, grid, quality = _explore(workspace, ExplorationConfig(n_agents=6, steps=steps, seed=0))
     layout = build_typed_layout(
         grid, resolution_m=workspace.resolution_m, specs=[BUILTIN_TYPES["sim"]], n_agents=6, quality=quality,
         planners=False,
