@@ -1058,9 +1058,7 @@ class Dispatcher:
             sent = [agent.dispatch if s.agent_id == agent_id else s for s in sent]
         return sent
 
-    def hold_where_it_is(
-        self, agent_id: str, xy: tuple[float, float], now_s: float, *, why: str = "after the host restart"
-    ) -> Dispatch | None:
+    def hold_where_it_is(self, agent_id: str, xy: tuple[float, float], now_s: float) -> Dispatch | None:
         """After a host restart (issue 10): the agent stands at `xy` somewhere on the plan it had
         (it held position while no host was alive). Every such agent is first held on the segment
         it stands on, then all are planned again one by one against each other's holds (`retry`),
@@ -1079,7 +1077,7 @@ class Dispatcher:
         agent.failed_version = -1
         self.resume_xy[agent_id] = xy
         agent.plan_counter += 1
-        self.events.append(f"{agent_id}: held on {segment} where it stands {why}")
+        self.events.append(f"{agent_id}: held on {segment} where it stands after the host restart")
         return Dispatch(
             agent_id=agent_id, plan_id=f"{agent_id}.r{agent.plan_counter}", mission_index=agent.completed,
             goal=agent.goal, windows=((segment, now_s, math.inf),), times_s=np.array([now_s]),
