@@ -70,7 +70,7 @@ from corridor.protocol.transport import Bus, Inbox, Received, ThreadInbox
 from corridor.traffic.admission import DropLedger, Limits, MapExtent, Report, check_pose, check_state
 from corridor.traffic.agent_types import BUILTIN_TYPES, AgentSpec
 from corridor.traffic.controller import Layout, TrafficController
-from corridor.traffic.dispatcher import AgentStatus, Dispatch, MissionParams
+from corridor.traffic.dispatcher import AgentStatus, Dispatch, MissionParams, late_on_arrival_s
 from corridor.traffic.events import (
     AgentDisconnected,
     AgentDismissed,
@@ -103,7 +103,6 @@ from corridor.traffic.events import (
 )
 from corridor.traffic.fleet_types import TypedLayout, build_typed_layout, controller_layout
 from corridor.traffic.map_error import MapQuality
-from corridor.traffic.motion import motion_start_s
 from corridor.traffic.obstacle_margin import obstacle_margins
 from corridor.traffic.occupancy import Reservation
 from corridor.traffic.roadmap import PlanningError
@@ -685,7 +684,7 @@ class FleetPhase:
                 self._task_event(output)
             elif isinstance(output, AgentRetired):
                 self._retire(output)
-        for event in withheld:  # held where they stand (a plan without motion: never late), re-planned
+        for event in withheld:  # the core re-plans each as a late agent that has not left
             self._apply(self.core.handle(event))
 
     def _late_on_arrival_s(self, d: Dispatch) -> float:
@@ -693,12 +692,9 @@ class FleetPhase:
         must not have begun when it arrives, `link_s` (wall) from now. A turn that took longer than
         the start margin (a burst of plans, a busy machine at 20x) would make that robot late from
         its first metre, where the table no longer covers it: such a plan is not sent."""
-        if not d.from_rest or self._sent_plans.get(d.agent_id) == d.plan_id:
-            return 0.0  # moving on its way, or a plan sent before (sent again: it may be on it)
-        start_s = motion_start_s(d.times_s, d.points_m)
-        if start_s >= float(d.times_s[-1]):
-            return 0.0  # no motion: a hold
-        return self.now_s() + self.config.link_s * self.config.time_scale - start_s
+        if self._sent_plans.get(d.agent_id) == d.plan_id:
+            return 0.0  # a plan sent before (sent again: the agent may be on it)
+        return late_on_arrival_s(d, self.now_s() + self.config.link_s * self.config.time_scale)
 
     def _send(self, d: Dispatch) -> None:
         command = PlanCommand(

@@ -644,8 +644,9 @@ class TrafficController:
             out.append(StateChanged())
 
     def _on_withheld(self, event: PlanWithheld, out: list[Output]) -> None:
-        """A plan that would have reached its robot late was not sent: the margin learns from it,
-        the agent is held where it stands and planned again (`Dispatcher.withhold`)."""
+        """A plan that would have reached its robot late was not sent: the margin learns from it;
+        the agent keeps its segment and is planned again (`Dispatcher.withhold`), or, if it does not
+        stand where the plan begins, the plan goes as it is."""
         d = self.dispatcher
         if event.agent_id not in d.agents:
             return

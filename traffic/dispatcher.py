@@ -50,7 +50,7 @@ from corridor.traffic.density import DensityTracker, lane_groups, trd_penalties
 from corridor.traffic.execution import match_on_plan
 from corridor.traffic.gridlock import GridlockMap, Holds
 from corridor.traffic.lanes import LaneGraph
-from corridor.traffic.motion import MERGE_TOL_S, trajectory_of
+from corridor.traffic.motion import MERGE_TOL_S, motion_start_s, trajectory_of
 from corridor.traffic.occupancy import OccupancyTable, Reservation, ReservationConflict, Window
 from corridor.traffic.planner import HeuristicCache, plan_sipp
 
@@ -113,6 +113,19 @@ class Dispatch:
     # that would reach it late can be held back and made again (`withhold`)
     from_rest: bool = False
     start_margin_s: float = 0.0  # the start margin it was made with
+
+
+
+def late_on_arrival_s(dispatch: Dispatch, arrives_s: float) -> float:
+    """How long after its motion began a plan from rest would reach its agent at `arrives_s`
+    (≤ 0: in time; 0 for a plan not from rest, or one without motion). The shell holds such a
+    plan back (`Dispatcher.withhold`) instead of sending a robot that is late from its first metre."""
+    if not dispatch.from_rest:
+        return 0.0
+    start_s = motion_start_s(dispatch.times_s, dispatch.points_m)
+    if start_s >= float(dispatch.times_s[-1]):
+        return 0.0  # no motion: nothing to be late for
+    return arrives_s - start_s
 
 
 @dataclass(slots=True)

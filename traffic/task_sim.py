@@ -22,7 +22,7 @@ import networkx as nx
 import numpy as np
 
 from corridor.traffic.controller import Layout, TrafficController
-from corridor.traffic.dispatcher import MissionParams
+from corridor.traffic.dispatcher import MissionParams, late_on_arrival_s
 from corridor.traffic.events import (
     MissionStarted,
     PlanToSend,
@@ -162,8 +162,8 @@ class DelayedFleet(PerfectFleet):
                 continue
             arrives_s = self.now_s + float(self.rng.uniform(0.0, self.max_delay_s))
             d = o.dispatch
-            late_s = arrives_s - motion_start_s(d.times_s, d.points_m)
-            if self.withhold and d.from_rest and not o.as_is and late_s > 0 and d.times_s[-1] > d.times_s[0]:
+            late_s = late_on_arrival_s(d, arrives_s)
+            if self.withhold and not o.as_is and late_s > 0:
                 # the host's rule: a plan from rest that would arrive after its motion began stays back
                 held = PlanWithheld(agent_id=d.agent_id, plan_id=d.plan_id, late_s=late_s, now_s=self.now_s)
                 out += self.handle(held)
