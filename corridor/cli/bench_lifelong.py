@@ -16,15 +16,26 @@ first-idle without TrD as the baseline, on the same seed and task stream):
 - tasks submitted / refused / done / failed; throughput per sim-hour and per agent-hour;
 - task latency p50/p95 (queued → done) and assignment time p50/p99 (queued → assigned), sim s;
 - conflicts and the separation margin from the host's own validator; the host's loop lag p99;
-- the host's memory (RSS, MB) and state-directory size (MB) at 25 % of the run and at its end.
+- the host's memory (RSS, MB) and state-directory size (MB) at 25 % of the run and at its end, and
+  a sample of both (with tasks done and waiting) every `--sample-every` wall seconds.
 
-Exit code 1 when a row has conflicts, a negative margin, stuck or lost agents.
+A soak run (issue 11's "memory and state directory flat over >= 10,000 tasks"): `--tasks N` ends
+the row once N tasks are done (`--duration` is then the wall-time cap) and `--backlog K` keeps at
+most K tasks waiting for an agent (the generator holds back while the queue is full), so the fleet
+stays saturated and what grows is only what the service keeps per finished task:
+
+    corridor bench lifelong --agents 30 --map warehouse --stops 1 --tasks 10000 --backlog 60 --duration 7200 --json
+
+Exit code 1 when a row has conflicts, a negative margin, stuck or lost agents, or has stalled: no
+task done for 1200 mission seconds while tasks were waiting (`stalled` says what the agents were
+doing).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import logging
 import math
 import os
 import resource
@@ -62,11 +73,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--time-scale", type=float, default=20.0, help="simulated seconds per wall second")
     parser.add_argument("--agents-per-process", type=int, default=50, help="agents per agent process")
     parser.add_argument("--state", metavar="DIR", default=None, help="the host's state directory (default: temp)")
+    parser.add_argument(
+        "--tasks", type=int, default=None, metavar="N",
+        help="end the row once N tasks are done (--duration is then the cap on wall seconds)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--backlog", type=int, default=None, metavar="K",
+        help="keep at most K tasks waiting for an agent: the generator holds back while the queue is full",
+    )  # fmt: skip
+    parser.add_argument("--sample-every", type=float, default=60.0, help="wall seconds between memory samples")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", action="store_true", help="one JSON object on stdout")
 
 
 GRID_WAREHOUSE = "warehouse-10-20-10-2-1"
+STALL_S = 1200.0  # mission seconds without a task done, tasks waiting: the row has stalled (a failure)
+log = logging.getLogger(__name__)
 
 
 def write_movingai_warehouse() -> str:
@@ -98,8 +120,28 @@ def _dir_mb(path: Path) -> float:
     return sum(f.stat().st_size for f in path.rglob("*") if f.is_file()) / 1e6
 
 
+def _stall_report(core: Any, wall_s: float, waiting: int) -> str:
+    """Why no task was done for a while with tasks waiting: the host core's agents by status."""
+    from collections import Counter
+
+    gone = core.dispatcher.disconnected
+    agents = Counter(
+        f"{a.status}{' with a task' if a.task_id else ''}{' (disconnected)' if a.agent_id in gone else ''}"
+        for a in core.dispatcher.agents.values()
+    )  # fmt: skip
+    by_status = ", ".join(f"{n} {what}" for what, n in sorted(agents.items()))
+    return f"stalled: no task done for {wall_s:.0f} s wall with {waiting} waiting; agents: {by_status}"
+
+
+def _sample(elapsed: float, done: int, waiting: int, state_dir: Path) -> dict[str, float]:
+    return {
+        "wall_s": round(elapsed, 1), "done": done, "waiting": waiting,
+        "rss_mb": round(_rss_mb(), 1), "state_mb": round(_dir_mb(state_dir), 2),
+    }  # fmt: skip
+
+
 async def _generate(bus: Any, keys: Any, docks: list[str], args: argparse.Namespace, stop: asyncio.Event,
-                    counts: dict[str, int]) -> None:  # fmt: skip
+                    counts: dict[str, int], waiting: set[str]) -> None:  # fmt: skip
     import numpy as np
 
     from corridor.protocol.codec import decode, encode
@@ -110,6 +152,8 @@ async def _generate(bus: Any, keys: Any, docks: list[str], args: argparse.Namesp
     seq = 0
     while not stop.is_set():
         await asyncio.sleep(float(rng.exponential(1.0 / wall_rate)))
+        while args.backlog is not None and len(waiting) >= args.backlog and not stop.is_set():
+            await asyncio.sleep(0.05)  # the queue is full: hold back (a saturated fleet, a bounded queue)
         chosen = rng.choice(len(docks), size=min(args.stops, len(docks)), replace=False)
         seq += 1
         request = TaskSubmit(
@@ -158,6 +202,9 @@ async def _row(
     latency: list[float] = []
     assign_time: list[float] = []
     finals = {"done": 0, "failed": 0, "cancelled": 0}
+    waiting: set[str] = set()  # queued, not yet assigned (from the event stream, in the host's order)
+    samples: list[dict[str, float]] = []
+    stalled = ""
     async with open_bus(loopback_host_config(port)) as bus:
         service = HostService(bus=bus, workspace=workspace, config=config)
         host = asyncio.create_task(service.run(stop))
@@ -171,13 +218,32 @@ async def _row(
             async with open_bus(loopback_agent_config(port)) as operator:  # the operator's own session
                 events = operator.subscribe(service.keys.task_events, maxsize=65536)
                 gen_stop = asyncio.Event()
-                generator = asyncio.create_task(_generate(operator, service.keys, docks, args, gen_stop, counts))
+                generator = asyncio.create_task(
+                    _generate(operator, service.keys, docks, args, gen_stop, counts, waiting)
+                )
                 started = time.monotonic()
                 lag0 = fleet.metrics.lag_samples
                 early: tuple[float, float] | None = None
+                next_sample = 0.0
+                last_done, last_done_at = 0, 0.0
                 while (elapsed := time.monotonic() - started) < args.duration:
-                    if early is None and elapsed >= 0.25 * args.duration:
+                    if args.tasks is not None and finals["done"] >= args.tasks:
+                        break
+                    if finals["done"] != last_done or not waiting:
+                        last_done, last_done_at = finals["done"], elapsed
+                    elif (elapsed - last_done_at) * args.time_scale > STALL_S:
+                        stalled = _stall_report(fleet.core, elapsed - last_done_at, len(waiting))
+                        log.error("%s", stalled)
+                        break
+                    if early is None and (
+                        elapsed >= 0.25 * args.duration if args.tasks is None else finals["done"] >= 0.25 * args.tasks
+                    ):
                         early = (_rss_mb(), _dir_mb(state_dir))
+                    if elapsed >= next_sample:
+                        next_sample += args.sample_every
+                        samples.append(_sample(elapsed, finals["done"], len(waiting), state_dir))
+                        if args.tasks is not None:
+                            print(f"  {samples[-1]}", file=sys.stderr, flush=True)  # progress of a long run
                     try:
                         async with asyncio.timeout(0.5):
                             received = await events.get()
@@ -189,17 +255,22 @@ async def _row(
                         continue
                     if event.state == "queued" and event.task_id not in queued_at:
                         queued_at[event.task_id] = event.sim_time_s
+                        waiting.add(event.task_id)
                     elif event.state == "assigned" and event.task_id in queued_at and event.stop_index == 0:
                         assign_time.append(event.sim_time_s - queued_at[event.task_id])
+                        waiting.discard(event.task_id)
                     elif event.state in finals:
                         finals[event.state] += 1
-                        if event.state == "done" and event.task_id in queued_at:
-                            latency.append(event.sim_time_s - queued_at.pop(event.task_id))
+                        waiting.discard(event.task_id)
+                        queued = queued_at.pop(event.task_id, None)  # (a long run keeps no ended task)
+                        if event.state == "done" and queued is not None:
+                            latency.append(event.sim_time_s - queued)
                 gen_stop.set()
                 generator.cancel()
                 elapsed = time.monotonic() - started
             lag_ms = list(fleet.metrics.loop_lag_ms)[-max(fleet.metrics.lag_samples - lag0, 0) :]
             late = (_rss_mb(), _dir_mb(state_dir))
+            samples.append(_sample(elapsed, finals["done"], len(waiting), state_dir))
         finally:
             stop.set()
             summary = await host
@@ -216,12 +287,13 @@ async def _row(
         "tasks_per_agent_hour": finals["done"] / sim_hours / args.agents,
         "latency_p50_s": _percentile(latency, 50), "latency_p95_s": _percentile(latency, 95),
         "assign_p50_s": _percentile(assign_time, 50), "assign_p99_s": _percentile(assign_time, 99),
-        "conflicts": summary.conflicts, "min_separation_margin_m": summary.min_separation_margin_m,
+        "stalled": stalled, "conflicts": summary.conflicts, "min_separation_margin_m": summary.min_separation_margin_m,
         "agents_stuck": list(summary.agents_stuck), "agents_lost": list(summary.agents_lost),
         "replans": summary.replans, "plans_withheld": summary.plans_withheld, "start_margin_s": summary.start_margin_s,
         "loop_lag_p99_ms": _percentile(lag_ms, 99), "failure": summary.failure,
         "rss_mb_at_25pct": round(early[0], 1), "rss_mb_end": round(late[0], 1),
         "state_mb_at_25pct": round(early[1], 2), "state_mb_end": round(late[1], 2),
+        "samples": samples,
     }  # fmt: skip
 
 
@@ -238,6 +310,10 @@ def run(args: argparse.Namespace) -> int:
     elif args.map == GRID_WAREHOUSE:
         args.map, args.resolution = write_movingai_warehouse(), 1.0
     workspace = load_workspace_or_exit(args.map, args.resolution)
+    if (args.tasks is not None and args.tasks < 1) or (args.backlog is not None and args.backlog < 1):
+        raise UsageError("--tasks and --backlog must be positive")
+    if not args.sample_every > 0:
+        raise UsageError("--sample-every must be positive")
     if not (math.isfinite(args.trd_weight) and args.trd_weight >= 0):
         raise UsageError(f"--trd-weight must be >= 0, got {args.trd_weight}")
     rules = [(args.assignment, args.trd_weight)]
@@ -267,5 +343,5 @@ def run(args: argparse.Namespace) -> int:
               f"{args.assignment} alone {alone:.2f}x", file=sys.stderr if args.json else sys.stdout)  # fmt: skip
     if args.json:
         emit_json(result)
-    bad = [r for r in rows if r["failure"] or r["conflicts"] or r["min_separation_margin_m"] < 0]
+    bad = [r for r in rows if r["failure"] or r["stalled"] or r["conflicts"] or r["min_separation_margin_m"] < 0]
     return 1 if bad else 0
