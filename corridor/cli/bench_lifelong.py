@@ -187,7 +187,7 @@ async def _row(
     config = HostConfig(
         fleet="bench", expected_agents=args.agents,
         exploration=ExplorationConfig(n_agents=args.agents, steps=0, seed=args.seed),
-        round_timeout_s=60.0, startup_timeout_s=180.0,
+        round_timeout_s=60.0, startup_timeout_s=max(180.0, 2.0 * args.agents),  # 300 agents start slowly on 2 cores
         missions=FleetConfig(
             time_scale=args.time_scale, seed=args.seed, serve=True, assignment=assignment, trd_weight=trd_weight,
             layout_kind=args.layout_kind, slack_s=args.slack,
