@@ -151,9 +151,7 @@ def build_layout(
         segment_length_m=segment_length_m,
         lane_fits=lambda points: _clear(an, points, robot_radius_m + navigation_error_m),
     )
-    docks = add_docks(
-        lanes, count=2 * n_agents + 2, inside=an.contains, way_fits=way_keeps_margin(an, robot_radius_m)
-    )
+    docks = add_docks(lanes, count=2 * n_agents + 2, inside=an.contains, way_fits=way_keeps_margin(an, robot_radius_m))
     if len(docks) < (n_agents + 1 if docks_required else 1):
         raise ValueError(f"the map has room for {len(docks)} docks, a fleet of {n_agents} needs {n_agents + 1}")
     return Layout(an=an, planner=planner, lanes=lanes, docks=tuple(docks))
@@ -503,7 +501,12 @@ class TrafficController:
         if not free:
             return
         top = free[0].priority
-        window = [t for t in free if t.priority == top][:ASSIGN_WINDOW]
+        # a task whose first stop another agent is bound for (or waits on) is left queued for now: its
+        # agent would wait for the stop wherever it stands, maybe on a lane others need (a jam)
+        busy = (AgentStatus.MOVING, AgentStatus.WAITING)
+        bound = {a.goal for a in d.agents.values() if a.task_id and a.status in busy}
+        bound |= {a.stops[0] for a in d.agents.values() if a.stops}
+        window = [t for t in free if t.priority == top and t.stops[t.stop_index] not in bound][:ASSIGN_WINDOW]
         for _ in range(ASSIGN_PER_TICK):
             if not window or not idle:
                 break

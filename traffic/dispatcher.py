@@ -93,6 +93,7 @@ class MissionParams:
         slack, so an agent late by up to the slack still leaves before the next one is due (a late
         leader on an exclusive segment is otherwise in its follower's window at once)."""
         return self.headway_s + self.slack_s
+
     max_expansions: int = 200_000  # SIPP states expanded per attempt before it counts as failed
     trd_weight: float = 0.0  # issue 11: eq (19)'s traffic-density term (traffic.density); 0 = off
     trd_horizon_s: float = 60.0  # the density is the lane's share held by others over this horizon
@@ -113,7 +114,6 @@ class Dispatch:
     # that would reach it late can be held back and made again (`withhold`)
     from_rest: bool = False
     start_margin_s: float = 0.0  # the start margin it was made with
-
 
 
 def late_on_arrival_s(dispatch: Dispatch, arrives_s: float) -> float:
@@ -664,26 +664,37 @@ class Dispatcher:
                 if dispatch is not None:
                     sent.append(dispatch)
         active = [a for a in self.agents.values() if a.status not in FINAL]
+        waiting = [a for a in active if a.status == AgentStatus.WAITING]
         if (
-            active
+            waiting  # (a fleet of idle parked agents is no deadlock)
             and not sent
             and not self.disconnected  # a disconnected agent may come back: not a deadlock yet
-            and all(
-                a.status == AgentStatus.WAITING and a.failed_version == self.table.version and now_s >= a.ready_s
-                for a in active
-            )
+            and all(self._stands_still(a, now_s) for a in active)
         ):
             # nobody moves and nothing can change: every one of them waits for another (deadlock).
             # First try to break the circle: a waiting agent takes another free dock as its goal
             # (a detour when it serves a task: its stops stay), which moves it out of the others' way
-            unjammed = self._unjam(active, now_s) or self._break_gridlock(active, now_s)
+            unjammed = self._unjam(waiting, now_s) or self._break_gridlock(waiting, now_s)
             if unjammed is not None:
                 sent.append(unjammed)
                 return sent
-            for agent in active:
+            for agent in waiting:
                 agent.status = AgentStatus.STUCK
-                self.events.append(f"{agent.agent_id}: deadlocked with {len(active) - 1} other waiting agent(s)")
+                self.events.append(f"{agent.agent_id}: deadlocked with {len(waiting) - 1} other waiting agent(s)")
         return sent
+
+    def _stands_still(self, agent: _Agent, now_s: float) -> bool:
+        """Waiting with nothing to wait for: its last plan failed on the table as it is, or (serving)
+        its task's stop is taken, and no table change can come from an agent that moves."""
+        if self.serve and agent.status == AgentStatus.PARKED and not agent.task_id:
+            return True  # idle on its dock: it moves only when asked (to make way, or for a task)
+        if agent.status != AgentStatus.WAITING or now_s < agent.ready_s:
+            return False
+        if agent.failed_version == self.table.version:
+            return True
+        # a stop taken by another agent: retried every call (failed_version -1), yet if every agent
+        # waits, the one on (or bound for) that stop waits too, and nobody will free it
+        return agent.failed_version == -1 and bool(agent.stops) and agent.stops[0] not in self._free_docks(agent)
 
     def _unjam(self, waiting: list[_Agent], now_s: float) -> Dispatch | None:
         """A deadlock of waiting agents (see `retry`): the first agent, in a rotating order, that

@@ -38,6 +38,8 @@ from corridor.traffic.execution import start_offset_s
 from corridor.traffic.motion import motion_start_s
 from corridor.traffic.tasks import TaskState
 
+STALL_S = 1200.0  # mission seconds without a task done while tasks wait: the service has stalled
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ServiceRun:
@@ -56,6 +58,7 @@ class ServiceRun:
     assign_estimates: int
     replans: int
     agents_stuck: tuple[str, ...]
+    longest_stall_s: float = 0.0  # the longest stretch without a task done while tasks were waiting
 
     @property
     def failure(self) -> str | None:
@@ -65,6 +68,8 @@ class ServiceRun:
             return f"separation margin {self.min_separation_margin_m:.3f} m"
         if self.agents_stuck:
             return f"stuck: {', '.join(self.agents_stuck)}"
+        if self.longest_stall_s > STALL_S:
+            return f"stalled: no task done for {self.longest_stall_s:.0f} s with tasks waiting"
         return None
 
 
@@ -225,8 +230,11 @@ def run_service(
     trd_weight: float = 0.0,
     delivery_delay_s: float = 0.0,
     withhold: bool = False,
+    backlog: int | None = None,
 ) -> ServiceRun:
-    """Run the service for `duration_s` simulated seconds (module docstring)."""
+    """Run the service for `duration_s` simulated seconds (module docstring). With `backlog`, the
+    generator is closed-loop instead of Poisson: it keeps `backlog` tasks ready every step (a
+    saturated fleet whose queue stays bounded, as `corridor bench lifelong --backlog`)."""
     ids = [f"r{i + 1}" for i in range(n_agents)]
     core = TrafficController(
         layout=layout, agent_ids=ids, robot_radius_m=robot_radius_m, assignment=assignment,
@@ -248,17 +256,29 @@ def run_service(
                 latencies.append(o.t_s - o.task.submitted_s)
 
     done_in(fleet.handle(MissionStarted(positions=start_positions(layout, n_agents, seed), now_s=0.0)))
-    next_task = float(rng.exponential(60.0 / rate_per_min)) if rate_per_min > 0 else math.inf
-    t = 0.0
+
+    def submit(now_s: float) -> None:
+        nonlocal refused
+        chosen = rng.choice(len(stop_pool), size=min(stops_per_task, len(stop_pool)), replace=False)
+        outputs = fleet.handle(TaskSubmitted(stops=tuple(stop_pool[int(k)] for k in chosen), now_s=now_s))
+        refused += sum(1 for o in outputs if isinstance(o, TaskAnswer) and o.error)
+        done_in(outputs)
+
+    next_task = float(rng.exponential(60.0 / rate_per_min)) if rate_per_min > 0 and backlog is None else math.inf
+    t, last_done_s, longest_stall_s = 0.0, 0.0, 0.0
     while t < duration_s:
         t = round(t + step_s, 9)
         while next_task <= t:
-            chosen = rng.choice(len(stop_pool), size=min(stops_per_task, len(stop_pool)), replace=False)
-            outputs = fleet.handle(TaskSubmitted(stops=tuple(stop_pool[int(k)] for k in chosen), now_s=next_task))
-            refused += sum(1 for o in outputs if isinstance(o, TaskAnswer) and o.error)
-            done_in(outputs)
+            submit(next_task)
             next_task += float(rng.exponential(60.0 / rate_per_min))
+        if backlog is not None:
+            for _ in range(backlog - len(core.book.ready(t))):
+                submit(t)
+        before = len(latencies)
         done_in(fleet.step(t))
+        if len(latencies) > before or not core.book.ready(t):
+            last_done_s = t
+        longest_stall_s = max(longest_stall_s, t - last_done_s)
     summary = core.summary(t)
     counts = core.book.counts
     done = counts[str(TaskState.DONE)]
@@ -270,5 +290,5 @@ def run_service(
         min_separation_margin_m=summary.min_separation_margin_m, tasks_per_hour=done / hours,
         tasks_per_agent_hour=done / hours / n_agents, latency_p50_s=float(np.nanpercentile(lat, 50)),
         latency_p95_s=float(np.nanpercentile(lat, 95)), assign_estimates=core.assign_estimates,
-        replans=summary.replans, agents_stuck=summary.agents_stuck,
+        replans=summary.replans, agents_stuck=summary.agents_stuck, longest_stall_s=longest_stall_s,
     )  # fmt: skip

@@ -87,7 +87,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 GRID_WAREHOUSE = "warehouse-10-20-10-2-1"
-STALL_S = 1200.0  # mission seconds without a task done, tasks waiting: the row has stalled (a failure)
 log = logging.getLogger(__name__)
 
 
@@ -181,7 +180,7 @@ async def _row(
     from corridor.protocol.messages import TaskEvent
     from corridor.protocol.transport import loopback_agent_config, loopback_host_config, open_bus
     from corridor.traffic.exploration import ExplorationConfig
-    from corridor.traffic.task_sim import main_part
+    from corridor.traffic.task_sim import STALL_S, main_part
 
     port = free_port()
     config = HostConfig(

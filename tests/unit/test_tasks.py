@@ -151,6 +151,43 @@ def test_a_stop_held_by_an_idle_agent_is_cleared_and_pinned_tasks_go_to_their_ag
     assert core.summary(t).conflicts == 0
 
 
+def test_a_task_whose_stop_another_agent_is_bound_for_waits_in_the_queue() -> None:
+    core, fleet = serving(4)
+    t = run_until(fleet, 0.0, 150.0)
+    parked = {a.segment for a in core.dispatcher.agents.values()}
+    free = [d for d in core.layout.docks if d not in parked]
+    first = submit(fleet, free[0], now_s=t)
+    same = submit(fleet, free[0], now_s=t)  # its stop is the first one's: two robots for one dock
+    other = submit(fleet, free[1], now_s=t)
+    t = run_until(fleet, t, t + 2.0)
+    state = {k: core.book.get(k.task_id).state for k in (first, same, other)}  # type: ignore[union-attr]
+    assert state[first] != TaskState.QUEUED and state[other] != TaskState.QUEUED
+    assert state[same] == TaskState.QUEUED  # left queued, not given to an agent that would wait on the way
+    while t < 900.0 and core.book.get(same.task_id).state != TaskState.DONE:  # type: ignore[union-attr]
+        t = run_until(fleet, t, t + 1.0)
+    assert core.book.get(same.task_id).state == TaskState.DONE  # type: ignore[union-attr]
+    assert core.summary(t).conflicts == 0
+
+
+def test_a_saturated_service_with_late_plans_keeps_doing_tasks() -> None:
+    """One-stop tasks kept 30 deep, plans up to 2 s late (held back when they would arrive late):
+    robots bound for one dock waited on the lanes until all 30 stood still, silently (seed 2: 46
+    tasks, then none; seed 1: a stand-still of 11 waiting robots beside 19 idle parked ones)."""
+    from corridor.traffic.task_sim import STALL_S
+
+    workspace = load_workspace("warehouse")
+    layout = build_layout(
+        np.where(workspace.free, 1, -1).astype(np.int8), resolution_m=workspace.resolution_m, robot_radius_m=0.25,
+        navigation_error_m=0.1, segment_length_m=1.0, n_agents=30,
+    )  # fmt: skip
+    run = run_service(
+        layout, n_agents=30, rate_per_min=0.0, duration_s=900.0, stops_per_task=1, seed=2, trd_weight=1.0,
+        delivery_delay_s=2.0, withhold=True, backlog=30,
+    )  # fmt: skip
+    assert run.done > 200, run
+    assert run.longest_stall_s < STALL_S / 4 and run.failure is None, run
+
+
 def test_cancel_a_lost_agent_requeues_and_the_book_survives_a_restore() -> None:
     core, fleet = serving(4)
     t = run_until(fleet, 0.0, 40.0)
