@@ -248,7 +248,6 @@ class TrafficController:
         self.state_msgs = 0
         self.started = False
         self._history_sent = 0
-        self._events_seen = 0
         self._finished_said = False
         self.type_of = dict(type_of or {})  # agent → its type ("" when unknown)
         self.places = dict(places or {})
@@ -804,9 +803,9 @@ class TrafficController:
         if len(d.history) > self._history_sent:
             out.append(HistoryAppended(rows=tuple(d.history[self._history_sent :])))
             self._history_sent = len(d.history)
-        for text in d.events[self._events_seen :]:
+        for text in d.events:
             out.append(Note(text=text, level="INFO", t_s=now_s))
-        self._events_seen = len(d.events)
+        d.events.clear()  # handed out: a service that runs for days keeps none of them
         if check_end and not self._finished_said and self.finished:
             self._finished_said = True
             out.append(MissionFinished(now_s=now_s))
