@@ -139,8 +139,13 @@ def _sample(elapsed: float, done: int, waiting: int, state_dir: Path) -> dict[st
     }  # fmt: skip
 
 
+IN_FLIGHT = 64  # submissions awaiting their reply at once: a slow reply must not slow the arrivals
+
+
 async def _generate(bus: Any, keys: Any, docks: list[str], args: argparse.Namespace, stop: asyncio.Event,
                     counts: dict[str, int], waiting: set[str]) -> None:  # fmt: skip
+    """Poisson arrivals on the wall clock, each submitted in its own task (up to IN_FLIGHT await
+    their reply at once), so a host slow to answer does not thin out the stream it is measured by."""
     import numpy as np
 
     from corridor.protocol.codec import decode, encode
@@ -148,23 +153,42 @@ async def _generate(bus: Any, keys: Any, docks: list[str], args: argparse.Namesp
 
     rng = np.random.default_rng(args.seed + 7)
     wall_rate = args.tasks_per_min * args.time_scale / 60.0  # tasks per wall second
+    slots = asyncio.Semaphore(IN_FLIGHT)
+    pending: set[asyncio.Task[None]] = set()
+
+    async def submit(request: TaskSubmit) -> None:
+        try:
+            replies = await bus.query(keys.task_submit, encode(request), timeout_s=10.0)
+            if not replies:
+                counts["unanswered"] += 1
+                return
+            reply = decode(replies[0], expect=TaskReply)
+            counts["submitted" if not reply.error else "refused"] += 1
+        finally:
+            slots.release()
+
     seq = 0
-    while not stop.is_set():
-        await asyncio.sleep(float(rng.exponential(1.0 / wall_rate)))
-        while args.backlog is not None and len(waiting) >= args.backlog and not stop.is_set():
-            await asyncio.sleep(0.05)  # the queue is full: hold back (a saturated fleet, a bounded queue)
-        chosen = rng.choice(len(docks), size=min(args.stops, len(docks)), replace=False)
-        seq += 1
-        request = TaskSubmit(
-            agent_id="bench-operator", seq=seq, stamp_ns=time.time_ns(), stops=tuple(docks[int(k)] for k in chosen),
-            earliest_start_s=0.0, request_id=f"q{seq}",
-        )  # fmt: skip
-        replies = await bus.query(keys.task_submit, encode(request), timeout_s=10.0)
-        if not replies:
-            counts["unanswered"] += 1
-            continue
-        reply = decode(replies[0], expect=TaskReply)
-        counts["submitted" if not reply.error else "refused"] += 1
+    due = time.monotonic()
+    try:
+        while not stop.is_set():
+            due += float(rng.exponential(1.0 / wall_rate))
+            await asyncio.sleep(max(due - time.monotonic(), 0.0))
+            while args.backlog is not None and len(waiting) + len(pending) >= args.backlog and not stop.is_set():
+                await asyncio.sleep(0.05)  # the queue is full: hold back (a saturated fleet, a bounded queue)
+                due = time.monotonic()
+            await slots.acquire()
+            chosen = rng.choice(len(docks), size=min(args.stops, len(docks)), replace=False)
+            seq += 1
+            request = TaskSubmit(
+                agent_id="bench-operator", seq=seq, stamp_ns=time.time_ns(),
+                stops=tuple(docks[int(k)] for k in chosen), earliest_start_s=0.0, request_id=f"q{seq}",
+            )  # fmt: skip
+            task = asyncio.create_task(submit(request))
+            pending.add(task)
+            task.add_done_callback(pending.discard)
+    finally:
+        for task in pending:
+            task.cancel()
 
 
 async def _row(
