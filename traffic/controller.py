@@ -482,10 +482,15 @@ class TrafficController:
         if not ready:
             return
         idle = {a.agent_id: a for a in d.idle_agents()}
-        free: list[Task] = []
+        # a task whose first stop another agent is bound for (or waits on) is left queued for now: its
+        # agent would wait for the stop wherever it stands, maybe on a lane others need (a jam)
+        busy = (AgentStatus.MOVING, AgentStatus.WAITING)
+        bound = {a.goal for a in d.agents.values() if a.task_id and a.status in busy}
+        bound |= {a.stops[0] for a in d.agents.values() if a.stops}
+        window: list[Task] = []  # the oldest ASSIGN_WINDOW unpinned tasks of the top priority, stop free
+        top: int | None = None
         for task in ready:
             first = task.stops[task.stop_index]
-            wanted = self.task_types.get(task.task_id, "")
             if task.assign_to:
                 pinned = d.agents.get(task.assign_to)
                 if pinned is None or pinned.status in FINAL:
@@ -493,19 +498,14 @@ class TrafficController:
                     self._changed(self.book.fail(task.task_id, why, now_s), now_s, out)
                 elif task.assign_to in idle and self._reaches(task.assign_to, [first]):
                     self._give(task, idle.pop(task.assign_to), now_s, out)
-            elif not any(self._reaches(a, [first]) for a in self._candidates(wanted)):
+                continue
+            top = task.priority if top is None else top
+            if len(window) >= ASSIGN_WINDOW or task.priority != top or first in bound:
+                continue  # (the rest of a long queue is not looked at: a tick stays short)
+            if not any(self._reaches(a, [first]) for a in self._candidates(self.task_types.get(task.task_id, ""))):
                 self._changed(self.book.fail(task.task_id, f"unreachable: {first}", now_s), now_s, out)
             else:
-                free.append(task)
-        if not free:
-            return
-        top = free[0].priority
-        # a task whose first stop another agent is bound for (or waits on) is left queued for now: its
-        # agent would wait for the stop wherever it stands, maybe on a lane others need (a jam)
-        busy = (AgentStatus.MOVING, AgentStatus.WAITING)
-        bound = {a.goal for a in d.agents.values() if a.task_id and a.status in busy}
-        bound |= {a.stops[0] for a in d.agents.values() if a.stops}
-        window = [t for t in free if t.priority == top and t.stops[t.stop_index] not in bound][:ASSIGN_WINDOW]
+                window.append(task)
         for _ in range(ASSIGN_PER_TICK):
             if not window or not idle:
                 break
