@@ -498,6 +498,46 @@ class FleetPhase:
         self._apply(outputs)
         return outputs
 
+    def _run_calls(self) -> None:
+        """The calls queued from the event loop, in order. Consecutive task-interface inputs
+        (`_handle_now`) are handled one by one and applied together, a group commit: one snapshot
+        written for the lot before any of them is answered. A snapshot a submission made the core
+        write whole (its book, its table) for 25 submissions a second left no time for the fleet."""
+        group: list[tuple[concurrent.futures.Future[Any], list[Output]]] = []
+
+        def commit() -> None:
+            if not group:
+                return
+            try:
+                self._apply([o for _, outputs in group for o in outputs])
+            except BaseException as error:  # each caller hears that its input was not applied
+                for future, _ in group:
+                    future.set_exception(error)
+            else:
+                for future, outputs in group:
+                    future.set_result(outputs)
+            group.clear()
+
+        while True:
+            try:
+                function, args, future = self._calls.get_nowait()
+            except queue.Empty:
+                break
+            if not future.set_running_or_notify_cancel():
+                continue
+            if function == self._handle_now and self.core is not None:
+                try:
+                    group.append((future, self.core.handle(args[0])))
+                except BaseException as error:
+                    future.set_exception(error)
+                continue
+            commit()  # what came before is applied before anything else runs
+            try:
+                future.set_result(function(*args))
+            except BaseException as error:  # handed to the awaiting coroutine
+                future.set_exception(error)
+        commit()
+
     # -- the task interface (issue 11) -------------------------------------------------------------
     def _reply_base(self) -> dict[str, Any]:
         return dict(agent_id=HOST_ID, seq=self.next_seq(), stamp_ns=time.time_ns(), incarnation=self.incarnation)
@@ -806,16 +846,7 @@ class FleetPhase:
             running = self._running.is_set()
             wait = max(next_tick - time.monotonic(), 0.0) if running else 0.5
             batch = self.states.get_batch(max_items=BATCH_MAX, timeout_s=wait)
-            while True:
-                try:
-                    function, args, future = self._calls.get_nowait()
-                except queue.Empty:
-                    break
-                if future.set_running_or_notify_cancel():
-                    try:
-                        future.set_result(function(*args))
-                    except BaseException as error:  # handed to the awaiting coroutine
-                        future.set_exception(error)
+            self._run_calls()
             if not self._running.is_set():
                 for received in batch:  # before the mission runs (or after it): checked and counted only
                     decoded = self._decode_state(received, self.now_s())
