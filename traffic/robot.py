@@ -155,7 +155,8 @@ def robot_seed(seed: int, agent_index: int) -> int:
 def start_poses(workspace: Workspace, *, n_agents: int, seed: int, radius_m: float) -> list[Pose]:
     """N deterministic start poses: free cell centres with clearance ≥ r + one cell, on the largest
     connected region of such cells, spread out (each new agent is the farthest of 64 seeded
-    candidates from those already placed), heading 0.
+    candidates from those already placed), heading 0. When that region has no room for N (a map of
+    one-cell aisles has few cells a cell away from every wall), cells with clearance ≥ r are taken.
 
     Error handling: ValueError when the map has no room for N agents.
     """
@@ -169,9 +170,22 @@ def start_poses(workspace: Workspace, *, n_agents: int, seed: int, radius_m: flo
     )
     clearance_m = clearance_m - res / 2
     roomy = clearance_m >= radius_m + res
-    if not roomy.any():
-        roomy = clearance_m >= radius_m + 0.01 * res
-    labels, count = ndimage.label(roomy, structure=np.ones((3, 3)))
+    if roomy.any():
+        try:
+            return _spread(workspace, roomy, n_agents=n_agents, seed=seed, radius_m=radius_m)
+        except ValueError:
+            pass  # too few roomy cells: any cell that holds the robot
+    return _spread(workspace, clearance_m >= radius_m + 0.01 * res, n_agents=n_agents, seed=seed, radius_m=radius_m)
+
+
+def _spread(
+    workspace: Workspace, allowed: NDArray[np.bool_], *, n_agents: int, seed: int, radius_m: float
+) -> list[Pose]:
+    """N cells of `allowed`'s largest region, spread out (see `start_poses`)."""
+    from scipy import ndimage
+
+    res = workspace.resolution_m
+    labels, count = ndimage.label(allowed, structure=np.ones((3, 3)))
     if count == 0:
         raise ValueError(f"{workspace.name}: no free cell leaves room for a robot of radius {radius_m} m")
     sizes = np.bincount(labels.ravel())[1:]

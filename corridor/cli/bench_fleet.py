@@ -102,12 +102,20 @@ async def spawn_agents(
     return processes
 
 
-async def until_executing(service: Any, host: asyncio.Task[Any], *, timeout_s: float) -> None:
-    """Wait until the host's mission phase runs (RuntimeError if the host ended first)."""
+async def until_executing(
+    service: Any, host: asyncio.Task[Any], *, timeout_s: float,
+    processes: dict[str, asyncio.subprocess.Process] | None = None,
+) -> None:  # fmt: skip
+    """Wait until the host's mission phase runs. RuntimeError if the host ended first, or if an
+    agent process of `processes` exited first (its stderr, passed through, says why)."""
     async with asyncio.timeout(timeout_s):
         while service.state.phase != "executing" or service.fleet is None or service.fleet.core is None:
             if host.done():
                 raise RuntimeError(f"the host ended before its mission phase: {service.failure}")
+            dead = {name: p.returncode for name, p in (processes or {}).items() if p.returncode is not None}
+            if dead:
+                codes = ", ".join(f"{name} (exit {code})" for name, code in sorted(dead.items()))
+                raise RuntimeError(f"agent process(es) ended before the mission began: {codes}; see their errors above")
             await asyncio.sleep(0.1)
 
 

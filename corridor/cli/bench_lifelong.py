@@ -233,7 +233,7 @@ async def _row(
         host = asyncio.create_task(service.run(stop))
         try:
             processes.update(await spawn_agents(args, port, per))
-            await until_executing(service, host, timeout_s=600.0)
+            await until_executing(service, host, timeout_s=600.0, processes=processes)
             fleet = service.fleet
             assert fleet.layout is not None
             part = main_part(fleet.layout)
@@ -354,7 +354,11 @@ def run(args: argparse.Namespace) -> int:
         )  # fmt: skip
         with tempfile.TemporaryDirectory(prefix="corridor-lifelong-") as temp:
             state = Path(args.state) / f"{rule}-{weight:g}" if args.state else Path(temp) / "state"
-            row = asyncio.run(_row(args, rule, weight, workspace, state))
+            try:
+                row = asyncio.run(_row(args, rule, weight, workspace, state))
+            except (RuntimeError, TimeoutError) as error:  # the fleet never began: say why, exit 1
+                print(f"corridor bench lifelong: {error or 'the fleet did not start in time'}", file=sys.stderr)
+                return 1
         rows.append(row)
         out = sys.stderr if args.json else sys.stdout
         for key, value in row.items():

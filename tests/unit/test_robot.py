@@ -100,3 +100,18 @@ def test_start_poses_fail_clearly_when_there_is_no_room() -> None:
     ws = Workspace(name="cell", occupied=occupied, resolution_m=0.1)
     with pytest.raises(ValueError, match="no free cell leaves room"):
         start_poses(ws, n_agents=1, seed=0, radius_m=0.25)
+
+
+def test_a_fleet_larger_than_the_open_floor_starts_in_the_one_cell_aisles() -> None:
+    """warehouse-10-20-10-2-1 has few cells a cell away from every wall: 300 robots did not fit
+    there and every agent process of the 300-agent bench row died ("no room for 300 robots")."""
+    from corridor.traffic.mapgen import as_workspace, movingai_warehouse
+
+    workspace = as_workspace(movingai_warehouse(), name="warehouse-10-20-10-2-1", resolution_m=1.0)
+    poses = start_poses(workspace, n_agents=300, seed=0, radius_m=0.25)
+    xy = np.array([(p.x_m, p.y_m) for p in poses])
+    assert len(poses) == 300
+    gaps = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1]) + np.eye(300) * 1e9
+    assert gaps.min() >= 2 * 0.25  # no two bodies overlap
+    cells = np.floor(xy).astype(int)
+    assert workspace.free[cells[:, 1], cells[:, 0]].all()  # every one on a free cell
