@@ -24,7 +24,10 @@ the row once N tasks are done (`--duration` is then the wall-time cap) and `--ba
 most K tasks waiting for an agent (the generator holds back while the queue is full), so the fleet
 stays saturated and what grows is only what the service keeps per finished task:
 
-    corridor bench lifelong --agents 30 --map warehouse --stops 1 --tasks 10000 --backlog 60 --duration 7200 --json
+    corridor bench lifelong --agents 30 --map warehouse --stops 1 --tasks 10000 --backlog 30 \
+        --tasks-per-min 3000 --duration 5400 --json
+
+(the arrival rate must exceed what the fleet does, or the backlog never fills: the README's soak).
 
 Exit code 1 when a row has conflicts, a negative margin, stuck or lost agents, or has stalled: no
 task done for 1200 mission seconds while tasks were waiting (`stalled` says what the agents were
