@@ -124,40 +124,138 @@ def executed_motion(
     plans: Mapping[str, tuple[FloatArray, FloatArray]],
 ) -> tuple[FloatArray, FloatArray]:
     """An agent's executed motion from its state reports (t, xy), each matched to time `plan_t_s`
-    of the plan `plan_ids` it was executing (NaN: not matched).
+    of the plan `plan_ids` it was executing (NaN: not matched by the caller; matched here when the
+    report lies on its plan's path, within `ON_PLAN_M`, as a parked robot at its plan's end does).
 
-    Between two reports on one plan the agent followed that plan from the first matched time to
-    the second, so the plan's own samples are inserted in between (their times mapped linearly
-    onto the reports' times, their positions shifted by the reports' deviation from the plan,
-    interpolated): at a report every 2 s of mission time the motion around a corner is the plan's
-    corner, not a chord across it. Every report is kept as it was; between reports on different
-    plans, or unmatched ones, the motion is the straight line. Times are strictly increasing."""
+    Between two reports the agent followed its plan, so the plan's own samples are inserted in
+    between: at a report every 2 s of mission time the motion around a corner is the plan's corner,
+    not a chord across it (and a gap of several seconds in the reports, a best-effort stream under
+    load, is not a straight line through the neighbours' cells). Three cases:
+
+    - both reports on one plan, the second short of its end: the samples between the two matched
+      times, mapped linearly onto the reports' times, shifted by the reports' deviation from the plan;
+    - the second at the plan's end (parked): the agent went on as late as it was at the first report
+      and then stood at the end (a robot gets later only by standing still);
+    - the second on a new plan whose path passes where the first report stood (a plan from rest at
+      the old plan's end, or a re-plan that keeps the way driven): the agent stood there, then
+      followed the new plan as late as the second report says.
+
+    Otherwise (a plan not known, a report off its plan) the motion between is the straight line.
+    Every report is kept as it was; times are strictly increasing."""
+    taus = _matched(t_s, xy_m, plan_t_s, plan_ids, plans)
     out_t: list[float] = []
     out_p: list[tuple[float, float]] = []
     n = len(t_s)
     for i in range(n):
         out_t.append(float(t_s[i]))
         out_p.append((float(xy_m[i, 0]), float(xy_m[i, 1])))
-        if i + 1 >= n or plan_ids[i] != plan_ids[i + 1] or plan_ids[i] not in plans:
+        if i + 1 >= n:
             continue
-        tau0, tau1 = float(plan_t_s[i]), float(plan_t_s[i + 1])
-        if not (math.isfinite(tau0) and math.isfinite(tau1) and tau1 > tau0):
-            continue
-        times, points = plans[plan_ids[i]]
-        inside = (times > tau0) & (times < tau1)
-        if not inside.any():
-            continue
-        tau = times[inside]
-        dev0 = xy_m[i] - _at(times, points, tau0)
-        dev1 = xy_m[i + 1] - _at(times, points, tau1)
-        share = (tau - tau0) / (tau1 - tau0)
-        t_new = t_s[i] + share * (t_s[i + 1] - t_s[i])
-        p_new = points[inside] + dev0 + share[:, None] * (dev1 - dev0)
-        for t, p in zip(t_new, p_new, strict=True):
-            if out_t[-1] < t < t_s[i + 1]:
+        t0, t1 = float(t_s[i]), float(t_s[i + 1])
+        for t, p in _between(t0, xy_m[i], taus[i], plan_ids[i], t1, xy_m[i + 1], taus[i + 1], plan_ids[i + 1], plans):
+            if out_t[-1] < t < t1:
                 out_t.append(float(t))
                 out_p.append((float(p[0]), float(p[1])))
     return np.asarray(out_t, dtype=np.float64), np.asarray(out_p, dtype=np.float64).reshape(-1, 2)
+
+
+def _matched(
+    t_s: FloatArray,
+    xy_m: FloatArray,
+    plan_t_s: FloatArray,
+    plan_ids: Sequence[str],
+    plans: Mapping[str, tuple[FloatArray, FloatArray]],
+) -> FloatArray:
+    """`plan_t_s` with the caller's gaps filled: a report on a known plan, on its path (within
+    `ON_PLAN_M`), gets the time of that point (monotone along each run of reports on one plan)."""
+    taus = np.array(plan_t_s, dtype=np.float64, copy=True)
+    index, current = 0, ""
+    for i, plan_id in enumerate(plan_ids):
+        if plan_id != current:
+            index, current = 0, plan_id
+        if plan_id not in plans:
+            continue
+        times, points = plans[plan_id]
+        if math.isfinite(taus[i]):
+            continue
+        if i and plan_ids[i - 1] == plan_id and xy_m[i, 0] == xy_m[i - 1, 0] and xy_m[i, 1] == xy_m[i - 1, 1]:
+            taus[i] = taus[i - 1]  # standing where it stood (parked: thousands of reports): the same point
+            continue
+        match = match_on_plan(times, points, (float(xy_m[i, 0]), float(xy_m[i, 1])), float(t_s[i]),
+                              from_index=index, window=len(times))  # fmt: skip
+        if match.distance_m <= ON_PLAN_M:
+            index = match.index
+            taus[i] = float(t_s[i]) - match.lateness_s
+    return taus
+
+
+def _between(
+    t0: float,
+    p0: FloatArray,
+    tau0: float,
+    plan0: str,
+    t1: float,
+    p1: FloatArray,
+    tau1: float,
+    plan1: str,
+    plans: Mapping[str, tuple[FloatArray, FloatArray]],
+) -> list[tuple[float, FloatArray]]:
+    """The motion strictly between two reports (see `executed_motion`); [] for the straight line."""
+    if plan1 not in plans or not math.isfinite(tau1):
+        return []
+    times, points = plans[plan1]
+    if plan0 == plan1:
+        if not (math.isfinite(tau0) and tau1 > tau0):
+            return []
+        end_s = float(times[-1])
+        late_s = t0 - tau0
+        if tau1 >= end_s - 1e-9 and end_s + late_s <= t1:  # parked: on as late as it was, then stood
+            inside = (times > tau0) & (times <= end_s)
+            return [(float(tau + late_s), p) for tau, p in zip(times[inside], points[inside], strict=True)]
+        inside = (times > tau0) & (times < tau1)
+        if not inside.any():
+            return []
+        tau = times[inside]
+        dev0 = p0 - _at(times, points, tau0)
+        dev1 = p1 - _at(times, points, tau1)
+        share = (tau - tau0) / (tau1 - tau0)
+        t_new = t0 + share * (t1 - t0)
+        p_new = points[inside] + dev0 + share[:, None] * (dev1 - dev0)
+        return list(zip((float(t) for t in t_new), p_new, strict=True))
+    # a new plan: where on it the first report stood (its latest such point not after tau1)
+    joined = _latest_on_path(times, points, p0, tau1)
+    if joined is None:
+        return []
+    late_s = t1 - tau1
+    found: list[tuple[float, FloatArray]] = []
+    if t0 < joined + late_s < t1:
+        found.append((joined + late_s, p0))  # stood where it was until the new plan took it on
+    inside = (times > joined) & (times < tau1)
+    found += [(float(tau + late_s), p) for tau, p in zip(times[inside], points[inside], strict=True)]
+    return found
+
+
+def _latest_on_path(times: FloatArray, points: FloatArray, p: FloatArray, until_s: float) -> float | None:
+    """The latest plan time ≤ `until_s` at which the plan passes within `ON_PLAN_M` of `p`."""
+    if len(times) == 1:
+        near = math.hypot(points[0, 0] - p[0], points[0, 1] - p[1]) <= ON_PLAN_M
+        return float(times[0]) if near and times[0] <= until_s else None
+    a, b = points[:-1], points[1:]
+    ta, tb = times[:-1], times[1:]
+    d = b - a
+    length2 = (d * d).sum(axis=1)
+    frac = np.zeros(len(d))
+    moving = length2 > 1e-12
+    frac[moving] = np.clip(((p - a[moving]) * d[moving]).sum(axis=1) / length2[moving], 0.0, 1.0)
+    nearest = a + frac[:, None] * d
+    dist = np.hypot(nearest[:, 0] - p[0], nearest[:, 1] - p[1])
+    # on a waiting piece (zero length) the robot may join at any time of the wait: its end
+    scheduled = np.where(moving, ta + frac * (tb - ta), tb)
+    scheduled = np.minimum(scheduled, np.where(ta <= until_s, until_s, -math.inf))
+    ok = (dist <= ON_PLAN_M) & (ta <= until_s)
+    if not ok.any():
+        return None
+    return float(scheduled[ok].max())
 
 
 def _at(times: FloatArray, points: FloatArray, t: float) -> FloatArray:

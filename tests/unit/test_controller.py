@@ -29,6 +29,7 @@ from corridor.traffic.events import (
 from corridor.traffic.execution import executed_motion
 from corridor.traffic.motion import MERGE_TOL_S, max_speed, trajectory_of
 from corridor.traffic.robot import start_poses
+from corridor.traffic.validate import Trajectory, validate
 
 RADIUS_M = 0.25
 
@@ -233,3 +234,50 @@ def test_executed_motion_follows_the_plan_between_sparse_reports() -> None:
         {"a": (times, points)},
     )
     assert list(t2) == [0.0, 2.0]
+
+
+def _at_time(t: np.ndarray, p: np.ndarray, when: float) -> tuple[float, float]:
+    return float(np.interp(when, t, p[:, 0])), float(np.interp(when, t, p[:, 1]))
+
+
+def test_executed_motion_across_a_gap_to_a_parked_report_follows_the_plan_to_its_end() -> None:
+    # Measured at 300 agents: best-effort state reports went missing for 2-4 s under load, and
+    # the last report before a gap was joined to the "parked" report after it by a chord across a
+    # corner, through the cell a neighbour stood in (a conflict that never happened). The robot
+    # goes on as late as it was, reaches the end and stands there.
+    times = np.array([0.0, 2.0, 4.0])
+    points = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0]])
+    # 1 s late at the first report (tau 0 at t 1); parked at t 6, its plan-time unknown (NaN)
+    t, p = executed_motion(
+        np.array([1.0, 6.0]), np.array([[0.0, 0.0], [2.0, 2.0]]), np.array([0.0, math.nan]), ["a", "a"],
+        {"a": (times, points)},
+    )
+    assert _at_time(t, p, 3.0) == pytest.approx((2.0, 0.0))  # the corner, 1 s late (the chord: (0.8, 0.8))
+    assert _at_time(t, p, 5.0) == pytest.approx((2.0, 2.0))  # arrived at 5 and stood
+    assert np.all(np.diff(t) > 0)
+    # a neighbour standing 1 m beside the corner's first leg is never within 0.5 m of it
+    neighbour = Trajectory(t_s=np.array([0.0, 7.0]), xy_m=np.array([[1.0, 1.0], [1.0, 1.0]]), parked=False,
+                           waiting_before=False)  # fmt: skip
+    real = Trajectory(t_s=t, xy_m=p, parked=False, waiting_before=False)
+    assert validate([], trajectories={"a": real, "b": neighbour}, radii_m={"a": 0.25, "b": 0.25}) == []
+    chord = Trajectory(t_s=np.array([1.0, 6.0]), xy_m=np.array([[0.0, 0.0], [2.0, 2.0]]), parked=False,
+                       waiting_before=False)  # fmt: skip
+    assert validate([], trajectories={"a": chord, "b": neighbour}, radii_m={"a": 0.25, "b": 0.25})  # the old line
+
+
+def test_executed_motion_onto_a_new_plan_stands_then_follows_it() -> None:
+    # parked at the end of plan a at (0, 0); plan b starts there from rest, leaves at 3 s
+    a = (np.array([0.0, 1.0]), np.array([[-1.0, 0.0], [0.0, 0.0]]))
+    b = (np.array([0.0, 3.0, 4.0, 5.0]), np.array([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [1.0, 1.0]]))
+    t, p = executed_motion(
+        np.array([1.5, 4.5]), np.array([[0.0, 0.0], [1.0, 0.5]]), np.array([math.nan, 4.5]), ["a", "b"],
+        {"a": a, "b": b},
+    )
+    assert _at_time(t, p, 2.9) == pytest.approx((0.0, 0.0))  # still standing (the line: (0.47, 0.23))
+    assert _at_time(t, p, 4.0) == pytest.approx((1.0, 0.0))  # plan b's corner
+    # a report off the new plan's path: nothing is assumed, the straight line
+    t2, _ = executed_motion(
+        np.array([1.5, 4.5]), np.array([[5.0, 5.0], [1.0, 0.5]]), np.array([math.nan, 4.5]), ["a", "b"],
+        {"a": a, "b": b},
+    )
+    assert list(t2) == [1.5, 4.5]
