@@ -116,6 +116,7 @@ log = logging.getLogger(__name__)
 MISSION_DOC = "mission"
 MAP_DOC = "map"
 BATCH_MAX = 2048  # states handed to the core in one call
+STATES_PER_AGENT = 8  # states of one agent the inbox holds (its oldest go first: counted inbox_overflow)
 LAG_PROBE_S = 0.005
 
 SLOW_TURN_S = 0.25  # wall seconds: a core turn this long is logged (its plans' margin grows with it)
@@ -325,8 +326,10 @@ class FleetPhase:
                 len(access.components), len(access.narrow_gaps), an.max_error_m,
             )  # fmt: skip
         # subscribe now: once the host says "executing", states must reach it
-        # fair: one agent's flood evicts only its own states
-        self.states = self.bus.subscribe_thread(self.keys.all_states, maxsize=65536, per_sender=1024)
+        # fair: one agent's flood evicts only its own states; fresh: a host that fell behind works on
+        # each agent's newest few (measured, 300 agents at 10 Hz: with 1,024 a sender the core worked
+        # on reports 30 s old and dropped 77 s of an agent's track at once)
+        self.states = self.bus.subscribe_thread(self.keys.all_states, maxsize=65536, per_sender=STATES_PER_AGENT)
         self._inboxes.append(self.states)
         self._core_thread = threading.Thread(target=self._core_loop, name="traffic-core", daemon=True)
         self._core_thread.start()

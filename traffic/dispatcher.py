@@ -193,6 +193,7 @@ class Dispatcher:
         self.pending: list[Dispatch] = []  # plans made on the side (make way), drained by the controller
         self._trd: DensityTracker | None = None  # follows the table's change log (TrD, eq 19)
         self._trd_groups: Mapping[Any, Sequence[str]] | None = None
+        self._exported: dict[str, tuple[Dispatch, dict[str, Any]]] = {}  # agent → its plan as last exported
         self.resume_xy: dict[str, tuple[float, float]] = {}  # after a host restart: plan from where it stands
         self._start_needed: deque[float] = deque(maxlen=START_SAMPLES)  # see `start_margin_s`
         self._turnaround: deque[float] = deque(maxlen=TURNAROUND_SAMPLES)
@@ -1165,11 +1166,19 @@ class Dispatcher:
         def dispatch_doc(d: Dispatch | None) -> dict[str, Any] | None:
             if d is None:
                 return None
-            return {
+            cached = self._exported.get(d.agent_id)
+            if cached is not None and cached[0] is d:  # a snapshot a turn: most plans did not change
+                return cached[1]
+            doc = {
                 "plan_id": d.plan_id, "mission_index": d.mission_index, "goal": d.goal,
                 "windows": [[s, a, None if math.isinf(b) else b] for s, a, b in d.windows],
                 "times_s": d.times_s.tolist(), "points_m": d.points_m.tolist(),
             }  # fmt: skip
+            self._exported[d.agent_id] = (d, doc)
+            return doc
+
+        for gone in set(self._exported) - set(self.agents):  # retired agents
+            del self._exported[gone]
 
         return {
             "agents": {

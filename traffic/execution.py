@@ -15,7 +15,7 @@ bodies overlapped.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,6 +23,8 @@ from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 MAX_SEPARATION_SAMPLES = 100_000  # clock points of min_separation (28 h of mission time at 1 s)
+PAIRWISE_UP_TO = 24  # agents: min_separation compares every pair; above, nearby ones (`near_pairs_minimum`)
+NEAR_M = 1.0  # ... within this gap of each other at a sample (farther pairs only when none is that near)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -104,6 +106,12 @@ def min_separation(
         inside = (clock >= t[0]) & (clock <= t[-1])
         xs[row, inside] = np.interp(clock[inside], t, x)
         ys[row, inside] = np.interp(clock[inside], t, y)
+    radius = np.array([radii_m[a] for a in ids], dtype=np.float64)
+    if len(ids) > PAIRWISE_UP_TO:
+        cell_m = 2.0 * float(radius.max()) + NEAR_M
+        margin, i, j, k = near_pairs_minimum(xs, ys, radius, cell_m)
+        if margin <= NEAR_M:  # every pair farther than NEAR_M apart at each sample has a larger margin
+            return Separation(margin_m=margin, agents=(ids[i], ids[j]), t_s=float(clock[k]))
     best = Separation(margin_m=math.inf, agents=None, t_s=math.nan)
     for i in range(len(ids)):
         for j in range(i + 1, len(ids)):
@@ -114,6 +122,68 @@ def min_separation(
             if gap[k] < best.margin_m:
                 best = Separation(margin_m=float(gap[k]), agents=(ids[i], ids[j]), t_s=float(clock[k]))
     return best
+
+
+def _near_chunks(
+    xs: FloatArray, ys: FloatArray, radius_m: FloatArray, cell_m: float
+) -> Iterator[tuple[NDArray[np.int64], NDArray[np.int64], FloatArray, NDArray[np.int64]]]:
+    """(row a, row b, gap, sample) of every two positions nearer than `cell_m` at one sample, in
+    chunks (see `near_pairs_minimum`); a pair appears once per sample, never with itself."""
+    rows, cols = np.nonzero(~np.isnan(xs))
+    if rows.size < 2:
+        return
+    x, y = xs[rows, cols], ys[rows, cols]
+    cx = np.floor((x - x.min()) / cell_m).astype(np.int64)
+    cy = np.floor((y - y.min()) / cell_m).astype(np.int64) + 1  # room for the neighbour below
+    height = int(cy.max()) + 2
+    width = int(cx.max()) + 2
+    key = (cols.astype(np.int64) * width + cx) * height + cy
+    order = np.argsort(key, kind="stable")  # everything in key order: the look-ups below are sorted too
+    key, rows, cols, x, y = key[order], rows[order], cols[order], x[order], y[order]
+    for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1), (1, -1)):
+        target = key + (dx * height + dy)
+        lo = np.searchsorted(key, target, side="left")
+        counts = np.searchsorted(key, target, side="right") - lo
+        total = int(counts.sum())
+        if not total:
+            continue
+        src = np.repeat(np.arange(key.size), counts)
+        dst = np.repeat(lo, counts) + (np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts))
+        a, b = rows[src], rows[dst]
+        keep = a < b if (dx, dy) == (0, 0) else a != b
+        if not keep.any():
+            continue
+        src, dst, a, b = src[keep], dst[keep], a[keep], b[keep]
+        gap = np.hypot(x[src] - x[dst], y[src] - y[dst]) - radius_m[a] - radius_m[b]
+        yield np.minimum(a, b), np.maximum(a, b), gap, cols[src]
+
+
+def near_pairs_minimum(
+    xs: FloatArray, ys: FloatArray, radius_m: FloatArray, cell_m: float
+) -> tuple[float, int, int, int]:
+    """The least distance minus summed radii between two rows of `xs, ys` (agents × clock samples,
+    NaN where an agent has no position) at one sample, among the pairs nearer than `cell_m` there:
+    (margin, row a, row b, sample), or (+inf, -1, -1, -1) when no two are that near.
+
+    Spatial hashing instead of every pair: each (agent, sample) falls in a square cell of side
+    `cell_m`; two positions nearer than that lie in the same or adjacent cells at the same sample,
+    so each position is compared with those in its own cell and four of its neighbours (the other
+    four are the neighbours' turn). Sorting the cell keys once makes it a few vector operations."""
+    best = (math.inf, -1, -1, -1)
+    for a, b, gap, sample in _near_chunks(xs, ys, radius_m, cell_m):
+        n = int(np.argmin(gap))
+        if gap[n] < best[0]:
+            best = (float(gap[n]), int(a[n]), int(b[n]), int(sample[n]))
+    return best
+
+
+def near_pairs(xs: FloatArray, ys: FloatArray, radius_m: FloatArray, cell_m: float) -> set[tuple[int, int]]:
+    """The pairs of rows (a < b) nearer than `cell_m` at some common sample (`near_pairs_minimum`)."""
+    n = xs.shape[0]
+    codes = [a * n + b for a, b, _, _ in _near_chunks(xs, ys, radius_m, cell_m)]
+    if not codes:
+        return set()
+    return {(int(c) // n, int(c) % n) for c in np.unique(np.concatenate(codes))}
 
 
 def executed_motion(

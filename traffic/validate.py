@@ -26,6 +26,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from corridor.traffic.execution import MAX_SEPARATION_SAMPLES, near_pairs
 from corridor.traffic.occupancy import Reservation, SegmentId
 
 ConflictKind = Literal["overlap", "swap", "separation", "move"]
@@ -173,6 +174,15 @@ def _separations(trajectories: Mapping[str, Trajectory], radii_m: Mapping[str, f
     missing = [agent for agent in ids if agent not in radii_m]
     if missing:
         raise ValueError(f"no radius for agents {missing}")
+    near = _near_pairs(ids, trajectories, radii_m)
+    if near is not None:  # a large fleet: only pairs that came near at a sample (exact below)
+        found = []
+        for i, j in sorted(near):
+            a, b = ids[i], ids[j]
+            conflict = _closest_approach(a, trajectories[a], b, trajectories[b], radii_m[a] + radii_m[b])
+            if conflict is not None:
+                found.append(conflict)
+        return found
     boxes = {
         agent: (
             trajectories[agent].xy_m.min(axis=0) - radii_m[agent],
@@ -191,6 +201,54 @@ def _separations(trajectories: Mapping[str, Trajectory], radii_m: Mapping[str, f
             if conflict is not None:
                 found.append(conflict)
     return found
+
+
+PRUNE_ABOVE = 24  # agents: above this many, separation pairs are found by sampling first (`_near_pairs`)
+PRUNE_SAMPLE_S = 0.1  # the sampling step ...
+PRUNE_MAX_PAD_M = 1.0  # ... and the most two bodies may close in between samples for it to be used
+
+
+def _near_pairs(
+    ids: Sequence[str], trajectories: Mapping[str, Trajectory], radii_m: Mapping[str, float]
+) -> set[tuple[int, int]] | None:
+    """The pairs (indices into `ids`) that may come nearer than their summed radii, or None: test
+    every pair (a small fleet, or motion too fast for the sampling to bound).
+
+    Every trajectory is sampled on one clock (step `PRUNE_SAMPLE_S`, held where it is parked or
+    waiting); between two samples an agent moves at most v·step, v its fastest piece, so two bodies
+    that overlap at some instant were nearer than their radii plus 2·v_max·step at the sample before.
+    Those pairs, found by spatial hashing (`near_pairs`), get the exact test: a fleet of 300 over
+    three minutes tests a few hundred pairs instead of 45,000."""
+    if len(ids) <= PRUNE_ABOVE:
+        return None
+    v_max = 0.0
+    for agent in ids:
+        tr = trajectories[agent]
+        if len(tr.t_s) < 2:
+            continue
+        dt = np.diff(tr.t_s)
+        step = np.hypot(*np.diff(tr.xy_m, axis=0).T)
+        if ((dt <= 0) & (step > 0)).any():
+            return None  # a jump in no time: no speed bounds it
+        moving = dt > 0
+        if moving.any():
+            v_max = max(v_max, float((step[moving] / dt[moving]).max()))
+    t_lo = min(float(trajectories[a].t_s[0]) for a in ids)
+    t_hi = max(float(trajectories[a].t_s[-1]) for a in ids)
+    dt_s = max(PRUNE_SAMPLE_S, (t_hi - t_lo) / MAX_SEPARATION_SAMPLES)
+    pad_m = 2.0 * v_max * dt_s + 1e-6
+    if pad_m > PRUNE_MAX_PAD_M:
+        return None
+    clock = np.arange(t_lo, t_hi + dt_s, dt_s)
+    xs = np.full((len(ids), clock.size), np.nan)
+    ys = np.full((len(ids), clock.size), np.nan)
+    for row, agent in enumerate(ids):
+        tr = trajectories[agent]
+        inside = (clock >= tr.since_s) & (clock <= tr.until_s)
+        xs[row, inside] = np.interp(clock[inside], tr.t_s, tr.xy_m[:, 0])
+        ys[row, inside] = np.interp(clock[inside], tr.t_s, tr.xy_m[:, 1])
+    radius = np.array([radii_m[a] for a in ids], dtype=np.float64)
+    return near_pairs(xs, ys, radius, 2.0 * float(radius.max()) + pad_m)
 
 
 def _closest_approach(a: str, ta: Trajectory, b: str, tb: Trajectory, limit_m: float) -> Conflict | None:
