@@ -848,7 +848,7 @@ class FleetPhase:
         while not self._core_stop.is_set():
             running = self._running.is_set()
             wait = max(next_tick - time.monotonic(), 0.0) if running else 0.5
-            batch = self.states.get_batch(max_items=BATCH_MAX, timeout_s=wait)
+            batch = self.states.get_batch(max_items=BATCH_MAX, timeout_s=wait, newest=True)
             self._run_calls()
             if not self._running.is_set():
                 for received in batch:  # before the mission runs (or after it): checked and counted only
