@@ -74,6 +74,7 @@ START_SAMPLES = 32  # plans whose start lateness sets the start margin (`Dispatc
 TURNAROUND_SAMPLES = 150  # ticks whose turn-around sets the start margin (30 s of the host's 0.2 s ticks)
 START_HEADROOM = 1.25  # the margin is this times the latest plans' worst start lateness
 MAX_START_MARGIN_S = 60.0
+STANDS_ON_M = 0.05  # an agent this near a segment's middle at the start stands on it (a grid cell)
 ACTIVE = frozenset({AgentStatus.MOVING, AgentStatus.WAITING})
 
 
@@ -612,17 +613,24 @@ class Dispatcher:
 
     # -- events ----------------------------------------------------------------------------------
     def start(self, positions: Mapping[str, tuple[float, float]], now_s: float) -> list[Dispatch]:
-        """Hold every agent's nearest free segment, then hand out the first missions."""
-        lane_ids = [s for s, seg in self.lanes.segments.items() if seg.kind == "lane"]
-        middles = np.array([self.lanes.midpoint(s) for s in lane_ids], dtype=np.float64).reshape(-1, 2)
-        free = np.ones(len(lane_ids), dtype=np.bool_)
+        """Hold every agent's nearest free lane segment, or the segment it stands on (a grid cell of
+        any kind: a junction, a dock), then hand out the first missions. Its first plan begins
+        there: a robot placed on a segment other than its own would be sent from where it is not
+        (measured: 300 robots on a one-cell-aisle grid, those on junction cells were given plans from
+        the next lane cell and jumped 1 m onto it)."""
+        ids = list(self.lanes.segments)
+        middles = np.array([self.lanes.midpoint(s) for s in ids], dtype=np.float64).reshape(-1, 2)
+        lane = np.array([self.lanes.segments[s].kind == "lane" for s in ids], dtype=np.bool_)
+        free = np.ones(len(ids), dtype=np.bool_)
         for agent_id, agent in self.agents.items():
             x, y = positions[agent_id]
             distance = np.where(free, np.hypot(middles[:, 0] - x, middles[:, 1] - y), np.inf)
-            nearest = int(np.argmin(distance))
-            free[nearest] = False
-            agent.segment = lane_ids[nearest]
-            self._hold(agent, lane_ids[nearest], now_s)
+            here = int(np.argmin(distance))
+            if distance[here] > STANDS_ON_M:  # on no segment's middle: the nearest lane
+                here = int(np.argmin(np.where(lane, distance, np.inf)))
+            free[here] = False
+            agent.segment = ids[here]
+            self._hold(agent, ids[here], now_s)
         return self.retry(now_s)
 
     def expire(self, now_s: float) -> None:

@@ -177,13 +177,15 @@ def near_pairs_minimum(
     return best
 
 
-def near_pairs(xs: FloatArray, ys: FloatArray, radius_m: FloatArray, cell_m: float) -> set[tuple[int, int]]:
-    """The pairs of rows (a < b) nearer than `cell_m` at some common sample (`near_pairs_minimum`)."""
+def near_pairs(xs: FloatArray, ys: FloatArray, radius_m: FloatArray, gap_m: float) -> set[tuple[int, int]]:
+    """The pairs of rows (a < b) whose distance minus summed radii is below `gap_m` at some common
+    sample (found as in `near_pairs_minimum`)."""
     n = xs.shape[0]
-    codes = [a * n + b for a, b, _, _ in _near_chunks(xs, ys, radius_m, cell_m)]
-    if not codes:
-        return set()
-    return {(int(c) // n, int(c) % n) for c in np.unique(np.concatenate(codes))}
+    near = np.zeros((n, n), dtype=np.bool_)  # marks, not a sort of every (pair, sample)
+    for a, b, gap, _ in _near_chunks(xs, ys, radius_m, 2.0 * float(radius_m.max()) + gap_m):
+        close = gap < gap_m
+        near[a[close], b[close]] = True
+    return {(int(a), int(b)) for a, b in np.argwhere(near)}
 
 
 def executed_motion(
@@ -239,6 +241,10 @@ def _matched(
     """`plan_t_s` with the caller's gaps filled: a report on a known plan, on its path (within
     `ON_PLAN_M`), gets the time of that point (monotone along each run of reports on one plan)."""
     taus = np.array(plan_t_s, dtype=np.float64, copy=True)
+    # never ahead of the plan: a report matched after its own time is a robot waiting at the head
+    # of a plan that has not begun (plan times are clamped at the ends), on the plan at its own time
+    early = np.isfinite(taus) & (taus > t_s)
+    taus[early] = t_s[early]
     index, current = 0, ""
     for i, plan_id in enumerate(plan_ids):
         if plan_id != current:
@@ -247,6 +253,9 @@ def _matched(
             continue
         times, points = plans[plan_id]
         if math.isfinite(taus[i]):
+            continue
+        if t_s[i] <= times[0] and xy_m[i, 0] == points[0, 0] and xy_m[i, 1] == points[0, 1]:
+            taus[i] = t_s[i]  # waiting at the head of a plan that has not begun
             continue
         if i and plan_ids[i - 1] == plan_id and xy_m[i, 0] == xy_m[i - 1, 0] and xy_m[i, 1] == xy_m[i - 1, 1]:
             taus[i] = taus[i - 1]  # standing where it stood (parked: thousands of reports): the same point

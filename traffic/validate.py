@@ -248,7 +248,7 @@ def _near_pairs(
         xs[row, inside] = np.interp(clock[inside], tr.t_s, tr.xy_m[:, 0])
         ys[row, inside] = np.interp(clock[inside], tr.t_s, tr.xy_m[:, 1])
     radius = np.array([radii_m[a] for a in ids], dtype=np.float64)
-    return near_pairs(xs, ys, radius, 2.0 * float(radius.max()) + pad_m)
+    return near_pairs(xs, ys, radius, pad_m)
 
 
 def _closest_approach(a: str, ta: Trajectory, b: str, tb: Trajectory, limit_m: float) -> Conflict | None:

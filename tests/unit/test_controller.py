@@ -265,6 +265,20 @@ def test_executed_motion_across_a_gap_to_a_parked_report_follows_the_plan_to_its
     assert validate([], trajectories={"a": chord, "b": neighbour}, radii_m={"a": 0.25, "b": 0.25})  # the old line
 
 
+def test_executed_motion_waits_at_the_head_of_a_plan_that_has_not_begun() -> None:
+    # a plan received at 2 s that begins at 10 s: the report at 2 s stands at its head and was
+    # matched to plan time 10 (ahead of its own time); with the next report 8.5 s later the
+    # motion was stretched over both and the robot left 8 s early (a conflict that never was)
+    times = np.array([10.0, 11.0])
+    points = np.array([[0.0, 0.0], [1.0, 0.0]])
+    t, p = executed_motion(
+        np.array([2.0, 10.5]), np.array([[0.0, 0.0], [0.5, 0.0]]), np.array([10.0, 10.5]), ["a", "a"],
+        {"a": (times, points)},
+    )
+    assert _at_time(t, p, 9.0) == pytest.approx((0.0, 0.0))
+    assert _at_time(t, p, 10.25) == pytest.approx((0.25, 0.0))
+
+
 def test_executed_motion_onto_a_new_plan_stands_then_follows_it() -> None:
     # parked at the end of plan a at (0, 0); plan b starts there from rest, leaves at 3 s
     a = (np.array([0.0, 1.0]), np.array([[-1.0, 0.0], [0.0, 0.0]]))

@@ -269,6 +269,34 @@ def test_the_traffic_core_runs_a_grid_layout_with_its_headway() -> None:
     assert summary.conflicts == 0 and summary.min_separation_margin_m >= 0.0
 
 
+def test_agents_on_junction_and_dock_cells_start_from_their_own_cell() -> None:
+    # 300 robots on the benchmark warehouse: start poses fill junction and dock cells too, and the
+    # core held each one's nearest *lane* cell instead, so its first plan began a cell away from it
+    # (the simulated robot jumped 1 m onto it; a real one would drive there unplanned)
+    grid = free_of(aisle_warehouse(seed=4))
+    layout = build_grid_layout(grid, resolution_m=1.0, robot_radius_m=0.25, navigation_error_m=0.1, n_agents=12,
+                               planner=False)  # fmt: skip
+    kinds = {"junction": [], "dock": [], "lane": []}
+    for segment_id, segment in layout.lanes.segments.items():
+        kind = "dock" if str(segment_id).startswith("dock:") else segment.kind
+        kinds[kind].append(segment_id)
+    rng = np.random.default_rng(4)
+    chosen = [str(s) for kind in ("junction", "dock", "lane") for s in rng.choice(kinds[kind], 4, replace=False)]
+    positions = {f"r{i + 1}": layout.lanes.midpoint(s) for i, s in enumerate(chosen)}
+    controller = TrafficController(
+        layout=layout, agent_ids=sorted(positions), params=MissionParams(missions_per_agent=1, seed=4),
+        robot_radius_m=0.25,
+    )  # fmt: skip
+    controller.handle(MissionStarted(positions=positions, now_s=0.0))
+    for agent_id, segment in zip(positions, chosen, strict=True):
+        agent = controller.dispatcher.agents[agent_id]
+        assert agent.segment == segment or agent.dispatch is not None
+        held = {str(r.segment_id) for r in controller.dispatcher.table.reservations(agent_id=agent_id)}
+        assert segment in held, (agent_id, segment, sorted(held)[:3])
+        if agent.dispatch is not None:
+            assert np.allclose(agent.dispatch.points_m[0], positions[agent_id]), agent_id
+
+
 def test_a_site_of_aisles_only_gets_aisle_docks_that_keep_it_connected() -> None:
     # margins of two cells: no dead end, no open floor; the docks are aisle cells that cut no part off
     grid = free_of(aisle_warehouse(seed=0, shelf_columns=4, shelf_rows=8, margin_cells=2))
