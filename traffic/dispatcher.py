@@ -37,6 +37,7 @@ parked; it keeps its dock).
 from __future__ import annotations
 
 import enum
+import json
 import math
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
@@ -1205,7 +1206,7 @@ class Dispatcher:
             if with_history
             else {},
             "replans": self.replans,
-            "rng": self.rng.bit_generator.state,
+            "rng": json.dumps(self.rng.bit_generator.state),  # its 128-bit integers as text (msgpack has 64)
             "start_margin": {"turnaround_s": list(self._turnaround), "needed_s": list(self._start_needed)},
         }  # fmt: skip
 
@@ -1240,7 +1241,8 @@ class Dispatcher:
             for a, parts in document.get("tracks", {}).items()
         }
         self.replans = int(document["replans"])
-        self.rng.bit_generator.state = document["rng"]
+        rng = document["rng"]
+        self.rng.bit_generator.state = json.loads(rng) if isinstance(rng, str) else rng
         margin = document.get("start_margin", {})  # a restarted host starts with what it measured
         self._turnaround.extend(float(x) for x in margin.get("turnaround_s", ()))
         self._start_needed.extend(float(x) for x in margin.get("needed_s", ()))

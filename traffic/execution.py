@@ -210,7 +210,8 @@ def executed_motion(
       and then stood at the end (a robot gets later only by standing still);
     - the second on a new plan whose path passes where the first report stood (a plan from rest at
       the old plan's end, or a re-plan that keeps the way driven): the agent stood there, then
-      followed the new plan as late as the second report says.
+      followed the new plan as late as the second report says (parked at the new plan's end, it
+      says nothing: as late as it must have been to stand where the first report stood, no later).
 
     Otherwise (a plan not known, a report off its plan) the motion between is the straight line.
     Every report is kept as it was; times are strictly increasing."""
@@ -305,11 +306,16 @@ def _between(
     joined = _latest_on_path(times, points, p0, tau1)
     if joined is None:
         return []
-    late_s = t1 - tau1
+    end_s = float(times[-1])
+    late_s, inside = t1 - tau1, (times > joined) & (times < tau1)
+    if tau1 >= end_s - 1e-9:  # parked at its end already: as late as it must have been, no later
+        late_s = max(0.0, t0 - joined)
+        if end_s + late_s > t1:
+            late_s = t1 - tau1
+        inside = (times > joined) & (times <= end_s)
     found: list[tuple[float, FloatArray]] = []
     if t0 < joined + late_s < t1:
         found.append((joined + late_s, p0))  # stood where it was until the new plan took it on
-    inside = (times > joined) & (times < tau1)
     found += [(float(tau + late_s), p) for tau, p in zip(times[inside], points[inside], strict=True)]
     return found
 

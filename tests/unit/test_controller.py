@@ -289,6 +289,12 @@ def test_executed_motion_onto_a_new_plan_stands_then_follows_it() -> None:
     )
     assert _at_time(t, p, 2.9) == pytest.approx((0.0, 0.0))  # still standing (the line: (0.47, 0.23))
     assert _at_time(t, p, 4.0) == pytest.approx((1.0, 0.0))  # plan b's corner
+    # the next report parked at plan b's end, 3 s after it: it left on time, not 3 s late
+    t3, p3 = executed_motion(
+        np.array([1.5, 8.0]), np.array([[0.0, 0.0], [1.0, 1.0]]), np.array([math.nan, math.nan]), ["a", "b"],
+        {"a": a, "b": b},
+    )
+    assert _at_time(t3, p3, 4.0) == pytest.approx((1.0, 0.0)) and _at_time(t3, p3, 6.0) == pytest.approx((1.0, 1.0))
     # a report off the new plan's path: nothing is assumed, the straight line
     t2, _ = executed_motion(
         np.array([1.5, 4.5]), np.array([[5.0, 5.0], [1.0, 0.5]]), np.array([math.nan, 4.5]), ["a", "b"],

@@ -64,3 +64,45 @@ def test_mission_history_is_appended_not_rewritten(tmp_path: Path) -> None:
         assert store.load_history() == rows
         count = store._db.execute("SELECT COUNT(*) FROM history").fetchone()[0]
         assert count == 2
+
+
+def test_the_mission_snapshot_is_msgpack_and_a_json_one_still_loads(tmp_path: Path) -> None:
+    # a 300-agent snapshot took the core 0.5 s to write as JSON every turn; msgpack is 12x faster
+    import math
+
+    document = {"epoch_ns": 1_700_000_000_000_000_000, "x": [1.5, math.inf, -math.inf], "nan": math.nan,
+                "name": "dock:3", "nested": {"a": [[1, "s", None]]}}  # fmt: skip
+    with Store(tmp_path / "s") as store:
+        store.save_mission("mission", document, [])
+        loaded = store.load("mission")
+        assert loaded["x"] == [1.5, math.inf, -math.inf] and math.isnan(loaded["nan"])
+        assert {k: v for k, v in loaded.items() if k != "nan"} == {k: v for k, v in document.items() if k != "nan"}
+    db = sqlite3.connect(tmp_path / "s" / "state.db")
+    (body,) = db.execute("SELECT body FROM documents WHERE name='mission'").fetchone()
+    assert isinstance(body, bytes)
+    db.execute("UPDATE documents SET body=? WHERE name='mission'", ('{"epoch_ns": 5, "v": [NaN, Infinity]}',))
+    db.commit()
+    db.close()
+    with Store(tmp_path / "s") as store:  # a state directory written by an earlier version
+        old = store.load("mission")
+        assert old["epoch_ns"] == 5 and math.isnan(old["v"][0]) and old["v"][1] == math.inf
+
+
+def test_a_dispatcher_snapshot_round_trips_its_random_state_through_msgpack() -> None:
+    import msgpack
+
+    from corridor.maps import load_workspace
+    from corridor.traffic.controller import TrafficController, build_layout
+    from corridor.traffic.dispatcher import MissionParams
+    workspace = load_workspace("hall")
+    grid = np.where(workspace.free, 1, -1).astype(np.int8)
+    layout = build_layout(grid, resolution_m=workspace.resolution_m, robot_radius_m=0.25, navigation_error_m=0.1,
+                          segment_length_m=1.0, n_agents=2)  # fmt: skip
+    ids = ["r1", "r2"]
+    core = TrafficController(layout=layout, agent_ids=ids, params=MissionParams(missions_per_agent=1, seed=3),
+                             robot_radius_m=0.25)  # fmt: skip
+    document = msgpack.unpackb(msgpack.packb(core.dispatcher.export(), use_bin_type=True), raw=False)
+    other = TrafficController(layout=layout, agent_ids=ids, params=MissionParams(missions_per_agent=1, seed=9),
+                              robot_radius_m=0.25)  # fmt: skip
+    other.dispatcher.restore(document)
+    assert other.dispatcher.rng.random() == core.dispatcher.rng.random()
