@@ -115,8 +115,8 @@ log = logging.getLogger(__name__)
 
 MISSION_DOC = "mission"
 MAP_DOC = "map"
-BATCH_MAX = 2048  # states handed to the core in one call
-STATES_PER_AGENT = 8  # states of one agent the inbox holds (its oldest go first: counted inbox_overflow)
+BATCH_MAX = 65536  # states taken from the inbox a turn: all of them (each checked and counted)
+STATES_PER_AGENT = 64  # states of one agent the inbox holds (its oldest go first: counted inbox_overflow)
 LAG_PROBE_S = 0.005
 
 SLOW_TURN_S = 0.25  # wall seconds: a core turn this long is logged (its plans' margin grows with it)
@@ -188,6 +188,7 @@ class FleetMetrics:
     state_latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=200_000))
     loop_lag_ms: deque[float] = field(default_factory=lambda: deque(maxlen=200_000))
     states_processed: int = 0  # = samples ever appended to state_latency_ms
+    states_superseded: int = 0  # checked states the core did not get: a newer one of the agent came in the same turn
     lag_samples: int = 0  # = samples ever appended to loop_lag_ms
     batches: int = 0
     inbox_dropped: int = 0
@@ -326,9 +327,9 @@ class FleetPhase:
                 len(access.components), len(access.narrow_gaps), an.max_error_m,
             )  # fmt: skip
         # subscribe now: once the host says "executing", states must reach it
-        # fair: one agent's flood evicts only its own states; fresh: a host that fell behind works on
-        # each agent's newest few (measured, 300 agents at 10 Hz: with 1,024 a sender the core worked
-        # on reports 30 s old and dropped 77 s of an agent's track at once)
+        # fair: one agent's flood evicts only its own states; fresh: a turn takes every state queued
+        # and hands the core each agent's newest (`_work`; measured, 300 agents at 10 Hz: with 1,024
+        # a sender, 2,048 a turn, the core worked on reports 30 s old and lost 77 s of a track at once)
         self.states = self.bus.subscribe_thread(self.keys.all_states, maxsize=65536, per_sender=STATES_PER_AGENT)
         self._inboxes.append(self.states)
         self._core_thread = threading.Thread(target=self._core_loop, name="traffic-core", daemon=True)
@@ -631,12 +632,23 @@ class FleetPhase:
         if extra is not None:
             outputs += core.handle(extra)
         stamps: list[int] = []
-        for received in batch:
+        inputs: list[Input | None] = []
+        newest: dict[str, int] = {}  # agent → index in `inputs` of its newest state
+        for received in batch:  # every state is checked (and a bad one counted) ...
             decoded = self._decode_state(received, self.now_s())
             if decoded is None:
                 continue
-            outputs += core.handle(decoded[0])
+            event = decoded[0]
+            if isinstance(event, StateArrived):
+                if event.agent_id in newest:
+                    inputs[newest[event.agent_id]] = None
+                    self.metrics.states_superseded += 1
+                newest[event.agent_id] = len(inputs)
+            inputs.append(event)
             stamps.append(decoded[1])
+        for event in inputs:  # ... the core gets each agent's newest: a turn's work is bounded by the fleet
+            if event is not None:
+                outputs += core.handle(event)
         if tick:
             now = self.now_s()
             outputs += self._presence(now)
@@ -848,8 +860,16 @@ class FleetPhase:
         while not self._core_stop.is_set():
             running = self._running.is_set()
             wait = max(next_tick - time.monotonic(), 0.0) if running else 0.5
-            batch = self.states.get_batch(max_items=BATCH_MAX, timeout_s=wait, newest=True)
-            self._run_calls()
+            try:
+                batch = self.states.get_batch(max_items=BATCH_MAX, timeout_s=wait)
+                self._run_calls()
+            except Exception as error:  # the thread must not die silently: the run fails and says why
+                log.exception("the traffic core's loop failed")
+                self.core_error = f"traffic core failed: {type(error).__name__}: {error}"
+                self._running.clear()
+                if self._on_finished is not None:
+                    self._on_finished()
+                continue
             if not self._running.is_set():
                 for received in batch:  # before the mission runs (or after it): checked and counted only
                     decoded = self._decode_state(received, self.now_s())

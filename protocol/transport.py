@@ -109,7 +109,6 @@ class LivelinessEvent:
 
 OVERFLOW = "inbox_overflow"  # the sender's share of the inbox was full: its oldest item went
 BACKLOG = "inbox_backlog"  # the event loop fell behind by more than the inbox holds: dropped on arrival
-SUPERSEDED = "inbox_superseded"  # a newer item of the same sender was taken instead (`ThreadInbox.get_batch`)
 
 
 class Inbox(Generic[T]):
@@ -313,10 +312,7 @@ class ThreadInbox(Generic[T]):
             self._woken = True
             self._ready.notify()
 
-    def get_batch(self, *, max_items: int, timeout_s: float, newest: bool = False) -> list[T]:
-        """Up to `max_items`, one per sender per round. `newest`: each sender's newest item only,
-        the older ones it queued are dropped (counted `SUPERSEDED`): a consumer that fell behind
-        works on fresh data, at most one item a sender a batch."""
+    def get_batch(self, *, max_items: int, timeout_s: float) -> list[T]:
         with self._ready:
             if not self._size and not self._woken:
                 self._ready.wait(max(timeout_s, 0.0))
@@ -328,11 +324,6 @@ class ThreadInbox(Generic[T]):
                 if not queue:
                     self._queues.pop(sender, None)
                     continue
-                if newest and len(queue) > 1:
-                    self.drops[(SUPERSEDED, sender)] += len(queue) - 1
-                    self._size -= len(queue) - 1
-                    while len(queue) > 1:
-                        queue.popleft()
                 out.append(queue.popleft())
                 self._size -= 1
                 if queue:

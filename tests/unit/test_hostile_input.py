@@ -267,20 +267,3 @@ def test_thread_inbox_is_fair_and_counts_every_drop() -> None:
     assert inbox.drops_by_sender() == {(OVERFLOW, "r1"): 4990}
     assert inbox.offered == inbox.delivered + inbox.dropped + inbox.qsize() == 5002
 
-
-def test_thread_inbox_hands_a_consumer_that_fell_behind_each_senders_newest() -> None:
-    # a host core whose turn took a second found 10 states of each of 300 agents waiting and worked
-    # through them oldest first: with `newest` it takes each agent's latest and counts the rest
-    from corridor.protocol.transport import SUPERSEDED, ThreadInbox
-
-    inbox: ThreadInbox[tuple[str, int]] = ThreadInbox(maxsize=100, per_sender=8, sender_of=lambda item: item[0])
-    for i in range(5):
-        inbox.push(("r1", i))
-        inbox.push(("r2", i))
-    inbox.push(("r3", 0))
-    assert sorted(inbox.get_batch(max_items=100, timeout_s=0.0, newest=True)) == [("r1", 4), ("r2", 4), ("r3", 0)]
-    assert inbox.drops_by_sender() == {(SUPERSEDED, "r1"): 4, (SUPERSEDED, "r2"): 4}
-    assert inbox.qsize() == 0 and inbox.offered == inbox.delivered + inbox.dropped == 11
-    inbox.push(("r1", 5))
-    assert inbox.get_batch(max_items=100, timeout_s=0.0, newest=True) == [("r1", 5)]  # keeping up: nothing dropped
-    assert inbox.dropped == 8
