@@ -920,11 +920,24 @@ class FleetPhase:
         )  # fmt: skip
 
     def close(self) -> None:
-        """End the core thread (after the summary)."""
+        """End the core thread (after the summary), then let go of the owner's callbacks: they are
+        bound methods of the host service, which holds this phase, a cycle that kept the core, its
+        layout and its table alive until a full garbage collection (`bench lifelong --compare` runs
+        one host after another in one process)."""
         self._core_stop.set()
         self.states.wake()
         if self._core_thread is not None:
             self._core_thread.join(timeout=10.0)
+            if self._core_thread.is_alive():  # still in a turn: it may call them yet (and holds this phase)
+                log.warning("the traffic core thread did not end within 10 s")
+                return
+        self.is_alive = self.next_seq = _phase_over
+        self.on_retired = self.on_resumed = None
+
+
+def _phase_over(*_: object) -> Any:
+    """What a closed phase calls instead of its owner's callbacks (a query answered late fails)."""
+    raise RuntimeError("the mission phase is over")
 
 
 def _task_list(base: Mapping[str, Any], tasks: Sequence[Task], counts: Mapping[str, int], error: str) -> TaskList:

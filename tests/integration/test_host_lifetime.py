@@ -1,0 +1,57 @@
+"""A finished host lets go of its mission phase (real Zenoh on loopback, real agent processes):
+`bench lifelong --compare` runs one host after another in one process."""
+
+from __future__ import annotations
+
+import asyncio
+import gc
+import threading
+import weakref
+from pathlib import Path
+
+from corridor.cli.bench_fleet import until_executing
+from corridor.host.config import HostConfig
+from corridor.host.fleet import FleetConfig
+from corridor.host.service import HostService
+from corridor.maps import load_workspace
+from corridor.protocol.transport import loopback_host_config, open_bus
+from corridor.traffic.exploration import ExplorationConfig
+from tests.integration.procs import corridor, reaped
+
+
+async def test_a_finished_host_frees_its_traffic_core_at_once_and_leaves_no_core_thread(
+    free_port: int, tmp_path: Path
+) -> None:
+    # was: the phase held bound methods of the service (is_alive, next_seq, on_resumed) and the
+    # service held the phase: a cycle that kept the core, its layout and table until a full garbage
+    # collection, which a process that just built them runs late (30 agents, 3 rows: 335 -> 366 -> 389 MB)
+    config = HostConfig(
+        fleet="lifetime", expected_agents=2, exploration=ExplorationConfig(n_agents=2, steps=0, seed=0),
+        startup_timeout_s=60.0, missions=FleetConfig(time_scale=20.0, serve=True), map_source="truth",
+        state_dir=str(tmp_path / "state"),
+    )  # fmt: skip
+    agents = corridor(
+        "agent", "--id", "b", "--count", "2", "--fleet", "lifetime", "--fleet-size", "2", "--port", str(free_port),
+        "--exit-with-parent",
+    )  # fmt: skip
+    with reaped(agents):
+        async with open_bus(loopback_host_config(free_port)) as bus:
+            service = HostService(bus=bus, workspace=load_workspace("hall"), config=config)
+            stop = asyncio.Event()
+            host = asyncio.create_task(service.run(stop))
+            try:
+                await until_executing(service, host, timeout_s=90.0)
+                await asyncio.sleep(1.0)  # the core thread runs turns, the queryables are up
+            finally:
+                stop.set()
+                summary = await host
+            assert summary.failure is None
+            assert service.fleet is not None
+            fleet, core = weakref.ref(service.fleet), weakref.ref(service.fleet.core)
+            gc.disable()  # freed by reference counting, not by a collection that happens to run
+        try:
+            del service, host
+            assert fleet() is None and core() is None, "the finished host's mission phase is still alive"
+        finally:
+            gc.enable()
+    assert [t.name for t in threading.enumerate() if t.name == "traffic-core"] == []
