@@ -864,11 +864,8 @@ class FleetPhase:
                 batch = self.states.get_batch(max_items=BATCH_MAX, timeout_s=wait)
                 self._run_calls()
             except Exception as error:  # the thread must not die silently: the run fails and says why
-                log.exception("the traffic core's loop failed")
-                self.core_error = f"traffic core failed: {type(error).__name__}: {error}"
-                self._running.clear()
-                if self._on_finished is not None:
-                    self._on_finished()
+                self._core_failed(error, "the traffic core's loop failed")
+                time.sleep(0.5)  # no hot loop if it fails again
                 continue
             if not self._running.is_set():
                 for received in batch:  # before the mission runs (or after it): checked and counted only
@@ -882,15 +879,18 @@ class FleetPhase:
             try:
                 ended = self._work(batch, tick)
             except Exception as error:  # the run fails and says why; the thread keeps serving calls
-                log.exception("the traffic core failed")
-                self.core_error = f"traffic core failed: {type(error).__name__}: {error}"
-                self._running.clear()
-                if self._on_finished is not None:
-                    self._on_finished()
+                self._core_failed(error, "the traffic core failed")
                 continue
             if ended and not said_finished and not self.config.until_stopped and self._on_finished is not None:
                 said_finished = True
                 self._on_finished()
+
+    def _core_failed(self, error: Exception, what: str) -> None:
+        log.exception("%s", what)
+        self.core_error = f"traffic core failed: {type(error).__name__}: {error}"
+        self._running.clear()
+        if self._on_finished is not None:
+            self._on_finished()
 
     async def _on_core(self, function: Callable[..., Any], *args: Any) -> Any:
         """Run `function(*args)` on the core thread and await its result."""
