@@ -862,11 +862,11 @@ class FleetPhase:
             wait = max(next_tick - time.monotonic(), 0.0) if running else 0.5
             try:
                 batch = self.states.get_batch(max_items=BATCH_MAX, timeout_s=wait)
-                self._run_calls()
             except Exception as error:  # the thread must not die silently: the run fails and says why
-                self._core_failed(error, "the traffic core's loop failed")
-                time.sleep(0.5)  # no hot loop if it fails again
-                continue
+                self._core_failed(error, "the traffic core's inbox failed")
+                batch = []
+                time.sleep(0.5)  # no hot loop if it fails again; the calls below are still served
+            self._run_calls()
             if not self._running.is_set():
                 for received in batch:  # before the mission runs (or after it): checked and counted only
                     decoded = self._decode_state(received, self.now_s())

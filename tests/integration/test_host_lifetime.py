@@ -55,3 +55,37 @@ async def test_a_finished_host_frees_its_traffic_core_at_once_and_leaves_no_core
         finally:
             gc.enable()
     assert [t.name for t in threading.enumerate() if t.name == "traffic-core"] == []
+
+
+async def test_a_traffic_core_that_fails_ends_the_run_with_a_failure_naming_it(free_port: int, tmp_path: Path) -> None:
+    # a failure in the core thread's own loop (outside a turn) killed the thread silently: the
+    # service ran on without a core until stopped, and said nothing of it
+    config = HostConfig(
+        fleet="broken", expected_agents=2, exploration=ExplorationConfig(n_agents=2, steps=0, seed=0),
+        startup_timeout_s=60.0, missions=FleetConfig(time_scale=20.0, serve=True), map_source="truth",
+        state_dir=str(tmp_path / "state"),
+    )  # fmt: skip
+    agents = corridor(
+        "agent", "--id", "b", "--count", "2", "--fleet", "broken", "--fleet-size", "2", "--port", str(free_port),
+        "--exit-with-parent",
+    )  # fmt: skip
+    with reaped(agents):
+        async with open_bus(loopback_host_config(free_port)) as bus:
+            service = HostService(bus=bus, workspace=load_workspace("hall"), config=config)
+            stop = asyncio.Event()
+            host = asyncio.create_task(service.run(stop))
+            try:
+                await until_executing(service, host, timeout_s=90.0)
+                assert service.fleet is not None
+
+                def broken(**_: object) -> list[object]:
+                    raise RuntimeError("inbox broken")
+
+                service.fleet.states.get_batch = broken  # type: ignore[method-assign]
+                async with asyncio.timeout(30):  # the run ends by itself, no stop needed
+                    summary = await asyncio.shield(host)
+            finally:
+                stop.set()
+                async with asyncio.timeout(30):  # (a dead core thread never answered the summary call)
+                    summary = await host
+    assert summary.failure is not None and "traffic core failed: RuntimeError: inbox broken" in summary.failure
