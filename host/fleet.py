@@ -646,9 +646,9 @@ class FleetPhase:
                 newest[event.agent_id] = len(inputs)
             inputs.append(event)
             stamps.append(decoded[1])
-        for event in inputs:  # ... the core gets each agent's newest: a turn's work is bounded by the fleet
-            if event is not None:
-                outputs += core.handle(event)
+        for kept in inputs:  # ... the core gets each agent's newest: a turn's work is bounded by the fleet
+            if kept is not None:
+                outputs += core.handle(kept)
         if tick:
             now = self.now_s()
             outputs += self._presence(now)

@@ -176,13 +176,11 @@ def _separations(trajectories: Mapping[str, Trajectory], radii_m: Mapping[str, f
         raise ValueError(f"no radius for agents {missing}")
     near = _near_pairs(ids, trajectories, radii_m)
     if near is not None:  # a large fleet: only pairs that came near at a sample (exact below)
-        found = []
-        for i, j in sorted(near):
-            a, b = ids[i], ids[j]
-            conflict = _closest_approach(a, trajectories[a], b, trajectories[b], radii_m[a] + radii_m[b])
-            if conflict is not None:
-                found.append(conflict)
-        return found
+        pairs = ((ids[i], ids[j]) for i, j in sorted(near))
+        approaches = (
+            _closest_approach(a, trajectories[a], b, trajectories[b], radii_m[a] + radii_m[b]) for a, b in pairs
+        )
+        return [c for c in approaches if c is not None]
     boxes = {
         agent: (
             trajectories[agent].xy_m.min(axis=0) - radii_m[agent],
