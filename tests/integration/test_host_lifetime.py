@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import gc
+import subprocess
 import threading
 import weakref
 from pathlib import Path
@@ -19,21 +20,27 @@ from corridor.traffic.exploration import ExplorationConfig
 from tests.integration.procs import corridor, reaped
 
 
+def _service_and_agents(fleet: str, free_port: int, tmp_path: Path) -> tuple[HostConfig, subprocess.Popen[str]]:
+    """A serving host's config and a process of two agents for it (hall, time scale 20)."""
+    config = HostConfig(
+        fleet=fleet, expected_agents=2, exploration=ExplorationConfig(n_agents=2, steps=0, seed=0),
+        startup_timeout_s=60.0, missions=FleetConfig(time_scale=20.0, serve=True), map_source="truth",
+        state_dir=str(tmp_path / "state"),
+    )  # fmt: skip
+    agents = corridor(
+        "agent", "--id", "b", "--count", "2", "--fleet", fleet, "--fleet-size", "2", "--port", str(free_port),
+        "--exit-with-parent",
+    )  # fmt: skip
+    return config, agents
+
+
 async def test_a_finished_host_frees_its_traffic_core_at_once_and_leaves_no_core_thread(
     free_port: int, tmp_path: Path
 ) -> None:
     # was: the phase held bound methods of the service (is_alive, next_seq, on_resumed) and the
     # service held the phase: a cycle that kept the core, its layout and table until a full garbage
     # collection, which a process that just built them runs late (30 agents, 3 rows: 335 -> 366 -> 389 MB)
-    config = HostConfig(
-        fleet="lifetime", expected_agents=2, exploration=ExplorationConfig(n_agents=2, steps=0, seed=0),
-        startup_timeout_s=60.0, missions=FleetConfig(time_scale=20.0, serve=True), map_source="truth",
-        state_dir=str(tmp_path / "state"),
-    )  # fmt: skip
-    agents = corridor(
-        "agent", "--id", "b", "--count", "2", "--fleet", "lifetime", "--fleet-size", "2", "--port", str(free_port),
-        "--exit-with-parent",
-    )  # fmt: skip
+    config, agents = _service_and_agents("lifetime", free_port, tmp_path)
     with reaped(agents):
         async with open_bus(loopback_host_config(free_port)) as bus:
             service = HostService(bus=bus, workspace=load_workspace("hall"), config=config)
@@ -60,15 +67,7 @@ async def test_a_finished_host_frees_its_traffic_core_at_once_and_leaves_no_core
 async def test_a_traffic_core_that_fails_ends_the_run_with_a_failure_naming_it(free_port: int, tmp_path: Path) -> None:
     # a failure in the core thread's own loop (outside a turn) killed the thread silently: the
     # service ran on without a core until stopped, and said nothing of it
-    config = HostConfig(
-        fleet="broken", expected_agents=2, exploration=ExplorationConfig(n_agents=2, steps=0, seed=0),
-        startup_timeout_s=60.0, missions=FleetConfig(time_scale=20.0, serve=True), map_source="truth",
-        state_dir=str(tmp_path / "state"),
-    )  # fmt: skip
-    agents = corridor(
-        "agent", "--id", "b", "--count", "2", "--fleet", "broken", "--fleet-size", "2", "--port", str(free_port),
-        "--exit-with-parent",
-    )  # fmt: skip
+    config, agents = _service_and_agents("broken", free_port, tmp_path)
     with reaped(agents):
         async with open_bus(loopback_host_config(free_port)) as bus:
             service = HostService(bus=bus, workspace=load_workspace("hall"), config=config)
