@@ -56,18 +56,9 @@ def match_on_plan(
     if stop - start < 2:
         dist = float(math.hypot(points_m[start, 0] - position_m[0], points_m[start, 1] - position_m[1]))
         return Lateness(lateness_s=float(now_s - times_s[start]), index=start, distance_m=dist)
-    a_pts = points_m[start : stop - 1]
-    b_pts = points_m[start + 1 : stop]
     t_a = times_s[start : stop - 1]
     t_b = times_s[start + 1 : stop]
-    d = b_pts - a_pts
-    length2 = (d * d).sum(axis=1)
-    p = np.array(position_m, dtype=np.float64)
-    moving = length2 > 1e-12
-    frac = np.zeros(len(d))
-    frac[moving] = np.clip(((p - a_pts[moving]) * d[moving]).sum(axis=1) / length2[moving], 0.0, 1.0)
-    nearest = a_pts + frac[:, None] * d
-    dist = np.hypot(nearest[:, 0] - p[0], nearest[:, 1] - p[1])
+    dist, frac, moving = _project(points_m[start:stop], np.array(position_m, dtype=np.float64))
     scheduled = np.where(moving, t_a + frac * (t_b - t_a), np.clip(now_s, t_a, t_b))
     best = float(dist.min())
     candidates = np.flatnonzero(dist <= best + 1e-6)
@@ -320,20 +311,26 @@ def _between(
     return found
 
 
+def _project(points: FloatArray, p: FloatArray) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+    """`p` projected on each piece (sample k to k+1) of a polyline: (distance, fraction along the
+    piece, whether the piece has length; a piece of zero length is a wait: fraction 0)."""
+    a = points[:-1]
+    d = points[1:] - a
+    length2 = (d * d).sum(axis=1)
+    moving = length2 > 1e-12
+    frac = np.zeros(len(d))
+    frac[moving] = np.clip(((p - a[moving]) * d[moving]).sum(axis=1) / length2[moving], 0.0, 1.0)
+    nearest = a + frac[:, None] * d
+    return np.hypot(nearest[:, 0] - p[0], nearest[:, 1] - p[1]), frac, moving
+
+
 def _latest_on_path(times: FloatArray, points: FloatArray, p: FloatArray, until_s: float) -> float | None:
     """The latest plan time ≤ `until_s` at which the plan passes within `ON_PLAN_M` of `p`."""
     if len(times) == 1:
         near = math.hypot(points[0, 0] - p[0], points[0, 1] - p[1]) <= ON_PLAN_M
         return float(times[0]) if near and times[0] <= until_s else None
-    a, b = points[:-1], points[1:]
     ta, tb = times[:-1], times[1:]
-    d = b - a
-    length2 = (d * d).sum(axis=1)
-    frac = np.zeros(len(d))
-    moving = length2 > 1e-12
-    frac[moving] = np.clip(((p - a[moving]) * d[moving]).sum(axis=1) / length2[moving], 0.0, 1.0)
-    nearest = a + frac[:, None] * d
-    dist = np.hypot(nearest[:, 0] - p[0], nearest[:, 1] - p[1])
+    dist, frac, moving = _project(points, p)
     # on a waiting piece (zero length) the robot may join at any time of the wait: its end
     scheduled = np.where(moving, ta + frac * (tb - ta), tb)
     scheduled = np.minimum(scheduled, np.where(ta <= until_s, until_s, -math.inf))
