@@ -1019,17 +1019,52 @@ class Dispatcher:
             return []
         segment = self._current_segment(agent, now_s)
         self.events.append(f"{agent_id}: late on {segment}, re-planning")
+        late = agent.dispatch
         self._truncate_history(agent, now_s)
         sent = self._blocked(agent, segment, now_s)
         dispatch = self._plan(agent, segment, now_s + self.start_margin_s)
         self.replans += 1
         if dispatch is None:  # it keeps holding its segment (see _blocked) and is retried
+            stop = self._stop_late(agent, late, segment, position)
             agent.status = AgentStatus.WAITING
             agent.ready_s = now_s
             agent.failed_version = self.table.version
-            self.resume_xy[agent_id] = position  # its next plan sets off from where it stands
-            return sent
+            # its next plan sets off from where it will stand
+            self.resume_xy[agent_id] = (float(stop.points_m[-1, 0]), float(stop.points_m[-1, 1]))
+            return [stop, *sent]
         return [self._from_where_it_is(agent, dispatch, now_s, position), *sent]
+
+    def _stop_late(self, agent: _Agent, late: Dispatch, segment: str, position: tuple[float, float]) -> Dispatch:
+        """The plan that stops a late agent which could not be re-planned on `segment`, the one it
+        holds now (`_blocked`). Without it, the robot drove on along the late plan, whose windows
+        were released, while the host took it for standing on `segment` (measured in process: a
+        robot parked on the late plan's dock while another one was sent into that dock's gate,
+        0.35 m from it). It follows the late plan to the segment's waiting point
+        (`traffic.motion`, where a plan ending there stops), or stops where it is when it is past
+        that point or has not set off yet."""
+        index = min(agent.matched_index, len(late.times_s) - 1)
+        scheduled_s = float(late.times_s[index])
+        on = (i for i, (s, t_in, t_out) in enumerate(late.windows) if str(s) == segment and t_in <= scheduled_s < t_out)
+        k = next(on, None)
+        if k is None or scheduled_s <= motion_start_s(late.times_s, late.points_m):
+            times, points = late.times_s[:1], np.array([position], dtype=np.float64)
+            windows: tuple[Window, ...] = ((segment, scheduled_s, math.inf),)
+        else:
+            windows = (*late.windows[:k], (segment, late.windows[k][1], math.inf))
+            hold_t, hold_xy = trajectory_of(self.lanes, windows, self.params.speed_mps)
+            stop_s, stop_xy = float(hold_t[-1]), hold_xy[-1]
+            if scheduled_s >= stop_s:  # past the waiting point: here
+                stop_s, stop_xy = scheduled_s, np.array(position, dtype=np.float64)
+            keep = late.times_s < stop_s - MERGE_TOL_S
+            times = np.concatenate([late.times_s[keep], [stop_s]])
+            points = np.vstack([late.points_m[keep], stop_xy[None, :]])
+        agent.plan_counter += 1
+        agent.dispatch = Dispatch(
+            agent_id=agent.agent_id, plan_id=f"{agent.agent_id}.w{agent.plan_counter}", mission_index=agent.completed,
+            goal=agent.goal, windows=windows, times_s=times, points_m=points,
+        )  # fmt: skip
+        agent.matched_index = 0
+        return agent.dispatch
 
     def _from_where_it_is(
         self, agent: _Agent, dispatch: Dispatch, now_s: float, position: tuple[float, float]

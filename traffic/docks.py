@@ -18,9 +18,11 @@ types: 14 docks in 9 parts, 6 of them alone, too few for the fleet; counted so, 
 A dock is two segments: the **gate** (`gate:N`, between the lane and the bay, one lane width long,
 in conflict with the lane segments before and after it: the way in and out passes within a body's
 length of their shared boundary, so nobody may be there meanwhile) and the **bay** (`dock:N`, where
-the agent parks, in conflict with nothing). In: before → gate → bay; out: bay → gate → after.
+the agent parks, in conflict with its gate only). In: before → gate → bay; out: bay → gate → after.
 Measured before the gate existed: an agent leaving its dock came 0.476 m (< one diameter) from one
-passing on the lane, in windows the table saw as disjoint.
+passing on the lane, in windows the table saw as disjoint. The gate's node, where an agent waits in
+it, is half a lane width from the bay: measured before the bay was in conflict with it, an agent
+stopped in the gate (cut before the bay another one stood on) stood 0.35 m from that one.
 
 The **way** of a dock is the straight line an agent drives in and out (`traffic.motion`): from the
 boundary of `before` and `after` through the gate's node to the bay, one lane width. A candidate is
@@ -183,7 +185,7 @@ def add_docks(
             bay = Segment(
                 segment_id=dock_id, kind="junction", length_m=width / 2.0, polyline_m=np.array([[x, y]]), node=dock_id
             )
-            lanes.add_segment(bay, successors=[gate_id], predecessors=[gate_id])
+            lanes.add_segment(bay, successors=[gate_id], predecessors=[gate_id], conflicting=[gate_id])
             docks.append(dock_id)
             placed.append((x, y))
             in_part[part_of[before]] += 1

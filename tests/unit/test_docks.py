@@ -71,7 +71,8 @@ def ways(typed: TypedLayout) -> list[tuple[str, str, str, np.ndarray]]:
     found = []
     for dock in typed.docks:
         (gate,) = lanes.successors(dock)
-        before, after = lanes.conflicting(gate)  # the lane segments beside it (both ways on a two-way lane)
+        # the lane segments beside it (both ways on a two-way lane), and its bay
+        before, after = (s for s in lanes.conflicting(gate) if s != dock)
         assert set(lanes.successors(gate)) - {dock} <= {before, after}
         assert after in lanes.successors(gate) and gate in lanes.successors(before)
         a, b = lanes.segments[str(before)].polyline_m, lanes.segments[str(after)].polyline_m
@@ -108,7 +109,8 @@ def test_dock_ways_keep_a_diameter_from_every_segment_the_gate_does_not_conflict
             legs = lanes.crossing_legs(segment_id)
             geometry[segment_id] = shapely.MultiLineString(list(legs)) if legs else shapely.Point(segment.polyline_m[0])
     for gate, before, after, way in ways(typed):
-        assert set(lanes.conflicting(gate)) == {before, after}
+        bays = {s for s in lanes.successors(gate) if str(s).startswith("dock:")}
+        assert set(lanes.conflicting(gate)) == {before, after, *bays} and len(bays) == 1  # and its bay
         line = shapely.LineString(way)
         for segment_id, shape in geometry.items():
             if segment_id not in (before, after):
@@ -211,7 +213,7 @@ def test_bays_beside_a_single_two_way_lane_are_entered_and_left_both_ways() -> N
     assert len(typed.docks) >= 7
     for dock in typed.docks:
         (gate,) = lanes.successors(dock)
-        before, after = lanes.conflicting(gate)
+        before, after = (s for s in lanes.conflicting(gate) if s != dock)
         assert lanes.segments[before].direction == "both"
         assert set(lanes.successors(gate)) == {dock, before, after}
         assert gate in lanes.successors(before) and gate in lanes.successors(after)
@@ -225,5 +227,5 @@ def test_maps_with_room_beside_one_way_lanes_get_no_two_way_bays(family: str, se
     assert len(typed.docks) == 14
     for dock in typed.docks:
         (gate,) = lanes.successors(dock)
-        before, _ = lanes.conflicting(gate)
+        before, _ = (s for s in lanes.conflicting(gate) if s != dock)
         assert lanes.segments[before].direction != "both"

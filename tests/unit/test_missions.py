@@ -8,6 +8,7 @@ from functools import cache
 
 import numpy as np
 import pytest
+import shapely
 
 from corridor.maps import load_workspace
 from corridor.traffic.lanes import LaneGraph, build_lanes
@@ -96,8 +97,10 @@ def test_docks_are_spurs_off_the_through_lanes() -> None:
         after = [s for s in lanes.successors(gate) if s != dock]
         before = [s for s in lanes.segment_ids() if gate in lanes.successors(s) and s != dock]
         assert len(after) == 1 and len(before) == 1 and lanes.segments[str(after[0])].kind == "lane"
-        assert set(lanes.conflicting(gate)) == {before[0], after[0]}  # the way in and out is near both
-        assert lanes.conflicting(dock) == ()  # a parked agent blocks nobody
+        assert set(lanes.conflicting(gate)) == {before[0], after[0], dock}  # the way in and out is near both
+        assert lanes.conflicting(dock) == (gate,)  # a parked agent blocks only its own gate
+        # who waits in the gate (on its node) would stand closer than a diameter to who parks in the bay
+        assert math.dist(lanes.segments[gate].polyline_m[0], lanes.segments[dock].polyline_m[0]) < 2 * RADIUS_M
     points = [lanes.segments[d].polyline_m[0] for d in docks]
     gaps = [math.dist(a, b) for i, a in enumerate(points) for b in points[i + 1 :]]
     assert min(gaps) >= 2 * lanes.lane_width_m - 1e-9
@@ -136,6 +139,45 @@ def test_late_agent_is_replanned_and_the_run_stays_conflict_free() -> None:
     now = run(dispatcher, plans, until_s=2000, hook=delay)
     assert delayed["done"] and dispatcher.replans >= 1
     assert dispatcher.missions_completed == 12
+    assert_no_conflict(dispatcher, now)
+
+
+def test_a_late_agent_that_cannot_be_replanned_is_stopped_on_the_segment_it_holds() -> None:
+    """Measured in process (30 agents, plans up to 2 s late): a late robot whose re-plan failed got
+    no plan, drove its late plan on to that plan's dock (its windows released) while the host
+    took it for standing on its segment, and another robot was sent into that dock's gate."""
+    dispatcher, positions = make_dispatcher(6, 2)
+    plans = {d.agent_id: d for d in dispatcher.start(positions, 0.0)}
+    seen: dict[str, object] = {}
+
+    def delay(now: float, current: dict[str, Dispatch]) -> list[Dispatch]:
+        d = current["r2"]
+        if seen or now < d.times_s[0] + 8.0:
+            return []
+        where = position(d, now - 6.0)  # 6 s behind its schedule
+        dispatcher.lateness_s("r2", where, now)
+        real_plan = dispatcher._plan
+        dispatcher._plan = lambda *a, **k: None  # type: ignore[method-assign]  # no way out now
+        try:
+            sent = dispatcher.on_late("r2", where, now)
+        finally:
+            dispatcher._plan = real_plan  # type: ignore[method-assign]
+        (stop,) = [s for s in sent if s.agent_id == "r2"]
+        segment = str(stop.windows[-1][0])
+        holds = [r for r in dispatcher.table.reservations(agent_id="r2") if math.isinf(r.t_out_s)]
+        assert [r.segment_id for r in holds] == [segment] and math.isinf(stop.windows[-1][2])
+        # it follows the late plan (no jump) and stops on the segment it holds, not at the late goal
+        assert math.dist(stop.points_m[-1], d.points_m[-1]) > 1.0
+        line = dispatcher.lanes.segments[segment].polyline_m
+        on = shapely.LineString(line) if len(line) > 1 else shapely.Point(line[0])
+        assert on.distance(shapely.Point(stop.points_m[-1])) < 1e-6
+        late_path = shapely.LineString(d.points_m)
+        assert max(late_path.distance(shapely.Point(p)) for p in stop.points_m) < 1e-6
+        seen.update(stop=stop)
+        return sent
+
+    now = run(dispatcher, plans, until_s=2000, hook=delay)
+    assert seen and dispatcher.missions_completed == 12  # retried from where it stopped
     assert_no_conflict(dispatcher, now)
 
 
