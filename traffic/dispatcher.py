@@ -196,7 +196,9 @@ class Dispatcher:
         self._trd: DensityTracker | None = None  # follows the table's change log (TrD, eq 19)
         self._trd_groups: Mapping[Any, Sequence[str]] | None = None
         self._exported: dict[str, tuple[Dispatch, dict[str, Any]]] = {}  # agent → its plan as last exported
-        self.resume_xy: dict[str, tuple[float, float]] = {}  # after a host restart: plan from where it stands
+        # where an agent stands off its segment's usual start (stopped late, or after a host
+        # restart): its next plan sets off from there (`_plan`)
+        self.resume_xy: dict[str, tuple[float, float]] = {}
         self._start_needed: deque[float] = deque(maxlen=START_SAMPLES)  # see `start_margin_s`
         self._turnaround: deque[float] = deque(maxlen=TURNAROUND_SAMPLES)
 
@@ -362,6 +364,13 @@ class Dispatcher:
         agent.dispatch = dispatch
         agent.status = AgentStatus.MOVING
         agent.matched_index = 0
+        # a robot that stands off its segment's usual start (stopped late, or held after a host
+        # restart) sets off from there; whatever plan it gets next, that place is then stale
+        # (measured in process: kept past a later plan, it sent a robot from a dock it had left
+        # long before across the lanes to the dock it stood on)
+        xy = self.resume_xy.pop(agent.agent_id, None)
+        if xy is not None and not prefix:
+            dispatch = self._from_where_it_is(agent, dispatch, t_start_s - self.start_margin_s, xy)
         return dispatch
 
     def _density_penalties(self, agent_id: str, t_start_s: float) -> Mapping[str, float] | None:
@@ -665,12 +674,7 @@ class Dispatcher:
                 self._retry_cursor = (order.index(agent) + 1) % len(order)
                 if agent.dispatch is not None:  # a stop-before plan: it is on its way to the pivot
                     self._truncate_history(agent, now_s)
-                dispatch = self._next_mission(agent, now_s)
-                xy = self.resume_xy.pop(agent.agent_id, None)
-                if dispatch is not None and xy is not None:
-                    dispatch = self._from_where_it_is(agent, dispatch, now_s, xy)
-                elif dispatch is None and xy is not None:
-                    self.resume_xy[agent.agent_id] = xy
+                dispatch = self._next_mission(agent, now_s)  # from where it stands (`_plan`)
                 if dispatch is not None:
                     sent.append(dispatch)
         active = [a for a in self.agents.values() if a.status not in FINAL]

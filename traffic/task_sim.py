@@ -157,23 +157,29 @@ class DelayedFleet(PerfectFleet):
         self.rng = np.random.default_rng(seed)
         self.offsets: dict[str, float] = {}
         self.in_flight: list[tuple[float, PlanToSend]] = []
+        self.last_arrival_s: dict[str, float] = {}
         self.now_s = 0.0
 
     def handle(self, event: object) -> list[object]:
         out = list(self.core.handle(event))  # type: ignore[arg-type]
         self.outputs += out
+        withheld: list[PlanWithheld] = []
         for o in list(out):
             if not isinstance(o, PlanToSend):
                 continue
-            arrives_s = self.now_s + float(self.rng.uniform(0.0, self.max_delay_s))
             d = o.dispatch
+            # a link delivers in order (Zenoh, one publisher): never before the agent's previous plan
+            drawn = self.now_s + float(self.rng.uniform(0.0, self.max_delay_s))
+            arrives_s = max(drawn, self.last_arrival_s.get(d.agent_id, 0.0))
             late_s = late_on_arrival_s(d, arrives_s)
             if self.withhold and not o.as_is and late_s > 0:
                 # the host's rule: a plan from rest that would arrive after its motion began stays back
-                held = PlanWithheld(agent_id=d.agent_id, plan_id=d.plan_id, late_s=late_s, now_s=self.now_s)
-                out += self.handle(held)
+                withheld.append(PlanWithheld(agent_id=d.agent_id, plan_id=d.plan_id, late_s=late_s, now_s=self.now_s))
                 continue
+            self.last_arrival_s[d.agent_id] = arrives_s
             self.in_flight.append((arrives_s, o))
+        for held in withheld:  # after the rest of the turn's plans are out, as the host does (`host.fleet`)
+            out += self.handle(held)
         return out
 
     def _deliver(self, t: float) -> None:
