@@ -317,9 +317,17 @@ class Dispatcher:
 
     def _plan(self, agent: _Agent, start: str, t_start_s: float, prefix: Sequence[Window] = ()) -> Dispatch | None:
         """Plan `agent` from `start` at `t_start_s` to its goal; on success its reservations are
-        replaced by prefix + plan atomically, on failure the table is left as it was."""
+        replaced by prefix + plan atomically, on failure the table is left as it was.
+
+        A robot that stands off the place a plan from `start` begins (`resume_xy`: stopped late,
+        placed beside its segment's middle, held after a host restart) first drives there: the
+        plan sets off later by that approach at the agent's speed (`_approach`)."""
         if not self._may_reach(agent, start, t_start_s):
             return None  # walled in by holds to ∞ that began already: SIPP would search in vain
+        xy = None if prefix else self.resume_xy.get(agent.agent_id)
+        approach_s = 0.0 if xy is None else math.dist(xy, self.lanes.midpoint(start)) / self.params.speed_mps
+        now_s = t_start_s - self.start_margin_s
+        t_start_s += approach_s
         plan = plan_sipp(
             self.lanes,
             self.table,
@@ -364,14 +372,27 @@ class Dispatcher:
         agent.dispatch = dispatch
         agent.status = AgentStatus.MOVING
         agent.matched_index = 0
-        # a robot that stands off its segment's usual start (stopped late, or held after a host
-        # restart) sets off from there; whatever plan it gets next, that place is then stale
-        # (measured in process: kept past a later plan, it sent a robot from a dock it had left
-        # long before across the lanes to the dock it stood on)
-        xy = self.resume_xy.pop(agent.agent_id, None)
-        if xy is not None and not prefix:
-            dispatch = self._from_where_it_is(agent, dispatch, t_start_s - self.start_margin_s, xy)
+        # whatever plan it gets, the place it stood is stale afterwards (measured in process: kept
+        # past a later plan, it sent a robot from a dock it had left long before across the lanes)
+        self.resume_xy.pop(agent.agent_id, None)
+        if xy is not None:
+            dispatch = agent.dispatch = self._approach(dispatch, now_s, xy, approach_s)
         return dispatch
+
+    @staticmethod
+    def _approach(dispatch: Dispatch, now_s: float, xy: tuple[float, float], approach_s: float) -> Dispatch:
+        """The plan from where the robot stands: it waits at `xy` from now, leaves `approach_s`
+        before the plan begins and reaches its first point at its first time (never ahead of it)."""
+        if math.dist(xy, dispatch.points_m[0]) < 1e-9:  # it stands where the plan begins
+            return dispatch
+        t0 = float(dispatch.times_s[0])
+        leave_s = max(now_s, t0 - approach_s)
+        times = [now_s, leave_s, *dispatch.times_s.tolist()]
+        points = [xy, xy, *dispatch.points_m.tolist()]
+        keep = [0, *(i for i in range(1, len(times)) if times[i] - times[i - 1] >= MERGE_TOL_S)]
+        return replace(
+            dispatch, times_s=np.array([times[i] for i in keep]), points_m=np.array([points[i] for i in keep])
+        )
 
     def _density_penalties(self, agent_id: str, t_start_s: float) -> Mapping[str, float] | None:
         """Eq (19)'s TrD term (`params.trd_weight` > 0): a penalty per segment entered, in seconds,
@@ -575,6 +596,8 @@ class Dispatcher:
         segment = min(lane_ids, key=lambda s: math.dist((x, y), self.lanes.midpoint(s)))
         self.events.append(f"{agent_id}: joined on {segment}")
         sent = self._blocked(agent, segment, now_s)
+        if math.dist((x, y), self.lanes.midpoint(segment)) > STANDS_ON_M:
+            self.resume_xy[agent_id] = (float(x), float(y))  # its first plan sets off from where it is
         agent.status = AgentStatus.WAITING
         agent.ready_s = now_s
         agent.failed_version = -1
@@ -625,9 +648,10 @@ class Dispatcher:
     def start(self, positions: Mapping[str, tuple[float, float]], now_s: float) -> list[Dispatch]:
         """Hold every agent's nearest free lane segment, or the segment it stands on (a grid cell of
         any kind: a junction, a dock), then hand out the first missions. Its first plan begins
-        there: a robot placed on a segment other than its own would be sent from where it is not
-        (measured: 300 robots on a one-cell-aisle grid, those on junction cells were given plans from
-        the next lane cell and jumped 1 m onto it)."""
+        where it stands: a robot placed on a segment other than its own would be sent from where it
+        is not (measured: 300 robots on a one-cell-aisle grid, those on junction cells were given
+        plans from the next lane cell and jumped 1 m onto it), and one beside its segment's middle
+        sets off from where it is (`resume_xy`), not from the middle."""
         ids = list(self.lanes.segments)
         middles = np.array([self.lanes.midpoint(s) for s in ids], dtype=np.float64).reshape(-1, 2)
         lane = np.array([self.lanes.segments[s].kind == "lane" for s in ids], dtype=np.bool_)
@@ -636,8 +660,9 @@ class Dispatcher:
             x, y = positions[agent_id]
             distance = np.where(free, np.hypot(middles[:, 0] - x, middles[:, 1] - y), np.inf)
             here = int(np.argmin(distance))
-            if distance[here] > STANDS_ON_M:  # on no segment's middle: the nearest lane
+            if distance[here] > STANDS_ON_M:  # on no segment's middle: the nearest lane, and
                 here = int(np.argmin(np.where(lane, distance, np.inf)))
+                self.resume_xy[agent_id] = (float(x), float(y))  # its first plan sets off from where it is
             free[here] = False
             agent.segment = ids[here]
             self._hold(agent, ids[here], now_s)
@@ -875,8 +900,8 @@ class Dispatcher:
         the time the host processes it: a backlog in the host is not the agent's lateness)."""
         now_s = t_s
         agent = self.agents[agent_id]
-        if agent.status != AgentStatus.MOVING or agent.dispatch is None:
-            return 0.0
+        if agent.status not in (AgentStatus.MOVING, AgentStatus.WAITING) or agent.dispatch is None:
+            return 0.0  # (waiting with a plan: it drives to where it stops, and may be late on the way)
         d = agent.dispatch
         match = match_on_plan(d.times_s, d.points_m, position, now_s, from_index=agent.matched_index)
         agent.matched_index = match.index
@@ -1017,9 +1042,11 @@ class Dispatcher:
         return list(sent.values())
 
     def on_late(self, agent_id: str, position: tuple[float, float], now_s: float) -> list[Dispatch]:
-        """Re-plan a late agent and the agents its presence now blocks (module docstring)."""
+        """Re-plan a late agent and the agents its presence now blocks (module docstring). One that
+        waits is late on the plan that takes it to where it stops (measured in process: 8.6 s late
+        on its way to a pivot, unchecked, through the segment another stood on)."""
         agent = self.agents[agent_id]
-        if agent.status != AgentStatus.MOVING or agent.dispatch is None:
+        if agent.status not in (AgentStatus.MOVING, AgentStatus.WAITING) or agent.dispatch is None:
             return []
         segment = self._current_segment(agent, now_s)
         self.events.append(f"{agent_id}: late on {segment}, re-planning")
