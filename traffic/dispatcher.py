@@ -315,7 +315,14 @@ class Dispatcher:
         taken |= {a.segment for a in self.agents.values() if a is not agent and a.status != AgentStatus.MOVING}
         return [d for d in self.docks if d not in taken and d != agent.segment]
 
-    def _plan(self, agent: _Agent, start: str, t_start_s: float, prefix: Sequence[Window] = ()) -> Dispatch | None:
+    def _plan(
+        self,
+        agent: _Agent,
+        start: str,
+        t_start_s: float,
+        prefix: Sequence[Window] = (),
+        on_start_since_s: float | None = None,
+    ) -> Dispatch | None:
         """Plan `agent` from `start` at `t_start_s` to its goal; on success its reservations are
         replaced by prefix + plan atomically, on failure the table is left as it was.
 
@@ -342,7 +349,10 @@ class Dispatcher:
         )
         if plan is None:
             return None
-        windows = tuple(prefix) + tuple(plan.windows)
+        first = plan.windows[0]
+        if on_start_since_s is not None and on_start_since_s < first[1]:  # it is (or will be) on `start` earlier
+            first = (first[0], on_start_since_s, first[2])
+        windows = (*prefix, first, *plan.windows[1:])
         from_rest = not prefix and agent.status in (AgentStatus.WAITING, AgentStatus.PARKED)
         agent.plan_counter += 1
         plan_id = f"{agent.agent_id}.m{agent.completed}.p{agent.plan_counter}"
@@ -1023,7 +1033,11 @@ class Dispatcher:
             victim = queue.pop(0)
             current[:] = [victim.agent_id]
             prefix, pivot = cuts[victim.agent_id]
-            dispatch = self._plan(victim, str(pivot[0]), pivot[1], prefix)
+            # from its pivot, but not before now: planned from the pivot's entry, long past for one
+            # that stood on it, SIPP sent it through windows the table had let go of (measured in
+            # process: a crossing 14 s in the past, over another robot's window there)
+            t_start_s = max(pivot[1], now_s + self.start_margin_s)
+            dispatch = self._plan(victim, str(pivot[0]), t_start_s, prefix, on_start_since_s=pivot[1])
             if dispatch is None:  # its cut plan (prefix + pivot window) is still reserved
                 cut_all(str(pivot[0]), victim.agent_id)
                 try:
