@@ -183,6 +183,7 @@ class Dispatcher:
         self.heuristics = HeuristicCache(lanes)
         self.history: list[Reservation] = []
         self.tracks: dict[str, list[tuple[Points, Points]]] = {a: [] for a in self.agents}
+        self._recorded_until: dict[str, float] = {}  # history and tracks are recorded up to here
         self.replans = 0
         self.events: list[str] = []
         self._reach_cache: dict[frozenset[str], dict[str, set[str]]] = {}
@@ -291,24 +292,25 @@ class Dispatcher:
 
     def _truncate_history(self, agent: _Agent, now_s: float) -> None:
         """Record the part of the agent's current plan that happened before now (windows and
-        trajectory)."""
+        trajectory) and was not recorded yet: a plan truncated again (a parked agent asked again
+        and again) or one that repeats a kept prefix added the same windows and samples each time
+        (measured: a parked agent's dock window once more at every attempt to plan it)."""
         if agent.dispatch is None:
             return
         d = agent.dispatch
-        before = d.times_s < now_s
+        since = self._recorded_until.get(agent.agent_id, -math.inf)
+        before = (d.times_s < now_s) & (d.times_s > since)
         if before.any():
             self.tracks.setdefault(agent.agent_id, []).append((d.times_s[before], d.points_m[before]))
         for segment, t_in, t_out in agent.dispatch.windows:
-            if t_in < now_s:
+            t_from, t_to = max(t_in, since), min(t_out, now_s)
+            if t_from < t_to:
                 self.history.append(
                     Reservation(
-                        segment_id=segment,
-                        agent_id=agent.agent_id,
-                        plan_id=agent.dispatch.plan_id,
-                        t_in_s=t_in,
-                        t_out_s=min(t_out, now_s),
+                        segment_id=segment, agent_id=agent.agent_id, plan_id=d.plan_id, t_in_s=t_from, t_out_s=t_to
                     )
                 )
+        self._recorded_until[agent.agent_id] = max(since, now_s)
 
     def _free_docks(self, agent: _Agent) -> list[str]:
         taken = {a.goal for a in self.agents.values() if a is not agent and a.status in ACTIVE}

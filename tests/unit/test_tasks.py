@@ -188,6 +188,42 @@ def test_a_saturated_service_with_late_plans_keeps_doing_tasks() -> None:
     assert run.longest_stall_s < STALL_S / 4 and run.failure is None, run
 
 
+def test_the_executed_history_records_each_moment_of_an_agent_once() -> None:
+    # a waiting agent is retried every second, and each attempt recorded the plan it stood on
+    # again from its start; a re-plan that keeps a prefix recorded the prefix again (measured, 30
+    # agents on the warehouse, plans up to 2 s late, 600 s: 2039 history rows, 1606 of them
+    # overlapping rows of the same agent; 738 and none once recorded once)
+    from corridor.traffic.task_sim import DelayedFleet
+
+    workspace = load_workspace("warehouse")
+    layout = build_layout(
+        np.where(workspace.free, 1, -1).astype(np.int8), resolution_m=workspace.resolution_m, robot_radius_m=0.25,
+        navigation_error_m=0.1, segment_length_m=1.0, n_agents=30,
+    )  # fmt: skip
+    ids = [f"r{i + 1}" for i in range(30)]
+    core = TrafficController(
+        layout=layout, agent_ids=ids, robot_radius_m=0.25, params=MissionParams(missions_per_agent=0, seed=1)
+    )
+    fleet = DelayedFleet(core, max_delay_s=2.0, seed=1, withhold=True)
+    fleet.handle(MissionStarted(positions=start_positions(layout, 30, seed=1), now_s=0.0))
+    rng = np.random.default_rng(2)
+    t = 0.0
+    while t < 300.0:
+        t += 1.0
+        for _ in range(30 - len(core.book.ready(t))):
+            submit(fleet, layout.docks[int(rng.integers(len(layout.docks)))], now_s=t)
+        fleet.step(t)
+    by_agent: dict[str, list[tuple[float, float]]] = {}
+    for r in core.dispatcher.history:
+        by_agent.setdefault(r.agent_id, []).append((r.t_in_s, r.t_out_s))
+    assert len(by_agent) == 30
+    for agent_id, rows in by_agent.items():
+        rows.sort()
+        overlaps = [(a, b) for a, b in zip(rows, rows[1:], strict=False) if b[0] < a[1] - 1e-9]
+        assert not overlaps, (agent_id, len(overlaps), overlaps[:3])
+    assert core.summary(t).conflicts == 0
+
+
 def test_cancel_a_lost_agent_requeues_and_the_book_survives_a_restore() -> None:
     core, fleet = serving(4)
     t = run_until(fleet, 0.0, 40.0)
