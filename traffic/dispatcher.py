@@ -974,16 +974,28 @@ class Dispatcher:
         return prefix, pivot
 
     def _stop_at_pivot(
-        self, victim: _Agent, prefix: list[Window], pivot: Window, until_s: float = math.inf
+        self,
+        victim: _Agent,
+        prefix: list[Window],
+        pivot: Window,
+        until_s: float = math.inf,
+        followed: Dispatch | None = None,
     ) -> Dispatch:
-        """The victim keeps its prefix and stays on the pivot until further notice (or `until_s`)."""
+        """The victim keeps its prefix and stays on the pivot until further notice (or `until_s`).
+        Its motion is the plan it `followed` up to the pivot's waiting point, or up to where it is
+        if it is past that point (`_stopped`)."""
         segment, t_in, _ = pivot
         self.table.release_agent(victim.agent_id)
         hold: tuple[Window, ...] = (*prefix, (segment, t_in, until_s))
         victim.plan_counter += 1
         plan_id = f"{victim.agent_id}.w{victim.plan_counter}"
         self.table.reserve_plan(victim.agent_id, plan_id, hold)
-        times, points = trajectory_of(self.lanes, hold, self.params.speed_mps)
+        if followed is None:
+            times, points = trajectory_of(self.lanes, hold, self.params.speed_mps)
+        else:
+            scheduled_s = float(followed.times_s[min(victim.matched_index, len(followed.times_s) - 1)])
+            here = followed.points_m[min(victim.matched_index, len(followed.times_s) - 1)]
+            times, points = self._stopped(followed, hold, scheduled_s, (float(here[0]), float(here[1])))
         victim.dispatch = Dispatch(
             agent_id=victim.agent_id, plan_id=plan_id, mission_index=victim.completed, goal=victim.goal,
             windows=hold, times_s=times, points_m=points,
@@ -1010,6 +1022,7 @@ class Dispatcher:
         cut is cut again further back). One that cannot even stop there (somebody is due on its
         pivot and cannot be cut) stops until that one comes and is retried before."""
         cuts: dict[str, tuple[list[Window], Window]] = {}
+        followed: dict[str, Dispatch] = {}  # the plan each victim follows (the one it was cut from)
         queue: list[_Agent] = []
         current: list[str] = []
         sent: dict[str, Dispatch] = {}
@@ -1020,7 +1033,10 @@ class Dispatcher:
                     continue
                 earlier = cuts.get(victim.agent_id)
                 windows = None if victim.dispatch is not None or earlier is None else [*earlier[0], earlier[1]]
+                was = victim.dispatch
                 cut = self._cut(victim, on, now_s, windows)
+                if cut is not None and was is not None:
+                    followed.setdefault(victim.agent_id, was)
                 if cut is not None:
                     cuts[victim.agent_id] = cut
                     sent.pop(victim.agent_id, None)  # a plan of this cascade it no longer has
@@ -1043,12 +1059,14 @@ class Dispatcher:
             if dispatch is None:  # its cut plan (prefix + pivot window) is still reserved
                 cut_all(str(pivot[0]), victim.agent_id)
                 try:
-                    dispatch = self._stop_at_pivot(victim, prefix, pivot)
+                    dispatch = self._stop_at_pivot(victim, prefix, pivot, followed=followed.get(victim.agent_id))
                 except ReservationConflict as conflict:  # someone starts on the pivot: stop until then
                     until = self._next_holder_s(victim.agent_id, str(pivot[0]), pivot[1])
                     self.events.append(f"{victim.agent_id}: can hold {pivot[0]} only until {until:.1f} s: {conflict}")
                     try:
-                        dispatch = self._stop_at_pivot(victim, prefix, pivot, until_s=until)
+                        dispatch = self._stop_at_pivot(
+                            victim, prefix, pivot, until_s=until, followed=followed.get(victim.agent_id)
+                        )
                     except (ReservationConflict, ValueError) as again:
                         self.events.append(f"{victim.agent_id}: cannot stop on {pivot[0]}: {again}")
                         continue
@@ -1098,13 +1116,7 @@ class Dispatcher:
             windows: tuple[Window, ...] = ((segment, scheduled_s, math.inf),)
         else:
             windows = (*late.windows[:k], (segment, late.windows[k][1], math.inf))
-            hold_t, hold_xy = trajectory_of(self.lanes, windows, self.params.speed_mps)
-            stop_s, stop_xy = float(hold_t[-1]), hold_xy[-1]
-            if scheduled_s >= stop_s:  # past the waiting point: here
-                stop_s, stop_xy = scheduled_s, np.array(position, dtype=np.float64)
-            keep = late.times_s < stop_s - MERGE_TOL_S
-            times = np.concatenate([late.times_s[keep], [stop_s]])
-            points = np.vstack([late.points_m[keep], stop_xy[None, :]])
+            times, points = self._stopped(late, windows, scheduled_s, position)
         agent.plan_counter += 1
         agent.dispatch = Dispatch(
             agent_id=agent.agent_id, plan_id=f"{agent.agent_id}.w{agent.plan_counter}", mission_index=agent.completed,
@@ -1112,6 +1124,24 @@ class Dispatcher:
         )  # fmt: skip
         agent.matched_index = 0
         return agent.dispatch
+
+    def _stopped(
+        self, followed: Dispatch, hold: Sequence[Window], scheduled_s: float, here: tuple[float, float]
+    ) -> tuple[Points, Points]:
+        """The motion of a robot on `followed` (at its time `scheduled_s`, at `here`) that stops at
+        the waiting point of `hold`'s last window: `followed`'s own samples up to there, so it goes
+        on as it was without a jump (a plan of its own, made from `hold`, leaves out the lane change
+        it may be making at the end of that segment: measured in process, a robot half-way through
+        the sideways step was off the new path and set off again from its head); past that point,
+        it stops where it is."""
+        hold_t, hold_xy = trajectory_of(self.lanes, hold, self.params.speed_mps)
+        stop_s, stop_xy = float(hold_t[-1]), hold_xy[-1]
+        if scheduled_s >= stop_s:  # past the waiting point: here
+            stop_s, stop_xy = scheduled_s, np.array(here, dtype=np.float64)
+        keep = followed.times_s < stop_s - MERGE_TOL_S
+        times = np.concatenate([followed.times_s[keep], [stop_s]])
+        points = np.vstack([followed.points_m[keep], stop_xy[None, :]])
+        return times, points
 
     def _from_where_it_is(
         self, agent: _Agent, dispatch: Dispatch, now_s: float, position: tuple[float, float]
