@@ -40,6 +40,17 @@ def hall_layout(n_agents: int = 6) -> Layout:
     )  # fmt: skip
 
 
+@cache
+def warehouse_layout() -> Layout:
+    """The built-in warehouse's lanes for a fleet of 30 (the saturated service runs)."""
+    workspace = load_workspace("warehouse")
+    grid = np.where(workspace.free, 1, -1).astype(np.int8)
+    return build_layout(
+        grid, resolution_m=workspace.resolution_m, robot_radius_m=0.25, navigation_error_m=0.1,
+        segment_length_m=1.0, n_agents=30,
+    )  # fmt: skip
+
+
 def serving(n_agents: int = 4, assignment: str = "arrival", **kw: object) -> tuple[TrafficController, PerfectFleet]:
     layout = hall_layout()
     ids = [f"r{i + 1}" for i in range(n_agents)]
@@ -175,11 +186,7 @@ def test_a_saturated_service_with_late_plans_keeps_doing_tasks() -> None:
     tasks, then none; seed 1: a stand-still of 11 waiting robots beside 19 idle parked ones)."""
     from corridor.traffic.task_sim import STALL_S
 
-    workspace = load_workspace("warehouse")
-    layout = build_layout(
-        np.where(workspace.free, 1, -1).astype(np.int8), resolution_m=workspace.resolution_m, robot_radius_m=0.25,
-        navigation_error_m=0.1, segment_length_m=1.0, n_agents=30,
-    )  # fmt: skip
+    layout = warehouse_layout()
     run = run_service(
         layout, n_agents=30, rate_per_min=0.0, duration_s=900.0, stops_per_task=1, seed=2, trd_weight=1.0,
         delivery_delay_s=2.0, withhold=True, backlog=30,
@@ -195,11 +202,7 @@ def test_the_executed_history_records_each_moment_of_an_agent_once() -> None:
     # overlapping rows of the same agent; 738 and none once recorded once)
     from corridor.traffic.task_sim import DelayedFleet
 
-    workspace = load_workspace("warehouse")
-    layout = build_layout(
-        np.where(workspace.free, 1, -1).astype(np.int8), resolution_m=workspace.resolution_m, robot_radius_m=0.25,
-        navigation_error_m=0.1, segment_length_m=1.0, n_agents=30,
-    )  # fmt: skip
+    layout = warehouse_layout()
     ids = [f"r{i + 1}" for i in range(30)]
     core = TrafficController(
         layout=layout, agent_ids=ids, robot_radius_m=0.25, params=MissionParams(missions_per_agent=0, seed=1)
