@@ -608,8 +608,6 @@ class Dispatcher:
         segment = min(lane_ids, key=lambda s: math.dist((x, y), self.lanes.midpoint(s)))
         self.events.append(f"{agent_id}: joined on {segment}")
         sent = self._blocked(agent, segment, now_s)
-        if math.dist((x, y), self.lanes.midpoint(segment)) > STANDS_ON_M:
-            self.resume_xy[agent_id] = (float(x), float(y))  # its first plan sets off from where it is
         agent.status = AgentStatus.WAITING
         agent.ready_s = now_s
         agent.failed_version = -1
@@ -662,8 +660,10 @@ class Dispatcher:
         any kind: a junction, a dock), then hand out the first missions. Its first plan begins
         where it stands: a robot placed on a segment other than its own would be sent from where it
         is not (measured: 300 robots on a one-cell-aisle grid, those on junction cells were given
-        plans from the next lane cell and jumped 1 m onto it), and one beside its segment's middle
-        sets off from where it is (`resume_xy`), not from the middle."""
+        plans from the next lane cell and jumped 1 m onto it). One beside its segment's middle is
+        still sent from the middle: a straight drive there from its start pose (`resume_xy`) cut
+        wall corners on explored maps (measured: 0.02 m and 0.16 m into a true obstacle), and an
+        approach planned in the AN is not built."""
         ids = list(self.lanes.segments)
         middles = np.array([self.lanes.midpoint(s) for s in ids], dtype=np.float64).reshape(-1, 2)
         lane = np.array([self.lanes.segments[s].kind == "lane" for s in ids], dtype=np.bool_)
@@ -672,9 +672,8 @@ class Dispatcher:
             x, y = positions[agent_id]
             distance = np.where(free, np.hypot(middles[:, 0] - x, middles[:, 1] - y), np.inf)
             here = int(np.argmin(distance))
-            if distance[here] > STANDS_ON_M:  # on no segment's middle: the nearest lane, and
+            if distance[here] > STANDS_ON_M:  # on no segment's middle: the nearest lane
                 here = int(np.argmin(np.where(lane, distance, np.inf)))
-                self.resume_xy[agent_id] = (float(x), float(y))  # its first plan sets off from where it is
             free[here] = False
             agent.segment = ids[here]
             self._hold(agent, ids[here], now_s)

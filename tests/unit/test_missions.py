@@ -119,26 +119,6 @@ def test_all_missions_complete_without_conflict() -> None:
     assert len(parked) == 6 and parked <= set(dispatcher.docks)
 
 
-def test_robots_beside_their_segments_middle_set_off_from_where_they_stand() -> None:
-    # the hall's start poses lie anywhere in the AN: the first plan began at the nearest lane
-    # segment's middle, up to metres from the robot (the simulated one jumped there)
-    dispatcher, positions = make_dispatcher(6, 1)
-    first = {d.agent_id: d for d in dispatcher.start(positions, 0.0)}
-    off = [a for a in positions if math.dist(positions[a], dispatcher.lanes.midpoint(dispatcher.agents[a].segment)) > 0.05]
-    assert off  # the case at hand: robots that do not stand on their segment's middle
-
-    def first_plans(now: float, current: dict[str, Dispatch]) -> list[Dispatch]:
-        for agent_id, d in current.items():
-            first.setdefault(agent_id, d)
-        return []
-
-    now = run(dispatcher, dict(first), until_s=2000, hook=first_plans)
-    assert set(first) == set(positions) and dispatcher.missions_completed == 6
-    for agent_id, d in first.items():
-        assert math.dist(d.points_m[0], positions[agent_id]) < 1e-9, agent_id
-    assert_no_conflict(dispatcher, now)
-
-
 def test_late_agent_is_replanned_and_the_run_stays_conflict_free() -> None:
     dispatcher, positions = make_dispatcher(6, 2)
     plans = {d.agent_id: d for d in dispatcher.start(positions, 0.0)}
