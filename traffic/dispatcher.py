@@ -329,8 +329,8 @@ class Dispatcher:
         replaced by prefix + plan atomically, on failure the table is left as it was.
 
         A robot that stands off the place a plan from `start` begins (`resume_xy`: stopped late,
-        placed beside its segment's middle, held after a host restart) first drives there: the
-        plan sets off later by that approach at the agent's speed (`_approach`)."""
+        or held after a host restart) first drives there: the plan sets off later by that approach
+        at the agent's speed (`_approach`)."""
         if not self._may_reach(agent, start, t_start_s):
             return None  # walled in by holds to ∞ that began already: SIPP would search in vain
         xy = None if prefix else self.resume_xy.get(agent.agent_id)
@@ -658,8 +658,8 @@ class Dispatcher:
     def start(self, positions: Mapping[str, tuple[float, float]], now_s: float) -> list[Dispatch]:
         """Hold every agent's nearest free lane segment, or the segment it stands on (a grid cell of
         any kind: a junction, a dock), then hand out the first missions. Its first plan begins
-        where it stands: a robot placed on a segment other than its own would be sent from where it
-        is not (measured: 300 robots on a one-cell-aisle grid, those on junction cells were given
+        on the segment it stands on: a robot placed on a segment other than its own would be sent
+        from where it is not (measured: 300 robots on a one-cell-aisle grid, those on junction cells were given
         plans from the next lane cell and jumped 1 m onto it). One beside its segment's middle is
         still sent from the middle: a straight drive there from its start pose (`resume_xy`) cut
         wall corners on explored maps (measured: 0.02 m and 0.16 m into a true obstacle), and an
