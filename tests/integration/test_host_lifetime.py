@@ -8,12 +8,14 @@ import gc
 import subprocess
 import threading
 import weakref
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 from pathlib import Path
 
 from corridor.cli.bench_fleet import until_executing
 from corridor.host.config import HostConfig
 from corridor.host.fleet import FleetConfig
-from corridor.host.service import HostService
+from corridor.host.service import HostService, HostSummary
 from corridor.maps import load_workspace
 from corridor.protocol.transport import loopback_host_config, open_bus
 from corridor.traffic.exploration import ExplorationConfig
@@ -34,6 +36,25 @@ def _service_and_agents(fleet: str, free_port: int, tmp_path: Path) -> tuple[Hos
     return config, agents
 
 
+@asynccontextmanager
+async def _executing(
+    config: HostConfig, free_port: int
+) -> AsyncIterator[tuple[HostService, asyncio.Task[HostSummary], asyncio.Event]]:
+    """The host on a loopback bus, running and executing: (service, its run task, the stop event).
+    A run the test did not end is stopped on the way out."""
+    async with open_bus(loopback_host_config(free_port)) as bus:
+        service = HostService(bus=bus, workspace=load_workspace("hall"), config=config)
+        stop = asyncio.Event()
+        host = asyncio.create_task(service.run(stop))
+        try:
+            await until_executing(service, host, timeout_s=90.0)
+            yield service, host, stop
+        finally:
+            if not host.done():
+                stop.set()
+                await asyncio.wait({host}, timeout=30)
+
+
 async def test_a_finished_host_frees_its_traffic_core_at_once_and_leaves_no_core_thread(
     free_port: int, tmp_path: Path
 ) -> None:
@@ -42,12 +63,8 @@ async def test_a_finished_host_frees_its_traffic_core_at_once_and_leaves_no_core
     # collection, which a process that just built them runs late (30 agents, 3 rows: 335 -> 366 -> 389 MB)
     config, agents = _service_and_agents("lifetime", free_port, tmp_path)
     with reaped(agents):
-        async with open_bus(loopback_host_config(free_port)) as bus:
-            service = HostService(bus=bus, workspace=load_workspace("hall"), config=config)
-            stop = asyncio.Event()
-            host = asyncio.create_task(service.run(stop))
+        async with _executing(config, free_port) as (service, host, stop):
             try:
-                await until_executing(service, host, timeout_s=90.0)
                 await asyncio.sleep(1.0)  # the core thread runs turns, the queryables are up
             finally:
                 stop.set()
@@ -69,12 +86,8 @@ async def test_a_traffic_core_that_fails_ends_the_run_with_a_failure_naming_it(f
     # service ran on without a core until stopped, and said nothing of it
     config, agents = _service_and_agents("broken", free_port, tmp_path)
     with reaped(agents):
-        async with open_bus(loopback_host_config(free_port)) as bus:
-            service = HostService(bus=bus, workspace=load_workspace("hall"), config=config)
-            stop = asyncio.Event()
-            host = asyncio.create_task(service.run(stop))
+        async with _executing(config, free_port) as (service, host, stop):
             try:
-                await until_executing(service, host, timeout_s=90.0)
                 assert service.fleet is not None
 
                 def broken(**_: object) -> list[object]:
