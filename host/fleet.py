@@ -38,8 +38,7 @@ import logging
 import queue
 import threading
 import time
-from collections import deque
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -109,7 +108,7 @@ from corridor.traffic.roadmap import PlanningError
 from corridor.traffic.tasks import Task
 from corridor.traffic.world import Workspace
 
-__all__ = ["MAP_DOC", "MISSION_DOC", "FleetConfig", "FleetMetrics", "FleetPhase", "FleetSummary", "Layout"]
+__all__ = ["MAP_DOC", "MISSION_DOC", "FleetConfig", "FleetMetrics", "FleetPhase", "FleetSummary", "Layout", "SampleRing"]
 
 log = logging.getLogger(__name__)
 
@@ -181,12 +180,53 @@ class FleetSummary:
     start_margin_s: float = 0.0  # the start margin at the end (measured: turn-around, late starts)
 
 
+class SampleRing:
+    """The newest `capacity` samples of a measurement, in memory that does not grow: a float64 ring
+    allocated and written through once at construction (a deque of floats of the same bound grows by
+    32 bytes a sample until it is full: at 200 lag samples a second, 6 MB over a host's first 17
+    minutes, which a soak reads as a leak). `count` is every sample ever added; `newest(n)` the
+    last min(n, kept) in order. Appends come from one thread, reads from another: a lock."""
+
+    __slots__ = ("_buffer", "_lock", "count")
+
+    def __init__(self, capacity: int) -> None:
+        if capacity <= 0:
+            raise ValueError(f"capacity must be positive, got {capacity}")
+        self._buffer = np.full(capacity, np.nan)  # written: its pages are resident from the start
+        self._lock = threading.Lock()
+        self.count = 0
+
+    def __len__(self) -> int:
+        return min(self.count, len(self._buffer))
+
+    def append(self, value: float) -> None:
+        with self._lock:
+            self._buffer[self.count % len(self._buffer)] = value
+            self.count += 1
+
+    def extend(self, values: Sequence[float]) -> None:
+        for value in values:
+            self.append(value)
+
+    def newest(self, n: int) -> list[float]:
+        with self._lock:
+            n = min(max(n, 0), len(self))
+            if n == 0:
+                return []
+            end = self.count % len(self._buffer)
+            index = np.arange(end - n, end) % len(self._buffer)
+            return self._buffer[index].tolist()
+
+    def __iter__(self) -> Iterator[float]:
+        return iter(self.newest(len(self)))
+
+
 @dataclass(slots=True)
 class FleetMetrics:
-    """What the shell measures while it runs (bounded: the newest samples only)."""
+    """What the shell measures while it runs (bounded: the newest samples only, in fixed memory)."""
 
-    state_latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=200_000))
-    loop_lag_ms: deque[float] = field(default_factory=lambda: deque(maxlen=200_000))
+    state_latency_ms: SampleRing = field(default_factory=lambda: SampleRing(200_000))
+    loop_lag_ms: SampleRing = field(default_factory=lambda: SampleRing(200_000))
     states_processed: int = 0  # = samples ever appended to state_latency_ms
     states_superseded: int = 0  # checked states the core did not get: a newer one of the agent came in the same turn
     lag_samples: int = 0  # = samples ever appended to loop_lag_ms
@@ -664,9 +704,7 @@ class FleetPhase:
         if tick:  # after the plans are out: the validator is the core's longest computation
             self._apply(core.handle(RollingVerdict(now_s=self.now_s())))
         done_ns = time.time_ns()
-        latency = self.metrics.state_latency_ms
-        for stamp in stamps:
-            latency.append((done_ns - stamp) * 1e-6)
+        self.metrics.state_latency_ms.extend([(done_ns - stamp) * 1e-6 for stamp in stamps])
         self.metrics.states_processed += len(stamps)
         self.metrics.batches += 1
         if tick and self.recorder is not None and self.layout is not None:

@@ -132,10 +132,8 @@ def _percentile(values: list[float], q: float) -> float:
 
 
 def _tail(values: Any, since_count: int, total_count: int) -> list[float]:
-    """The samples appended after the counter read `since_count` (the deque keeps the newest)."""
-    new = max(total_count - since_count, 0)
-    items = list(values)
-    return items[len(items) - min(new, len(items)) :] if new else []
+    """The samples appended after the counter read `since_count` (the ring keeps the newest)."""
+    return values.newest(total_count - since_count)
 
 
 async def _plan_requests(bus: Any, keys: Any, workspace: Any, stop: asyncio.Event, seed: int) -> list[float]:

@@ -297,7 +297,7 @@ async def _row(
                 if not stalled and finals["done"] == 0 and counts["submitted"]:
                     stalled = f"stalled: no task done in {elapsed:.0f} s wall ({counts['submitted']} submitted)"
                     log.error("%s", stalled)
-            lag_ms = list(fleet.metrics.loop_lag_ms)[-max(fleet.metrics.lag_samples - lag0, 0) :]
+            lag_ms = fleet.metrics.loop_lag_ms.newest(fleet.metrics.lag_samples - lag0)
             late = (_rss_mb(), _dir_mb(state_dir))
             samples.append(_sample(elapsed, finals["done"], len(waiting), state_dir))
         finally:
