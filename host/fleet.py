@@ -108,7 +108,9 @@ from corridor.traffic.roadmap import PlanningError
 from corridor.traffic.tasks import Task
 from corridor.traffic.world import Workspace
 
-__all__ = ["MAP_DOC", "MISSION_DOC", "FleetConfig", "FleetMetrics", "FleetPhase", "FleetSummary", "Layout", "SampleRing"]
+__all__ = [
+    "MAP_DOC", "MISSION_DOC", "FleetConfig", "FleetMetrics", "FleetPhase", "FleetSummary", "Layout", "SampleRing",
+]
 
 log = logging.getLogger(__name__)
 
