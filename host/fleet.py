@@ -210,17 +210,16 @@ class SampleRing:
         for value in values:
             self.append(value)
 
-    def newest(self, n: int) -> list[float]:
+    def newest(self, n: int) -> np.ndarray:
+        """A copy of the last min(n, kept) samples, oldest first (an array: a list of 200,000
+        Python floats is 6 MB more that the allocator keeps, and a soak's last sample saw it)."""
         with self._lock:
             n = min(max(n, 0), len(self))
-            if n == 0:
-                return []
             end = self.count % len(self._buffer)
-            index = np.arange(end - n, end) % len(self._buffer)
-            return self._buffer[index].tolist()
+            return self._buffer[np.arange(end - n, end) % len(self._buffer)]
 
     def __iter__(self) -> Iterator[float]:
-        return iter(self.newest(len(self)))
+        return iter(self.newest(len(self)).tolist())
 
 
 @dataclass(slots=True)

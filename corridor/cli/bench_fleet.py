@@ -33,6 +33,7 @@ import math
 import socket
 import sys
 import time
+from collections.abc import Sequence
 from typing import Any
 
 from corridor.cli.main import UsageError
@@ -125,13 +126,13 @@ def free_port() -> int:
         return int(sock.getsockname()[1])
 
 
-def _percentile(values: list[float], q: float) -> float:
+def _percentile(values: Sequence[float], q: float) -> float:
     import numpy as np
 
-    return float(np.percentile(np.asarray(values), q)) if values else math.nan
+    return float(np.percentile(np.asarray(values), q)) if len(values) else math.nan
 
 
-def _tail(values: Any, since_count: int, total_count: int) -> list[float]:
+def _tail(values: Any, since_count: int, total_count: int) -> Sequence[float]:
     """The samples appended after the counter read `since_count` (the ring keeps the newest)."""
     return values.newest(total_count - since_count)
 

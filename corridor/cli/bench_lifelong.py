@@ -45,6 +45,7 @@ import resource
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -103,10 +104,10 @@ def write_movingai_warehouse() -> str:
     return str(path)
 
 
-def _percentile(values: list[float], q: float) -> float:
+def _percentile(values: Sequence[float], q: float) -> float:
     import numpy as np
 
-    return float(np.percentile(np.asarray(values), q)) if values else math.nan
+    return float(np.percentile(np.asarray(values), q)) if len(values) else math.nan
 
 
 def _rss_mb() -> float:
@@ -297,9 +298,9 @@ async def _row(
                 if not stalled and finals["done"] == 0 and counts["submitted"]:
                     stalled = f"stalled: no task done in {elapsed:.0f} s wall ({counts['submitted']} submitted)"
                     log.error("%s", stalled)
-            lag_ms = fleet.metrics.loop_lag_ms.newest(fleet.metrics.lag_samples - lag0)
             late = (_rss_mb(), _dir_mb(state_dir))
             samples.append(_sample(elapsed, finals["done"], len(waiting), state_dir))
+            lag_ms = fleet.metrics.loop_lag_ms.newest(fleet.metrics.lag_samples - lag0)  # after: it allocates
         finally:
             stop.set()
             summary = await host

@@ -11,14 +11,14 @@ from corridor.host.fleet import FleetMetrics, SampleRing
 
 def test_newest_in_order_across_the_wrap() -> None:
     ring = SampleRing(5)
-    assert ring.newest(3) == [] and len(ring) == 0
+    assert len(ring.newest(3)) == 0 and len(ring) == 0
     ring.extend([1.0, 2.0, 3.0])
-    assert ring.newest(2) == [2.0, 3.0] and ring.newest(10) == [1.0, 2.0, 3.0]
+    assert ring.newest(2).tolist() == [2.0, 3.0] and ring.newest(10).tolist() == [1.0, 2.0, 3.0]
     ring.extend([4.0, 5.0, 6.0, 7.0])  # 1 and 2 are gone
     assert ring.count == 7 and len(ring) == 5
     assert list(ring) == [3.0, 4.0, 5.0, 6.0, 7.0]
-    assert ring.newest(3) == [5.0, 6.0, 7.0]
-    assert ring.newest(0) == [] and ring.newest(-4) == []
+    assert ring.newest(3).tolist() == [5.0, 6.0, 7.0]
+    assert len(ring.newest(0)) == 0 and len(ring.newest(-4)) == 0
 
 
 def test_capacity_must_be_positive() -> None:
@@ -40,4 +40,4 @@ def test_memory_does_not_grow_with_samples() -> None:
     finally:
         tracemalloc.stop()
     assert after - before < 64_000, f"grew by {after - before} bytes"
-    assert metrics.loop_lag_ms.newest(2) == [99.998, 99.999]
+    assert metrics.loop_lag_ms.newest(2).tolist() == [99.998, 99.999]
