@@ -979,10 +979,11 @@ class Dispatcher:
         pivot: Window,
         until_s: float = math.inf,
         followed: Dispatch | None = None,
+        not_before_s: float = -math.inf,
     ) -> Dispatch:
         """The victim keeps its prefix and stays on the pivot until further notice (or `until_s`).
-        Its motion is the plan it `followed` up to the pivot's waiting point, or up to where it is
-        if it is past that point (`_stopped`)."""
+        Its motion is the plan it `followed` up to the pivot's waiting point, or further on the
+        pivot when it will be past that point by `not_before_s` (`_stopped`)."""
         segment, t_in, _ = pivot
         self.table.release_agent(victim.agent_id)
         hold: tuple[Window, ...] = (*prefix, (segment, t_in, until_s))
@@ -994,7 +995,8 @@ class Dispatcher:
         else:
             scheduled_s = float(followed.times_s[min(victim.matched_index, len(followed.times_s) - 1)])
             here = followed.points_m[min(victim.matched_index, len(followed.times_s) - 1)]
-            times, points = self._stopped(followed, hold, scheduled_s, (float(here[0]), float(here[1])))
+            here_xy = (float(here[0]), float(here[1]))
+            times, points = self._stopped(followed, hold, scheduled_s, here_xy, not_before_s=not_before_s)
         victim.dispatch = Dispatch(
             agent_id=victim.agent_id, plan_id=plan_id, mission_index=victim.completed, goal=victim.goal,
             windows=hold, times_s=times, points_m=points,
@@ -1042,6 +1044,7 @@ class Dispatcher:
                     if victim not in queue:
                         queue.append(victim)
 
+        reaches_s = now_s + self.start_margin_s  # no plan made now reaches its robot before
         cut_all(segment, blocker.agent_id)
         self._hold(blocker, segment, now_s)
         rounds = 0
@@ -1058,13 +1061,16 @@ class Dispatcher:
             if dispatch is None:  # its cut plan (prefix + pivot window) is still reserved
                 cut_all(str(pivot[0]), victim.agent_id)
                 try:
-                    dispatch = self._stop_at_pivot(victim, prefix, pivot, followed=followed.get(victim.agent_id))
+                    dispatch = self._stop_at_pivot(
+                        victim, prefix, pivot, followed=followed.get(victim.agent_id), not_before_s=reaches_s
+                    )
                 except ReservationConflict as conflict:  # someone starts on the pivot: stop until then
                     until = self._next_holder_s(victim.agent_id, str(pivot[0]), pivot[1])
                     self.events.append(f"{victim.agent_id}: can hold {pivot[0]} only until {until:.1f} s: {conflict}")
                     try:
                         dispatch = self._stop_at_pivot(
-                            victim, prefix, pivot, until_s=until, followed=followed.get(victim.agent_id)
+                            victim, prefix, pivot, until_s=until, followed=followed.get(victim.agent_id),
+                            not_before_s=reaches_s,
                         )
                     except (ReservationConflict, ValueError) as again:
                         self.events.append(f"{victim.agent_id}: cannot stop on {pivot[0]}: {again}")
@@ -1089,7 +1095,7 @@ class Dispatcher:
         dispatch = self._plan(agent, segment, now_s + self.start_margin_s)
         self.replans += 1
         if dispatch is None:  # it keeps holding its segment (see _blocked) and is retried
-            stop = self._stop_late(agent, late, segment, position)
+            stop = self._stop_late(agent, late, segment, position, not_before_s=now_s + self.start_margin_s)
             agent.status = AgentStatus.WAITING
             agent.ready_s = now_s
             agent.failed_version = self.table.version
@@ -1098,7 +1104,9 @@ class Dispatcher:
             return [stop, *sent]
         return [self._from_where_it_is(agent, dispatch, now_s, position), *sent]
 
-    def _stop_late(self, agent: _Agent, late: Dispatch, segment: str, position: tuple[float, float]) -> Dispatch:
+    def _stop_late(
+        self, agent: _Agent, late: Dispatch, segment: str, position: tuple[float, float], *, not_before_s: float
+    ) -> Dispatch:
         """The plan that stops a late agent which could not be re-planned on `segment`, the one it
         holds now (`_blocked`). Without it, the robot drove on along the late plan, whose windows
         were released, while the host took it for standing on `segment` (measured in process: a
@@ -1115,7 +1123,7 @@ class Dispatcher:
             windows: tuple[Window, ...] = ((segment, scheduled_s, math.inf),)
         else:
             windows = (*late.windows[:k], (segment, late.windows[k][1], math.inf))
-            times, points = self._stopped(late, windows, scheduled_s, position)
+            times, points = self._stopped(late, windows, scheduled_s, position, not_before_s=not_before_s)
         agent.plan_counter += 1
         agent.dispatch = Dispatch(
             agent_id=agent.agent_id, plan_id=f"{agent.agent_id}.w{agent.plan_counter}", mission_index=agent.completed,
@@ -1125,18 +1133,41 @@ class Dispatcher:
         return agent.dispatch
 
     def _stopped(
-        self, followed: Dispatch, hold: Sequence[Window], scheduled_s: float, here: tuple[float, float]
+        self,
+        followed: Dispatch,
+        hold: Sequence[Window],
+        scheduled_s: float,
+        here: tuple[float, float],
+        *,
+        not_before_s: float = -math.inf,
     ) -> tuple[Points, Points]:
         """The motion of a robot on `followed` (at its time `scheduled_s`, at `here`) that stops at
         the waiting point of `hold`'s last window: `followed`'s own samples up to there, so it goes
         on as it was without a jump (a plan of its own, made from `hold`, leaves out the lane change
         it may be making at the end of that segment: measured in process, a robot half-way through
-        the sideways step was off the new path and set off again from its head); past that point,
-        it stops where it is."""
+        the sideways step was off the new path and set off again from its head).
+
+        The plan reaches the robot at `not_before_s` at the earliest (now + the start margin), and
+        the robot drives on along `followed` until then. A stop point it has passed by then is off
+        its path: it set off again from the plan's head (measured in process: a stop 0.8 s ahead,
+        delivered 1 s later; the robot went back to the dock it had left, where another had just
+        parked). So the stop is where `followed` is at that time when that is past the waiting
+        point (or past where the robot is), half-way from there to the segment's exit at the latest
+        (the waiting point is held back from the exit for the robot on the next segment: the
+        half keeps most of that clearance)."""
         hold_t, hold_xy = trajectory_of(self.lanes, hold, self.params.speed_mps)
         stop_s, stop_xy = float(hold_t[-1]), hold_xy[-1]
         if scheduled_s >= stop_s:  # past the waiting point: here
             stop_s, stop_xy = scheduled_s, np.array(here, dtype=np.float64)
+        if not_before_s > stop_s:
+            segment, t_in, _ = hold[-1]
+            leaves_s = next(
+                (t_out for s, a, t_out in followed.windows if s == segment and a <= max(t_in, stop_s) < t_out), stop_s
+            )
+            later_s = min(not_before_s, stop_s + 0.5 * (leaves_s - stop_s), float(followed.times_s[-1]))
+            if later_s > stop_s:
+                stop_s = later_s
+                stop_xy = np.array([np.interp(later_s, followed.times_s, followed.points_m[:, i]) for i in (0, 1)])
         keep = followed.times_s < stop_s - MERGE_TOL_S
         times = np.concatenate([followed.times_s[keep], [stop_s]])
         points = np.vstack([followed.points_m[keep], stop_xy[None, :]])

@@ -11,8 +11,9 @@ import pytest
 import shapely
 
 from corridor.maps import load_workspace
+from corridor.traffic.execution import ON_PLAN_M, match_on_plan
 from corridor.traffic.lanes import LaneGraph, build_lanes
-from corridor.traffic.missions import Dispatch, Dispatcher, MissionParams, add_docks
+from corridor.traffic.missions import Dispatch, Dispatcher, MissionParams, add_docks, trajectory_of
 from corridor.traffic.navarea import AgentType, AreaOfNavigation, area_from_workspace
 from corridor.traffic.occupancy import OccupancyTable
 from corridor.traffic.roadmap import build_safe_roadmap
@@ -179,6 +180,48 @@ def test_a_late_agent_that_cannot_be_replanned_is_stopped_on_the_segment_it_hold
     now = run(dispatcher, plans, until_s=2000, hook=delay)
     assert seen and dispatcher.missions_completed == 12  # retried from where it stopped
     assert_no_conflict(dispatcher, now)
+
+
+def test_a_stop_plan_ends_where_the_robot_can_still_be_when_it_gets_it() -> None:
+    """Measured in process (30 agents, plans up to 2 s late): a victim was told to stop at its
+    pivot's waiting point 0.8 s ahead; the plan reached it 1 s later, past that point, off the new
+    path, and it set off again from the plan's head: back to the dock it had left, where another
+    robot had just parked. The stop now lies where the robot is when the plan can reach it at the
+    earliest (on its own path, never more than half-way from the waiting point to the exit)."""
+    dispatcher, positions = make_dispatcher(6, 2)
+    plans = dispatcher.start(positions, 0.0)
+    lanes = dispatcher.lanes
+    speed = dispatcher.params.speed_mps
+    found = [
+        (d, k)
+        for d in plans
+        for k, (segment, _, _) in enumerate(d.windows)
+        if 0 < k < len(d.windows) - 1 and lanes.segments[str(segment)].kind == "lane"
+    ]
+    assert found
+    for followed, k in found[:6]:
+        segment, t_in, t_out = followed.windows[k]
+        hold = (*followed.windows[:k], (segment, t_in, math.inf))
+        waiting_s = float(trajectory_of(lanes, hold, speed)[0][-1])
+        half_s = waiting_s + 0.5 * (t_out - waiting_s)
+        here = position(followed, t_in)
+        path = shapely.LineString(followed.points_m)
+        for reaches_s, expect_s in [(-math.inf, waiting_s), (waiting_s + 0.1 * (t_out - waiting_s), None),
+                                    (t_out + 5.0, half_s)]:  # fmt: skip
+            times, points = dispatcher._stopped(followed, hold, t_in, here, not_before_s=reaches_s)
+            stop_s = float(times[-1])
+            assert stop_s == pytest.approx(reaches_s if expect_s is None else expect_s, abs=1e-6)
+            assert path.distance(shapely.Point(points[-1])) < 1e-6  # on its own path, no jump
+            assert np.all(np.diff(times) > 0)
+            if math.isfinite(reaches_s) and reaches_s < t_out:  # where the robot is then: on the new path
+                match = match_on_plan(times, points, position(followed, reaches_s), reaches_s, window=len(times))
+                assert match.distance_m <= ON_PLAN_M
+        # the old stop at the waiting point: the robot there a little later is off it
+        times, points = dispatcher._stopped(followed, hold, t_in, here)
+        later = waiting_s + 0.3 * (t_out - waiting_s)
+        if math.dist(position(followed, later), points[-1]) > ON_PLAN_M:
+            match = match_on_plan(times, points, position(followed, later), later, window=len(times))
+            assert match.distance_m > ON_PLAN_M
 
 
 def test_lost_agent_holds_its_segment_forever_and_nobody_crosses_it() -> None:
