@@ -109,7 +109,14 @@ from corridor.traffic.tasks import Task
 from corridor.traffic.world import Workspace
 
 __all__ = [
-    "MAP_DOC", "MISSION_DOC", "FleetConfig", "FleetMetrics", "FleetPhase", "FleetSummary", "Layout", "SampleRing",
+    "MAP_DOC",
+    "MISSION_DOC",
+    "FleetConfig",
+    "FleetMetrics",
+    "FleetPhase",
+    "FleetSummary",
+    "Layout",
+    "SampleRing",
 ]
 
 log = logging.getLogger(__name__)
@@ -121,6 +128,7 @@ STATES_PER_AGENT = 64  # states of one agent the inbox holds (its oldest go firs
 LAG_PROBE_S = 0.005
 
 SLOW_TURN_S = 0.25  # wall seconds: a core turn this long is logged (its plans' margin grows with it)
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class FleetConfig:
@@ -805,7 +813,10 @@ class FleetPhase:
         if self.recorder is not None and self.core is not None and self.layout is not None:
             self.recorder.log_dispatch(d, now_s=self.now_s())
             self.recorder.log_reservations(
-                self.layout.lanes, self.core.dispatcher.table, d.agent_id, horizon_s=float(d.times_s[-1]) + 10.0,
+                self.layout.lanes,
+                self.core.dispatcher.table,
+                d.agent_id,
+                horizon_s=float(d.times_s[-1]) + 10.0,
                 now_s=self.now_s(),
             )
 

@@ -1036,8 +1036,13 @@ class Dispatcher:
                 windows = None if victim.dispatch is not None or earlier is None else [*earlier[0], earlier[1]]
                 was = victim.dispatch
                 cut = self._cut(victim, on, now_s, windows)
-                if cut is not None and was is not None:
-                    followed.setdefault(victim.agent_id, was)
+                own = sent.get(victim.agent_id) is was  # a re-plan of this cascade, not sent yet
+                if cut is not None and was is not None and (victim.agent_id not in followed or own):
+                    # the plan whose windows it is cut from: its first plan, or the re-plan this
+                    # cascade made it and cuts again (measured in process: stopped on the re-plan's
+                    # pivot along the first plan's samples, it drove that plan to its end and then
+                    # straight across the map to the pivot)
+                    followed[victim.agent_id] = was
                 if cut is not None:
                     cuts[victim.agent_id] = cut
                     sent.pop(victim.agent_id, None)  # a plan of this cascade it no longer has
@@ -1069,7 +1074,11 @@ class Dispatcher:
                     self.events.append(f"{victim.agent_id}: can hold {pivot[0]} only until {until:.1f} s: {conflict}")
                     try:
                         dispatch = self._stop_at_pivot(
-                            victim, prefix, pivot, until_s=until, followed=followed.get(victim.agent_id),
+                            victim,
+                            prefix,
+                            pivot,
+                            until_s=until,
+                            followed=followed.get(victim.agent_id),
                             not_before_s=reaches_s,
                         )
                     except (ReservationConflict, ValueError) as again:
@@ -1157,10 +1166,13 @@ class Dispatcher:
         half keeps most of that clearance)."""
         hold_t, hold_xy = trajectory_of(self.lanes, hold, self.params.speed_mps)
         stop_s, stop_xy = float(hold_t[-1]), hold_xy[-1]
+        segment, t_in, _ = hold[-1]
+        same = len(followed.windows) >= len(hold) and tuple(followed.windows[: len(hold) - 1]) == tuple(hold[:-1])
+        if not same or followed.windows[len(hold) - 1][:2] != (segment, t_in):
+            return hold_t, hold_xy  # not a prefix of `followed`: its samples say nothing about it
         if scheduled_s >= stop_s:  # past the waiting point: here
             stop_s, stop_xy = scheduled_s, np.array(here, dtype=np.float64)
         if not_before_s > stop_s:
-            segment, t_in, _ = hold[-1]
             leaves_s = next(
                 (t_out for s, a, t_out in followed.windows if s == segment and a <= max(t_in, stop_s) < t_out), stop_s
             )

@@ -224,6 +224,24 @@ def test_a_stop_plan_ends_where_the_robot_can_still_be_when_it_gets_it() -> None
             assert match.distance_m > ON_PLAN_M
 
 
+def test_a_stop_on_windows_that_are_not_the_followed_plan_s_is_made_from_the_windows() -> None:
+    """Measured in process: a victim re-planned in a cascade and cut again was stopped on the
+    re-plan's pivot along its first plan's samples; it drove that plan to its end and then
+    straight across the map to the pivot. A hold that is not a prefix of the plan followed is
+    timed from its own windows (and the cascade follows the re-plan it cuts)."""
+    dispatcher, positions = make_dispatcher(6, 2)
+    plans = dispatcher.start(positions, 0.0)
+    lanes, speed = dispatcher.lanes, dispatcher.params.speed_mps
+    first, other = [d for d in plans if len(d.windows) > 3][:2]
+    segment, t_in, _ = other.windows[2]
+    hold = (*other.windows[:2], (segment, t_in, math.inf))
+    times, points = dispatcher._stopped(first, hold, t_in, position(other, t_in), not_before_s=t_in + 1.0)
+    expected_t, expected_xy = trajectory_of(lanes, hold, speed)
+    assert np.array_equal(times, expected_t) and np.array_equal(points, expected_xy)
+    path = shapely.LineString(first.points_m)
+    assert path.distance(shapely.Point(points[-1])) > 0.05  # none of `first`'s samples in it
+
+
 def test_lost_agent_holds_its_segment_forever_and_nobody_crosses_it() -> None:
     dispatcher, positions = make_dispatcher(6, 2)
     plans = {d.agent_id: d for d in dispatcher.start(positions, 0.0)}
