@@ -55,6 +55,9 @@ from corridor.cli.main import UsageError
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--agents", type=int, default=6, help="agents in the fleet")
     parser.add_argument("--tasks-per-min", type=float, default=10.0, help="task arrivals per minute of mission time")
+    parser.add_argument("--in-flight", type=int, default=IN_FLIGHT,
+                        help="submissions awaiting their reply at once (a host slow to answer at 300 agents "
+                             "answers ~7 a second with 64: raise it to saturate a large fleet)")  # fmt: skip
     parser.add_argument("--duration", type=float, default=60.0, help="wall seconds of service per row")
     parser.add_argument(
         "--map", default="hall",
@@ -143,12 +146,12 @@ def _sample(elapsed: float, done: int, waiting: int, state_dir: Path) -> dict[st
     }  # fmt: skip
 
 
-IN_FLIGHT = 64  # submissions awaiting their reply at once: a slow reply must not slow the arrivals
+IN_FLIGHT = 64  # default `--in-flight`: submissions awaiting their reply at once
 
 
 async def _generate(bus: Any, keys: Any, docks: list[str], args: argparse.Namespace, stop: asyncio.Event,
                     counts: dict[str, int], waiting: set[str]) -> None:  # fmt: skip
-    """Poisson arrivals on the wall clock, each submitted in its own task (up to IN_FLIGHT await
+    """Poisson arrivals on the wall clock, each submitted in its own task (up to `--in-flight` await
     their reply at once), so a host slow to answer does not thin out the stream it is measured by."""
     import numpy as np
 
@@ -157,7 +160,7 @@ async def _generate(bus: Any, keys: Any, docks: list[str], args: argparse.Namesp
 
     rng = np.random.default_rng(args.seed + 7)
     wall_rate = args.tasks_per_min * args.time_scale / 60.0  # tasks per wall second
-    slots = asyncio.Semaphore(IN_FLIGHT)
+    slots = asyncio.Semaphore(args.in_flight)
     pending: set[asyncio.Task[None]] = set()
 
     async def submit(request: TaskSubmit) -> None:
@@ -342,6 +345,8 @@ def run(args: argparse.Namespace) -> int:
     workspace = load_workspace_or_exit(args.map, args.resolution)
     if (args.tasks is not None and args.tasks < 1) or (args.backlog is not None and args.backlog < 1):
         raise UsageError("--tasks and --backlog must be positive")
+    if args.in_flight < 1:
+        raise UsageError(f"--in-flight must be positive, got {args.in_flight}")
     if not args.sample_every > 0:
         raise UsageError("--sample-every must be positive")
     if not (math.isfinite(args.trd_weight) and args.trd_weight >= 0):
