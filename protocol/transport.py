@@ -23,6 +23,7 @@ raises inside a queryable is logged and answered with an error reply, never sile
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import json
 import logging
 import re
@@ -43,6 +44,7 @@ log = logging.getLogger(__name__)
 
 DEFAULT_PORT = 7447
 DEFAULT_LEASE_MS = 2000
+QUERY_THREADS = 64  # gets a bus has in progress at once (each blocks a thread of its pool)
 T = TypeVar("T")
 
 
@@ -349,6 +351,7 @@ class Bus:
         self._declared: list[Any] = []
         self._publishers: dict[tuple[str, bool], zenoh.Publisher] = {}
         self._tasks: set[asyncio.Task[None]] = set()
+        self._getters: concurrent.futures.ThreadPoolExecutor | None = None  # for `query`, made on first use
 
     # -- publish -----------------------------------------------------------------------------
     def put(self, key: str, payload: bytes, *, reliable: bool = True) -> None:
@@ -406,11 +409,16 @@ class Bus:
             replies = self.session.liveliness().get(key_expr, timeout=timeout_s)
             return [str(reply.ok.key_expr) for reply in replies if reply.ok is not None]
 
-        return await asyncio.to_thread(blocking_get)
+        if self._getters is None:
+            self._getters = concurrent.futures.ThreadPoolExecutor(QUERY_THREADS, thread_name_prefix="zenoh-get")
+        return await self._loop.run_in_executor(self._getters, blocking_get)
 
     # -- queries -----------------------------------------------------------------------------
     async def query(self, selector: str, payload: bytes | None = None, *, timeout_s: float = 5.0) -> list[bytes]:
-        """Payloads of the ok replies to a get (run on a worker thread: `get` blocks)."""
+        """Payloads of the ok replies to a get (run on a worker thread of the bus's own: `get`
+        blocks until its replies are in, and asyncio's default pool has cpu + 4 threads: on this
+        2-core machine a task generator had 6 submissions in flight whatever it asked for, and
+        the host's own worker-thread calls waited behind them)."""
 
         def blocking_get() -> list[bytes]:
             replies = self.session.get(selector, payload=payload, timeout=timeout_s)
@@ -422,7 +430,9 @@ class Bus:
                     log.warning("query %s: error reply: %s", selector, reply.err.payload.to_bytes()[:200])
             return out
 
-        return await asyncio.to_thread(blocking_get)
+        if self._getters is None:
+            self._getters = concurrent.futures.ThreadPoolExecutor(QUERY_THREADS, thread_name_prefix="zenoh-get")
+        return await self._loop.run_in_executor(self._getters, blocking_get)
 
     def serve(self, key_expr: str, handler: QueryHandler) -> None:
         """Answer queries on `key_expr` with `await handler(payload)` on the event loop."""
@@ -454,6 +464,8 @@ class Bus:
     def close(self) -> None:
         for task in self._tasks:
             task.cancel()
+        if self._getters is not None:  # a get in progress ends with the session or its timeout
+            self._getters.shutdown(wait=False, cancel_futures=True)
         for entity in reversed(self._declared):
             try:
                 entity.undeclare()
