@@ -409,9 +409,13 @@ class Bus:
             replies = self.session.liveliness().get(key_expr, timeout=timeout_s)
             return [str(reply.ok.key_expr) for reply in replies if reply.ok is not None]
 
+        return await self._blocking(blocking_get)
+
+    async def _blocking(self, get: Callable[[], T]) -> T:
+        """Run a blocking get on the bus's own pool (`query`: why not asyncio's default one)."""
         if self._getters is None:
             self._getters = concurrent.futures.ThreadPoolExecutor(QUERY_THREADS, thread_name_prefix="zenoh-get")
-        return await self._loop.run_in_executor(self._getters, blocking_get)
+        return await self._loop.run_in_executor(self._getters, get)
 
     # -- queries -----------------------------------------------------------------------------
     async def query(self, selector: str, payload: bytes | None = None, *, timeout_s: float = 5.0) -> list[bytes]:
@@ -430,9 +434,7 @@ class Bus:
                     log.warning("query %s: error reply: %s", selector, reply.err.payload.to_bytes()[:200])
             return out
 
-        if self._getters is None:
-            self._getters = concurrent.futures.ThreadPoolExecutor(QUERY_THREADS, thread_name_prefix="zenoh-get")
-        return await self._loop.run_in_executor(self._getters, blocking_get)
+        return await self._blocking(blocking_get)
 
     def serve(self, key_expr: str, handler: QueryHandler) -> None:
         """Answer queries on `key_expr` with `await handler(payload)` on the event loop."""
