@@ -56,8 +56,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--agents", type=int, default=6, help="agents in the fleet")
     parser.add_argument("--tasks-per-min", type=float, default=10.0, help="task arrivals per minute of mission time")
     parser.add_argument("--in-flight", type=int, default=IN_FLIGHT,
-                        help="submissions awaiting their reply at once (a host slow to answer at 300 agents "
-                             "answers ~7 a second with 64: raise it to saturate a large fleet)")  # fmt: skip
+                        help="submissions awaiting their reply at once (default 64: a 300-agent grid row "
+                             "keeps a queue of about 2,000 with it)")  # fmt: skip
     parser.add_argument("--duration", type=float, default=60.0, help="wall seconds of service per row")
     parser.add_argument(
         "--map", default="hall",
