@@ -1101,10 +1101,11 @@ class Dispatcher:
         late = agent.dispatch
         self._truncate_history(agent, now_s)
         sent = self._blocked(agent, segment, now_s)
-        dispatch = self._plan(agent, segment, now_s + self.start_margin_s)
+        reaches_s = now_s + self.start_margin_s  # no plan made now reaches its robot before
+        dispatch = self._plan(agent, segment, reaches_s)
         self.replans += 1
         if dispatch is None:  # it keeps holding its segment (see _blocked) and is retried
-            stop = self._stop_late(agent, late, segment, position, not_before_s=now_s + self.start_margin_s)
+            stop = self._stop_late(agent, late, segment, position, not_before_s=reaches_s)
             agent.status = AgentStatus.WAITING
             agent.ready_s = now_s
             agent.failed_version = self.table.version
@@ -1170,12 +1171,10 @@ class Dispatcher:
         same = len(followed.windows) >= len(hold) and tuple(followed.windows[: len(hold) - 1]) == tuple(hold[:-1])
         if not same or followed.windows[len(hold) - 1][:2] != (segment, t_in):
             return hold_t, hold_xy  # not a prefix of `followed`: its samples say nothing about it
+        leaves_s = followed.windows[len(hold) - 1][2]  # when `followed` leaves the last window's segment
         if scheduled_s >= stop_s:  # past the waiting point: here
             stop_s, stop_xy = scheduled_s, np.array(here, dtype=np.float64)
         if not_before_s > stop_s:
-            leaves_s = next(
-                (t_out for s, a, t_out in followed.windows if s == segment and a <= max(t_in, stop_s) < t_out), stop_s
-            )
             later_s = min(not_before_s, stop_s + 0.5 * (leaves_s - stop_s), float(followed.times_s[-1]))
             if later_s > stop_s:
                 stop_s = later_s
