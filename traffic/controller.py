@@ -639,7 +639,7 @@ class TrafficController:
                 out.append(Note(text=text, level="INFO", t_s=state.now_s, progress=True))
             return
         if lateness > self.params.slack_s:
-            replanned = d.on_late(state.agent_id, (state.x_m, state.y_m), state.now_s)
+            replanned = d.on_late(state.agent_id, (state.x_m, state.y_m), state.now_s, lateness_s=lateness)
             text = f"{state.agent_id} is {lateness:.1f} s late: re-planned it and {max(len(replanned) - 1, 0)} other(s)"
             out.append(Note(text=text, level="WARN", t_s=state.now_s, progress=True))
             self._send(replanned, out)

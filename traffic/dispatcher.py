@@ -279,16 +279,27 @@ class Dispatcher:
         cache[start] = found
         return found
 
-    def _hold(self, agent: _Agent, segment: str, t_from_s: float) -> None:
+    def _hold(self, agent: _Agent, segment: str, t_from_s: float, chain: Sequence[Window] = ()) -> bool:
+        """The agent holds `segment` from `t_from_s` to ∞, or the windows of `chain` (the way it
+        drives before a new plan can reach it, `on_late`) when they are free; False: not the chain."""
         agent.plan_counter += 1
         plan_id = f"{agent.agent_id}.h{agent.plan_counter}"
         self.table.release_agent(agent.agent_id)
-        try:
-            self.table.reserve_plan(agent.agent_id, plan_id, [(segment, t_from_s, math.inf)])
-        except ReservationConflict as conflict:
-            self.events.append(f"{agent.agent_id}: cannot hold {segment}: {conflict}")
+        held = False
+        if chain:
+            try:
+                self.table.reserve_plan(agent.agent_id, plan_id, chain)
+                held = True
+            except ReservationConflict as conflict:
+                self.events.append(f"{agent.agent_id}: cannot hold its way on: {conflict}")
+        if not held:
+            try:
+                self.table.reserve_plan(agent.agent_id, plan_id, [(segment, t_from_s, math.inf)])
+            except ReservationConflict as conflict:
+                self.events.append(f"{agent.agent_id}: cannot hold {segment}: {conflict}")
         agent.segment = segment
         agent.dispatch = None
+        return held
 
     def _truncate_history(self, agent: _Agent, now_s: float) -> None:
         """Record the part of the agent's current plan that happened before now (windows and
@@ -936,12 +947,18 @@ class Dispatcher:
         """A segment and those it conflicts with: who holds one of them keeps the others clear."""
         return {segment, *(str(c) for c in self.lanes.conflicting(segment))}
 
-    def _victims(self, segment: str, now_s: float, exclude: str) -> list[_Agent]:
+    def _victims(
+        self, segment: str, now_s: float, exclude: str, after_s: float = -math.inf, before_s: float = math.inf
+    ) -> list[_Agent]:
+        """The active agents due in `segment`'s zone after now (and within [after_s, before_s) give
+        or take the table's headway: a window the blocker holds only then)."""
+        h = self.table.headway_s
+        since_s = max(now_s, after_s - h)
         found = {
             r.agent_id
             for zone_segment in self._zone(segment)
             for r in self.table.reservations(zone_segment)
-            if r.agent_id != exclude and r.t_out_s > now_s
+            if r.agent_id != exclude and r.t_out_s > since_s and r.t_in_s < before_s + h
         }
         return [self.agents[a] for a in sorted(found) if self.agents[a].status in ACTIVE]
 
@@ -1016,9 +1033,10 @@ class Dispatcher:
         ]
         return min(starts, default=math.inf)
 
-    def _blocked(self, blocker: _Agent, segment: str, now_s: float) -> list[Dispatch]:
-        """`blocker` now physically holds `segment` (to ∞ for now). Every agent due to enter it is
-        cut before it and re-planned from there; one that cannot be re-planned stops on its pivot,
+    def _blocked(self, blocker: _Agent, segment: str, now_s: float, chain: Sequence[Window] = ()) -> list[Dispatch]:
+        """`blocker` now physically holds `segment` (to ∞ for now), or the windows of `chain` (a
+        late agent's way on, `on_late`). Every agent due to enter one of them is cut before it and
+        re-planned from there; one that cannot be re-planned stops on its pivot,
         which in turn makes the agents due on the pivot victims (bounded cascade; an agent already
         cut is cut again further back). One that cannot even stop there (somebody is due on its
         pivot and cannot be cut) stops until that one comes and is retried before."""
@@ -1028,8 +1046,8 @@ class Dispatcher:
         current: list[str] = []
         sent: dict[str, Dispatch] = {}
 
-        def cut_all(on: str, exclude: str) -> None:
-            for victim in self._victims(on, now_s, exclude):
+        def cut_all(on: str, exclude: str, after_s: float = -math.inf, before_s: float = math.inf) -> None:
+            for victim in self._victims(on, now_s, exclude, after_s, before_s):
                 if victim is blocker or victim.agent_id in current:
                     continue
                 earlier = cuts.get(victim.agent_id)
@@ -1050,8 +1068,9 @@ class Dispatcher:
                         queue.append(victim)
 
         reaches_s = now_s + self.start_margin_s  # no plan made now reaches its robot before
-        cut_all(segment, blocker.agent_id)
-        self._hold(blocker, segment, now_s)
+        for on, t_in, t_out in chain or ((segment, now_s, math.inf),):
+            cut_all(str(on), blocker.agent_id, t_in, t_out)
+        self._hold(blocker, segment, now_s, chain)
         rounds = 0
         while queue and rounds < 4 * len(self.agents):
             rounds += 1
@@ -1089,10 +1108,21 @@ class Dispatcher:
         current.clear()
         return list(sent.values())
 
-    def on_late(self, agent_id: str, position: tuple[float, float], now_s: float) -> list[Dispatch]:
+    def on_late(
+        self, agent_id: str, position: tuple[float, float], now_s: float, lateness_s: float | None = None
+    ) -> list[Dispatch]:
         """Re-plan a late agent and the agents its presence now blocks (module docstring). One that
         waits is late on the plan that takes it to where it stops (measured in process: 8.6 s late
-        on its way to a pivot, unchecked, through the segment another stood on)."""
+        on its way to a pivot, unchecked, through the segment another stood on).
+
+        A robot that drives on its plan `lateness_s` late (measured at its report, `position`)
+        goes on so until the new plan reaches it, a start margin from now: it keeps the way it
+        drives until then, as late as it is (`_late_course`), and the new plan sets off from the
+        first segment it enters after that (measured with 300 robots at a start margin of 40-60 s:
+        re-planned from where it was, the robot drove on over windows let go of, was then off the
+        new plan's path and set off again from its head, a jump of several cells). Without a
+        lateness (a plan held back, `withhold`: the robot stands still), or when that way is not
+        free, it is re-planned from the segment it is on."""
         agent = self.agents[agent_id]
         if agent.status not in (AgentStatus.MOVING, AgentStatus.WAITING) or agent.dispatch is None:
             return []
@@ -1100,8 +1130,17 @@ class Dispatcher:
         self.events.append(f"{agent_id}: late on {segment}, re-planning")
         late = agent.dispatch
         self._truncate_history(agent, now_s)
-        sent = self._blocked(agent, segment, now_s)
         reaches_s = now_s + self.start_margin_s  # no plan made now reaches its robot before
+        course = None if lateness_s is None else self._late_course(late, lateness_s, now_s, reaches_s)
+        if course is not None:
+            driven, chain = course
+            segment = str(chain[0][0])  # where it is now (it may have driven on since its report)
+            sent = self._blocked(agent, segment, now_s, chain)
+            if self._holds_chain(agent, chain):
+                self.replans += 1
+                return self._on_course(agent, driven, chain, now_s, reaches_s) + sent
+        else:
+            sent = self._blocked(agent, segment, now_s)
         dispatch = self._plan(agent, segment, reaches_s)
         self.replans += 1
         if dispatch is None:  # it keeps holding its segment (see _blocked) and is retried
@@ -1113,6 +1152,80 @@ class Dispatcher:
             self.resume_xy[agent_id] = (float(stop.points_m[-1, 0]), float(stop.points_m[-1, 1]))
             return [stop, *sent]
         return [self._from_where_it_is(agent, dispatch, now_s, position), *sent]
+
+    def _late_course(
+        self, late: Dispatch, lateness_s: float, now_s: float, reaches_s: float
+    ) -> tuple[Dispatch, tuple[Window, ...]] | None:
+        """`late` as its robot drives it from now, every time `lateness_s` later (the windows from
+        the one it is on, that one from now), and the chain it holds until a new plan can reach it:
+        those windows up to the first one it enters after `reaches_s`, that one to ∞ (the plan
+        ends there, or the robot stops there when it cannot be re-planned). None: the course has
+        ended by now."""
+        if not (math.isfinite(lateness_s) and lateness_s > 0.0):
+            return None
+        windows = [(s, t_in + lateness_s, t_out + lateness_s) for s, t_in, t_out in late.windows]
+        c = next((i for i, (_, t_in, t_out) in enumerate(windows) if t_in <= now_s < t_out), None)
+        if c is None:
+            return None
+        course = windows[c:]
+        course[0] = (course[0][0], now_s, course[0][2])
+        k = next((i for i in range(1, len(course)) if course[i][1] >= reaches_s), len(course) - 1)
+        chain = (*course[:k], (course[k][0], course[k][1], math.inf))
+        times = late.times_s + lateness_s
+        here = [float(np.interp(now_s, times, late.points_m[:, i])) for i in (0, 1)]
+        keep = times > now_s + MERGE_TOL_S
+        driven = replace(
+            late,
+            windows=tuple(course),
+            times_s=np.concatenate([[now_s], times[keep]]),
+            points_m=np.vstack([np.array([here], dtype=np.float64), late.points_m[keep]]),
+        )
+        return driven, chain
+
+    def _holds_chain(self, agent: _Agent, chain: Sequence[Window]) -> bool:
+        held = {(str(r.segment_id), r.t_in_s, r.t_out_s) for r in self.table.reservations(agent_id=agent.agent_id)}
+        return held == {(str(s), float(a), float(b)) for s, a, b in chain}
+
+    def _on_course(
+        self, agent: _Agent, driven: Dispatch, chain: tuple[Window, ...], now_s: float, reaches_s: float
+    ) -> list[Dispatch]:
+        """The late agent holds `chain` (`_late_course`): its new plan is `driven` up to the chain's
+        last segment, then a plan from there to its goal (SIPP from the entry); one whose chain ends
+        where `driven` ends goes on to that end; one that cannot be planned stops on the chain's
+        last segment (`_stopped`) and is retried once it stands there."""
+        agent_id = agent.agent_id
+        last, entry_s, _ = chain[-1]
+        agent.plan_counter += 1
+        if len(chain) == len(driven.windows):  # the late plan's end: it goes on to it as it is
+            agent.dispatch = replace(driven, plan_id=f"{agent_id}.l{agent.plan_counter}", windows=chain)
+            agent.matched_index = 0
+            agent.segment = str(last)  # where it ends (a waiting agent is held and retried there)
+            if agent.status == AgentStatus.WAITING:
+                agent.ready_s = float(driven.times_s[-1])
+            return [agent.dispatch]
+        dispatch = self._plan(agent, str(last), entry_s, prefix=chain[:-1], on_start_since_s=entry_s)
+        if dispatch is not None:  # driven up to the entry, the new plan from there
+            before = driven.times_s <= entry_s + MERGE_TOL_S
+            after = dispatch.times_s > entry_s + MERGE_TOL_S
+            agent.dispatch = replace(
+                dispatch,
+                times_s=np.concatenate([driven.times_s[before], dispatch.times_s[after]]),
+                points_m=np.vstack([driven.points_m[before], dispatch.points_m[after]]),
+            )
+            return [agent.dispatch]
+        here = (float(driven.points_m[0, 0]), float(driven.points_m[0, 1]))
+        times, points = self._stopped(driven, chain, now_s, here, not_before_s=reaches_s)
+        agent.dispatch = Dispatch(
+            agent_id=agent_id, plan_id=f"{agent_id}.w{agent.plan_counter}", mission_index=agent.completed,
+            goal=agent.goal, windows=chain, times_s=times, points_m=points,
+        )  # fmt: skip
+        agent.matched_index = 0
+        agent.status = AgentStatus.WAITING
+        agent.segment = str(last)
+        agent.ready_s = float(times[-1])  # it stands there then
+        agent.failed_version = self.table.version
+        self.resume_xy[agent_id] = (float(points[-1, 0]), float(points[-1, 1]))
+        return [agent.dispatch]
 
     def _stop_late(
         self, agent: _Agent, late: Dispatch, segment: str, position: tuple[float, float], *, not_before_s: float

@@ -143,6 +143,41 @@ def test_late_agent_is_replanned_and_the_run_stays_conflict_free() -> None:
     assert_no_conflict(dispatcher, now)
 
 
+def test_a_late_robot_keeps_the_way_it_drives_until_its_new_plan_can_reach_it() -> None:
+    """Measured with 300 robots at a start margin of 40-60 s: re-planned from where it was, the
+    late robot drove on along its late plan (those windows let go of) until the new plan reached
+    it, was then off the new plan's path and set off again from its head. Its new plan now is the
+    late plan as late as it is up to the first segment it enters after the start margin: the robot
+    is on it, on time, wherever it is when the plan reaches it in that margin."""
+    dispatcher, positions = make_dispatcher(6, 2)
+    plans = {d.agent_id: d for d in dispatcher.start(positions, 0.0)}
+    seen: dict[str, Dispatch] = {}
+
+    def delay(now: float, current: dict[str, Dispatch]) -> list[Dispatch]:
+        d = current["r2"]
+        if seen or now < d.times_s[0] + 8.0 or now > d.times_s[-1] - 10.0:
+            return []
+        where = position(d, now - 6.0)  # r2 is 6 s behind its schedule, and drives on so
+        late = dispatcher.lateness_s("r2", where, now)
+        assert late == pytest.approx(6.0, abs=0.6)
+        margin = dispatcher.start_margin_s
+        sent = dispatcher.on_late("r2", where, now, lateness_s=late)
+        (new,) = [s for s in sent if s.agent_id == "r2"]
+        assert new.plan_id != d.plan_id and new.times_s[0] == now
+        for t in np.linspace(now, now + margin, 9):  # where it drives, late, is where the new plan has it
+            assert math.dist(position(new, t), position(d, t - late)) < 1e-6
+            held = {str(r.segment_id) for r in dispatcher.table.reservations(agent_id="r2")
+                    if r.t_in_s <= t < r.t_out_s}  # fmt: skip
+            on = {str(w[0]) for w in new.windows if w[1] <= t < w[2]}
+            assert on and on <= held  # the table holds the way it drives
+        seen.update(new=new)
+        return sent
+
+    now = run(dispatcher, plans, until_s=2000, hook=delay)
+    assert seen and dispatcher.missions_completed == 12
+    assert_no_conflict(dispatcher, now)
+
+
 def test_a_late_agent_that_cannot_be_replanned_is_stopped_on_the_segment_it_holds() -> None:
     """Measured in process (30 agents, plans up to 2 s late): a late robot whose re-plan failed got
     no plan, drove its late plan on to that plan's dock (its windows released) while the host
