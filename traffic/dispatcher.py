@@ -611,7 +611,7 @@ class Dispatcher:
             return []
         agent = self.agents[agent_id] = _Agent(agent_id, idle_since_s=now_s)
         self.tracks[agent_id] = []
-        held_forever = {str(r.segment_id) for r in self.table.reservations() if math.isinf(r.t_out_s)}
+        held_forever = {str(r.segment_id) for r in self.table.held_forever()}
         lane_ids = [s for s, seg in self.lanes.segments.items() if seg.kind == "lane" and s not in held_forever]
         if not lane_ids:
             raise ValueError("no free lane segment to admit the agent on")
@@ -640,8 +640,8 @@ class Dispatcher:
         `max_expansions` states; this costs one graph search."""
         held = {
             str(r.segment_id)
-            for r in self.table.reservations()
-            if math.isinf(r.t_out_s) and r.t_in_s <= t_start_s and r.agent_id != agent.agent_id
+            for r in self.table.held_forever()
+            if r.t_in_s <= t_start_s and r.agent_id != agent.agent_id
         }
         blocked = held | {str(c) for segment in held for c in self.lanes.conflicting(segment)}
         if start in blocked:
@@ -784,7 +784,7 @@ class Dispatcher:
     # -- gridlocks (issue 9) ------------------------------------------------------------------
     def _holds(self) -> Holds:
         """Every hold to ∞ now in the table; those of waiting agents still have to move."""
-        by_segment = {str(r.segment_id): r.agent_id for r in self.table.reservations() if math.isinf(r.t_out_s)}
+        by_segment = {str(r.segment_id): r.agent_id for r in self.table.held_forever()}
         needs_move = frozenset(
             s for s, a in by_segment.items() if a in self.agents and self.agents[a].status == AgentStatus.WAITING
         )
@@ -963,12 +963,18 @@ class Dispatcher:
         return [self.agents[a] for a in sorted(found) if self.agents[a].status in ACTIVE]
 
     def _cut(
-        self, victim: _Agent, segment: str, now_s: float, windows: Sequence[Window] | None = None
+        self,
+        victim: _Agent,
+        segment: str,
+        now_s: float,
+        windows: Sequence[Window] | None = None,
+        not_before_s: float = -math.inf,
     ) -> tuple[list[Window], Window] | None:
         """Cut the victim's plan (its dispatch, or `windows` when it was cut already) before its
         first entry after now into `segment` or a segment in conflict with it: it keeps the prefix
         and its window on the segment before (the pivot, which it is on or has still to reach),
-        reserved as they were. Returns (prefix, pivot window), or None when it cannot be cut."""
+        reserved as they were. Returns (prefix, pivot window), or None when it cannot be cut (or
+        when that entry comes before `not_before_s`: no plan made now reaches it in time)."""
         if windows is None:
             if victim.dispatch is None:
                 return None
@@ -978,6 +984,8 @@ class Dispatcher:
         # the first entry into the zone after now; one it is in already cannot be undone
         k = next((i for i, (s, t_in, _) in enumerate(windows) if str(s) in zone and t_in > now_s), None)
         if k is None or k == 0 or any(str(s) in zone and t_in <= now_s < t_out for s, t_in, t_out in windows):
+            return None
+        if windows[k][1] < not_before_s:
             return None
         prefix, pivot = windows[: k - 1], windows[k - 1]
         self._truncate_history(victim, now_s)
@@ -1046,14 +1054,16 @@ class Dispatcher:
         current: list[str] = []
         sent: dict[str, Dispatch] = {}
 
-        def cut_all(on: str, exclude: str, after_s: float = -math.inf, before_s: float = math.inf) -> None:
+        def cut_all(
+            on: str, exclude: str, after_s: float = -math.inf, before_s: float = math.inf, reached_s: float = -math.inf
+        ) -> None:
             for victim in self._victims(on, now_s, exclude, after_s, before_s):
                 if victim is blocker or victim.agent_id in current:
                     continue
                 earlier = cuts.get(victim.agent_id)
                 windows = None if victim.dispatch is not None or earlier is None else [*earlier[0], earlier[1]]
                 was = victim.dispatch
-                cut = self._cut(victim, on, now_s, windows)
+                cut = self._cut(victim, on, now_s, windows, not_before_s=reached_s)
                 own = sent.get(victim.agent_id) is was  # a re-plan of this cascade, not sent yet
                 if cut is not None and was is not None and (victim.agent_id not in followed or own):
                     # the plan whose windows it is cut from: its first plan, or the re-plan this
@@ -1068,8 +1078,13 @@ class Dispatcher:
                         queue.append(victim)
 
         reaches_s = now_s + self.start_margin_s  # no plan made now reaches its robot before
-        for on, t_in, t_out in chain or ((segment, now_s, math.inf),):
-            cut_all(str(on), blocker.agent_id, t_in, t_out)
+        cut_all(segment, blocker.agent_id)
+        for on, t_in, t_out in chain[1:]:
+            # a victim due there before a plan made now can reach it cannot be stopped in time: a
+            # stop plan would reach it past its stop, off its path (measured in process: such
+            # cuts on the way a late robot keeps, and robots that jumped back to their plans'
+            # heads); it keeps its plan, and the chain then cannot be held (`on_late` falls back)
+            cut_all(str(on), blocker.agent_id, t_in, t_out, reached_s=reaches_s)
         self._hold(blocker, segment, now_s, chain)
         rounds = 0
         while queue and rounds < 4 * len(self.agents):

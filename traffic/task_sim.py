@@ -158,6 +158,7 @@ class DelayedFleet(PerfectFleet):
         self.offsets: dict[str, float] = {}
         self.in_flight: list[tuple[float, PlanToSend]] = []
         self.last_arrival_s: dict[str, float] = {}
+        self.sent: dict[str, str] = {}  # the plan last sent to each agent
         self.now_s = 0.0
 
     def handle(self, event: object) -> list[object]:
@@ -171,12 +172,14 @@ class DelayedFleet(PerfectFleet):
             # a link delivers in order (Zenoh, one publisher): never before the agent's previous plan
             drawn = self.now_s + float(self.rng.uniform(0.0, self.max_delay_s))
             arrives_s = max(drawn, self.last_arrival_s.get(d.agent_id, 0.0))
-            late_s = late_on_arrival_s(d, arrives_s)
+            # the host's rule (`host.fleet`): a plan sent before goes again as it is (the agent may be on it)
+            late_s = 0.0 if self.sent.get(d.agent_id) == d.plan_id else late_on_arrival_s(d, arrives_s)
             if self.withhold and not o.as_is and late_s > 0:
                 # the host's rule: a plan from rest that would arrive after its motion began stays back
                 withheld.append(PlanWithheld(agent_id=d.agent_id, plan_id=d.plan_id, late_s=late_s, now_s=self.now_s))
                 continue
             self.last_arrival_s[d.agent_id] = arrives_s
+            self.sent[d.agent_id] = d.plan_id
             self.in_flight.append((arrives_s, o))
         for held in withheld:  # after the rest of the turn's plans are out, as the host does (`host.fleet`)
             out += self.handle(held)

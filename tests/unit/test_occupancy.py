@@ -125,3 +125,31 @@ def test_density_is_the_reserved_share_of_segment_time() -> None:
     assert table.density([], 0.0, 1.0) == 0.0
     with pytest.raises(ValueError):
         table.density(["s"], 1.0, 1.0)
+
+
+def test_the_windows_open_to_infinity_are_known_without_a_scan_through_every_change() -> None:
+    table = OccupancyTable(headway_s=0.5)
+
+    def scanned() -> set[tuple[object, str]]:
+        return {(r.segment_id, r.plan_id) for r in table.reservations() if math.isinf(r.t_out_s)}
+
+    def indexed(of: OccupancyTable) -> set[tuple[object, str]]:
+        # the snapshot too is kept per plan: it must follow every change as well
+        rows = [[r.segment_id, r.agent_id, r.plan_id, r.t_in_s, None if math.isinf(r.t_out_s) else r.t_out_s]
+                for r in of.reservations()]  # fmt: skip
+        assert of.export()["reservations"] == rows
+        return {(r.segment_id, r.plan_id) for r in of.held_forever()}
+
+    table.reserve_plan("a", "a1", [("s1", 0.0, 1.0), ("s2", 1.0, math.inf)])
+    table.reserve_plan("b", "b1", [("s3", 0.0, math.inf)])
+    table.reserve_plan("c", "c1", [("s4", 0.0, 5.0)])
+    assert indexed(table) == scanned() == {("s2", "a1"), ("s3", "b1")}
+    table.release_plan("a1")
+    assert indexed(table) == scanned() == {("s3", "b1")}
+    table.reserve_plan("a", "a2", [("s2", 2.0, math.inf)])
+    table.expire(10.0)  # the finite window goes, the open ones stay
+    assert indexed(table) == scanned() == {("s2", "a2"), ("s3", "b1")}
+    again = OccupancyTable.import_(json.loads(json.dumps(table.export())))
+    assert indexed(again) == {("s2", "a2"), ("s3", "b1")}
+    table.release_agent("b")
+    assert indexed(table) == scanned() == {("s2", "a2")}

@@ -301,3 +301,14 @@ def test_the_arrival_rule_beats_first_idle_on_the_hall() -> None:
     assert arrival.conflicts == first.conflicts == 0
     assert arrival.done > first.done, (arrival, first)
     assert math.isfinite(arrival.latency_p50_s)
+
+
+def test_the_book_s_snapshot_follows_every_change_of_a_task() -> None:
+    book = TaskBook()
+    task = book.submit(["d1", "d2"], requested=["d1", "d2"], now_s=0.0)
+    first = book.export()  # the task's document is kept for the next snapshot ...
+    book.assign(task.task_id, "r1", 1.0)
+    second = book.export()  # ... and made again once the task changed
+    assert first["tasks"][0]["state"] == "queued" and second["tasks"][0]["state"] == "assigned"
+    restored = TaskBook.restore(second).get(task.task_id)
+    assert restored is not None and restored.agent == "r1" and restored.state == "assigned"
