@@ -13,7 +13,10 @@ keeps holding its segment and is retried.
   *enter* S (or a segment in conflict with it) after now are its victims: each keeps its plan up
   to the segment before (the pivot, current or ahead of it, never one it has left), and is
   re-planned from it with the same entry time, so its motion is continuous; one that cannot be
-  re-planned stops on its pivot. L's plan is released and L is re-planned from S starting now.
+  re-planned stops on its pivot. L drives on as late as it is until a plan made now can reach
+  it (the start margin): it keeps that way, held in the table (its victims are cut the same way;
+  one due there before a plan can reach it is not cut), and is re-planned from the first segment
+  it enters after the margin (`on_late`); when that way cannot be held, from S starting now.
 - *Lost* agent (liveliness gone): its future windows are released, its current segment is held
   to ∞ as an obstacle, and every agent whose future windows touch that segment is re-planned the
   same way.
