@@ -124,9 +124,7 @@ log = logging.getLogger(__name__)
 MISSION_DOC = "mission"
 MAP_DOC = "map"
 BATCH_MAX = 65536  # states taken from the inbox a turn: all of them (each checked and counted)
-STATES_PER_AGENT = 16  # states of one agent the inbox holds (its oldest go first: counted inbox_overflow);
-# 1.6 s at 10 Hz: the core takes only each agent's newest of a turn, and with 64 (300 agents at x10) a
-# host behind took 15,000 states a turn, turns of 3-11 s wall, and plans past the 60 s start margin
+STATES_PER_AGENT = 64  # states of one agent the inbox holds (its oldest go first: counted inbox_overflow)
 LAG_PROBE_S = 0.005
 
 SLOW_TURN_S = 0.25  # wall seconds: a core turn this long is logged (its plans' margin grows with it)
