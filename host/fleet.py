@@ -84,6 +84,7 @@ from corridor.traffic.events import (
     Note,
     Output,
     PlanToSend,
+    PlansWithheld,
     PlanWithheld,
     ReservationsAnswer,
     ReservationsQuery,
@@ -771,7 +772,7 @@ class FleetPhase:
         if self.store is not None and (changed or history):
             document = {"epoch_ns": self.epoch_ns, **self.core.export()} if changed else None
             self.store.save_mission(MISSION_DOC, document, history)
-        withheld: list[Input] = []
+        withheld: list[PlanWithheld] = []
         for output in outputs:
             if isinstance(output, PlanToSend):
                 late_s = 0.0 if output.as_is else self._late_on_arrival_s(output.dispatch)
@@ -786,8 +787,8 @@ class FleetPhase:
                 self._task_event(output)
             elif isinstance(output, AgentRetired):
                 self._retire(output)
-        for event in withheld:  # the core re-plans each as a late agent that has not left
-            self._apply(self.core.handle(event))
+        if withheld:  # the core re-plans each as a late agent that has not left, all at once
+            self._apply(self.core.handle(PlansWithheld(plans=tuple(withheld))))
 
     def _late_on_arrival_s(self, d: Dispatch) -> float:
         """How late a plan from rest would reach its agent if sent now (≤ 0: in time): its motion

@@ -85,6 +85,7 @@ from corridor.traffic.events import (
     Note,
     Output,
     PlanToSend,
+    PlansWithheld,
     PlanWithheld,
     ReservationsAnswer,
     ReservationsQuery,
@@ -277,7 +278,9 @@ class TrafficController:
             self.dispatcher.observe_turnaround(event.turnaround_s)
             self._on_tick(event.now_s, out)
         elif isinstance(event, PlanWithheld):
-            self._on_withheld(event, out)
+            self._on_withheld((event,), out)
+        elif isinstance(event, PlansWithheld):
+            self._on_withheld(event.plans, out)
         elif isinstance(event, RollingVerdict):
             if self.started and self.serving and event.now_s - self._verdict_at_s >= VERDICT_EVERY_S:
                 self._rolling_verdict(event.now_s, out)
@@ -645,32 +648,42 @@ class TrafficController:
             self._send(replanned, out)
             out.append(StateChanged())
 
-    def _on_withheld(self, event: PlanWithheld, out: list[Output]) -> None:
-        """A plan that would have reached its robot late was not sent: the margin learns from it;
-        the agent keeps its segment and is planned again (`Dispatcher.withhold`), or, if it does not
-        stand where the plan begins, the plan goes as it is."""
+    def _on_withheld(self, events: Sequence[PlanWithheld], out: list[Output]) -> None:
+        """Plans that would have reached their robots late were not sent: the margin learns from
+        them; each agent keeps the segment it stands on and is planned again
+        (`Dispatcher.withhold`), or, if it does not stand where its plan begins, the plan goes as it
+        is. All of one turn's are stood back first (`Dispatcher.stand_back`), then planned again
+        one by one (measured with 300 robots: one by one, a robot could not hold the dock it stood
+        on, as another plan of the same turn, itself held back an instant later, had reserved it;
+        the robot stood there unheld, and a third one was sent in)."""
         d = self.dispatcher
-        if event.agent_id not in d.agents:
-            return
-        agent = d.agents[event.agent_id]
-        plan = agent.dispatch
-        if plan is None or plan.plan_id != event.plan_id:
-            return  # replaced since: the newer one went its own way
-        d.observe_start(event.late_s, plan.start_margin_s)
-        track = self.reported.get(event.agent_id)
-        head = plan.points_m[0]
-        here = (track.x_m[-1], track.y_m[-1]) if track is not None and track.x_m else (float(head[0]), float(head[1]))
-        # held back only if the agent really stands where the plan begins (its last report)
-        at_head = math.hypot(here[0] - float(head[0]), here[1] - float(head[1])) <= WITHHOLD_AT_HEAD_M
-        again = d.withhold(event.agent_id, event.plan_id, event.now_s) if at_head else None
-        if again is None:
-            out.append(PlanToSend(dispatch=plan, as_is=True))
-            return
-        self.withheld += 1
-        text = f"{event.agent_id}: {event.plan_id} would have arrived {event.late_s:.1f} s late: planned again"
-        out.append(Note(text=text, level="INFO", t_s=event.now_s))
-        self._send(again, out)
-        out.append(StateChanged())
+        held: list[PlanWithheld] = []
+        for event in events:
+            agent = d.agents.get(event.agent_id)
+            plan = None if agent is None else agent.dispatch
+            if plan is None or plan.plan_id != event.plan_id:
+                continue  # gone, or replaced since: the newer one went its own way
+            d.observe_start(event.late_s, plan.start_margin_s)
+            track = self.reported.get(event.agent_id)
+            head = (float(plan.points_m[0, 0]), float(plan.points_m[0, 1]))
+            here = (track.x_m[-1], track.y_m[-1]) if track is not None and track.x_m else head
+            # held back only if the agent really stands where the plan begins (its last report)
+            at_head = math.hypot(here[0] - head[0], here[1] - head[1]) <= WITHHOLD_AT_HEAD_M
+            if at_head and d.can_withhold(event.agent_id, event.plan_id):
+                held.append(event)
+            else:
+                out.append(PlanToSend(dispatch=plan, as_is=True))
+        d.stand_back([(e.agent_id, e.plan_id) for e in held])
+        for event in held:
+            again = d.withhold(event.agent_id, event.plan_id, event.now_s)
+            if again is None:
+                continue  # (a stood-back agent cannot be cut: nothing replaced its plan)
+            self.withheld += 1
+            text = f"{event.agent_id}: {event.plan_id} would have arrived {event.late_s:.1f} s late: planned again"
+            out.append(Note(text=text, level="INFO", t_s=event.now_s))
+            self._send(again, out)
+        if held:
+            out.append(StateChanged())
 
     def _on_resumed(self, event: Resumed, out: list[Output]) -> None:
         """A restarted host: every agent with a plan is held where it reports it stands, then all are

@@ -338,9 +338,16 @@ class Dispatcher:
         t_start_s: float,
         prefix: Sequence[Window] = (),
         on_start_since_s: float | None = None,
+        held_from_s: float | None = None,
     ) -> Dispatch | None:
         """Plan `agent` from `start` at `t_start_s` to its goal; on success its reservations are
         replaced by prefix + plan atomically, on failure the table is left as it was.
+
+        `on_start_since_s`: it enters `start` then (its window there begins then). `held_from_s`:
+        it stands on `start` from then until the plan sets off; its window there is held from then,
+        and its motion is the plan's (measured: planned from the start margin on, a robot that
+        stood on its segment from now had no window there until then, a gap others could be
+        planned into).
 
         A robot that stands off the place a plan from `start` begins (`resume_xy`: stopped late,
         or held after a host restart) first drives there: the plan sets off later by that approach
@@ -369,6 +376,9 @@ class Dispatcher:
         if on_start_since_s is not None and on_start_since_s < first[1]:  # it is (or will be) on `start` earlier
             first = (first[0], on_start_since_s, first[2])
         windows = (*prefix, first, *plan.windows[1:])
+        moves = windows
+        if held_from_s is not None and held_from_s < first[1]:
+            windows = (*prefix, (first[0], held_from_s, first[2]), *plan.windows[1:])
         from_rest = not prefix and agent.status in (AgentStatus.WAITING, AgentStatus.PARKED)
         agent.plan_counter += 1
         plan_id = f"{agent.agent_id}.m{agent.completed}.p{agent.plan_counter}"
@@ -383,7 +393,7 @@ class Dispatcher:
             for old_id, rows in by_plan.items():
                 self.table.reserve_plan(agent.agent_id, old_id, rows)
             return None
-        times, points = trajectory_of(self.lanes, windows, self.params.speed_mps)
+        times, points = trajectory_of(self.lanes, moves, self.params.speed_mps)
         dispatch = Dispatch(
             agent_id=agent.agent_id,
             plan_id=plan_id,
@@ -1159,7 +1169,7 @@ class Dispatcher:
                 return self._on_course(agent, driven, chain, now_s, reaches_s) + sent
         else:
             sent = self._blocked(agent, segment, now_s)
-        dispatch = self._plan(agent, segment, reaches_s)
+        dispatch = self._plan(agent, segment, reaches_s, held_from_s=now_s)
         self.replans += 1
         if dispatch is None:  # it keeps holding its segment (see _blocked) and is retried
             stop = self._stop_late(agent, late, segment, position, not_before_s=reaches_s)
@@ -1364,10 +1374,11 @@ class Dispatcher:
         from where it stands with the margin the late plan raised (`on_late`; a plan that cannot be
         made now is retried). Returns the plans to send (None: not that plan, or not one from rest:
         it must be sent as it is)."""
+        if not self.can_withhold(agent_id, plan_id):
+            return None
         agent = self.agents[agent_id]
         d = agent.dispatch
-        if d is None or d.plan_id != plan_id or not d.from_rest or agent.status != AgentStatus.MOVING:
-            return None
+        assert d is not None
         head = (float(d.points_m[0, 0]), float(d.points_m[0, 1]))
         self.events.append(f"{agent_id}: {plan_id} held back (it would have reached it late)")
         sent = self.on_late(agent_id, head, now_s)
@@ -1375,6 +1386,38 @@ class Dispatcher:
             agent.dispatch = replace(agent.dispatch, from_rest=True)
             sent = [agent.dispatch if s.agent_id == agent_id else s for s in sent]
         return sent
+
+    def can_withhold(self, agent_id: str, plan_id: str) -> bool:
+        """Whether `plan_id` is the agent's plan, from rest, not followed yet (`withhold`)."""
+        agent = self.agents.get(agent_id)
+        if agent is None or agent.status != AgentStatus.MOVING or agent.dispatch is None:
+            return False
+        return agent.dispatch.plan_id == plan_id and agent.dispatch.from_rest
+
+    def stand_back(self, withheld: Sequence[tuple[str, str]]) -> None:
+        """Plans the shell did not send (`withhold`, all of one turn's at once): their windows are
+        let go of, all of them first, and each agent holds the segment it stands on from its plan's
+        first window on, to ∞ where that is free (its plan's first window, free as it was, where it
+        is not). Its plan is then that stand: what it does until it is planned again, and what is
+        recorded of it (not the way it did not drive)."""
+        standing = [self.agents[a] for a, p in withheld if self.can_withhold(a, p)]
+        for agent in standing:
+            self.table.release_agent(agent.agent_id)
+        for agent in standing:
+            d = agent.dispatch
+            assert d is not None
+            segment, t_in, t_out = d.windows[0]
+            for window in ((segment, t_in, math.inf), (segment, t_in, t_out)):
+                try:
+                    self.table.reserve_plan(agent.agent_id, d.plan_id, [window])
+                except ReservationConflict:
+                    continue
+                break
+            else:
+                window = (segment, t_in, t_out)
+                self.events.append(f"{agent.agent_id}: cannot hold {segment} where it stands")
+            agent.dispatch = replace(d, windows=(window,), times_s=d.times_s[:1], points_m=d.points_m[:1])
+            agent.matched_index = 0
 
     def hold_where_it_is(self, agent_id: str, xy: tuple[float, float], now_s: float) -> Dispatch | None:
         """After a host restart (issue 10): the agent stands at `xy` somewhere on the plan it had

@@ -13,6 +13,7 @@ Inputs                                   Outputs
     Tick(now_s, turnaround_s)                StateChanged()             (persist: a snapshot is due)
     RollingVerdict(now_s)                    (serving: the validator on the recent past, when due)
     PlanWithheld(agent_id, plan_id, late_s)  (a plan from rest not sent: it would arrive late)
+    PlansWithheld(plans)                     (every plan a turn held back, at once)
     ReservationsQuery(t_from_s, agent_id)    ReservationsAnswer(version, rows)
                                              MissionFinished(now_s)
   serving tasks (issue 11):
@@ -103,6 +104,16 @@ class PlanWithheld:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class PlansWithheld:
+    """Every plan one turn of the shell held back (`PlanWithheld`), handed over at once: none of
+    them was sent, so every such agent stands where it was before any of them is planned again
+    (one by one, an agent could not hold the segment it stands on: another withheld plan of the
+    same turn had it, and was dropped only after)."""
+
+    plans: tuple[PlanWithheld, ...]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class RollingVerdict:
     """Serving: run the validator on the recent past if it is due (every `VERDICT_EVERY_S`). Its
     own input, fed after the tick's plans are out: it is the core's longest computation, and
@@ -172,7 +183,7 @@ class AgentDismissed:
 
 Input = (
     MissionStarted | StateArrived | AgentLost | AgentDisconnected | AgentReconnected | Tick | RollingVerdict
-    | PlanWithheld | ReservationsQuery | TaskSubmitted | TaskCancelled | TaskQuery | AgentJoined | AgentDismissed
+    | PlanWithheld | PlansWithheld | ReservationsQuery | TaskSubmitted | TaskCancelled | TaskQuery | AgentJoined | AgentDismissed
     | Resumed
 )  # fmt: skip
 

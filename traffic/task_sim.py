@@ -26,6 +26,7 @@ from corridor.traffic.dispatcher import MissionParams, late_on_arrival_s
 from corridor.traffic.events import (
     MissionStarted,
     PlanToSend,
+    PlansWithheld,
     PlanWithheld,
     RollingVerdict,
     StateArrived,
@@ -181,8 +182,8 @@ class DelayedFleet(PerfectFleet):
             self.last_arrival_s[d.agent_id] = arrives_s
             self.sent[d.agent_id] = d.plan_id
             self.in_flight.append((arrives_s, o))
-        for held in withheld:  # after the rest of the turn's plans are out, as the host does (`host.fleet`)
-            out += self.handle(held)
+        if withheld:  # after the rest of the turn's plans are out, all at once, as the host does (`host.fleet`)
+            out += self.handle(PlansWithheld(plans=tuple(withheld)))
         return out
 
     def _deliver(self, t: float) -> None:

@@ -173,3 +173,44 @@ def test_a_plan_is_held_back_only_from_an_agent_that_stands_where_it_begins() ->
     sent = [o for o in out if isinstance(o, PlanToSend)]
     assert len(sent) == 1 and sent[0].as_is and sent[0].dispatch.plan_id == d.plan_id  # sent as it is
     assert core.withheld == 0
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_every_plan_one_turn_held_back_stands_back_before_any_is_planned_again(seed: int) -> None:
+    """Measured with 300 robots on a one-cell-aisle grid: two plans of one turn were held back; the
+    first robot, planned again alone, could not hold the dock it stood on (the second robot's plan,
+    not sent either, had reserved it after the first one's departure); it stood there unheld and a
+    third robot was later sent in. Now every robot of the turn stands back first: each holds the
+    cell it stands on, and what is recorded of it is that stand, not the way it did not drive."""
+    from corridor.traffic.events import MissionStarted, PlansWithheld, PlanToSend, PlanWithheld
+    from corridor.traffic.grid_layout import build_grid_layout
+    from corridor.traffic.motion import motion_start_s
+    from corridor.traffic.task_sim import start_positions
+
+    free = np.ascontiguousarray(~aisle_warehouse(seed=seed)[::-1])
+    layout = build_grid_layout(free, resolution_m=1.0, robot_radius_m=0.25, navigation_error_m=0.1, n_agents=30,
+                               planner=False)  # fmt: skip
+    ids = [f"r{i}" for i in range(1, 31)]
+    core = TrafficController(
+        layout=layout, agent_ids=ids, robot_radius_m=0.25, params=MissionParams(missions_per_agent=1, seed=seed)
+    )  # fmt: skip
+    positions = dict(zip(ids, start_positions(layout, len(ids), seed).values(), strict=True))
+    plans = {o.dispatch.agent_id: o.dispatch for o in core.handle(MissionStarted(positions=positions, now_s=0.0))
+             if isinstance(o, PlanToSend)}  # fmt: skip
+    d = core.dispatcher
+    stands = {a: str(p.windows[0][0]) for a, p in plans.items()}
+    # the case measured: a plan of the turn goes through where another robot of it stands now
+    through = [(a, b) for a in plans for b, p in plans.items() if b != a and any(
+        str(s) in d._zone(stands[a]) for s, _, _ in p.windows[1:])]  # fmt: skip
+    assert through, "no plan goes where another robot stands: the case is not made"
+    now = max(motion_start_s(p.times_s, p.points_m) for p in plans.values()) + 1.0
+    withheld = tuple(PlanWithheld(agent_id=a, plan_id=p.plan_id, late_s=1.0, now_s=now) for a, p in plans.items())
+    out = core.handle(PlansWithheld(plans=withheld))
+    again = {o.dispatch.agent_id: o.dispatch for o in out if isinstance(o, PlanToSend)}
+    assert core.withheld == len(plans)
+    for a, stand in stands.items():
+        held = [r for r in d.table.reservations(agent_id=a) if r.segment_id == stand and r.t_in_s <= now < r.t_out_s]
+        assert held, f"{a} does not hold {stand}, where it stands"
+        assert again[a].plan_id != plans[a].plan_id and np.allclose(again[a].points_m[0], plans[a].points_m[0])
+        assert {r.segment_id for r in d.history if r.agent_id == a} == {stand}  # it stood there, and only there
+    assert d.table.version > 0 and core.dispatcher.stuck == []
