@@ -343,11 +343,13 @@ class Dispatcher:
         """Plan `agent` from `start` at `t_start_s` to its goal; on success its reservations are
         replaced by prefix + plan atomically, on failure the table is left as it was.
 
-        `on_start_since_s`: it enters `start` then (its window there begins then). `held_from_s`:
-        it stands on `start` from then until the plan sets off; its window there is held from then,
-        and its motion is the plan's (measured: planned from the start margin on, a robot that
-        stood on its segment from now had no window there until then, a gap others could be
-        planned into).
+        `on_start_since_s`: it enters `start` then (its window there begins then). Otherwise it
+        stands on `start` (without a `prefix`: from now, `t_start_s` less the start margin, or
+        from `held_from_s`) until the plan sets off: its window there is held from then, and its
+        motion is the plan's. (Found in a unit test: planned from the start margin on, a robot
+        that stood on its segment had no window there until then, 40-60 s with 300 robots, a gap
+        a late robot's way, held from now, could be planned through.) Where that is not free,
+        somebody was let in already: it is planned as before, and the event says so.
 
         A robot that stands off the place a plan from `start` begins (`resume_xy`: stopped late,
         or held after a host restart) first drives there: the plan sets off later by that approach
@@ -377,16 +379,25 @@ class Dispatcher:
             first = (first[0], on_start_since_s, first[2])
         windows = (*prefix, first, *plan.windows[1:])
         moves = windows
+        if held_from_s is None and not prefix and on_start_since_s is None:
+            held_from_s = now_s
+        held = windows
         if held_from_s is not None and held_from_s < first[1]:
-            windows = (*prefix, (first[0], held_from_s, first[2]), *plan.windows[1:])
+            held = (*prefix, (first[0], held_from_s, first[2]), *plan.windows[1:])
         from_rest = not prefix and agent.status in (AgentStatus.WAITING, AgentStatus.PARKED)
         agent.plan_counter += 1
         plan_id = f"{agent.agent_id}.m{agent.completed}.p{agent.plan_counter}"
         previous = self.table.reservations(agent_id=agent.agent_id)
         self.table.release_agent(agent.agent_id)
-        try:
-            self.table.reserve_plan(agent.agent_id, plan_id, windows)
-        except ReservationConflict:  # cannot happen with a correct search: put things back
+        for windows in dict.fromkeys((held, moves)):
+            try:
+                self.table.reserve_plan(agent.agent_id, plan_id, windows)
+            except ReservationConflict as conflict:
+                if windows is held and held is not moves:
+                    self.events.append(f"{agent.agent_id}: cannot hold {start} until it sets off: {conflict}")
+                continue
+            break
+        else:  # cannot happen with a correct search: put things back
             by_plan: dict[str, list[Window]] = {}
             for r in previous:
                 by_plan.setdefault(r.plan_id, []).append((r.segment_id, r.t_in_s, r.t_out_s))
@@ -631,7 +642,7 @@ class Dispatcher:
         x, y = position
         segment = min(lane_ids, key=lambda s: math.dist((x, y), self.lanes.midpoint(s)))
         self.events.append(f"{agent_id}: joined on {segment}")
-        sent = self._blocked(agent, segment, now_s)
+        sent, _ = self._blocked(agent, segment, now_s)
         agent.status = AgentStatus.WAITING
         agent.ready_s = now_s
         agent.failed_version = -1
@@ -1054,13 +1065,16 @@ class Dispatcher:
         ]
         return min(starts, default=math.inf)
 
-    def _blocked(self, blocker: _Agent, segment: str, now_s: float, chain: Sequence[Window] = ()) -> list[Dispatch]:
+    def _blocked(
+        self, blocker: _Agent, segment: str, now_s: float, chain: Sequence[Window] = ()
+    ) -> tuple[list[Dispatch], bool]:
         """`blocker` now physically holds `segment` (to ∞ for now), or the windows of `chain` (a
         late agent's way on, `on_late`). Every agent due to enter one of them is cut before it and
         re-planned from there; one that cannot be re-planned stops on its pivot,
         which in turn makes the agents due on the pivot victims (bounded cascade; an agent already
         cut is cut again further back). One that cannot even stop there (somebody is due on its
-        pivot and cannot be cut) stops until that one comes and is retried before."""
+        pivot and cannot be cut) stops until that one comes and is retried before. Returns the
+        plans to send and whether `chain` is held (`_hold`)."""
         cuts: dict[str, tuple[list[Window], Window]] = {}
         followed: dict[str, Dispatch] = {}  # the plan each victim follows (the one it was cut from)
         queue: list[_Agent] = []
@@ -1098,7 +1112,7 @@ class Dispatcher:
             # cuts on the way a late robot keeps, and robots that jumped back to their plans'
             # heads); it keeps its plan, and the chain then cannot be held (`on_late` falls back)
             cut_all(str(on), blocker.agent_id, t_in, t_out, reached_s=reaches_s)
-        self._hold(blocker, segment, now_s, chain)
+        held = self._hold(blocker, segment, now_s, chain)
         rounds = 0
         while queue and rounds < 4 * len(self.agents):
             rounds += 1
@@ -1134,7 +1148,7 @@ class Dispatcher:
             self.replans += 1
             sent[victim.agent_id] = dispatch
         current.clear()
-        return list(sent.values())
+        return list(sent.values()), held
 
     def on_late(
         self, agent_id: str, position: tuple[float, float], now_s: float, lateness_s: float | None = None
@@ -1163,12 +1177,12 @@ class Dispatcher:
         if course is not None:
             driven, chain = course
             segment = str(chain[0][0])  # where it is now (it may have driven on since its report)
-            sent = self._blocked(agent, segment, now_s, chain)
-            if self._holds_chain(agent, chain):
+            sent, held = self._blocked(agent, segment, now_s, chain)
+            if held:
                 self.replans += 1
                 return self._on_course(agent, driven, chain, now_s, reaches_s) + sent
         else:
-            sent = self._blocked(agent, segment, now_s)
+            sent, _ = self._blocked(agent, segment, now_s)
         dispatch = self._plan(agent, segment, reaches_s, held_from_s=now_s)
         self.replans += 1
         if dispatch is None:  # it keeps holding its segment (see _blocked) and is retried
@@ -1210,10 +1224,6 @@ class Dispatcher:
         )
         return driven, chain
 
-    def _holds_chain(self, agent: _Agent, chain: Sequence[Window]) -> bool:
-        held = {(str(r.segment_id), r.t_in_s, r.t_out_s) for r in self.table.reservations(agent_id=agent.agent_id)}
-        return held == {(str(s), float(a), float(b)) for s, a, b in chain}
-
     def _on_course(
         self, agent: _Agent, driven: Dispatch, chain: tuple[Window, ...], now_s: float, reaches_s: float
     ) -> list[Dispatch]:
@@ -1223,8 +1233,8 @@ class Dispatcher:
         last segment (`_stopped`) and is retried once it stands there."""
         agent_id = agent.agent_id
         last, entry_s, _ = chain[-1]
-        agent.plan_counter += 1
         if len(chain) == len(driven.windows):  # the late plan's end: it goes on to it as it is
+            agent.plan_counter += 1
             agent.dispatch = replace(driven, plan_id=f"{agent_id}.l{agent.plan_counter}", windows=chain)
             agent.matched_index = 0
             agent.segment = str(last)  # where it ends (a waiting agent is held and retried there)
@@ -1243,6 +1253,7 @@ class Dispatcher:
             return [agent.dispatch]
         here = (float(driven.points_m[0, 0]), float(driven.points_m[0, 1]))
         times, points = self._stopped(driven, chain, now_s, here, not_before_s=reaches_s)
+        agent.plan_counter += 1
         agent.dispatch = Dispatch(
             agent_id=agent_id, plan_id=f"{agent_id}.w{agent.plan_counter}", mission_index=agent.completed,
             goal=agent.goal, windows=chain, times_s=times, points_m=points,
@@ -1351,7 +1362,7 @@ class Dispatcher:
         segment = self._current_segment(agent, now_s)
         self._truncate_history(agent, now_s)
         self.events.append(f"{agent_id}: disconnected on {segment}; held until it is back")
-        sent = self._blocked(agent, segment, now_s)  # holds `segment` to ∞, drops its plan
+        sent, _ = self._blocked(agent, segment, now_s)  # holds `segment` to ∞, drops its plan
         agent.status = AgentStatus.WAITING  # planned again (from `segment`) once it is back
         agent.ready_s = now_s
         agent.failed_version = -1
@@ -1454,7 +1465,7 @@ class Dispatcher:
         segment = self._current_segment(agent, now_s)
         self._truncate_history(agent, now_s)
         self.events.append(f"{agent_id}: lost on {segment}; held as an obstacle")
-        sent = self._blocked(agent, segment, now_s)
+        sent, _ = self._blocked(agent, segment, now_s)
         agent.status = AgentStatus.LOST
         return sent
 

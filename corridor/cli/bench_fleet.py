@@ -126,7 +126,8 @@ def free_port() -> int:
         return int(sock.getsockname()[1])
 
 
-def _percentile(values: Sequence[float], q: float) -> float:
+def percentile(values: Sequence[float], q: float) -> float:
+    """The q-th percentile of `values` (nan when there are none)."""
     import numpy as np
 
     return float(np.percentile(np.asarray(values), q)) if len(values) else math.nan
@@ -242,14 +243,14 @@ async def _bench(args: argparse.Namespace) -> dict[str, Any]:
         "states_per_s": processed / elapsed,
         "offered_per_s": offered / elapsed,
         "expected_per_s": args.agents * args.rate_hz,
-        "p50_state_latency_ms": _percentile(latency_ms, 50),
-        "p99_state_latency_ms": _percentile(latency_ms, 99),
+        "p50_state_latency_ms": percentile(latency_ms, 50),
+        "p99_state_latency_ms": percentile(latency_ms, 99),
         "max_state_latency_ms": max(latency_ms, default=math.nan),
-        "loop_lag_p99_ms": _percentile(lag_ms, 99),
+        "loop_lag_p99_ms": percentile(lag_ms, 99),
         "loop_lag_max_ms": max(lag_ms, default=math.nan),
         "plan_requests": len(plan_ms),
-        "plan_request_p50_ms": _percentile(plan_ms, 50),
-        "plan_request_p99_ms": _percentile(plan_ms, 99),
+        "plan_request_p50_ms": percentile(plan_ms, 50),
+        "plan_request_p99_ms": percentile(plan_ms, 99),
         "dropped": dropped,
         "final_backlog": backlog,
         "missions_completed": summary.missions_completed,

@@ -45,10 +45,10 @@ import resource
 import sys
 import tempfile
 import time
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from corridor.cli.bench_fleet import percentile
 from corridor.cli.main import UsageError
 
 
@@ -105,12 +105,6 @@ def write_movingai_warehouse() -> str:
     path = Path(tempfile.mkdtemp(prefix="corridor-bench-")) / f"{GRID_WAREHOUSE}.map"
     path.write_text(to_movingai(movingai_warehouse()))
     return str(path)
-
-
-def _percentile(values: Sequence[float], q: float) -> float:
-    import numpy as np
-
-    return float(np.percentile(np.asarray(values), q)) if len(values) else math.nan
 
 
 def _rss_mb() -> float:
@@ -318,12 +312,12 @@ async def _row(
         "done": finals["done"], "failed": finals["failed"],
         "tasks_per_sim_hour": finals["done"] / sim_hours,
         "tasks_per_agent_hour": finals["done"] / sim_hours / args.agents,
-        "latency_p50_s": _percentile(latency, 50), "latency_p95_s": _percentile(latency, 95),
-        "assign_p50_s": _percentile(assign_time, 50), "assign_p99_s": _percentile(assign_time, 99),
+        "latency_p50_s": percentile(latency, 50), "latency_p95_s": percentile(latency, 95),
+        "assign_p50_s": percentile(assign_time, 50), "assign_p99_s": percentile(assign_time, 99),
         "stalled": stalled, "conflicts": summary.conflicts, "min_separation_margin_m": summary.min_separation_margin_m,
         "agents_stuck": list(summary.agents_stuck), "agents_lost": list(summary.agents_lost),
         "replans": summary.replans, "plans_withheld": summary.plans_withheld, "start_margin_s": summary.start_margin_s,
-        "loop_lag_p99_ms": _percentile(lag_ms, 99), "failure": summary.failure,
+        "loop_lag_p99_ms": percentile(lag_ms, 99), "failure": summary.failure,
         "rss_mb_at_25pct": round(early[0], 1), "rss_mb_end": round(late[0], 1),
         "state_mb_at_25pct": round(early[1], 2), "state_mb_end": round(late[1], 2),
         "samples": samples,
