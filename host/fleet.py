@@ -604,6 +604,7 @@ class FleetPhase:
         event = TaskSubmitted(
             stops=request.stops, now_s=self.now_s(), assign_to=request.assign_to, agent_type=request.agent_type,
             priority=request.priority, earliest_start_s=request.earliest_start_s,
+            request_key=f"{request.agent_id}/{request.request_id}" if request.request_id else "",
         )  # fmt: skip
         outputs: list[Output] = await self._on_core(self._handle_now, event)
         answer = next(o for o in outputs if isinstance(o, TaskAnswer))

@@ -339,6 +339,10 @@ class TrafficController:
 
     def _on_submit(self, event: TaskSubmitted, out: list[Output]) -> None:
         d = self.dispatcher
+        made = self.book.made_by(event.request_key)
+        if made is not None:  # the same request again (a client retried): the task it made
+            out.append(TaskAnswer(task_id=made))
+            return
         try:
             if not self.serving:
                 raise TaskRefused("this host runs a batch of missions (--missions), not a task service")
@@ -367,7 +371,7 @@ class TrafficController:
             return
         task = self.book.submit(
             stops, requested=event.stops, now_s=event.now_s, assign_to=event.assign_to, priority=event.priority,
-            earliest_start_s=event.earliest_start_s,
+            earliest_start_s=event.earliest_start_s, request_key=event.request_key,
         )  # fmt: skip
         if event.agent_type:
             self.task_types[task.task_id] = event.agent_type

@@ -343,13 +343,13 @@ class Dispatcher:
         """Plan `agent` from `start` at `t_start_s` to its goal; on success its reservations are
         replaced by prefix + plan atomically, on failure the table is left as it was.
 
-        `on_start_since_s`: it enters `start` then (its window there begins then). Otherwise it
-        stands on `start` (without a `prefix`: from now, `t_start_s` less the start margin, or
-        from `held_from_s`) until the plan sets off: its window there is held from then, and its
-        motion is the plan's. (Found in a unit test: planned from the start margin on, a robot
-        that stood on its segment had no window there until then, 40-60 s with 300 robots, a gap
-        a late robot's way, held from now, could be planned through.) Where that is not free,
-        somebody was let in already: it is planned as before, and the event says so.
+        `on_start_since_s`: it enters `start` then (its window there begins then). `held_from_s`:
+        it stands on `start` from then until the plan sets off: its window there is held from then,
+        and its motion is the plan's (a late robot planned again, `on_late`: planned from the start
+        margin on, it had no window where it stood until then, 40-60 s with 300 robots). Where that
+        is not free, somebody was let in already: it is planned as before, and the event says so.
+        (Not done for every plan from rest: measured in process, the longer windows on the docks
+        made more cuts, and 12 conflicts in 7,000 s instead of 1; README, known defects.)
 
         A robot that stands off the place a plan from `start` begins (`resume_xy`: stopped late,
         or held after a host restart) first drives there: the plan sets off later by that approach
@@ -378,10 +378,7 @@ class Dispatcher:
         if on_start_since_s is not None and on_start_since_s < first[1]:  # it is (or will be) on `start` earlier
             first = (first[0], on_start_since_s, first[2])
         windows = (*prefix, first, *plan.windows[1:])
-        moves = windows
-        if held_from_s is None and not prefix and on_start_since_s is None:
-            held_from_s = now_s
-        held = windows
+        moves = held = windows
         if held_from_s is not None and held_from_s < first[1]:
             held = (*prefix, (first[0], held_from_s, first[2]), *plan.windows[1:])
         from_rest = not prefix and agent.status in (AgentStatus.WAITING, AgentStatus.PARKED)

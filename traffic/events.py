@@ -146,6 +146,7 @@ class TaskSubmitted:
     agent_type: str = ""
     priority: int = 0
     earliest_start_s: float = 0.0
+    request_key: str = ""  # the requester and its request id: sent again, it makes no second task
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -100,6 +100,11 @@ class TaskBook:
     _archive: list[Task] = field(default_factory=list)
     _finished: int = 0  # finished tasks held in `tasks`
     _docs: dict[str, tuple[Task, dict[str, Any]]] = field(default_factory=dict)  # see `export`
+    # the task each recent request made (`request_key`: the requester and its request id), so a
+    # submission sent again (its reply was lost, or late) makes no second task; the newest
+    # `keep_requests` are kept (a client retries within seconds), and persisted with the book
+    requests: OrderedDict[str, str] = field(default_factory=OrderedDict)
+    keep_requests: int = 1024
 
     # -- submission ----------------------------------------------------------------------------
     def submit(
@@ -111,9 +116,14 @@ class TaskBook:
         assign_to: str = "",
         priority: int = 0,
         earliest_start_s: float = 0.0,
+        request_key: str = "",
     ) -> Task:
         if not stops:
             raise TaskRefused("a task needs at least one stop")
+        if request_key:
+            self.requests[request_key] = f"t{self.serial + 1}"
+            while len(self.requests) > self.keep_requests:
+                self.requests.popitem(last=False)
         self.serial += 1
         task = Task(
             task_id=f"t{self.serial}", stops=tuple(stops), requested=tuple(requested), assign_to=assign_to,
@@ -122,6 +132,10 @@ class TaskBook:
         self.tasks[task.task_id] = task
         self.counts[str(TaskState.QUEUED)] += 1
         return task
+
+    def made_by(self, request_key: str) -> str | None:
+        """The id of the task a recent request made (None: none, or too long ago)."""
+        return self.requests.get(request_key) if request_key else None
 
     def get(self, task_id: str) -> Task | None:
         return self.tasks.get(task_id)
@@ -235,6 +249,7 @@ class TaskBook:
             self._docs = {k: v for k, v in docs.items() if k in self.tasks}
         return {
             "serial": self.serial, "counts": dict(self.counts), "keep_finished": self.keep_finished, "tasks": tasks,
+            "requests": list(self.requests.items()),
         }  # fmt: skip
 
     @staticmethod
@@ -246,6 +261,7 @@ class TaskBook:
             task = Task.from_doc(doc)
             book.tasks[task.task_id] = task
             book._finished += task.state in FINISHED
+        book.requests.update((str(k), str(v)) for k, v in document.get("requests", ()))  # (older states: none)
         return book
 
 

@@ -13,7 +13,9 @@ tasks through the real task interface (`host/task/submit`): Poisson arrivals at 
 Measured over `--duration` wall seconds (mission time = wall × `--time-scale`), one row per
 assignment rule and TrD weight (`--compare`: the chosen rule with TrD, then without, then
 first-idle without TrD as the baseline, on the same seed and task stream):
-- tasks submitted / refused / done / failed; throughput per sim-hour and per agent-hour;
+- tasks submitted / refused / done / failed; throughput per sim-hour and per agent-hour; a
+  submission without a reply in 10 s is sent again as it was (up to 3 times: `resent`; the same
+  request id makes one task), then counted `unanswered`;
 - task latency p50/p95 (queued → done) and assignment time p50/p99 (queued → assigned), sim s;
 - conflicts and the separation margin from the host's own validator; the host's loop lag p99;
 - the host's memory (RSS, MB) and state-directory size (MB) at 25 % of the run and at its end, and
@@ -141,6 +143,8 @@ def _sample(elapsed: float, done: int, waiting: int, state_dir: Path) -> dict[st
 
 
 IN_FLIGHT = 64  # default `--in-flight`: submissions awaiting their reply at once
+SUBMIT_TIMEOUT_S = 10.0  # wall seconds a submission waits for its reply ...
+SUBMIT_ATTEMPTS = 3  # ... before it is sent again, as it was (its request id: one task); then unanswered
 
 
 async def _generate(bus: Any, keys: Any, docks: list[str], args: argparse.Namespace, stop: asyncio.Event,
@@ -159,8 +163,12 @@ async def _generate(bus: Any, keys: Any, docks: list[str], args: argparse.Namesp
 
     async def submit(request: TaskSubmit) -> None:
         try:
-            replies = await bus.query(keys.task_submit, encode(request), timeout_s=10.0)
-            if not replies:
+            for attempt in range(SUBMIT_ATTEMPTS):  # the same request id: a busy host makes one task of it
+                replies = await bus.query(keys.task_submit, encode(request), timeout_s=SUBMIT_TIMEOUT_S)
+                if replies:
+                    break
+                counts["resent"] += attempt + 1 < SUBMIT_ATTEMPTS
+            else:
                 counts["unanswered"] += 1
                 return
             reply = decode(replies[0], expect=TaskReply)
@@ -221,7 +229,7 @@ async def _row(
     per = max(1, args.agents_per_process)
     processes: dict[str, asyncio.subprocess.Process] = {}
     stop = asyncio.Event()
-    counts = {"submitted": 0, "refused": 0, "unanswered": 0}
+    counts = {"submitted": 0, "refused": 0, "unanswered": 0, "resent": 0}
     queued_at: dict[str, float] = {}
     latency: list[float] = []
     assign_time: list[float] = []
@@ -309,6 +317,7 @@ async def _row(
         "tasks_per_min": args.tasks_per_min,
         "wall_s": round(elapsed, 1), "sim_s": round(elapsed * args.time_scale, 1),
         "submitted": counts["submitted"], "refused": counts["refused"], "unanswered": counts["unanswered"],
+        "resent": counts["resent"],
         "done": finals["done"], "failed": finals["failed"],
         "tasks_per_sim_hour": finals["done"] / sim_hours,
         "tasks_per_agent_hour": finals["done"] / sim_hours / args.agents,

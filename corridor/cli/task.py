@@ -8,7 +8,9 @@
 
 A stop is `dock:<n>`, `place:<name>` (the host's --places file) or `xy:<x>,<y>` in metres (the
 nearest dock). A refusal (unknown place, unreachable, no agent of that type) is printed with its
-reason and exits 1; no reply exits 1 with what to check.
+reason and exits 1; no reply exits 1 with what to check. A submission carries a request id of
+its own: asked again while the host is busy (the client asks every second until `--timeout`), it
+makes one task, and every answer names that one.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import uuid
 from typing import Any
 
 from corridor.cli.client import NoReply, add_client_arguments, ask, check_client_arguments, header
@@ -90,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
                 raise UsageError(f"--after must be within [0, 1e7] mission seconds, got {args.after}")
             request = TaskSubmit(
                 **header(args), stops=split_stops(args.stops), assign_to=args.agent, priority=args.priority,
-                earliest_start_s=args.after, request_id="", agent_type=args.agent_type,
+                earliest_start_s=args.after, request_id=uuid.uuid4().hex, agent_type=args.agent_type,
             )  # fmt: skip
             reply = ask(args, "task_submit", request, TaskReply)
             return _answer(args, reply, done=f"submitted {reply.task_id}")

@@ -1,9 +1,11 @@
-"""The task service with real processes over Zenoh (issue 11): submit, refuse, cancel, list; an
-agent that joins and takes tasks; one dismissed mid-task that finishes and leaves; the host
-SIGKILLed with queued and active tasks, restarted, and every task still there and done."""
+"""The task service with real processes over Zenoh (issue 11): submit, refuse, cancel, list; a
+submission sent again with its request id makes one task; an agent that joins and takes tasks;
+one dismissed mid-task that finishes and leaves; the host SIGKILLed with queued and active tasks,
+restarted, and every task still there and done."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import signal
 import subprocess
@@ -57,6 +59,21 @@ def wait_for(predicate: Any, timeout_s: float, what: str) -> None:
     raise AssertionError(f"timed out waiting for {what}")
 
 
+def submit_with_id(port: int, stops: str, *, request_id: str) -> str:
+    """A submission with a request id of our choosing, from this process over Zenoh (the CLI
+    makes a new one each run); the task id of the reply."""
+    from corridor.cli.client import add_client_arguments, ask, header
+    from corridor.protocol.messages import TaskReply, TaskSubmit
+
+    parser = argparse.ArgumentParser()
+    add_client_arguments(parser)
+    args = parser.parse_args(["--port", str(port), "--timeout", "20"])
+    request = TaskSubmit(**header(args), stops=tuple(stops.split(",")), earliest_start_s=0.0, request_id=request_id)
+    reply = ask(args, "task_submit", request, TaskReply)
+    assert not reply.error and reply.task_id, reply.error
+    return reply.task_id
+
+
 def serving(port: int) -> bool:
     return cli("task", "list", "--timeout", "2", port=port)[0] == 0
 
@@ -88,6 +105,9 @@ def test_the_service_takes_tasks_admits_dismisses_and_survives_a_host_kill(tmp_p
             code, reply, err = cli("task", "submit", "--stops", stops, port=port)
             assert code == 0 and reply["task_id"], err
             submitted.append(reply["task_id"])
+        # a submission sent again with its request id (its reply lost, or late) makes no second task
+        twice = [submit_with_id(port, "dock:2", request_id="again-1") for _ in range(2)]
+        assert twice[0] == twice[1] and twice[0] in tasks(port) and twice[0] not in submitted
         code, later, _ = cli("task", "submit", "--stops", "dock:3", "--after", "1000000", port=port)
         assert code == 0
         code, reply, _ = cli("task", "cancel", later["task_id"], port=port)
@@ -121,6 +141,7 @@ def test_the_service_takes_tasks_admits_dismisses_and_survives_a_host_kill(tmp_p
         wait_for(lambda: serving(port), 90, "the restarted service to answer")
         after = tasks(port)
         assert set(after) == set(before)
+        assert submit_with_id(port, "dock:2", request_id="again-1") == twice[0]  # remembered through the kill
         wait_for(lambda: all(row["state"] in ("done", "cancelled") for row in tasks(port).values()), 240,
                  "every task to be done after the restart")  # fmt: skip
         code, status, _ = cli("status", port=port)

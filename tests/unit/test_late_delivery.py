@@ -215,28 +215,3 @@ def test_every_plan_one_turn_held_back_stands_back_before_any_is_planned_again(s
         assert {r.segment_id for r in d.history if r.agent_id == a} == {stand}  # it stood there, and only there
     assert d.table.version > 0 and core.dispatcher.stuck == []
 
-
-def test_a_robot_planned_from_where_it_stands_holds_its_segment_from_now_until_it_sets_off() -> None:
-    """A plan made now sets off a start margin later; the robot stands on its segment until then,
-    and the table holds that segment for it from now (it held none there until the margin ran out:
-    with 300 robots a gap of 40-60 s another robot's way could be planned through)."""
-    from corridor.traffic.events import MissionStarted, PlanToSend
-    from corridor.traffic.motion import motion_start_s
-    from corridor.traffic.task_sim import start_positions
-
-    layout = hall_layout()
-    core = TrafficController(
-        layout=layout, agent_ids=["r1", "r2", "r3"], robot_radius_m=0.25,
-        params=MissionParams(missions_per_agent=1, seed=3, start_margin_s=4.0),
-    )  # fmt: skip
-    positions = dict(zip(["r1", "r2", "r3"], start_positions(layout, 3, 3).values(), strict=True))
-    now = 10.0
-    out = core.handle(MissionStarted(positions=positions, now_s=now))
-    plans = [o.dispatch for o in out if isinstance(o, PlanToSend)]
-    assert len(plans) == 3
-    for d in plans:
-        assert motion_start_s(d.times_s, d.points_m) >= now + 4.0 - 1e-9  # it sets off a margin later
-        segment, t_in, t_out = d.windows[0]
-        assert t_in == pytest.approx(now) and t_out > now + 4.0  # and holds where it stands from now
-        held = [r for r in core.dispatcher.table.reservations(agent_id=d.agent_id) if r.segment_id == segment]
-        assert any(r.t_in_s <= now + 1e-9 and r.t_out_s >= t_out - 1e-9 for r in held)

@@ -312,3 +312,30 @@ def test_the_book_s_snapshot_follows_every_change_of_a_task() -> None:
     assert first["tasks"][0]["state"] == "queued" and second["tasks"][0]["state"] == "assigned"
     restored = TaskBook.restore(second).get(task.task_id)
     assert restored is not None and restored.agent == "r1" and restored.state == "assigned"
+
+
+def test_a_submission_sent_again_makes_one_task_also_after_a_restore() -> None:
+    """A client that got no reply in time asks again with the same request id (`corridor task
+    submit` asks every second until its timeout): one task, and every answer names it."""
+    core, fleet = serving(3)
+    t = run_until(fleet, 0.0, 5.0)
+    docks = core.layout.docks
+    first = submit(fleet, docks[2], now_s=t, request_key="op/q1")
+    again = submit(fleet, docks[2], now_s=t + 1.0, request_key="op/q1")
+    other = submit(fleet, docks[2], now_s=t + 1.0, request_key="op/q2")
+    unkeyed = [submit(fleet, docks[3], now_s=t + 2.0) for _ in range(2)]
+    assert first.task_id and again.task_id == first.task_id and other.task_id != first.task_id
+    assert unkeyed[0].task_id != unkeyed[1].task_id  # without a request id, each is a task
+    assert len(core.book.tasks) == 4
+    assert "unknown stop" in submit(fleet, "dock:999", now_s=t, request_key="op/q3").error
+    assert core.book.made_by("op/q3") is None  # a refusal is checked again when asked again
+    restored = TrafficController(
+        layout=core.layout, agent_ids=list(core.dispatcher.agents), robot_radius_m=0.25,
+        params=MissionParams(missions_per_agent=0, seed=1),
+    )  # fmt: skip
+    restored.restore(core.export())
+    assert restored.book.made_by("op/q1") == first.task_id
+    book = TaskBook(keep_requests=3)
+    for k in range(5):
+        book.submit(["dock:1"], requested=["dock:1"], now_s=0.0, request_key=f"op/{k}")
+    assert list(book.requests) == ["op/2", "op/3", "op/4"] and book.made_by("op/4") == "t5"
