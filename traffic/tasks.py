@@ -105,6 +105,7 @@ class TaskBook:
     # `keep_requests` are kept (a client retries within seconds), and persisted with the book
     requests: OrderedDict[str, str] = field(default_factory=OrderedDict)
     keep_requests: int = 1024
+    _requests_doc: list[tuple[str, str]] | None = None  # `requests` as exported, until it changes
 
     # -- submission ----------------------------------------------------------------------------
     def submit(
@@ -121,6 +122,7 @@ class TaskBook:
         if not stops:
             raise TaskRefused("a task needs at least one stop")
         if request_key:
+            self._requests_doc = None
             self.requests[request_key] = f"t{self.serial + 1}"
             while len(self.requests) > self.keep_requests:
                 self.requests.popitem(last=False)
@@ -245,11 +247,13 @@ class TaskBook:
             if cached is None or cached[0] is not task:
                 cached = docs[task_id] = (task, task.to_doc())
             tasks.append(cached[1])
+        if self._requests_doc is None:
+            self._requests_doc = list(self.requests.items())
         if len(docs) > 2 * len(self.tasks) + 64:  # tasks that left the book
             self._docs = {k: v for k, v in docs.items() if k in self.tasks}
         return {
             "serial": self.serial, "counts": dict(self.counts), "keep_finished": self.keep_finished, "tasks": tasks,
-            "requests": list(self.requests.items()),
+            "requests": self._requests_doc,
         }  # fmt: skip
 
     @staticmethod
