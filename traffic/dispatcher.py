@@ -386,21 +386,17 @@ class Dispatcher:
         plan_id = f"{agent.agent_id}.m{agent.completed}.p{agent.plan_counter}"
         previous = self.table.reservations(agent_id=agent.agent_id)
         self.table.release_agent(agent.agent_id)
-        for windows in dict.fromkeys((held, moves)):
-            try:
-                self.table.reserve_plan(agent.agent_id, plan_id, windows)
-            except ReservationConflict as conflict:
-                if windows is held and held is not moves:
-                    self.events.append(f"{agent.agent_id}: cannot hold {start} until it sets off: {conflict}")
-                continue
-            break
-        else:  # cannot happen with a correct search: put things back
+        reserved = self._reserve_first(agent.agent_id, plan_id, (held, moves) if held is not moves else (moves,))
+        if reserved is not None and reserved is not held:
+            self.events.append(f"{agent.agent_id}: cannot hold {start} until it sets off")
+        if reserved is None:  # cannot happen with a correct search: put things back
             by_plan: dict[str, list[Window]] = {}
             for r in previous:
                 by_plan.setdefault(r.plan_id, []).append((r.segment_id, r.t_in_s, r.t_out_s))
             for old_id, rows in by_plan.items():
                 self.table.reserve_plan(agent.agent_id, old_id, rows)
             return None
+        windows = reserved
         times, points = trajectory_of(self.lanes, moves, self.params.speed_mps)
         dispatch = Dispatch(
             agent_id=agent.agent_id,
@@ -1415,17 +1411,24 @@ class Dispatcher:
             d = agent.dispatch
             assert d is not None
             segment, t_in, t_out = d.windows[0]
-            for window in ((segment, t_in, math.inf), (segment, t_in, t_out)):
-                try:
-                    self.table.reserve_plan(agent.agent_id, d.plan_id, [window])
-                except ReservationConflict:
-                    continue
-                break
-            else:
-                window = (segment, t_in, t_out)
+            first: tuple[Window, ...] = ((segment, t_in, t_out),)
+            stand = self._reserve_first(agent.agent_id, d.plan_id, (((segment, t_in, math.inf),), first))
+            if stand is None:
                 self.events.append(f"{agent.agent_id}: cannot hold {segment} where it stands")
-            agent.dispatch = replace(d, windows=(window,), times_s=d.times_s[:1], points_m=d.points_m[:1])
+            agent.dispatch = replace(d, windows=stand or first, times_s=d.times_s[:1], points_m=d.points_m[:1])
             agent.matched_index = 0
+
+    def _reserve_first(
+        self, agent_id: str, plan_id: str, candidates: Sequence[tuple[Window, ...]]
+    ) -> tuple[Window, ...] | None:
+        """Reserve the first of `candidates` (the windows of one plan each) that is free; None: none is."""
+        for windows in candidates:
+            try:
+                self.table.reserve_plan(agent_id, plan_id, windows)
+            except ReservationConflict:
+                continue
+            return windows
+        return None
 
     def hold_where_it_is(self, agent_id: str, xy: tuple[float, float], now_s: float) -> Dispatch | None:
         """After a host restart (issue 10): the agent stands at `xy` somewhere on the plan it had
