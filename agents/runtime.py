@@ -125,6 +125,7 @@ class AgentRuntime:
         self._frozen_until_s: float | None = None
         self._fault_used = False
         self._time_offset_s = 0.0  # accumulated delay (the robot runs late by this much)
+        self._standing_at: tuple[float, float] | None = None  # off its plan's path: stopped here
 
     @property
     def pose(self) -> Pose:
@@ -222,9 +223,13 @@ class AgentRuntime:
             x, y, heading, speed = self._position_on_plan(plan, follow_s)
             if self._frozen_until_s is not None or holding:
                 speed = 0.0
+            if self._standing_at is not None:  # off the plan's path: stopped, the host plans it again
+                (x, y), heading, speed = self._standing_at, self.pose.heading_rad, 0.0
             self._pose_override = Pose(x_m=x, y_m=y, heading_rad=heading)
             span = plan.times_s[-1] - plan.times_s[0]
             progress = 1.0 if span <= 0 else min(max((follow_s - plan.times_s[0]) / span, 0.0), 1.0)
+            if self._standing_at is not None:
+                progress = 0.0  # not at the plan's end, whatever the plan
             plan_id = plan.plan_id
             mode = "parked" if progress >= 1.0 else "executing"
             if progress >= 1.0 and not self._plan_done_sent:
@@ -243,7 +248,7 @@ class AgentRuntime:
             sim_time_s=sim_time_s,
             plan_id=plan_id,
             progress=progress,
-            note="holding: host lost" if self.holding else "",
+            note="holding: host lost" if self.holding else "off its plan: stopped" if self._standing_at else "",
             agent_type=self.agent_type,
         )
         self.bus.put(self.keys.agent_state(self.agent_id), encode(state), reliable=False)
@@ -253,10 +258,16 @@ class AgentRuntime:
         if self._plan is not None and command.plan_id == self._plan.plan_id:
             return  # a repeat of the plan we follow
         log.info("%s: plan %s (%d samples)", self.agent_id, command.plan_id, len(command.times_s))
-        offset_s = self._start_offset_s(command)
+        # its first plan begins at the nearest segment's middle: it is placed there (README, known defects)
+        here = self._where_now() if self._plan is not None else (command.xs_m[0], command.ys_m[0])
+        offset_s = self._start_offset_s(command, here)
+        if offset_s is None:
+            log.warning("%s: plan %s begins off where it stands (%.2f, %.2f): stopped there",
+                        self.agent_id, command.plan_id, *here)  # fmt: skip
+        self._standing_at = None if offset_s is not None else here
         self._plan = command
         self._plan_done_sent = False
-        self._time_offset_s = offset_s
+        self._time_offset_s = offset_s or 0.0
         self._hold_from_s = None
         self.counters.plans.append(command.plan_id)
 
@@ -264,16 +275,19 @@ class AgentRuntime:
         """Where the robot is at this instant: on the plan it follows (its pose is only updated at
         each state tick, up to a tick of mission time ago), else its pose."""
         old = self._plan
+        if self._standing_at is not None:
+            return self._standing_at
         if old is None or self._frozen_until_s is not None or self._hold_from_s is not None:
             return self.pose.x_m, self.pose.y_m
         x, y, _, _ = self._position_on_plan(old, self._mission_time_s(old) - self._time_offset_s)
         return x, y
 
-    def _start_offset_s(self, plan: PlanCommand) -> float:
-        """How late the robot is on a plan that just reached it (`traffic.execution.start_offset_s`)."""
+    def _start_offset_s(self, plan: PlanCommand, here: tuple[float, float]) -> float | None:
+        """How late the robot is on a plan that just reached it, None: it cannot join the plan from
+        where it stands and stops there (`traffic.execution.start_offset_s`)."""
         times = np.asarray(plan.times_s, dtype=np.float64)
         points = np.column_stack([plan.xs_m, plan.ys_m]).astype(np.float64)
-        return start_offset_s(times, points, self._where_now(), self._mission_time_s(plan), _motion_start_s(plan))
+        return start_offset_s(times, points, here, self._mission_time_s(plan), _motion_start_s(plan))
 
     # -- the host's presence and incarnation --------------------------------------------------
     @property

@@ -84,8 +84,8 @@ from corridor.traffic.events import (
     MissionStarted,
     Note,
     Output,
-    PlanToSend,
     PlansWithheld,
+    PlanToSend,
     PlanWithheld,
     ReservationsAnswer,
     ReservationsQuery,
@@ -102,7 +102,7 @@ from corridor.traffic.events import (
     TaskSubmitted,
     Tick,
 )
-from corridor.traffic.execution import executed_motion, min_separation
+from corridor.traffic.execution import ON_PLAN_M, executed_motion, min_separation
 from corridor.traffic.geometry import densify
 from corridor.traffic.lanes import LaneGraph, build_lanes
 from corridor.traffic.motion import motion_start_s
@@ -241,6 +241,7 @@ class TrafficController:
         )
         self.reported: dict[str, ReportedTrack] = {}
         self._stale_reports: dict[str, int] = {}  # reports on an older plan since the current was sent
+        self._off_plan: dict[str, tuple[str, float, float]] = {}  # agent → (plan, x, y) of a report off its plan
         self._start_seen: dict[str, str] = {}  # agent → the plan whose start lateness was observed
         self.withheld = 0  # plans the shell held back (they would have reached their robots late)
         self.refused: dict[tuple[str, str], int] = {}  # (reason, agent) → "parked" claims not credited
@@ -611,9 +612,23 @@ class TrafficController:
                 return
         plan_t = math.nan
         lateness = 0.0
+        stopped_off = False
         if on_plan and state.mode != "parked":
-            lateness = d.lateness_s(state.agent_id, (state.x_m, state.y_m), state.t_s)
-            plan_t = state.t_s - lateness
+            match = d.match(state.agent_id, (state.x_m, state.y_m), state.t_s)
+            if match is not None and match.distance_m > ON_PLAN_M:
+                # off its plan's path: it stopped where a plan reached it that it could not join
+                # (`execution.start_offset_s`); two reports in a row at one place say so (one alone
+                # may be a report sent before the plan arrived, with the new plan's id)
+                before = self._off_plan.get(state.agent_id)
+                here = (state.plan_id, state.x_m, state.y_m)
+                stopped_off = (
+                    before is not None and before[0] == here[0] and math.dist(before[1:], here[1:]) <= ON_PLAN_M
+                )
+                self._off_plan[state.agent_id] = here
+            elif match is not None:
+                self._off_plan.pop(state.agent_id, None)
+                lateness = match.lateness_s
+                plan_t = state.t_s - lateness
         track.t_s.append(state.t_s)
         track.x_m.append(state.x_m)
         track.y_m.append(state.y_m)
@@ -644,6 +659,15 @@ class TrafficController:
                 total = self.params.missions_per_agent * len(d.agents)
                 text = f"mission {d.missions_completed}/{total}: {state.agent_id} docked at {agent.segment}"
                 out.append(Note(text=text, level="INFO", t_s=state.now_s, progress=True))
+            return
+        if stopped_off:
+            self._off_plan.pop(state.agent_id, None)
+            replanned = d.on_off_plan(state.agent_id, (state.x_m, state.y_m), state.now_s)
+            others = len(replanned) - 1
+            text = f"{state.agent_id} stopped off its plan: held where it stands, re-planned {others} other(s)"
+            out.append(Note(text=text, level="WARN", t_s=state.now_s, progress=True))
+            self._send(replanned, out)
+            out.append(StateChanged())
             return
         if lateness > self.params.slack_s:
             replanned = d.on_late(state.agent_id, (state.x_m, state.y_m), state.now_s, lateness_s=lateness)

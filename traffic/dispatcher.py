@@ -51,7 +51,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from corridor.traffic.density import DensityTracker, lane_groups, trd_penalties
-from corridor.traffic.execution import match_on_plan
+from corridor.traffic.execution import Lateness, match_on_plan
 from corridor.traffic.gridlock import GridlockMap, Holds
 from corridor.traffic.lanes import LaneGraph
 from corridor.traffic.motion import MERGE_TOL_S, motion_start_s, trajectory_of
@@ -937,14 +937,50 @@ class Dispatcher:
     def lateness_s(self, agent_id: str, position: tuple[float, float], t_s: float) -> float:
         """How late the agent is on its plan at `t_s`, the mission time of its state report (not
         the time the host processes it: a backlog in the host is not the agent's lateness)."""
-        now_s = t_s
+        match = self.match(agent_id, position, t_s)
+        return 0.0 if match is None else match.lateness_s
+
+    def match(self, agent_id: str, position: tuple[float, float], t_s: float) -> Lateness | None:
+        """Where the agent's report at `t_s` lies on its plan (`execution.match_on_plan`: its
+        lateness and its distance from the plan's path, monotone along the plan); None: it has
+        no plan to be on."""
         agent = self.agents[agent_id]
         if agent.status not in (AgentStatus.MOVING, AgentStatus.WAITING) or agent.dispatch is None:
-            return 0.0  # (waiting with a plan: it drives to where it stops, and may be late on the way)
+            return None  # (waiting with a plan: it drives to where it stops, and may be late on the way)
         d = agent.dispatch
-        match = match_on_plan(d.times_s, d.points_m, position, now_s, from_index=agent.matched_index)
+        match = match_on_plan(d.times_s, d.points_m, position, t_s, from_index=agent.matched_index)
         agent.matched_index = match.index
-        return match.lateness_s
+        return match
+
+    def on_off_plan(self, agent_id: str, xy: tuple[float, float], now_s: float) -> list[Dispatch]:
+        """The agent reports it stands at `xy`, off its plan's path: the plan reached it where it
+        could not join it (`execution.start_offset_s`: a stop plan that came after it had passed
+        the stop), and it stopped there. It holds the segment it stands on (`LaneGraph.segment_at`)
+        to ∞, the agents due in that zone are re-planned around it (`_blocked`), and it is planned
+        again from where it stands (`resume_xy`) at the next retry. Returns the plans to send, its
+        stand first (the plan it is on until then, so what is recorded of it is where it is)."""
+        agent = self.agents[agent_id]
+        if agent.status not in (AgentStatus.MOVING, AgentStatus.WAITING) or agent.dispatch is None:
+            return []
+        segment = self.lanes.segment_at(*xy)
+        self.events.append(
+            f"{agent_id}: stopped off its plan {agent.dispatch.plan_id} at ({xy[0]:.2f}, {xy[1]:.2f}), "
+            f"on {segment}: held there and planned again from there"
+        )
+        self._truncate_history(agent, now_s)
+        sent, _ = self._blocked(agent, segment, now_s)
+        agent.status = AgentStatus.WAITING
+        agent.ready_s = now_s
+        agent.failed_version = -1
+        agent.matched_index = 0
+        self.resume_xy[agent_id] = xy
+        self.replans += 1
+        agent.dispatch = Dispatch(
+            agent_id=agent_id, plan_id=f"{agent_id}.s{agent.plan_counter}", mission_index=agent.completed,
+            goal=agent.goal, windows=((segment, now_s, math.inf),), times_s=np.array([now_s]),
+            points_m=np.array([xy], dtype=np.float64),
+        )  # fmt: skip
+        return [agent.dispatch, *sent]
 
     def _current_segment(self, agent: _Agent, now_s: float) -> str:
         if agent.dispatch is None:

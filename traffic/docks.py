@@ -108,22 +108,6 @@ def _exit_end(lanes: LaneGraph, before: str, after: str) -> int:
     return 0 if gaps[0] < gaps[1] else 1
 
 
-def _segment_geometry(lanes: LaneGraph) -> tuple[list[str], shapely.STRtree]:
-    """Every segment's drivable geometry (a lane's polyline, a junction's crossing legs), in an
-    STRtree, with the segment ids in the tree's order."""
-    ids: list[str] = []
-    geometry = []
-    for segment_id, segment in lanes.segments.items():
-        if segment.kind == "lane":
-            points = segment.polyline_m
-            geometry.append(shapely.LineString(points) if len(points) > 1 else shapely.Point(points[0]))
-        else:
-            legs = lanes.crossing_legs(segment_id)
-            geometry.append(shapely.MultiLineString(list(legs)) if legs else shapely.Point(segment.polyline_m[0]))
-        ids.append(segment_id)
-    return ids, shapely.STRtree(geometry)
-
-
 def add_docks(
     lanes: LaneGraph,
     *,
@@ -148,7 +132,7 @@ def add_docks(
     one_way, two_way = _candidates(lanes)
     junctions = [(seg.polyline_m[0], seg.length_m / 2.0) for seg in lanes.segments.values() if seg.kind == "junction"]
     lane_points = {sid: seg.polyline_m for sid, seg in lanes.segments.items() if seg.kind == "lane"}
-    geometry_ids, geometry = _segment_geometry(lanes)  # before any dock: gates and bays are not in it
+    geometry_ids, geometry = lanes.geometry()  # before any dock: gates and bays are not in it
     part_of = lanes.parts()
     in_part: Counter[int] = Counter()
     docks: list[str] = []

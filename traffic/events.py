@@ -184,8 +184,8 @@ class AgentDismissed:
 
 Input = (
     MissionStarted | StateArrived | AgentLost | AgentDisconnected | AgentReconnected | Tick | RollingVerdict
-    | PlanWithheld | PlansWithheld | ReservationsQuery | TaskSubmitted | TaskCancelled | TaskQuery | AgentJoined | AgentDismissed
-    | Resumed
+    | PlanWithheld | PlansWithheld | ReservationsQuery | TaskSubmitted | TaskCancelled | TaskQuery | AgentJoined
+    | AgentDismissed | Resumed
 )  # fmt: skip
 
 

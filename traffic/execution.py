@@ -345,23 +345,35 @@ def _at(times: FloatArray, points: FloatArray, t: float) -> FloatArray:
 
 
 ON_PLAN_M = 0.05  # a robot this close to a new plan's path is on it (it goes on from there)
+JOIN_M = 0.25  # the longest step a robot takes to join a plan that just reached it (else it stops)
 
 
 def start_offset_s(
     times_s: FloatArray, points_m: FloatArray, here_m: tuple[float, float], now_s: float, motion_start_s: float
-) -> float:
+) -> float | None:
     """How late a robot is on a plan that just reached it at mission time `now_s`, standing at
-    `here_m` (where it is at this instant); it then follows the plan at `t − offset`.
+    `here_m` (where it is at this instant); it then follows the plan at `t − offset`. None: it
+    cannot follow this plan from where it is, and stops there.
 
-    A robot cannot jump to where a plan already is. If it stands on the plan's path (a re-plan
-    that keeps the way driven so far, or one that starts where the robot stood), it goes on from
-    there, late by however far behind that point's time it is, never ahead. Off the path it sets
-    off from where the motion begins, late by the delay. Standing still at the head (the
-    delivery margin) is simply cut short: a plan that arrives before its motion begins is on
-    time. The host measures the lateness and re-plans beyond its slack."""
-    if now_s <= motion_start_s:
-        return 0.0
+    A robot cannot jump to where a plan already is. If it stands on the plan's path, or within
+    `JOIN_M` of it (a re-plan that keeps the way driven so far, or one that starts where the
+    robot stood), it goes on from the nearest point there, late by however far behind that
+    point's time it is, never ahead. Off the path, a plan that arrives before its motion begins
+    is on time; one that arrives later is followed from where its motion begins, late by the
+    delay. Either way, the step from where the robot is to where the plan then has it must be
+    short (`JOIN_M`: the way it drove while the plan was on its way to it). Otherwise it stops
+    where it is, its reports say so, and the host plans it again from there
+    (`Dispatcher.on_off_plan`; it used to take that step whatever its length: measured in
+    process, a robot whose stop plan reached it after it had passed the stop jumped back 3-5 m,
+    onto a dock another robot had just parked on)."""
     match = match_on_plan(times_s, points_m, here_m, now_s, window=len(times_s))
-    if match.distance_m <= ON_PLAN_M:
-        return max(match.lateness_s, 0.0)
-    return now_s - motion_start_s
+    if match.distance_m <= JOIN_M:
+        offset_s = max(match.lateness_s, 0.0)
+    elif now_s <= motion_start_s:
+        offset_s = 0.0
+    else:
+        offset_s = now_s - motion_start_s
+    joins = _at(times_s, points_m, now_s - offset_s)
+    if math.hypot(joins[0] - here_m[0], joins[1] - here_m[1]) <= JOIN_M:
+        return offset_s
+    return None

@@ -51,6 +51,7 @@ from typing import Literal
 
 import networkx as nx
 import numpy as np
+import shapely
 from numpy.typing import NDArray
 
 from corridor.traffic.geometry import point_at_arc, polyline_length, sub_polyline
@@ -214,14 +215,29 @@ class LaneGraph:
             found = self._midpoints[str(segment_id)] = point_at_arc(points, polyline_length(points) / 2.0)
         return found
 
-    def nearest_segment(self, x_m: float, y_m: float) -> str:
-        best, best_d = "", math.inf
-        for s in self.segments:
-            mx, my = self.midpoint(s)
-            d = (mx - x_m) ** 2 + (my - y_m) ** 2
-            if d < best_d:
-                best, best_d = s, d
-        return best
+    def geometry(self) -> tuple[list[str], shapely.STRtree]:
+        """Every segment's drivable geometry (a lane's polyline, a junction's crossing legs), in an
+        STRtree, with the segment ids in the tree's order."""
+        ids: list[str] = []
+        shapes = []
+        for segment_id, segment in self.segments.items():
+            if segment.kind == "lane":
+                points = segment.polyline_m
+                shapes.append(shapely.LineString(points) if len(points) > 1 else shapely.Point(points[0]))
+            else:
+                legs = self.crossing_legs(segment_id)
+                shapes.append(shapely.MultiLineString(list(legs)) if legs else shapely.Point(segment.polyline_m[0]))
+            ids.append(segment_id)
+        return ids, shapely.STRtree(shapes)
+
+    def segment_at(self, x_m: float, y_m: float) -> str:
+        """The segment whose drivable geometry passes nearest to (x, y): where a robot that stands
+        there is (`Dispatcher.on_off_plan`). The tree is made again when segments were added."""
+        found = self.__dict__.get("_tree")
+        if found is None or len(found[0]) != len(self.segments):
+            found = self.__dict__["_tree"] = self.geometry()
+        ids, tree = found
+        return ids[int(tree.nearest(shapely.Point(x_m, y_m)))]
 
     def trajectory(self, windows: Sequence[Window], speed: float) -> tuple[Points, Points]:
         """Timed positions of a plan: (t_s (K,), xy_m (K, 2)), the one trajectory model of

@@ -25,8 +25,8 @@ from corridor.traffic.controller import Layout, TrafficController
 from corridor.traffic.dispatcher import MissionParams, late_on_arrival_s
 from corridor.traffic.events import (
     MissionStarted,
-    PlanToSend,
     PlansWithheld,
+    PlanToSend,
     PlanWithheld,
     RollingVerdict,
     StateArrived,
@@ -148,7 +148,8 @@ class DelayedFleet(PerfectFleet):
     """Perfect agents behind a slow link: every plan reaches its agent a seeded random delay in
     [0, `max_delay_s`] (mission s) after the core made it. Until then the agent follows the plan
     it had; when it arrives, it goes on as the agent process does (`start_offset_s`: on the new
-    plan's path, from where it is; else from the plan's motion start, late by the delay). The
+    plan's path, from where it is; else from the plan's motion start, late by the delay, when
+    that is a short step from where it is; else it stops where it is until a plan it can join). The
     yardstick for lateness that the host's margins must absorb (a busy host at time scale 20)."""
 
     def __init__(self, core: TrafficController, *, max_delay_s: float, seed: int = 0, withhold: bool = False) -> None:
@@ -157,6 +158,7 @@ class DelayedFleet(PerfectFleet):
         self.max_delay_s = max_delay_s
         self.rng = np.random.default_rng(seed)
         self.offsets: dict[str, float] = {}
+        self.standing: dict[str, tuple[float, float]] = {}  # off a new plan's path: stopped there
         self.in_flight: list[tuple[float, PlanToSend]] = []
         self.last_arrival_s: dict[str, float] = {}
         self.sent: dict[str, str] = {}  # the plan last sent to each agent
@@ -199,11 +201,19 @@ class DelayedFleet(PerfectFleet):
             head = (float(d.points_m[0, 0]), float(d.points_m[0, 1]))
             here = self.position(d.agent_id, t) if old is not None else head
             start = motion_start_s(d.times_s, d.points_m)
-            self.offsets[d.agent_id] = start_offset_s(d.times_s, d.points_m, here, t, start)
+            offset = start_offset_s(d.times_s, d.points_m, here, t, start)
+            self.offsets[d.agent_id] = offset or 0.0
+            if offset is None:
+                self.standing[d.agent_id] = here
+            else:
+                self.standing.pop(d.agent_id, None)
             self.plans[d.agent_id] = sent
         self.in_flight = waiting
 
     def position(self, agent_id: str, t: float) -> tuple[float, float]:
+        standing = self.standing.get(agent_id)
+        if standing is not None:
+            return standing
         return super().position(agent_id, t - self.offsets.get(agent_id, 0.0))
 
     def step(self, t: float, *, silent: frozenset[str] = frozenset()) -> list[object]:
@@ -215,7 +225,8 @@ class DelayedFleet(PerfectFleet):
                 continue
             d = sent.dispatch
             x, y = self.position(agent_id, t)
-            mode = "parked" if t - self.offsets.get(agent_id, 0.0) >= float(d.times_s[-1]) else "executing"
+            ended = t - self.offsets.get(agent_id, 0.0) >= float(d.times_s[-1])
+            mode = "parked" if ended and agent_id not in self.standing else "executing"
             out += self.handle(
                 StateArrived(agent_id=agent_id, t_s=t, now_s=t, x_m=x, y_m=y, mode=mode, plan_id=d.plan_id)
             )

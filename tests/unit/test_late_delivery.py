@@ -36,10 +36,23 @@ def test_a_robot_on_a_kept_prefix_goes_on_from_where_it_is() -> None:
     assert start_offset_s(TIMES, POINTS, (7.0, 0.0), 9.0, 2.0) == pytest.approx(0.0)
 
 
-def test_a_robot_off_the_path_sets_off_late_by_the_delay_and_a_plan_in_time_is_on_time() -> None:
-    assert start_offset_s(TIMES, POINTS, (3.0, 5.0), 9.0, 2.0) == pytest.approx(7.0)
+def test_a_robot_near_the_head_sets_off_late_by_the_delay_and_a_plan_in_time_is_on_time() -> None:
     assert start_offset_s(TIMES, POINTS, (0.0, 0.0), 1.5, 2.0) == 0.0  # the head's wait is cut short
     assert start_offset_s(TIMES, POINTS, (0.0, 0.0), 3.0, 2.0) == pytest.approx(1.0)  # at the head, 1 s late
+    # a step short of the head: it closes it while it waits; after the motion began, late by the delay
+    assert start_offset_s(TIMES, POINTS, (0.0, 0.2), 1.5, 2.0) == 0.0
+    assert start_offset_s(TIMES, POINTS, (-0.2, 0.1), 3.0, 2.0) == pytest.approx(1.0)
+    # 0.2 m beside the path: it steps onto the nearest point and goes on from there
+    assert start_offset_s(TIMES, POINTS, (4.0, 0.2), 9.0, 2.0) == pytest.approx(3.0)
+
+
+def test_a_robot_that_cannot_join_a_plan_with_a_short_step_stops_where_it_is() -> None:
+    assert start_offset_s(TIMES, POINTS, (3.0, 5.0), 9.0, 2.0) is None  # far off the path
+    assert start_offset_s(TIMES, POINTS, (0.0, 1.0), 1.5, 2.0) is None  # 1 m from the head, before it sets off
+    # on the path but ahead of the plan (it would go back 6 m to where the plan is now)
+    assert start_offset_s(TIMES, POINTS, (9.0, 0.0), 5.0, 2.0) is None
+    # past the end of a stop plan (the plan came after it had passed the stop): not back to its head
+    assert start_offset_s(TIMES, POINTS, (11.0, 0.0), 13.0, 2.0) is None
 
 
 def test_the_agent_process_does_not_jump_back_on_a_replan_that_keeps_its_prefix() -> None:
@@ -64,6 +77,42 @@ def test_the_agent_process_does_not_jump_back_on_a_replan_that_keeps_its_prefix(
     agent._state_tick()
     assert agent.pose.x_m - x0 == pytest.approx(at, abs=0.05)  # no jump back to the plan's start
     assert agent._time_offset_s == pytest.approx(7.0, abs=0.1)  # as late as it was, not 9 s
+
+
+def test_the_agent_process_stops_where_it_is_on_a_plan_it_cannot_join_and_goes_on_from_there() -> None:
+    from corridor.protocol.codec import decode
+    from corridor.protocol.messages import AgentState, PlanCommand
+
+    agent, bus = runtime()
+    epoch = time.time_ns() - int(9.0e9 / 10.0)  # mission time 9 s now, at time scale 10
+    x0, y0 = agent.pose.x_m, agent.pose.y_m
+
+    def plan(plan_id: str, xs: tuple[float, ...], times: tuple[float, ...]) -> PlanCommand:
+        return PlanCommand(
+            agent_id="r1", seq=1, stamp_ns=epoch, incarnation=epoch, plan_id=plan_id, mission_index=0,
+            epoch_ns=epoch, time_scale=10.0, times_s=times, xs_m=tuple(x0 + x for x in xs),
+            ys_m=(y0,) * len(xs), segment_ids=(), t_in_s=(), t_out_s=(),
+        )  # fmt: skip
+
+    agent._on_plan(plan("p1", (0.0, 0.0, 10.0), (0.0, 1.0, 11.0)))
+    agent._time_offset_s = 0.0  # as if it had reached it in time: at t = 9 it is 8 m along
+    agent._state_tick()
+    passed = agent.pose.x_m - x0
+    assert passed > 7.5
+    # the host's stop plan 3 m along, on the same way, reaches it after it has passed the stop
+    agent._on_plan(plan("p2", (0.0, 0.0, 3.0), (0.0, 1.0, 4.0)))
+    for _ in range(3):
+        agent._state_tick()
+        assert agent.pose.x_m - x0 == pytest.approx(passed, abs=0.2)  # stopped, not back to the stop or the head
+    state = decode(bus.sent[-1][1], expect=AgentState)
+    assert (state.plan_id, state.mode, state.speed_mps) == ("p2", "executing", 0.0)
+    assert state.note == "off its plan: stopped"
+    # the host plans it again from where it stands: it goes on from there
+    here = agent.pose.x_m - x0
+    agent._on_plan(plan("p3", (here, here, here + 5.0), (0.0, 12.0, 17.0)))
+    assert agent._standing_at is None
+    agent._state_tick()
+    assert agent.pose.x_m - x0 == pytest.approx(here, abs=0.05)
 
 
 def test_the_start_margin_follows_the_turnaround_and_late_starts() -> None:
@@ -215,3 +264,46 @@ def test_every_plan_one_turn_held_back_stands_back_before_any_is_planned_again(s
         assert {r.segment_id for r in d.history if r.agent_id == a} == {stand}  # it stood there, and only there
     assert d.table.version > 0 and core.dispatcher.stuck == []
 
+
+
+def test_an_agent_that_stopped_off_its_plan_holds_where_it_stands_and_is_planned_from_there() -> None:
+    """Two reports in a row at one place off the plan's path (the agent stopped there: a plan it
+    could not join, `start_offset_s`): it is held on the segment it stands on, not the one its plan
+    says, and its next plan begins where it stands. One such report alone changes nothing."""
+    from corridor.traffic.events import MissionStarted, PlanToSend, StateArrived
+    from corridor.traffic.motion import motion_start_s
+    from corridor.traffic.task_sim import start_positions
+
+    layout = hall_layout()
+    core = TrafficController(
+        layout=layout, agent_ids=["r1", "r2"], robot_radius_m=0.25, params=MissionParams(missions_per_agent=1, seed=3)
+    )  # fmt: skip
+    positions = {f"r{i}": xy for i, xy in enumerate(start_positions(layout, 2, 3).values(), start=1)}
+    started = core.handle(MissionStarted(positions=positions, now_s=0.0))
+    d = next(o.dispatch for o in started if isinstance(o, PlanToSend) and o.dispatch.agent_id == "r1")
+    now = motion_start_s(d.times_s, d.points_m) + 2.0
+    # it stands 3 m beside where its plan has it now: on another segment than its plan's
+    planned = (float(np.interp(now, d.times_s, d.points_m[:, 0])), float(np.interp(now, d.times_s, d.points_m[:, 1])))
+    lanes = layout.lanes
+    here = next(
+        lanes.midpoint(s) for s in sorted(lanes.segments)
+        if lanes.segments[s].kind == "lane" and 2.0 < math.dist(lanes.midpoint(s), planned) < 4.0
+    )  # fmt: skip
+    stands_on = lanes.segment_at(*here)
+    dispatcher = core.dispatcher
+
+    def report(t: float) -> list[object]:
+        return core.handle(StateArrived(agent_id="r1", t_s=t, now_s=t, x_m=here[0], y_m=here[1], mode="executing",
+                                        plan_id=d.plan_id))  # fmt: skip
+
+    assert not [o for o in report(now) if isinstance(o, PlanToSend)]
+    assert dispatcher.agents["r1"].dispatch is d  # one report alone: nothing changed
+    out = report(now + 1.0)
+    stand = next(o.dispatch for o in out if isinstance(o, PlanToSend) and o.dispatch.agent_id == "r1")
+    assert stand.windows[0][0] == stands_on and np.allclose(stand.points_m[0], here)
+    held = {(r.segment_id, r.t_out_s) for r in dispatcher.table.reservations(agent_id="r1")}
+    assert (stands_on, math.inf) in held
+    zone = {stands_on, *map(str, lanes.conflicting(stands_on))}  # nobody else is let in there
+    assert not [r for s in zone for r in dispatcher.table.reservations(s) if r.agent_id != "r1" and r.t_out_s > now + 1]
+    again = [d2 for d2 in dispatcher.retry(now + 2.0) if d2.agent_id == "r1"]
+    assert again and np.allclose(again[0].points_m[0], here)  # planned from where it stands
