@@ -188,6 +188,7 @@ class FleetSummary:
     serving: bool = False
     tasks: dict[str, int] = field(default_factory=dict)  # serving: tasks ever, by state
     plans_withheld: int = 0  # plans from rest not sent: they would have reached their robots late
+    stopped_off_plan: int = 0  # agents that stopped off a plan they could not join, planned again from there
     start_margin_s: float = 0.0  # the start margin at the end (measured: turn-around, late starts)
 
 
@@ -988,6 +989,7 @@ class FleetPhase:
             lane_width_m=self.layout.lanes.lane_width_m if self.layout is not None else 0.0,
             min_obstacle_margin_m=margins, serving=self.config.serve, tasks=dict(s.tasks),
             plans_withheld=self.core.withheld if self.core is not None else 0,
+            stopped_off_plan=self.core.stopped_off if self.core is not None else 0,
             start_margin_s=round(self.core.dispatcher.start_margin_s, 3) if self.core is not None else 0.0,
         )  # fmt: skip
 

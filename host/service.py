@@ -95,6 +95,7 @@ class HostSummary:
     mission_sim_s: float = 0.0  # mission clock at the end of the mission phase
     tasks: dict[str, int] = field(default_factory=dict)  # serving (issue 11): tasks ever, by state
     plans_withheld: int = 0  # plans not sent because they would have reached their robots late
+    stopped_off_plan: int = 0  # agents that stopped off a plan they could not join, planned again from there
     start_margin_s: float = 0.0  # mission s: how long after it is made a plan starts (measured)
 
 
@@ -553,6 +554,7 @@ class HostService:
             min_separation_margin_m=fleet.min_separation_margin_m if fleet else None,
             replans=fleet.replans if fleet else 0,
             plans_withheld=fleet.plans_withheld if fleet else 0,
+            stopped_off_plan=fleet.stopped_off_plan if fleet else 0,
             start_margin_s=fleet.start_margin_s if fleet else 0.0,
             resumed=fleet.resumed if fleet else False,
             bad_states=fleet.bad_states if fleet else 0,

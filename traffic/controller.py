@@ -244,6 +244,7 @@ class TrafficController:
         self._off_plan: dict[str, tuple[str, float, float]] = {}  # agent → (plan, x, y) of a report off its plan
         self._start_seen: dict[str, str] = {}  # agent → the plan whose start lateness was observed
         self.withheld = 0  # plans the shell held back (they would have reached their robots late)
+        self.stopped_off = 0  # agents that stopped off a plan they could not join (`Dispatcher.on_off_plan`)
         self.refused: dict[tuple[str, str], int] = {}  # (reason, agent) → "parked" claims not credited
         self.arrival_limits = Limits(max_speed_mps=max(5.0, 3.0 * params.speed_mps))
         self.plans: dict[str, tuple[Points, Points]] = {}  # every plan sent, for the executed motion
@@ -662,6 +663,7 @@ class TrafficController:
             return
         if stopped_off:
             self._off_plan.pop(state.agent_id, None)
+            self.stopped_off += 1
             replanned = d.on_off_plan(state.agent_id, (state.x_m, state.y_m), state.now_s)
             others = len(replanned) - 1
             text = f"{state.agent_id} stopped off its plan: held where it stands, re-planned {others} other(s)"

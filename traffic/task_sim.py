@@ -60,6 +60,7 @@ class ServiceRun:
     replans: int
     agents_stuck: tuple[str, ...]
     longest_stall_s: float = 0.0  # the longest stretch without a task done while tasks were waiting
+    stopped_off_plan: int = 0  # agents that stopped off a plan they could not join (plans delivered late)
 
     @property
     def failure(self) -> str | None:
@@ -312,4 +313,5 @@ def run_service(
         tasks_per_agent_hour=done / hours / n_agents, latency_p50_s=float(np.nanpercentile(lat, 50)),
         latency_p95_s=float(np.nanpercentile(lat, 95)), assign_estimates=core.assign_estimates,
         replans=summary.replans, agents_stuck=summary.agents_stuck, longest_stall_s=longest_stall_s,
+        stopped_off_plan=core.stopped_off,
     )  # fmt: skip

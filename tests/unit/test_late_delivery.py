@@ -300,6 +300,7 @@ def test_an_agent_that_stopped_off_its_plan_holds_where_it_stands_and_is_planned
     assert dispatcher.agents["r1"].dispatch is d  # one report alone: nothing changed
     out = report(now + 1.0)
     stand = next(o.dispatch for o in out if isinstance(o, PlanToSend) and o.dispatch.agent_id == "r1")
+    assert core.stopped_off == 1
     assert stand.windows[0][0] == stands_on and np.allclose(stand.points_m[0], here)
     held = {(r.segment_id, r.t_out_s) for r in dispatcher.table.reservations(agent_id="r1")}
     assert (stands_on, math.inf) in held
