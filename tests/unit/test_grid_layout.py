@@ -327,3 +327,41 @@ def test_the_task_service_runs_on_a_grid_layout() -> None:
     assert run.failure is None, run.failure
     assert run.done >= 30 and run.failed == 0 and run.refused == 0
     assert run.conflicts == 0 and run.min_separation_margin_m >= 0.0
+
+
+@pytest.mark.parametrize("seed", [1, 5])
+def test_the_quick_reachability_check_agrees_with_a_full_graph_search(seed: int) -> None:
+    """`Dispatcher._may_reach` (best first along the cached time to the goal) says a goal is
+    reachable exactly when a plain search of the lane graph without the segments held to ∞ (and
+    those in conflict with them) finds a way, on a one-cell-aisle warehouse with walls of parked
+    agents."""
+    import networkx as nx
+
+    from corridor.traffic.dispatcher import Dispatcher
+    from corridor.traffic.occupancy import OccupancyTable
+
+    layout = build_grid_layout(free_of(aisle_warehouse(seed=seed)), resolution_m=1.0, robot_radius_m=0.25,
+                               navigation_error_m=0.1, n_agents=8, planner=False)  # fmt: skip
+    lanes = layout.lanes
+    ids = sorted(lanes.segments)
+    rng = np.random.default_rng(seed)
+    agents = [f"p{k}" for k in range(len(lanes.segments) // 6)]
+    params = MissionParams(seed=seed)
+    d = Dispatcher(lanes=lanes, table=OccupancyTable(headway_s=params.table_headway_s), docks=list(layout.docks),
+                   agent_ids=["a", *agents], params=params)  # fmt: skip
+    walls = [ids[int(k)] for k in rng.choice(len(ids), size=len(agents), replace=False)]
+    for agent_id, segment in zip(agents, walls, strict=True):
+        d.table.reserve_plan(agent_id, f"{agent_id}.h", [(segment, 0.0, math.inf)])
+    blocked = set(walls) | {str(c) for s in walls for c in lanes.conflicting(s)}
+    graph = nx.DiGraph()
+    graph.add_nodes_from(s for s in ids if s not in blocked)
+    graph.add_edges_from((s, t) for s in ids for t in lanes.successor_ids(s) if s not in blocked and t not in blocked)
+    agent = d.agents["a"]
+    answers = []
+    for _ in range(40):
+        start, goal = (ids[int(k)] for k in rng.choice(len(ids), size=2, replace=False))
+        agent.goal = goal
+        expected = start in graph and goal in graph and nx.has_path(graph, start, goal)
+        assert d._may_reach(agent, start, 10.0) == expected, (start, goal)
+        answers.append(expected)
+    assert any(answers) and not all(answers)  # both answers were asked for
