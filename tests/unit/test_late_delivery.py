@@ -16,7 +16,7 @@ import time
 import numpy as np
 import pytest
 
-from corridor.traffic.controller import TrafficController
+from corridor.traffic.controller import Layout, TrafficController
 from corridor.traffic.dispatcher import MAX_START_MARGIN_S, START_HEADROOM, START_SAMPLES, MissionParams
 from corridor.traffic.execution import start_offset_s
 from corridor.traffic.mapgen import aisle_warehouse, as_workspace
@@ -27,6 +27,19 @@ from .test_tasks import hall_layout
 
 TIMES = np.array([0.0, 2.0, 12.0])
 POINTS = np.array([[0.0, 0.0], [0.0, 0.0], [10.0, 0.0]])  # waits 2 s at the head, then 1 m/s
+
+
+def two_robots_started() -> tuple[Layout, TrafficController, list[object]]:
+    """The hall's lanes, a core for r1 and r2 with one mission each, and what it said at the start."""
+    from corridor.traffic.events import MissionStarted
+    from corridor.traffic.task_sim import start_positions
+
+    layout = hall_layout()
+    core = TrafficController(
+        layout=layout, agent_ids=["r1", "r2"], robot_radius_m=0.25, params=MissionParams(missions_per_agent=1, seed=3)
+    )  # fmt: skip
+    positions = {f"r{i}": xy for i, xy in enumerate(start_positions(layout, 2, 3).values(), start=1)}
+    return layout, core, list(core.handle(MissionStarted(positions=positions, now_s=0.0)))
 
 
 def test_a_robot_on_a_kept_prefix_goes_on_from_where_it_is() -> None:
@@ -175,16 +188,10 @@ def test_a_service_whose_plans_arrive_up_to_3_s_late_has_no_conflict(family: str
 
 
 def test_a_plan_from_rest_held_back_by_the_shell_is_made_again_with_a_larger_margin() -> None:
-    from corridor.traffic.events import MissionStarted, PlanToSend, PlanWithheld
+    from corridor.traffic.events import PlanToSend, PlanWithheld
     from corridor.traffic.motion import motion_start_s
-    from corridor.traffic.task_sim import start_positions
 
-    layout = hall_layout()
-    core = TrafficController(
-        layout=layout, agent_ids=["r1", "r2"], robot_radius_m=0.25, params=MissionParams(missions_per_agent=1, seed=3)
-    )  # fmt: skip
-    positions = {f"r{i}": xy for i, xy in enumerate(start_positions(layout, 2, 3).values(), start=1)}
-    started = core.handle(MissionStarted(positions=positions, now_s=0.0))
+    layout, core, started = two_robots_started()
     first = [o.dispatch for o in started if isinstance(o, PlanToSend)]
     assert first and all(d.from_rest for d in first)
     d = first[0]
@@ -270,16 +277,10 @@ def test_an_agent_that_stopped_off_its_plan_holds_where_it_stands_and_is_planned
     """Two reports in a row at one place off the plan's path (the agent stopped there: a plan it
     could not join, `start_offset_s`): it is held on the segment it stands on, not the one its plan
     says, and its next plan begins where it stands. One such report alone changes nothing."""
-    from corridor.traffic.events import MissionStarted, PlanToSend, StateArrived
+    from corridor.traffic.events import PlanToSend, StateArrived
     from corridor.traffic.motion import motion_start_s
-    from corridor.traffic.task_sim import start_positions
 
-    layout = hall_layout()
-    core = TrafficController(
-        layout=layout, agent_ids=["r1", "r2"], robot_radius_m=0.25, params=MissionParams(missions_per_agent=1, seed=3)
-    )  # fmt: skip
-    positions = {f"r{i}": xy for i, xy in enumerate(start_positions(layout, 2, 3).values(), start=1)}
-    started = core.handle(MissionStarted(positions=positions, now_s=0.0))
+    layout, core, started = two_robots_started()
     d = next(o.dispatch for o in started if isinstance(o, PlanToSend) and o.dispatch.agent_id == "r1")
     now = motion_start_s(d.times_s, d.points_m) + 2.0
     # it stands 3 m beside where its plan has it now: on another segment than its plan's
