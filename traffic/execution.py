@@ -364,8 +364,8 @@ def start_offset_s(
     short (`JOIN_M`: the way it drove while the plan was on its way to it). Otherwise it stops
     where it is, its reports say so, and the host plans it again from there
     (`Dispatcher.on_off_plan`; it used to take that step whatever its length: measured in
-    process, a robot whose stop plan reached it after it had passed the stop jumped back 3-5 m,
-    onto a dock another robot had just parked on)."""
+    process, robots whose stop plans reached them after they had passed the stop jumped back up
+    to 4.7 m, one of them onto a dock another robot had just parked on)."""
     match = match_on_plan(times_s, points_m, here_m, now_s, window=len(times_s))
     if match.distance_m <= JOIN_M:
         offset_s = max(match.lateness_s, 0.0)
