@@ -618,8 +618,8 @@ class TrafficController:
             match = d.match(state.agent_id, (state.x_m, state.y_m), state.t_s)
             if match is not None and match.distance_m > ON_PLAN_M:
                 # off its plan's path: it stopped where a plan reached it that it could not join
-                # (`execution.start_offset_s`); two reports in a row at one place say so (one alone
-                # may be a report sent before the plan arrived, with the new plan's id)
+                # (`execution.start_offset_s`); two reports in a row at one place say so (one alone,
+                # a stray or forged report, does not move what the table holds for it)
                 before = self._off_plan.get(state.agent_id)
                 here = (state.plan_id, state.x_m, state.y_m)
                 stopped_off = (
