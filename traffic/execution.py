@@ -361,7 +361,7 @@ def start_offset_s(
     point's time it is, never ahead. Off the path, a plan that arrives before its motion begins
     is on time; one that arrives later is followed from where its motion begins, late by the
     delay. Either way, the step from where the robot is to where the plan then has it must be
-    short (`JOIN_M`: the way it drove while the plan was on its way to it). Otherwise it stops
+    short (`JOIN_M`: a correction made in place, not a drive). Otherwise it stops
     where it is, its reports say so, and the host plans it again from there
     (`Dispatcher.on_off_plan`; it used to take that step whatever its length: measured in
     process, robots whose stop plans reached them after they had passed the stop jumped back up
